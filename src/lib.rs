@@ -1,0 +1,54 @@
+//! # bevy_efg
+//!
+//! Cuttable soft tissue for Bevy scenes: an Element-Free Galerkin (EFG) soft body with an
+//! implicit solver (matrix-free conjugate gradient), after Magnoux & Ozell's GPU data structure
+//! for cuttable meshless soft bodies.
+//!
+//! This release holds the engine-free core: building a body from a closed mesh or a primitive
+//! ([`model`]), the paper's padded rows with batched-upload accounting ([`rows`]), and the CPU
+//! step in f32 or f64 ([`solver`]). Nothing in these modules imports Bevy.
+//!
+//! ```
+//! use bevy_efg::prelude::*;
+//!
+//! # fn main() -> Result<(), EfgError> {
+//! let shape = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [0.2, 0.04, 0.04] };
+//! let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01))?;
+//! model.fix_nodes_where(|p| p[0] < 1e-6); // clamp the x = 0 face
+//! let mut body = EfgBody::new(model, SolverSettings::default())?;
+//! body.set_gravity([0.0, -9.81, 0.0])?;
+//! for _ in 0..10 {
+//!     let stats = body.step(1.0 / 60.0)?;
+//!     assert!(stats.iterations <= 50);
+//! }
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! | module | what it holds |
+//! |---|---|
+//! | [`model`] | [`Material`], [`Shape`] / [`TriMesh`], [`BuildSettings`], [`EfgModel`], MLS shape functions |
+//! | [`rows`] | [`PaddedRows`]: fixed-capacity rows, row lengths, dirty batches, upload byte counts |
+//! | [`solver`] | [`EfgBody`]: implicit step, static solve, explicit baseline, energy, critical step |
+//! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
+#![warn(missing_docs)]
+
+pub mod error;
+pub mod math;
+pub mod model;
+pub mod rows;
+pub mod solver;
+
+pub use error::{EfgError, Result};
+pub use math::Real;
+pub use model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
+pub use rows::PaddedRows;
+pub use solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
+
+/// The types most users need.
+pub mod prelude {
+    pub use crate::error::EfgError;
+    pub use crate::model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
+    pub use crate::rows::PaddedRows;
+    pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
+}

@@ -1,0 +1,554 @@
+//! The EFG model: simulation nodes on a background grid, integration points with their volumes,
+//! MLS shape functions stored in padded rows, lumped masses, material and fixed nodes.
+//!
+//! Build one with [`EfgModel::build`] from a [`Shape`] (a closed mesh or a primitive), a
+//! [`Material`] and [`BuildSettings`]. Nothing here imports Bevy.
+
+mod build;
+pub mod mls;
+pub mod shape;
+
+pub use mls::WeightFunction;
+pub use shape::{Shape, TriMesh};
+
+use crate::error::{EfgError, Result};
+use crate::math::{Real, Vec3, cast3};
+use crate::rows::PaddedRows;
+
+/// Marks an unused slot of a `u32` padded row.
+pub const NO_INDEX: u32 = u32::MAX;
+
+/// Linear elastic material with Rayleigh damping.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Material {
+    /// Young's modulus (Pa).
+    pub youngs_modulus: f64,
+    /// Poisson's ratio, in `[0, 0.5)`.
+    pub poisson_ratio: f64,
+    /// Density (kg/m^3).
+    pub density: f64,
+    /// Mass-proportional damping `alpha` of `C = alpha M + beta K` (1/s).
+    pub mass_damping: f64,
+    /// Stiffness-proportional damping `beta` of `C = alpha M + beta K` (s).
+    pub stiffness_damping: f64,
+}
+
+impl Material {
+    /// An undamped material.
+    #[must_use]
+    pub fn new(youngs_modulus: f64, poisson_ratio: f64, density: f64) -> Self {
+        Self { youngs_modulus, poisson_ratio, density, mass_damping: 0.0, stiffness_damping: 0.0 }
+    }
+
+    /// Soft tissue: E = 10 kPa, nu = 0.45, rho = 1000 kg/m^3, light damping.
+    #[must_use]
+    pub fn soft_tissue() -> Self {
+        Self::new(1.0e4, 0.45, 1000.0).with_damping(0.5, 0.002)
+    }
+
+    /// Sets Rayleigh damping.
+    #[must_use]
+    pub fn with_damping(mut self, mass: f64, stiffness: f64) -> Self {
+        self.mass_damping = mass;
+        self.stiffness_damping = stiffness;
+        self
+    }
+
+    /// Checks every parameter; each problem has its own error.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.youngs_modulus.is_finite() && self.youngs_modulus > 0.0) {
+            return Err(EfgError::InvalidYoungsModulus(self.youngs_modulus));
+        }
+        if !(self.poisson_ratio.is_finite() && (0.0..0.5).contains(&self.poisson_ratio)) {
+            return Err(EfgError::InvalidPoissonRatio(self.poisson_ratio));
+        }
+        if !(self.density.is_finite() && self.density > 0.0) {
+            return Err(EfgError::InvalidDensity(self.density));
+        }
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        if !ok(self.mass_damping) || !ok(self.stiffness_damping) {
+            return Err(EfgError::InvalidDamping { mass: self.mass_damping, stiffness: self.stiffness_damping });
+        }
+        Ok(())
+    }
+
+    /// Lamé parameters `(lambda, mu)`.
+    pub fn lame(&self) -> (f64, f64) {
+        let (e, nu) = (self.youngs_modulus, self.poisson_ratio);
+        (e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), e / (2.0 * (1.0 + nu)))
+    }
+
+    /// Dilatational wave speed `sqrt((lambda + 2 mu) / rho)`.
+    pub fn wave_speed(&self) -> f64 {
+        let (l, m) = self.lame();
+        ((l + 2.0 * m) / self.density).sqrt()
+    }
+}
+
+/// Where each background cell is integrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Quadrature {
+    /// One point at the cell centre, with consistent hourglass stabilisation (see
+    /// [`BuildSettings::hourglass`]): about 8 nodes per row, the fast default.
+    #[default]
+    OnePoint,
+    /// 2x2x2 Gauss points per cell, each its own row (about 17 nodes each): accurate, 8x the work.
+    Gauss2,
+}
+
+impl Quadrature {
+    /// Points per full cell.
+    pub fn points_per_cell(self) -> usize {
+        match self {
+            Quadrature::OnePoint => 1,
+            Quadrature::Gauss2 => 8,
+        }
+    }
+}
+
+/// How a body is discretised.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BuildSettings {
+    /// Edge of a background-grid cell, which is also the node spacing (m).
+    pub cell_size: f64,
+    /// Support radius of every node as a multiple of the cell size (default 1.5: a cell centre
+    /// then sees exactly its 8 corners).
+    pub support_factor: f64,
+    /// Integration rule.
+    pub quadrature: Quadrature,
+    /// MLS weight.
+    pub weight: WeightFunction,
+    /// Capacity of a point's row (nodes it may see, after cuts too); `None`: 16 for one point,
+    /// 32 for Gauss.
+    pub row_capacity: Option<usize>,
+    /// Capacity of a node's (point, slot) row; `None`: what the build needs plus headroom.
+    pub node_row_capacity: Option<usize>,
+    /// Rows per upload batch.
+    pub batch_rows: usize,
+    /// Sub-samples per cell edge for the inside volume of cut boundary cells (even, >= 2).
+    pub volume_samples: usize,
+    /// Cells with less than this fraction of their volume inside are dropped.
+    pub min_volume_fraction: f64,
+    /// Hourglass stabilisation `alpha` (penalty `alpha E V / h^2` on the part of the nodal field
+    /// a linear fit misses). `None`: 1/6 for one point (the value that gives a cube's pure
+    /// bending its exact energy), 0 for Gauss.
+    pub hourglass: Option<f64>,
+    /// Largest 1-norm condition number accepted for a (scaled) moment matrix.
+    pub max_condition: f64,
+    /// Random displacement of every node, as a fraction of the cell size (tests of irregular
+    /// node clouds; 0 for a regular lattice).
+    pub jitter: f64,
+    /// Seed of the jitter.
+    pub seed: u64,
+    /// Largest background grid accepted (cells).
+    pub max_grid_cells: u64,
+}
+
+impl BuildSettings {
+    /// Defaults at a given cell size.
+    #[must_use]
+    pub fn new(cell_size: f64) -> Self {
+        Self {
+            cell_size,
+            support_factor: 1.5,
+            quadrature: Quadrature::OnePoint,
+            weight: WeightFunction::CubicSpline,
+            row_capacity: None,
+            node_row_capacity: None,
+            batch_rows: 64,
+            volume_samples: 4,
+            min_volume_fraction: 0.01,
+            hourglass: None,
+            max_condition: 1e7,
+            jitter: 0.0,
+            seed: 1,
+            max_grid_cells: 50_000_000,
+        }
+    }
+
+    /// Sets the quadrature.
+    #[must_use]
+    pub fn quadrature(mut self, q: Quadrature) -> Self {
+        self.quadrature = q;
+        self
+    }
+
+    /// Sets the weight function.
+    #[must_use]
+    pub fn weight(mut self, w: WeightFunction) -> Self {
+        self.weight = w;
+        self
+    }
+
+    /// Sets the support factor.
+    #[must_use]
+    pub fn support_factor(mut self, f: f64) -> Self {
+        self.support_factor = f;
+        self
+    }
+
+    /// Sets the node jitter (fraction of the cell size) and its seed.
+    #[must_use]
+    pub fn jitter(mut self, amount: f64, seed: u64) -> Self {
+        self.jitter = amount;
+        self.seed = seed;
+        self
+    }
+
+    /// Sets the hourglass coefficient.
+    #[must_use]
+    pub fn hourglass(mut self, alpha: f64) -> Self {
+        self.hourglass = Some(alpha);
+        self
+    }
+
+    /// Sets the capacity of point rows.
+    #[must_use]
+    pub fn row_capacity(mut self, c: usize) -> Self {
+        self.row_capacity = Some(c);
+        self
+    }
+
+    /// The hourglass coefficient in force.
+    pub fn hourglass_alpha(&self) -> f64 {
+        self.hourglass.unwrap_or(match self.quadrature {
+            Quadrature::OnePoint => 1.0 / 6.0,
+            Quadrature::Gauss2 => 0.0,
+        })
+    }
+}
+
+/// The background grid the body was voxelised on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackgroundGrid {
+    /// World position of grid vertex (0, 0, 0).
+    pub origin: [f64; 3],
+    /// Cell edge.
+    pub cell_size: f64,
+    /// Cells along x, y, z.
+    pub dims: [usize; 3],
+}
+
+impl BackgroundGrid {
+    /// Linear index of grid vertex `(i, j, k)`.
+    #[inline]
+    pub fn vertex_index(&self, i: usize, j: usize, k: usize) -> usize {
+        (k * (self.dims[1] + 1) + j) * (self.dims[0] + 1) + i
+    }
+
+    /// Number of grid vertices.
+    pub fn vertex_count(&self) -> usize {
+        (self.dims[0] + 1) * (self.dims[1] + 1) * (self.dims[2] + 1)
+    }
+}
+
+/// An EFG body's discretisation (see the module docs). `T` is the precision the simulation runs
+/// in; the build itself always computes in f64 and rounds once.
+#[derive(Debug, Clone)]
+pub struct EfgModel<T: Real> {
+    pub(crate) material: Material,
+    pub(crate) settings: BuildSettings,
+    pub(crate) grid: BackgroundGrid,
+    pub(crate) support: f64,
+    pub(crate) node_rest: Vec<Vec3<T>>,
+    pub(crate) vertex_node: Vec<u32>,
+    pub(crate) mass: Vec<T>,
+    pub(crate) point_pos: Vec<Vec3<T>>,
+    pub(crate) point_volume: Vec<T>,
+    pub(crate) point_cell: Vec<u32>,
+    pub(crate) point_stab: Vec<T>,
+    pub(crate) point_nodes: PaddedRows<u32>,
+    pub(crate) phi: PaddedRows<T>,
+    pub(crate) grad: PaddedRows<Vec3<T>>,
+    pub(crate) node_slots: PaddedRows<u32>,
+    pub(crate) fixed: Vec<bool>,
+    pub(crate) prescribed: Vec<Vec3<T>>,
+    pub(crate) lambda: T,
+    pub(crate) mu: T,
+    pub(crate) shape_volume: f64,
+    pub(crate) active_cells: usize,
+}
+
+/// Bytes a batched and a full upload of the model's padded rows would move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct UploadBytes {
+    /// Only the dirty batches.
+    pub batched: usize,
+    /// Everything.
+    pub full: usize,
+}
+
+impl<T: Real> EfgModel<T> {
+    /// Builds a body: validates the material, settings and shape, voxelises the shape on a
+    /// background grid, places nodes at the corners of the cells inside, integration points in
+    /// them, computes MLS shape functions into padded rows and lumps the mass.
+    pub fn build(shape: &Shape, material: Material, settings: &BuildSettings) -> Result<Self> {
+        build::build(shape, material, settings)
+    }
+
+    /// The material.
+    pub fn material(&self) -> &Material {
+        &self.material
+    }
+
+    /// The build settings.
+    pub fn settings(&self) -> &BuildSettings {
+        &self.settings
+    }
+
+    /// The background grid.
+    pub fn grid(&self) -> &BackgroundGrid {
+        &self.grid
+    }
+
+    /// Support radius of the nodes (m).
+    pub fn support_radius(&self) -> f64 {
+        self.support
+    }
+
+    /// Number of simulation nodes.
+    pub fn node_count(&self) -> usize {
+        self.node_rest.len()
+    }
+
+    /// Number of integration points (rows of the point arrays).
+    pub fn point_count(&self) -> usize {
+        self.point_pos.len()
+    }
+
+    /// Number of background cells inside the body (the paper's "elements").
+    pub fn cell_count(&self) -> usize {
+        self.active_cells
+    }
+
+    /// Rest positions of the nodes.
+    pub fn node_positions(&self) -> &[Vec3<T>] {
+        &self.node_rest
+    }
+
+    /// Lumped nodal masses.
+    pub fn masses(&self) -> &[T] {
+        &self.mass
+    }
+
+    /// Integration point positions.
+    pub fn point_positions(&self) -> &[Vec3<T>] {
+        &self.point_pos
+    }
+
+    /// Integration point volumes (quadrature weights).
+    pub fn point_volumes(&self) -> &[T] {
+        &self.point_volume
+    }
+
+    /// Point -> nodes rows.
+    pub fn point_nodes(&self) -> &PaddedRows<u32> {
+        &self.point_nodes
+    }
+
+    /// Shape function values, one row per point, aligned with [`EfgModel::point_nodes`].
+    pub fn shape_values(&self) -> &PaddedRows<T> {
+        &self.phi
+    }
+
+    /// Shape function gradients, aligned with [`EfgModel::point_nodes`].
+    pub fn shape_gradients(&self) -> &PaddedRows<Vec3<T>> {
+        &self.grad
+    }
+
+    /// Node -> flat slot (`point * row_capacity + slot`) rows: the inverse adjacency the force
+    /// gather runs over.
+    pub fn node_slots(&self) -> &PaddedRows<u32> {
+        &self.node_slots
+    }
+
+    /// Exact volume of the shape the body was built from.
+    pub fn shape_volume(&self) -> f64 {
+        self.shape_volume
+    }
+
+    /// Sum of the integration weights: the discretised volume.
+    pub fn volume(&self) -> f64 {
+        self.point_volume.iter().map(|v| v.to_f64()).sum()
+    }
+
+    /// Total mass.
+    pub fn total_mass(&self) -> f64 {
+        self.mass.iter().map(|v| v.to_f64()).sum()
+    }
+
+    /// Lamé parameters in the simulation precision.
+    pub fn lame(&self) -> (T, T) {
+        (self.lambda, self.mu)
+    }
+
+    /// Whether node `i` is fixed.
+    pub fn is_fixed(&self, i: usize) -> bool {
+        self.fixed[i]
+    }
+
+    /// The fixed-node flags.
+    pub fn fixed(&self) -> &[bool] {
+        &self.fixed
+    }
+
+    /// Prescribed displacements (meaningful on fixed nodes).
+    pub fn prescribed(&self) -> &[Vec3<T>] {
+        &self.prescribed
+    }
+
+    /// Indices of the nodes whose rest position satisfies `pred`.
+    pub fn nodes_where(&self, pred: impl Fn([f64; 3]) -> bool) -> Vec<usize> {
+        (0..self.node_count()).filter(|&i| pred(cast3(self.node_rest[i]))).collect()
+    }
+
+    /// Fixes (Dirichlet, zero displacement) every node whose rest position satisfies `pred`;
+    /// returns how many. Fixing nodal parameters is exact for linear fields and converges
+    /// otherwise (MLS shape functions do not interpolate).
+    pub fn fix_nodes_where(&mut self, pred: impl Fn([f64; 3]) -> bool) -> usize {
+        let nodes = self.nodes_where(pred);
+        for &i in &nodes {
+            self.fixed[i] = true;
+            self.prescribed[i] = [T::ZERO; 3];
+        }
+        nodes.len()
+    }
+
+    /// Fixes node `i` at prescribed displacement `disp`.
+    pub fn prescribe(&mut self, i: usize, disp: [f64; 3]) -> Result<()> {
+        if i >= self.node_count() {
+            return Err(EfgError::NodeOutOfRange { index: i, count: self.node_count() });
+        }
+        if !disp.iter().all(|v| v.is_finite()) {
+            return Err(EfgError::NonFiniteInput(format!("prescribed displacement {disp:?} of node {i}")));
+        }
+        self.fixed[i] = true;
+        self.prescribed[i] = cast3(disp);
+        Ok(())
+    }
+
+    /// Frees node `i`.
+    pub fn free(&mut self, i: usize) -> Result<()> {
+        if i >= self.node_count() {
+            return Err(EfgError::NodeOutOfRange { index: i, count: self.node_count() });
+        }
+        self.fixed[i] = false;
+        Ok(())
+    }
+
+    /// MLS shape functions at an arbitrary point `x`: `(node, phi, grad phi)` for every node whose
+    /// support covers `x`. Fails where fewer than 4 non-coplanar nodes do.
+    pub fn shape_at(&self, x: [f64; 3]) -> Result<Vec<(u32, T, Vec3<T>)>> {
+        let nodes = self.support_nodes(x);
+        let pos: Vec<Vec3<T>> = nodes.iter().map(|&n| self.node_rest[n as usize]).collect();
+        let mut phi = vec![T::ZERO; nodes.len()];
+        let mut grad = vec![[T::ZERO; 3]; nodes.len()];
+        mls::shape_functions(
+            cast3(x),
+            &pos,
+            T::from_f64(self.support),
+            self.settings.weight,
+            self.settings.max_condition,
+            &mut phi,
+            &mut grad,
+        )
+        .map_err(|e| EfgError::SingularMoment { point: usize::MAX, reason: e.to_string() })?;
+        Ok(nodes.into_iter().zip(phi).zip(grad).map(|((n, p), g)| (n, p, g)).collect())
+    }
+
+    /// Interpolates a nodal field `u` at `x` (`sum_I phi_I(x) u_I`).
+    pub fn interpolate(&self, u: &[Vec3<T>], x: [f64; 3]) -> Result<[f64; 3]> {
+        let mut out = [0.0; 3];
+        for (n, p, _) in self.shape_at(x)? {
+            for k in 0..3 {
+                out[k] += p.to_f64() * u[n as usize][k].to_f64();
+            }
+        }
+        Ok(out)
+    }
+
+    /// Adds the nodal forces equivalent to a point force `f` at `x` (`f_I += phi_I(x) f`) into
+    /// `forces`.
+    pub fn distribute_point_force(&self, x: [f64; 3], f: [f64; 3], forces: &mut [Vec3<T>]) -> Result<()> {
+        if !x.iter().chain(f.iter()).all(|v| v.is_finite()) {
+            return Err(EfgError::NonFiniteInput(format!("point force {f:?} at {x:?}")));
+        }
+        for (n, p, _) in self.shape_at(x)? {
+            for k in 0..3 {
+                forces[n as usize][k] += p * T::from_f64(f[k]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Bytes of the padded rows a batched upload of the dirty batches, and a full upload, move.
+    pub fn upload_bytes(&self) -> UploadBytes {
+        UploadBytes {
+            batched: self.point_nodes.dirty_upload_bytes()
+                + self.phi.dirty_upload_bytes()
+                + self.grad.dirty_upload_bytes()
+                + self.node_slots.dirty_upload_bytes(),
+            full: self.point_nodes.full_upload_bytes()
+                + self.phi.full_upload_bytes()
+                + self.grad.full_upload_bytes()
+                + self.node_slots.full_upload_bytes(),
+        }
+    }
+
+    /// Clears the dirty marks of every padded row (after an upload).
+    pub fn clear_dirty(&mut self) {
+        self.point_nodes.clear_dirty();
+        self.phi.clear_dirty();
+        self.grad.clear_dirty();
+        self.node_slots.clear_dirty();
+    }
+
+    /// Bytes the model holds (padded rows, per-node and per-point arrays).
+    pub fn memory_bytes(&self) -> usize {
+        let t = std::mem::size_of::<T>();
+        self.point_nodes.memory_bytes()
+            + self.phi.memory_bytes()
+            + self.grad.memory_bytes()
+            + self.node_slots.memory_bytes()
+            + self.node_rest.len() * (3 * t + t + 1 + 3 * t)
+            + self.point_pos.len() * (3 * t + t + 4 + t)
+            + self.vertex_node.len() * 4
+    }
+
+    /// Nodes whose support covers `x`, ascending.
+    pub(crate) fn support_nodes(&self, x: [f64; 3]) -> Vec<u32> {
+        let g = &self.grid;
+        let h = g.cell_size;
+        let reach = self.support + self.settings.jitter * h;
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for k in 0..3 {
+            let a = ((x[k] - reach - g.origin[k]) / h).floor();
+            let b = ((x[k] + reach - g.origin[k]) / h).ceil();
+            if !(a.is_finite() && b.is_finite()) || b < 0.0 || a > g.dims[k] as f64 {
+                return Vec::new();
+            }
+            lo[k] = a.max(0.0) as usize;
+            hi[k] = (b as usize).min(g.dims[k]);
+        }
+        let d2 = self.support * self.support;
+        let mut out = Vec::new();
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let n = self.vertex_node[g.vertex_index(i, j, k)];
+                    if n == NO_INDEX {
+                        continue;
+                    }
+                    let p = self.node_rest[n as usize];
+                    let r2: f64 = (0..3).map(|a| (p[a].to_f64() - x[a]).powi(2)).sum();
+                    if r2 < d2 {
+                        out.push(n);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}

@@ -1,0 +1,378 @@
+//! What a body is made from: a closed triangle mesh or an analytic primitive, and the
+//! inside test the background-grid voxelisation runs along lines of samples.
+
+use std::collections::HashMap;
+use std::f64::consts::PI;
+
+use glam::DVec3;
+
+use crate::error::{EfgError, Result};
+
+/// A triangle mesh: positions and counter-clockwise (outward-facing) triangles.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TriMesh {
+    /// Vertex positions.
+    pub positions: Vec<[f64; 3]>,
+    /// Triangles as vertex indices.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// A mesh from positions and triangles (not validated yet: see [`TriMesh::validate`]).
+    pub fn new(positions: Vec<[f64; 3]>, triangles: Vec<[u32; 3]>) -> Self {
+        Self { positions, triangles }
+    }
+
+    /// Checks that the mesh is non-empty, finite, and closed with a consistent orientation (every
+    /// directed edge appears once and its reverse once), and returns its enclosed volume.
+    pub fn validate(&self) -> Result<f64> {
+        if self.triangles.is_empty() || self.positions.is_empty() {
+            return Err(EfgError::EmptyMesh);
+        }
+        for (i, p) in self.positions.iter().enumerate() {
+            if !p.iter().all(|v| v.is_finite()) {
+                return Err(EfgError::NonFiniteVertex(i));
+            }
+        }
+        let n = self.positions.len();
+        let mut edges: HashMap<(u32, u32), i32> = HashMap::with_capacity(self.triangles.len() * 3);
+        for (t, tri) in self.triangles.iter().enumerate() {
+            for &index in tri {
+                if index as usize >= n {
+                    return Err(EfgError::IndexOutOfRange { triangle: t, index, vertex_count: n });
+                }
+            }
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                // +1 for a->b with a<b, -1 for the reverse: a closed oriented mesh sums to 0 with
+                // exactly one use each way.
+                let (key, s) = if a < b { ((a, b), 1) } else { ((b, a), -1) };
+                let e = edges.entry(key).or_insert(0);
+                *e += s * 16 + 1;
+            }
+        }
+        // Each undirected edge must be used exactly twice (count 2) in opposite directions (sum 0).
+        let mut bad = edges.iter().filter(|(_, v)| **v != 2).map(|(k, _)| *k).collect::<Vec<_>>();
+        if !bad.is_empty() {
+            bad.sort_unstable();
+            return Err(EfgError::OpenMesh { bad_edges: bad.len(), first: bad[0] });
+        }
+        let vol = self.signed_volume();
+        if !(vol.abs() > 0.0) {
+            return Err(EfgError::ZeroVolume(vol));
+        }
+        Ok(vol.abs())
+    }
+
+    /// Signed enclosed volume (divergence theorem); positive for outward-facing triangles.
+    pub fn signed_volume(&self) -> f64 {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let a = DVec3::from(self.positions[t[0] as usize]);
+                let b = DVec3::from(self.positions[t[1] as usize]);
+                let c = DVec3::from(self.positions[t[2] as usize]);
+                a.dot(b.cross(c)) / 6.0
+            })
+            .sum()
+    }
+
+    /// Axis-aligned bounds `(min, max)`.
+    pub fn bounds(&self) -> (DVec3, DVec3) {
+        let mut lo = DVec3::splat(f64::INFINITY);
+        let mut hi = DVec3::splat(f64::NEG_INFINITY);
+        for p in &self.positions {
+            lo = lo.min(DVec3::from(*p));
+            hi = hi.max(DVec3::from(*p));
+        }
+        (lo, hi)
+    }
+
+    /// An axis-aligned box.
+    pub fn cuboid(min: [f64; 3], max: [f64; 3]) -> Self {
+        let p = |i: usize| {
+            [
+                if i & 1 == 0 { min[0] } else { max[0] },
+                if i & 2 == 0 { min[1] } else { max[1] },
+                if i & 4 == 0 { min[2] } else { max[2] },
+            ]
+        };
+        let positions = (0..8).map(p).collect();
+        let quads: [[u32; 4]; 6] = [[0, 4, 6, 2], [1, 3, 7, 5], [0, 1, 5, 4], [2, 6, 7, 3], [0, 2, 3, 1], [4, 5, 7, 6]];
+        let mut triangles = Vec::new();
+        for q in quads {
+            triangles.push([q[0], q[1], q[2]]);
+            triangles.push([q[0], q[2], q[3]]);
+        }
+        Self { positions, triangles }
+    }
+
+    /// A UV sphere with `segments` around and `rings` from pole to pole.
+    pub fn uv_sphere(center: [f64; 3], radius: f64, segments: u32, rings: u32) -> Self {
+        let (segments, rings) = (segments.max(3), rings.max(2));
+        let c = DVec3::from(center);
+        let mut positions = vec![(c + DVec3::Z * radius).to_array()];
+        for r in 1..rings {
+            let th = PI * r as f64 / rings as f64;
+            for s in 0..segments {
+                let ph = 2.0 * PI * s as f64 / segments as f64;
+                let d = DVec3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos());
+                positions.push((c + d * radius).to_array());
+            }
+        }
+        positions.push((c - DVec3::Z * radius).to_array());
+        let south = positions.len() as u32 - 1;
+        let ring = |r: u32, s: u32| 1 + (r - 1) * segments + (s % segments);
+        let mut triangles = Vec::new();
+        for s in 0..segments {
+            triangles.push([0, ring(1, s), ring(1, s + 1)]);
+            triangles.push([south, ring(rings - 1, s + 1), ring(rings - 1, s)]);
+        }
+        for r in 1..rings - 1 {
+            for s in 0..segments {
+                let (a, b, cc, d) = (ring(r, s), ring(r, s + 1), ring(r + 1, s), ring(r + 1, s + 1));
+                triangles.push([a, cc, d]);
+                triangles.push([a, d, b]);
+            }
+        }
+        Self { positions, triangles }
+    }
+
+    /// A torus around the y axis (the ring lies in the x-z plane).
+    pub fn torus(center: [f64; 3], major: f64, minor: f64, major_segments: u32, minor_segments: u32) -> Self {
+        let (nu, nv) = (major_segments.max(3), minor_segments.max(3));
+        let c = DVec3::from(center);
+        let mut positions = Vec::with_capacity((nu * nv) as usize);
+        for i in 0..nu {
+            let u = 2.0 * PI * i as f64 / nu as f64;
+            for j in 0..nv {
+                let v = 2.0 * PI * j as f64 / nv as f64;
+                let rr = major + minor * v.cos();
+                positions.push((c + DVec3::new(rr * u.cos(), minor * v.sin(), rr * u.sin())).to_array());
+            }
+        }
+        let id = |i: u32, j: u32| (i % nu) * nv + (j % nv);
+        let mut triangles = Vec::new();
+        for i in 0..nu {
+            for j in 0..nv {
+                let (a, b, cc, d) = (id(i, j), id(i + 1, j), id(i, j + 1), id(i + 1, j + 1));
+                triangles.push([a, cc, d]);
+                triangles.push([a, d, b]);
+            }
+        }
+        let mut m = Self { positions, triangles };
+        if m.signed_volume() < 0.0 {
+            m.triangles.iter_mut().for_each(|t| t.swap(1, 2));
+        }
+        m
+    }
+}
+
+/// What a body is built from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Shape {
+    /// An axis-aligned box.
+    Cuboid {
+        /// Lower corner.
+        min: [f64; 3],
+        /// Upper corner.
+        max: [f64; 3],
+    },
+    /// A ball.
+    Sphere {
+        /// Centre.
+        center: [f64; 3],
+        /// Radius.
+        radius: f64,
+    },
+    /// A torus around the y axis.
+    Torus {
+        /// Centre.
+        center: [f64; 3],
+        /// Distance from the centre to the tube's centre line.
+        major: f64,
+        /// Tube radius.
+        minor: f64,
+    },
+    /// A closed triangle mesh (an organ).
+    Mesh(TriMesh),
+}
+
+impl Shape {
+    /// Validates the shape; returns its exact (analytic or mesh) volume.
+    pub fn validate(&self) -> Result<f64> {
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        match self {
+            Shape::Cuboid { min, max } => {
+                if !finite(min) || !finite(max) || (0..3).any(|k| max[k] <= min[k]) {
+                    return Err(EfgError::InvalidShape(format!("cuboid needs finite min < max, got {min:?} {max:?}")));
+                }
+                Ok((0..3).map(|k| max[k] - min[k]).product())
+            }
+            Shape::Sphere { center, radius } => {
+                if !finite(center) || !radius.is_finite() || *radius <= 0.0 {
+                    return Err(EfgError::InvalidShape(format!("sphere needs a finite radius > 0, got {radius}")));
+                }
+                Ok(4.0 / 3.0 * PI * radius.powi(3))
+            }
+            Shape::Torus { center, major, minor } => {
+                if !finite(center) || !major.is_finite() || !minor.is_finite() || *minor <= 0.0 || *major <= *minor {
+                    return Err(EfgError::InvalidShape(format!(
+                        "torus needs finite 0 < minor < major, got major {major}, minor {minor}"
+                    )));
+                }
+                Ok(2.0 * PI * PI * major * minor * minor)
+            }
+            Shape::Mesh(m) => m.validate(),
+        }
+    }
+
+    /// Axis-aligned bounds.
+    pub fn bounds(&self) -> (DVec3, DVec3) {
+        match self {
+            Shape::Cuboid { min, max } => (DVec3::from(*min), DVec3::from(*max)),
+            Shape::Sphere { center, radius } => {
+                (DVec3::from(*center) - DVec3::splat(*radius), DVec3::from(*center) + DVec3::splat(*radius))
+            }
+            Shape::Torus { center, major, minor } => {
+                let e = DVec3::new(major + minor, *minor, major + minor);
+                (DVec3::from(*center) - e, DVec3::from(*center) + e)
+            }
+            Shape::Mesh(m) => m.bounds(),
+        }
+    }
+
+    /// A surface mesh of the shape (the render surface of later stages), at roughly `segments`
+    /// subdivisions around.
+    pub fn surface(&self, segments: u32) -> TriMesh {
+        match self {
+            Shape::Cuboid { min, max } => TriMesh::cuboid(*min, *max),
+            Shape::Sphere { center, radius } => TriMesh::uv_sphere(*center, *radius, segments, segments / 2),
+            Shape::Torus { center, major, minor } => TriMesh::torus(*center, *major, *minor, segments, segments / 2),
+            Shape::Mesh(m) => m.clone(),
+        }
+    }
+}
+
+/// Answers "inside?" for all samples of a line parallel to x, fast: the mesh is binned once by
+/// its triangles' y-z bounds.
+pub(crate) struct InsideTester<'a> {
+    shape: &'a Shape,
+    bins: Vec<Vec<u32>>,
+    bin_origin: [f64; 2],
+    bin_size: f64,
+    bin_dims: [usize; 2],
+}
+
+impl<'a> InsideTester<'a> {
+    pub(crate) fn new(shape: &'a Shape, bin_origin: [f64; 2], bin_size: f64, bin_dims: [usize; 2]) -> Self {
+        let mut bins = Vec::new();
+        if let Shape::Mesh(m) = shape {
+            bins = vec![Vec::new(); bin_dims[0] * bin_dims[1]];
+            for (t, tri) in m.triangles.iter().enumerate() {
+                let ps = tri.map(|i| m.positions[i as usize]);
+                let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for p in ps {
+                    for k in 0..2 {
+                        lo[k] = lo[k].min(p[k + 1]);
+                        hi[k] = hi[k].max(p[k + 1]);
+                    }
+                }
+                let cell = |v: f64, k: usize| ((v - bin_origin[k]) / bin_size).floor();
+                let (j0, j1) = (cell(lo[0], 0).max(0.0) as usize, cell(hi[0], 0).max(0.0) as usize);
+                let (k0, k1) = (cell(lo[1], 1).max(0.0) as usize, cell(hi[1], 1).max(0.0) as usize);
+                for k in k0..=k1.min(bin_dims[1].saturating_sub(1)) {
+                    for j in j0..=j1.min(bin_dims[0].saturating_sub(1)) {
+                        bins[k * bin_dims[0] + j].push(t as u32);
+                    }
+                }
+            }
+        }
+        Self { shape, bins, bin_origin, bin_size, bin_dims }
+    }
+
+    /// Fills `out[i] = inside(xs[i], y, z)`; `xs` ascending.
+    pub(crate) fn line(&self, y: f64, z: f64, xs: &[f64], out: &mut [bool], crossings: &mut Vec<f64>) {
+        match self.shape {
+            Shape::Cuboid { min, max } => {
+                let yz = y > min[1] && y < max[1] && z > min[2] && z < max[2];
+                for (o, &x) in out.iter_mut().zip(xs) {
+                    *o = yz && x > min[0] && x < max[0];
+                }
+            }
+            Shape::Sphere { center, radius } => {
+                let r2 = radius * radius - (y - center[1]).powi(2) - (z - center[2]).powi(2);
+                for (o, &x) in out.iter_mut().zip(xs) {
+                    *o = (x - center[0]).powi(2) < r2;
+                }
+            }
+            Shape::Torus { center, major, minor } => {
+                for (o, &x) in out.iter_mut().zip(xs) {
+                    let (dx, dy, dz) = (x - center[0], y - center[1], z - center[2]);
+                    let q = (dx * dx + dz * dz).sqrt() - major;
+                    *o = q * q + dy * dy < minor * minor;
+                }
+            }
+            Shape::Mesh(m) => {
+                crossings.clear();
+                let j = ((y - self.bin_origin[0]) / self.bin_size).floor();
+                let k = ((z - self.bin_origin[1]) / self.bin_size).floor();
+                if j >= 0.0 && k >= 0.0 && (j as usize) < self.bin_dims[0] && (k as usize) < self.bin_dims[1] {
+                    for &t in &self.bins[k as usize * self.bin_dims[0] + j as usize] {
+                        let tri = m.triangles[t as usize];
+                        let [a, b, c] = tri.map(|i| m.positions[i as usize]);
+                        // 2D edge functions in the y-z plane.
+                        let e = |p: [f64; 3], q: [f64; 3]| (q[1] - p[1]) * (z - p[2]) - (q[2] - p[2]) * (y - p[1]);
+                        let (w0, w1, w2) = (e(b, c), e(c, a), e(a, b));
+                        let pos = w0 > 0.0 && w1 > 0.0 && w2 > 0.0;
+                        let neg = w0 < 0.0 && w1 < 0.0 && w2 < 0.0;
+                        if pos || neg {
+                            let s = w0 + w1 + w2;
+                            crossings.push((w0 * a[0] + w1 * b[0] + w2 * c[0]) / s);
+                        }
+                    }
+                }
+                crossings.sort_by(|a, b| a.total_cmp(b));
+                let mut next = 0usize;
+                for (o, &x) in out.iter_mut().zip(xs) {
+                    while next < crossings.len() && crossings[next] < x {
+                        next += 1;
+                    }
+                    *o = next % 2 == 1;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Generated primitives are closed, consistently oriented and enclose (close to) the analytic
+    /// volume: the tessellation error of a 64-segment sphere is ~0.5%.
+    #[test]
+    fn primitive_meshes_are_closed() {
+        let b = TriMesh::cuboid([0.0; 3], [1.0, 2.0, 3.0]);
+        assert!((b.validate().unwrap() - 6.0).abs() < 1e-12);
+        let s = TriMesh::uv_sphere([0.0; 3], 1.0, 64, 32);
+        let v = s.validate().unwrap();
+        assert!((v / (4.0 / 3.0 * PI) - 1.0).abs() < 0.01, "{v}");
+        let t = TriMesh::torus([0.0; 3], 1.0, 0.3, 64, 32);
+        let v = t.validate().unwrap();
+        assert!((v / (2.0 * PI * PI * 0.09) - 1.0).abs() < 0.01, "{v}");
+    }
+
+    /// A box with one triangle missing is open; one with a flipped triangle is not consistently
+    /// oriented: both are refused.
+    #[test]
+    fn open_and_flipped_meshes_are_refused() {
+        let mut m = TriMesh::cuboid([0.0; 3], [1.0; 3]);
+        m.triangles.pop();
+        assert!(matches!(m.validate(), Err(EfgError::OpenMesh { .. })));
+        let mut m = TriMesh::cuboid([0.0; 3], [1.0; 3]);
+        m.triangles[0].swap(1, 2);
+        assert!(matches!(m.validate(), Err(EfgError::OpenMesh { .. })));
+        assert_eq!(TriMesh::default().validate(), Err(EfgError::EmptyMesh));
+    }
+}

@@ -1,0 +1,780 @@
+//! The CPU step: implicit (backward Euler) dynamics solved matrix-free by Jacobi-preconditioned
+//! conjugate gradient, a static solve, and the explicit integrator kept only as the baseline the
+//! stability tests show failing.
+//!
+//! The implicit step solves, for the velocity change `dv`,
+//! `(M (1 + dt alpha) + (dt^2 + dt beta) K) dv = dt (f_el(u0) + f_ext - C v0) - dt^2 K v0`,
+//! then `v = v0 + dv`, `u = u0 + dt v`. This is the paper's eq. 3-4 with Rayleigh damping
+//! `C = alpha M + beta K`, plus the `-dt^2 K v0` term that the paper's eq. 3 drops: with it the
+//! step is exactly backward Euler for a linear model, whose energy never grows for any `dt`
+//! (without it the scheme is a symplectic-Euler variant that neither dissipates nor is
+//! guaranteed monotone).
+
+mod kernels;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::error::{EfgError, Result};
+use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
+use crate::model::EfgModel;
+use kernels::NODE_GRAIN;
+
+/// Entries per partial sum of a dot product: fixed, so the sum is the same on any thread count.
+const DOT_CHUNK: usize = 2048;
+
+/// Which elasticity model the step uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ElasticModel {
+    /// Linear elasticity (the paper's model): exact for small displacements, spurious strain
+    /// `1 - cos(theta)` under a rigid rotation theta.
+    #[default]
+    Linear,
+    /// Corotational: a rotation per integration point from the polar decomposition of the
+    /// deformation gradient, updated at the start of every step; no internal force under rigid
+    /// rotation.
+    Corotational,
+}
+
+/// Settings of the step and of its CG solve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverSettings {
+    /// CG iteration cap.
+    pub max_iterations: usize,
+    /// Stop when `|r| / |b|` falls below this (the paper's threshold 1).
+    pub relative_tolerance: f64,
+    /// Stop when `p^T A p`, relative to its first value, falls below this (the paper's
+    /// threshold 2); 0 disables it.
+    pub curvature_tolerance: f64,
+    /// Elasticity model.
+    pub elastic_model: ElasticModel,
+    /// Worker threads; 0 means one per core.
+    pub threads: usize,
+}
+
+impl Default for SolverSettings {
+    fn default() -> Self {
+        Self {
+            max_iterations: 50,
+            relative_tolerance: 1e-3,
+            curvature_tolerance: 0.0,
+            elastic_model: ElasticModel::Linear,
+            threads: 0,
+        }
+    }
+}
+
+impl SolverSettings {
+    /// Sets the iteration cap.
+    #[must_use]
+    pub fn max_iterations(mut self, n: usize) -> Self {
+        self.max_iterations = n;
+        self
+    }
+
+    /// Sets the relative residual tolerance.
+    #[must_use]
+    pub fn relative_tolerance(mut self, tol: f64) -> Self {
+        self.relative_tolerance = tol;
+        self
+    }
+
+    /// Sets the elasticity model.
+    #[must_use]
+    pub fn elastic_model(mut self, m: ElasticModel) -> Self {
+        self.elastic_model = m;
+        self
+    }
+
+    /// Sets the thread count (0: one per core).
+    #[must_use]
+    pub fn threads(mut self, n: usize) -> Self {
+        self.threads = n;
+        self
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.max_iterations == 0 {
+            return Err(EfgError::InvalidSetting("max_iterations must be > 0".into()));
+        }
+        if !(self.relative_tolerance.is_finite() && self.relative_tolerance >= 0.0) {
+            return Err(EfgError::InvalidSetting(format!("relative tolerance {}", self.relative_tolerance)));
+        }
+        if !(self.curvature_tolerance.is_finite() && self.curvature_tolerance >= 0.0) {
+            return Err(EfgError::InvalidSetting(format!("curvature tolerance {}", self.curvature_tolerance)));
+        }
+        Ok(())
+    }
+}
+
+/// What one step (or static solve) did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepStats {
+    /// CG iterations run.
+    pub iterations: usize,
+    /// Final `|r| / |b|` (0 when `b = 0`).
+    pub relative_residual: f64,
+    /// Sum over nodes of the final residual (free nodes): bounds the momentum error.
+    pub residual_sum: [f64; 3],
+    /// Whether a tolerance was met before the cap.
+    pub converged: bool,
+    /// Rotations, right-hand side (ms).
+    pub rhs_ms: f64,
+    /// The CG solve (ms).
+    pub solve_ms: f64,
+    /// State update (ms).
+    pub update_ms: f64,
+    /// The whole step (ms).
+    pub total_ms: f64,
+}
+
+/// Kinetic, elastic and gravitational energy of the state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Energy {
+    /// `1/2 v^T M v`.
+    pub kinetic: f64,
+    /// Elastic energy, hourglass penalty included.
+    pub elastic: f64,
+    /// `-sum m_I g . u_I` (zero at rest position).
+    pub gravitational: f64,
+}
+
+impl Energy {
+    /// Sum of all three.
+    pub fn total(&self) -> f64 {
+        self.kinetic + self.elastic + self.gravitational
+    }
+}
+
+/// A simulated EFG body on the CPU: the model, its state (displacements and velocities of the
+/// nodes) and the solver's work space. `T` is `f32` or `f64`.
+pub struct EfgBody<T: Real> {
+    model: EfgModel<T>,
+    settings: SolverSettings,
+    pool: Arc<rayon::ThreadPool>,
+    u: Vec<Vec3<T>>,
+    v: Vec<Vec3<T>>,
+    external: Vec<Vec3<T>>,
+    gravity: Vec3<T>,
+    rot: Vec<Mat3<T>>,
+    kdiag: Vec<Vec3<T>>,
+    slots: Vec<Vec3<T>>,
+    work: Work<T>,
+}
+
+#[derive(Default)]
+struct Work<T> {
+    b: Vec<Vec3<T>>,
+    x: Vec<Vec3<T>>,
+    r: Vec<Vec3<T>>,
+    z: Vec<Vec3<T>>,
+    p: Vec<Vec3<T>>,
+    ap: Vec<Vec3<T>>,
+    tmp: Vec<Vec3<T>>,
+    dinv: Vec<Vec3<T>>,
+}
+
+/// The operator `A p = cm M p + ck K p` (fixed rows left as they are for the caller to filter).
+struct Operator<'a, T: Real> {
+    model: &'a EfgModel<T>,
+    rot: Option<&'a [Mat3<T>]>,
+    cm: T,
+    ck: T,
+}
+
+impl<T: Real> Operator<'_, T> {
+    fn apply(&self, p: &[Vec3<T>], slots: &mut [Vec3<T>], out: &mut [Vec3<T>]) {
+        kernels::point_forces(self.model, self.rot, p, false, slots);
+        kernels::gather(self.model, slots, out);
+        let (cm, ck) = (self.cm, self.ck);
+        let mass = &self.model.mass;
+        let fixed = &self.model.fixed;
+        out.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, o)| {
+            if fixed[i] {
+                *o = [T::ZERO; 3];
+            } else {
+                let m = cm * mass[i];
+                for a in 0..3 {
+                    o[a] = m * p[i][a] - ck * o[a];
+                }
+            }
+        });
+    }
+}
+
+fn dot<T: Real>(a: &[Vec3<T>], b: &[Vec3<T>]) -> T {
+    let parts: Vec<T> = a
+        .par_chunks(DOT_CHUNK)
+        .zip(b.par_chunks(DOT_CHUNK))
+        .map(|(x, y)| {
+            let mut s = T::ZERO;
+            for (xi, yi) in x.iter().zip(y) {
+                s += xi[0] * yi[0] + xi[1] * yi[1] + xi[2] * yi[2];
+            }
+            s
+        })
+        .collect();
+    parts.into_iter().fold(T::ZERO, |acc, v| acc + v)
+}
+
+fn set_preconditioner<T: Real>(model: &EfgModel<T>, kd: &[Vec3<T>], dinv: &mut [Vec3<T>], cm: T, ck: T) {
+    dinv.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, d)| {
+        if model.fixed[i] {
+            *d = [T::ZERO; 3];
+        } else {
+            for a in 0..3 {
+                d[a] = T::ONE / (cm * model.mass[i] + ck * kd[i][a]);
+            }
+        }
+    });
+}
+
+fn finite<T: Real>(v: &[Vec3<T>]) -> bool {
+    v.par_iter().all(|x| x[0].is_finite() && x[1].is_finite() && x[2].is_finite())
+}
+
+struct CgResult {
+    iterations: usize,
+    relative_residual: f64,
+    converged: bool,
+}
+
+/// Jacobi-preconditioned CG on the free DOFs for `A x = b`, from the initial `x` (fixed DOFs of
+/// `x` hold their prescribed values and never change).
+fn pcg<T: Real>(
+    op: &Operator<'_, T>,
+    settings: &SolverSettings,
+    slots: &mut [Vec3<T>],
+    w: &mut Work<T>,
+) -> Result<CgResult> {
+    let fixed = &op.model.fixed;
+    // r = b - A x
+    op.apply(&w.x, slots, &mut w.ap);
+    w.r.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, r)| {
+        *r = if fixed[i] {
+            [T::ZERO; 3]
+        } else {
+            [w.b[i][0] - w.ap[i][0], w.b[i][1] - w.ap[i][1], w.b[i][2] - w.ap[i][2]]
+        };
+    });
+    let bb: f64 = dot(&w.b, &w.b).to_f64();
+    // |b| over free DOFs.
+    let b_free: f64 =
+        w.b.iter()
+            .zip(fixed)
+            .filter(|(_, f)| !**f)
+            .map(|(b, _)| b.iter().map(|v| v.to_f64().powi(2)).sum::<f64>())
+            .sum::<f64>()
+            .min(bb)
+            .sqrt();
+    let precondition = |r: &[Vec3<T>], z: &mut [Vec3<T>], dinv: &[Vec3<T>]| {
+        z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
+            *zi = [r[i][0] * dinv[i][0], r[i][1] * dinv[i][1], r[i][2] * dinv[i][2]];
+        });
+    };
+    precondition(&w.r, &mut w.z, &w.dinv);
+    w.p.copy_from_slice(&w.z);
+    let mut rho = dot(&w.r, &w.z);
+    let mut rr = dot(&w.r, &w.r).to_f64();
+    let rel = |rr: f64| if b_free > 0.0 { rr.sqrt() / b_free } else { rr.sqrt() };
+    let mut first_curvature = None;
+    let mut it = 0;
+    while it < settings.max_iterations {
+        if rel(rr) <= settings.relative_tolerance || rr == 0.0 {
+            return Ok(CgResult { iterations: it, relative_residual: rel(rr), converged: true });
+        }
+        op.apply(&w.p, slots, &mut w.ap);
+        let d = dot(&w.p, &w.ap);
+        if !(d > T::ZERO) {
+            return Err(EfgError::NotPositiveDefinite { iteration: it, curvature: d.to_f64() });
+        }
+        let d0 = *first_curvature.get_or_insert(d.to_f64());
+        let alpha = rho / d;
+        w.x.par_iter_mut()
+            .zip(w.r.par_iter_mut())
+            .zip(w.z.par_iter_mut())
+            .with_min_len(NODE_GRAIN)
+            .enumerate()
+            .for_each(|(i, ((x, r), z))| {
+                for a in 0..3 {
+                    x[a] += alpha * w.p[i][a];
+                    r[a] -= alpha * w.ap[i][a];
+                    z[a] = r[a] * w.dinv[i][a];
+                }
+            });
+        it += 1;
+        let rho_new = dot(&w.r, &w.z);
+        rr = dot(&w.r, &w.r).to_f64();
+        if settings.curvature_tolerance > 0.0 && d.to_f64() <= settings.curvature_tolerance * d0 {
+            return Ok(CgResult { iterations: it, relative_residual: rel(rr), converged: true });
+        }
+        let beta = rho_new / rho;
+        rho = rho_new;
+        w.p.par_iter_mut().zip(w.z.par_iter()).with_min_len(NODE_GRAIN).for_each(|(p, z)| {
+            for a in 0..3 {
+                p[a] = z[a] + beta * p[a];
+            }
+        });
+    }
+    let converged = rel(rr) <= settings.relative_tolerance;
+    Ok(CgResult { iterations: it, relative_residual: rel(rr), converged })
+}
+
+impl<T: Real> EfgBody<T> {
+    /// A body at rest in its reference configuration.
+    pub fn new(model: EfgModel<T>, settings: SolverSettings) -> Result<Self> {
+        settings.validate()?;
+        let threads = if settings.threads == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        } else {
+            settings.threads
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| EfgError::InvalidSetting(format!("thread pool: {e}")))?;
+        let nn = model.node_count();
+        let np = model.point_count();
+        let cap = model.point_nodes.capacity();
+        let kdiag = pool.install(|| kernels::stiffness_diagonal(&model));
+        let z = || vec![[T::ZERO; 3]; nn];
+        Ok(Self {
+            settings,
+            pool: Arc::new(pool),
+            u: z(),
+            v: z(),
+            external: z(),
+            gravity: [T::ZERO; 3],
+            rot: vec![identity(); np],
+            kdiag,
+            slots: vec![[T::ZERO; 3]; np * cap],
+            work: Work { b: z(), x: z(), r: z(), z: z(), p: z(), ap: z(), tmp: z(), dinv: z() },
+            model,
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &EfgModel<T> {
+        &self.model
+    }
+
+    /// The model, mutable (fixed nodes, prescribed displacements).
+    pub fn model_mut(&mut self) -> &mut EfgModel<T> {
+        &mut self.model
+    }
+
+    /// The solver settings.
+    pub fn settings(&self) -> &SolverSettings {
+        &self.settings
+    }
+
+    /// Changes the solver settings (the thread pool is kept).
+    pub fn set_settings(&mut self, settings: SolverSettings) -> Result<()> {
+        settings.validate()?;
+        self.settings = settings;
+        Ok(())
+    }
+
+    /// Nodal displacements.
+    pub fn displacements(&self) -> &[Vec3<T>] {
+        &self.u
+    }
+
+    /// Nodal velocities.
+    pub fn velocities(&self) -> &[Vec3<T>] {
+        &self.v
+    }
+
+    /// Sets the nodal displacements (e.g. an initial condition).
+    pub fn set_displacements(&mut self, u: &[Vec3<T>]) -> Result<()> {
+        self.check_len(u.len())?;
+        if !finite(u) {
+            return Err(EfgError::NonFiniteInput("displacements".into()));
+        }
+        self.u.copy_from_slice(u);
+        Ok(())
+    }
+
+    /// Sets the nodal velocities.
+    pub fn set_velocities(&mut self, v: &[Vec3<T>]) -> Result<()> {
+        self.check_len(v.len())?;
+        if !finite(v) {
+            return Err(EfgError::NonFiniteInput("velocities".into()));
+        }
+        self.v.copy_from_slice(v);
+        Ok(())
+    }
+
+    /// Current node positions (rest + displacement).
+    pub fn positions(&self) -> Vec<Vec3<T>> {
+        self.model.node_rest.iter().zip(&self.u).map(|(x, u)| [x[0] + u[0], x[1] + u[1], x[2] + u[2]]).collect()
+    }
+
+    /// Sets the gravity acceleration applied to every node.
+    pub fn set_gravity(&mut self, g: [f64; 3]) -> Result<()> {
+        if !g.iter().all(|v| v.is_finite()) {
+            return Err(EfgError::NonFiniteInput(format!("gravity {g:?}")));
+        }
+        self.gravity = g.map(T::from_f64);
+        Ok(())
+    }
+
+    /// External nodal forces, kept until changed (e.g. from
+    /// [`EfgModel::distribute_point_force`]).
+    pub fn external_forces_mut(&mut self) -> &mut [Vec3<T>] {
+        &mut self.external
+    }
+
+    /// Sets every external nodal force to zero.
+    pub fn clear_external_forces(&mut self) {
+        self.external.iter_mut().for_each(|f| *f = [T::ZERO; 3]);
+    }
+
+    fn check_len(&self, n: usize) -> Result<()> {
+        if n != self.model.node_count() {
+            return Err(EfgError::InvalidSetting(format!(
+                "expected {} nodal values, got {n}",
+                self.model.node_count()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Recomputes per-point rotations from the current displacements (corotational model).
+    fn update_rotations(&mut self) {
+        let model = &self.model;
+        let u = &self.u;
+        self.rot.par_iter_mut().with_min_len(256).enumerate().for_each(|(p, r)| {
+            let mut f = [[0.0f64; 3]; 3];
+            for (&n, g) in model.point_nodes.row(p).iter().zip(model.grad.row(p)) {
+                for a in 0..3 {
+                    for b in 0..3 {
+                        f[a][b] += u[n as usize][a].to_f64() * g[b].to_f64();
+                    }
+                }
+            }
+            for (a, row) in f.iter_mut().enumerate() {
+                row[a] += 1.0;
+            }
+            if let Some(rot) = polar_rotation(&f) {
+                *r = cast33(&rot);
+            }
+        });
+    }
+
+    /// Internal elastic force at the current displacements, per node (fixed nodes included).
+    pub fn elastic_forces(&mut self) -> Vec<Vec3<T>> {
+        let mut f = vec![[T::ZERO; 3]; self.model.node_count()];
+        let pool = self.pool.clone();
+        pool.install(|| {
+            if self.settings.elastic_model == ElasticModel::Corotational {
+                self.update_rotations();
+            }
+            let rest = self.settings.elastic_model == ElasticModel::Corotational;
+            let rot = if rest { Some(self.rot.as_slice()) } else { None };
+            kernels::point_forces(&self.model, rot, &self.u, rest, &mut self.slots);
+            kernels::gather(&self.model, &self.slots, &mut f);
+        });
+        f
+    }
+
+    /// Kinetic, elastic and gravitational energy.
+    pub fn energy(&self) -> Energy {
+        let m = &self.model.mass;
+        let kinetic = 0.5
+            * self
+                .v
+                .iter()
+                .zip(m)
+                .map(|(v, m)| m.to_f64() * v.iter().map(|x| x.to_f64().powi(2)).sum::<f64>())
+                .sum::<f64>();
+        let g = self.gravity.map(|x| x.to_f64());
+        let gravitational = -self
+            .u
+            .iter()
+            .zip(m)
+            .map(|(u, m)| m.to_f64() * (g[0] * u[0].to_f64() + g[1] * u[1].to_f64() + g[2] * u[2].to_f64()))
+            .sum::<f64>();
+        let rot = match self.settings.elastic_model {
+            ElasticModel::Linear => None,
+            ElasticModel::Corotational => Some(self.rot.as_slice()),
+        };
+        let elastic = self.pool.install(|| kernels::elastic_energy(&self.model, rot, &self.u));
+        Energy { kinetic, elastic, gravitational }
+    }
+
+    /// Total linear momentum `sum m v`.
+    pub fn momentum(&self) -> [f64; 3] {
+        let mut p = [0.0; 3];
+        for (v, m) in self.v.iter().zip(&self.model.mass) {
+            for a in 0..3 {
+                p[a] += m.to_f64() * v[a].to_f64();
+            }
+        }
+        p
+    }
+
+    fn set_preconditioner(&mut self, cm: T, ck: T) {
+        set_preconditioner(&self.model, &self.kdiag, &mut self.work.dinv, cm, ck);
+    }
+
+    /// Advances the body by `dt` with the implicit step (see the module docs). On error the state
+    /// is left as it was before the call.
+    pub fn step(&mut self, dt: f64) -> Result<StepStats> {
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}")));
+        }
+        let t0 = Instant::now();
+        let pool = self.pool.clone();
+        pool.install(|| self.step_inner(dt, t0))
+    }
+
+    fn step_inner(&mut self, dt_f: f64, t0: Instant) -> Result<StepStats> {
+        let corot = self.settings.elastic_model == ElasticModel::Corotational;
+        if corot {
+            self.update_rotations();
+        }
+        let mat = self.model.material;
+        let dt = T::from_f64(dt_f);
+        let cm = T::from_f64(1.0 + dt_f * mat.mass_damping);
+        let ck_f = dt_f * dt_f + dt_f * mat.stiffness_damping;
+        let ck = T::from_f64(ck_f);
+        let lead = T::from_f64(ck_f / dt_f);
+        let alpha_m = T::from_f64(mat.mass_damping);
+        // tmp = u0 + (ck/dt) v0; b = dt (f(tmp) + f_ext - alpha M v0)
+        {
+            let (u, v) = (&self.u, &self.v);
+            self.work.tmp.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, t)| {
+                for a in 0..3 {
+                    t[a] = u[i][a] + lead * v[i][a];
+                }
+            });
+        }
+        let rot = if corot { Some(self.rot.as_slice()) } else { None };
+        kernels::point_forces(&self.model, rot, &self.work.tmp, corot, &mut self.slots);
+        kernels::gather(&self.model, &self.slots, &mut self.work.b);
+        {
+            let model = &self.model;
+            let (u, v, ext, g) = (&self.u, &self.v, &self.external, self.gravity);
+            let inv_dt = T::ONE / dt;
+            self.work.b.par_iter_mut().zip(self.work.x.par_iter_mut()).with_min_len(NODE_GRAIN).enumerate().for_each(
+                |(i, (b, x))| {
+                    let m = model.mass[i];
+                    if model.fixed[i] {
+                        for a in 0..3 {
+                            // the velocity change that lands the node on its prescribed value
+                            x[a] = (model.prescribed[i][a] - u[i][a]) * inv_dt - v[i][a];
+                            b[a] = T::ZERO;
+                        }
+                    } else {
+                        for a in 0..3 {
+                            b[a] = dt * (b[a] + ext[i][a] + m * g[a] - alpha_m * m * v[i][a]);
+                            x[a] = T::ZERO;
+                        }
+                    }
+                },
+            );
+        }
+        set_preconditioner(&self.model, &self.kdiag, &mut self.work.dinv, cm, ck);
+        let t1 = Instant::now();
+        let op = Operator { model: &self.model, rot, cm, ck };
+        let cg = pcg(&op, &self.settings, &mut self.slots, &mut self.work)?;
+        let t2 = Instant::now();
+        if !finite(&self.work.x) {
+            return Err(EfgError::Diverged);
+        }
+        let residual_sum = self.residual_sum();
+        {
+            let model = &self.model;
+            let dv = &self.work.x;
+            self.v.par_iter_mut().zip(self.u.par_iter_mut()).with_min_len(NODE_GRAIN).enumerate().for_each(
+                |(i, (v, u))| {
+                    for a in 0..3 {
+                        v[a] += dv[i][a];
+                        u[a] = if model.fixed[i] { model.prescribed[i][a] } else { u[a] + dt * v[a] };
+                    }
+                },
+            );
+        }
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(StepStats {
+            iterations: cg.iterations,
+            relative_residual: cg.relative_residual,
+            residual_sum,
+            converged: cg.converged,
+            rhs_ms: ms(t0, t1),
+            solve_ms: ms(t1, t2),
+            update_ms: ms(t2, t3),
+            total_ms: ms(t0, t3),
+        })
+    }
+
+    fn residual_sum(&self) -> [f64; 3] {
+        let mut s = [0.0; 3];
+        for (r, f) in self.work.r.iter().zip(&self.model.fixed) {
+            if !f {
+                for a in 0..3 {
+                    s[a] += r[a].to_f64();
+                }
+            }
+        }
+        s
+    }
+
+    /// Solves the static problem `K u = f_ext + M g` (linear elasticity) for the free nodes, with
+    /// fixed nodes at their prescribed displacements, starting from the current displacements.
+    /// Velocities are set to zero.
+    pub fn solve_static(&mut self, max_iterations: usize, relative_tolerance: f64) -> Result<StepStats> {
+        let t0 = Instant::now();
+        let pool = self.pool.clone();
+        pool.install(|| {
+            let model = &self.model;
+            let (u, ext, g) = (&self.u, &self.external, self.gravity);
+            self.work.b.par_iter_mut().zip(self.work.x.par_iter_mut()).with_min_len(NODE_GRAIN).enumerate().for_each(
+                |(i, (b, x))| {
+                    if model.fixed[i] {
+                        *x = model.prescribed[i];
+                        *b = [T::ZERO; 3];
+                    } else {
+                        *x = u[i];
+                        for a in 0..3 {
+                            b[a] = ext[i][a] + model.mass[i] * g[a];
+                        }
+                    }
+                },
+            );
+            self.set_preconditioner(T::ZERO, T::ONE);
+            let settings =
+                SolverSettings { max_iterations, relative_tolerance, curvature_tolerance: 0.0, ..self.settings };
+            let t1 = Instant::now();
+            let op = Operator { model: &self.model, rot: None, cm: T::ZERO, ck: T::ONE };
+            let cg = pcg(&op, &settings, &mut self.slots, &mut self.work)?;
+            let t2 = Instant::now();
+            if !finite(&self.work.x) {
+                return Err(EfgError::Diverged);
+            }
+            let residual_sum = self.residual_sum();
+            self.u.copy_from_slice(&self.work.x);
+            self.v.iter_mut().for_each(|v| *v = [T::ZERO; 3]);
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            Ok(StepStats {
+                iterations: cg.iterations,
+                relative_residual: cg.relative_residual,
+                residual_sum,
+                converged: cg.converged,
+                rhs_ms: ms(t0, t1),
+                solve_ms: ms(t1, t2),
+                update_ms: 0.0,
+                total_ms: ms(t0, t2),
+            })
+        })
+    }
+
+    /// One explicit (symplectic Euler) step: `v += dt M^-1 (f_el + f_ext - C v)`, `u += dt v`.
+    /// Kept only as the baseline the stability tests show failing above the critical step.
+    pub fn step_explicit(&mut self, dt: f64) -> Result<()> {
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}")));
+        }
+        let pool = self.pool.clone();
+        pool.install(|| {
+            let corot = self.settings.elastic_model == ElasticModel::Corotational;
+            if corot {
+                self.update_rotations();
+            }
+            let rot = if corot { Some(self.rot.as_slice()) } else { None };
+            let mat = self.model.material;
+            // Stiffness damping: f_el(u + beta v) = f_el(u) - beta K v for the linear part.
+            let beta = T::from_f64(mat.stiffness_damping);
+            {
+                let (u, v) = (&self.u, &self.v);
+                self.work.tmp.par_iter_mut().enumerate().for_each(|(i, t)| {
+                    for a in 0..3 {
+                        t[a] = u[i][a] + beta * v[i][a];
+                    }
+                });
+            }
+            kernels::point_forces(&self.model, rot, &self.work.tmp, corot, &mut self.slots);
+            kernels::gather(&self.model, &self.slots, &mut self.work.b);
+            let dt = T::from_f64(dt);
+            let alpha = T::from_f64(mat.mass_damping);
+            let model = &self.model;
+            let (f, ext, g) = (&self.work.b, &self.external, self.gravity);
+            self.v.par_iter_mut().zip(self.u.par_iter_mut()).enumerate().for_each(|(i, (v, u))| {
+                if model.fixed[i] {
+                    *u = model.prescribed[i];
+                    *v = [T::ZERO; 3];
+                    return;
+                }
+                let m = model.mass[i];
+                for a in 0..3 {
+                    v[a] += dt * ((f[i][a] + ext[i][a]) / m + g[a] - alpha * v[a]);
+                    u[a] += dt * v[a];
+                }
+            });
+        });
+        Ok(())
+    }
+
+    /// The critical time step of the explicit integrator, `2 / sqrt(lambda_max(M^-1 K))`, with
+    /// `lambda_max` from power iteration on `M^-1/2 K M^-1/2` over the free nodes (linear model).
+    /// Iterates until the Rayleigh quotient changes by less than 1e-10 relative, or `max_iter`.
+    pub fn critical_time_step(&mut self, max_iter: usize) -> f64 {
+        let pool = self.pool.clone();
+        pool.install(|| {
+            let nn = self.model.node_count();
+            let fixed = self.model.fixed.clone();
+            let sq: Vec<f64> = self.model.mass.iter().map(|m| 1.0 / m.to_f64().sqrt()).collect();
+            // deterministic start vector
+            let mut y: Vec<[f64; 3]> = (0..nn)
+                .map(|i| {
+                    if fixed[i] {
+                        [0.0; 3]
+                    } else {
+                        [0, 1, 2].map(|a| ((i * 3 + a) as f64 * 0.618_033_988_75).fract() - 0.5)
+                    }
+                })
+                .collect();
+            let mut lam = 0.0;
+            let mut x = vec![[T::ZERO; 3]; nn];
+            let mut f = vec![[T::ZERO; 3]; nn];
+            for _ in 0..max_iter {
+                let n = y.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
+                for (i, xi) in x.iter_mut().enumerate() {
+                    for a in 0..3 {
+                        xi[a] = T::from_f64(y[i][a] / n * sq[i]);
+                    }
+                }
+                kernels::point_forces(&self.model, None, &x, false, &mut self.slots);
+                kernels::gather(&self.model, &self.slots, &mut f);
+                let mut num = 0.0;
+                for i in 0..nn {
+                    for a in 0..3 {
+                        let ky = if fixed[i] { 0.0 } else { -f[i][a].to_f64() * sq[i] };
+                        num += ky * y[i][a] / n;
+                        y[i][a] = ky;
+                    }
+                }
+                let done = (num - lam).abs() <= 1e-10 * num.abs();
+                lam = num;
+                if done {
+                    break;
+                }
+            }
+            2.0 / lam.sqrt()
+        })
+    }
+
+    /// Bytes the body holds: model, state, solver work space.
+    pub fn memory_bytes(&self) -> usize {
+        let v3 = std::mem::size_of::<Vec3<T>>();
+        self.model.memory_bytes()
+            + (self.u.len() + self.v.len() + self.external.len() + self.kdiag.len()) * v3
+            + self.rot.len() * std::mem::size_of::<Mat3<T>>()
+            + self.slots.len() * v3
+            + self.work.b.len() * 8 * v3
+    }
+}
