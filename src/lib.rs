@@ -48,6 +48,7 @@ pub use solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
 /// The types most users need.
 pub mod prelude {
     pub use crate::error::EfgError;
+    pub use crate::math::Real;
     pub use crate::model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
     pub use crate::rows::PaddedRows;
     pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};

@@ -36,6 +36,8 @@ pub trait Real:
     const ONE: Self;
     /// Machine epsilon (unit roundoff times two).
     const EPSILON: Self;
+    /// Smallest positive normal value.
+    const MIN_POSITIVE: Self;
     /// `"f32"` or `"f64"`, for reports.
     const NAME: &'static str;
     /// Converts from `f64` (rounding to nearest for `f32`).
@@ -60,6 +62,7 @@ macro_rules! impl_real {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
             const EPSILON: Self = <$t>::EPSILON;
+            const MIN_POSITIVE: Self = <$t>::MIN_POSITIVE;
             const NAME: &'static str = $name;
             #[inline(always)]
             fn from_f64(v: f64) -> Self {

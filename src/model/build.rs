@@ -240,8 +240,38 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
             Ok((nodes, phi, grad))
         })
         .collect();
-    for (p, r) in computed.into_iter().enumerate() {
-        let (nodes, phi, grad) = r?;
+    let mut rows: Vec<Row> = computed.into_iter().collect::<Result<_>>()?;
+    // Drop nodes no integration point sees (a jittered corner past every point's support):
+    // they would carry no mass and no stiffness. Re-indexing is monotone, so rows stay sorted.
+    let mut used = vec![false; nn];
+    for (nodes, _, _) in &rows {
+        for &n in nodes {
+            used[n as usize] = true;
+        }
+    }
+    let nn = if used.iter().all(|u| *u) {
+        nn
+    } else {
+        let mut remap = vec![NO_INDEX; nn];
+        let mut kept = Vec::new();
+        for (i, u) in used.iter().enumerate() {
+            if *u {
+                remap[i] = kept.len() as u32;
+                kept.push(model.node_rest[i]);
+            }
+        }
+        for v in model.vertex_node.iter_mut().filter(|v| **v != NO_INDEX) {
+            *v = remap[*v as usize];
+        }
+        for (nodes, _, _) in rows.iter_mut() {
+            nodes.iter_mut().for_each(|n| *n = remap[*n as usize]);
+        }
+        model.node_rest = kept;
+        model.fixed = vec![false; model.node_rest.len()];
+        model.prescribed = vec![[0.0; 3]; model.node_rest.len()];
+        model.node_rest.len()
+    };
+    for (p, (nodes, phi, grad)) in rows.into_iter().enumerate() {
         model.point_nodes.set_row(p, &nodes)?;
         model.phi.set_row(p, &phi)?;
         model.grad.set_row(p, &grad)?;
@@ -272,15 +302,16 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
     }
     model.node_slots = node_slots;
 
-    // --- Lumped mass: each point's rho V spread over its row in proportion to max(phi, 0)
-    // (exactly the row-sum lumping where all phi >= 0; never a negative mass). ---
+    // --- Lumped mass: each point's rho V spread over its row in proportion to |phi| (exactly
+    // the row-sum lumping where all phi >= 0, as on a regular lattice; never a negative mass, and
+    // the total is rho V exactly). ---
     let mut mass = vec![0.0f64; nn];
     for p in 0..np {
         let phi = model.phi.row(p);
-        let pos_sum: f64 = phi.iter().map(|v| v.max(0.0)).sum();
+        let abs_sum: f64 = phi.iter().map(|v| v.abs()).sum();
         let m = material.density * model.point_volume[p];
         for (&n, &v) in model.point_nodes.row(p).iter().zip(phi) {
-            mass[n as usize] += m * v.max(0.0) / pos_sum;
+            mass[n as usize] += m * v.abs() / abs_sum;
         }
     }
     if let Some(i) = mass.iter().position(|m| !(*m > 0.0)) {

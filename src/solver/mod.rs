@@ -279,14 +279,21 @@ fn pcg<T: Real>(
     let mut rho = dot(&w.r, &w.z);
     let mut rr = dot(&w.r, &w.r).to_f64();
     let rel = |rr: f64| if b_free > 0.0 { rr.sqrt() / b_free } else { rr.sqrt() };
+    // Squared norms below this are round-off of underflow, not residuals (1e-31 in f32).
+    let tiny = (T::MIN_POSITIVE / T::EPSILON).to_f64();
     let mut first_curvature = None;
     let mut it = 0;
     while it < settings.max_iterations {
-        if rel(rr) <= settings.relative_tolerance || rr == 0.0 {
+        // The second and third tests catch a residual decayed into the subnormal range (a body
+        // long at rest), where the recurrences would otherwise divide 0 by 0.
+        if rel(rr) <= settings.relative_tolerance || rr <= tiny || rho == T::ZERO {
             return Ok(CgResult { iterations: it, relative_residual: rel(rr), converged: true });
         }
         op.apply(&w.p, slots, &mut w.ap);
         let d = dot(&w.p, &w.ap);
+        if d == T::ZERO && dot(&w.p, &w.p).to_f64() <= tiny {
+            return Ok(CgResult { iterations: it, relative_residual: rel(rr), converged: true });
+        }
         if !(d > T::ZERO) {
             return Err(EfgError::NotPositiveDefinite { iteration: it, curvature: d.to_f64() });
         }

@@ -105,8 +105,9 @@ pub fn fitted_rate(x: &[f64], y: &[f64]) -> f64 {
 /// rapier's soft-body bench beam: L = 2, 0.2 x 0.2, E = 1.2e7, nu = 0, 8 kg (rho = 100).
 pub fn sag_beam_model(h: f64, quadrature: Quadrature) -> EfgModel<f64> {
     let shape = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [2.0, 0.2, 0.2] };
-    let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h).quadrature(quadrature))
-        .expect("build");
+    let mut m =
+        EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h).quadrature(quadrature))
+            .expect("build");
     m.fix_nodes_where(|p| p[0] < 1e-9);
     m
 }
