@@ -1,0 +1,139 @@
+//! Conservation and frame invariants: momentum of a free body, rigid rotation under the
+//! corotational and linear models, and independence from the thread count.
+
+use bevy_efg::prelude::*;
+
+fn free_block<T: Real>(model: ElasticModel, threads: usize, iterations: usize) -> EfgBody<T> {
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.05, minor: 0.02 };
+    let m = EfgModel::<T>::build(&shape, Material::new(2e4, 0.45, 1000.0), &BuildSettings::new(0.008)).unwrap();
+    let settings = SolverSettings::default()
+        .max_iterations(iterations)
+        .relative_tolerance(1e-12)
+        .elastic_model(model)
+        .threads(threads);
+    let mut body = EfgBody::new(m, settings).unwrap();
+    let v: Vec<[T; 3]> = body
+        .model()
+        .node_positions()
+        .iter()
+        .map(|p| [p[1] * T::from_f64(30.0), -p[0] * T::from_f64(20.0), (p[0] * p[2]) * T::from_f64(300.0)])
+        .collect();
+    body.set_velocities(&v).unwrap();
+    body
+}
+
+/// A free body with no external force: because the rows of K sum to zero, one step changes the
+/// momentum by exactly minus the sum of the CG residual. With CG capped at 5 iterations (far
+/// from converged) the residual is large, and `|dP + sum r|` must still be round-off: below
+/// 1e-10 of the momentum scale `sum m |v|` (f64 unit roundoff times the number of accumulated
+/// terms). The bound `|dP| <= |sum r|` follows.
+#[test]
+fn momentum_change_is_the_residual_sum() {
+    let mut body = free_block::<f64>(ElasticModel::Linear, 2, 5);
+    let scale: f64 = body
+        .velocities()
+        .iter()
+        .zip(body.model().masses())
+        .map(|(v, m)| m * (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
+        .sum();
+    for _ in 0..10 {
+        let p0 = body.momentum();
+        let s = body.step(1.0 / 60.0).unwrap();
+        let p1 = body.momentum();
+        let mut gap: f64 = 0.0;
+        let (mut dp2, mut r2) = (0.0, 0.0);
+        for a in 0..3 {
+            let dp = p1[a] - p0[a];
+            gap = gap.max((dp + s.residual_sum[a]).abs());
+            dp2 += dp * dp;
+            r2 += s.residual_sum[a] * s.residual_sum[a];
+        }
+        assert!(!s.converged);
+        assert!(gap <= 1e-10 * scale, "dP + sum r = {gap:e} (scale {scale:e})");
+        assert!(dp2.sqrt() <= r2.sqrt() + 1e-10 * scale);
+    }
+}
+
+/// Under a rigid rotation of 30 degrees the corotational model produces no internal force (to
+/// 1e-9 of the linear model's force, f64 round-off of the polar decomposition), while the linear
+/// model's spurious force is large.
+#[test]
+fn corotational_rotation_is_force_free() {
+    for deg in [5.0f64, 30.0, 90.0] {
+        let th = deg.to_radians();
+        let (s, c) = (th.sin(), th.cos());
+        let mut norms = Vec::new();
+        for model in [ElasticModel::Linear, ElasticModel::Corotational] {
+            let mut body = free_block::<f64>(model, 2, 10);
+            let u: Vec<[f64; 3]> = body
+                .model()
+                .node_positions()
+                .iter()
+                .map(|p| [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0])
+                .collect();
+            body.set_displacements(&u).unwrap();
+            let f = body.elastic_forces();
+            norms.push(f.iter().flatten().map(|v| v * v).sum::<f64>().sqrt());
+        }
+        println!("{deg} deg: |f| linear {:.3e}, corotational {:.3e}", norms[0], norms[1]);
+        assert!(norms[0] > 1e-3);
+        assert!(norms[1] <= 1e-9 * norms[0], "{norms:?}");
+    }
+}
+
+/// The linear model's spurious strain energy under a rigid rotation: `1 - cos(theta)` of stretch
+/// in the rotation plane (REFERENCES.md: 0.4% at 5 degrees, 13.4% at 30): the energy ratio of 30
+/// to 5 degrees is `((1 - cos 30)/(1 - cos 5))^2` to 1e-6 (the field is exactly linear, so the
+/// discretisation reproduces it exactly).
+#[test]
+fn linear_rotation_energy_scales_as_one_minus_cos() {
+    let energy = |deg: f64| {
+        let th = deg.to_radians();
+        let (s, c) = (th.sin(), th.cos());
+        let mut body = free_block::<f64>(ElasticModel::Linear, 2, 10);
+        body.set_velocities(&vec![[0.0; 3]; body.model().node_count()]).unwrap();
+        let u: Vec<[f64; 3]> = body
+            .model()
+            .node_positions()
+            .iter()
+            .map(|p| [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0])
+            .collect();
+        body.set_displacements(&u).unwrap();
+        body.energy().elastic
+    };
+    let ratio = energy(30.0) / energy(5.0);
+    let expect = ((1.0 - 30f64.to_radians().cos()) / (1.0 - 5f64.to_radians().cos())).powi(2);
+    assert!((ratio / expect - 1.0).abs() < 1e-6, "{ratio} vs {expect}");
+}
+
+fn run<T: Real>(threads: usize, model: ElasticModel) -> Vec<[T; 3]> {
+    let mut body = free_block::<T>(model, threads, 20);
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    for _ in 0..5 {
+        body.step(1.0 / 60.0).unwrap();
+    }
+    body.displacements().to_vec()
+}
+
+/// The same steps on 1 and 2 threads give bit-identical displacements, in f32 and f64, linear and
+/// corotational: forces are gathered per node in a fixed order and dot products are summed over
+/// fixed chunks.
+#[test]
+fn results_do_not_depend_on_thread_count() {
+    for model in [ElasticModel::Linear, ElasticModel::Corotational] {
+        assert_eq!(run::<f64>(1, model), run::<f64>(2, model), "{model:?} f64");
+        assert_eq!(run::<f32>(1, model), run::<f32>(2, model), "{model:?} f32");
+    }
+}
+
+/// f32 and f64 run the same algorithm: after 5 steps their displacements agree to 1e-3 of the
+/// largest displacement (f32 roundoff amplified by the CG's ~20 iterations and kappa ~ 1e2).
+#[test]
+fn f32_tracks_f64() {
+    let a = run::<f64>(2, ElasticModel::Linear);
+    let b = run::<f32>(2, ElasticModel::Linear);
+    let umax = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    let diff = a.iter().zip(&b).flat_map(|(x, y)| (0..3).map(move |k| (x[k] - y[k] as f64).abs())).fold(0.0, f64::max);
+    println!("max |u| {umax:.3e}, max |u64 - u32| {diff:.3e}");
+    assert!(diff <= 1e-3 * umax);
+}
