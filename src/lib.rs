@@ -53,3 +53,8 @@ pub mod prelude {
     pub use crate::rows::PaddedRows;
     pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
 }
+
+/// The README's examples, compiled and run as doctests so they stay true.
+#[doc = include_str!("../README.md")]
+#[cfg(doctest)]
+pub struct ReadmeDoctests;

@@ -28,7 +28,7 @@ fn validate_settings(s: &BuildSettings) -> Result<()> {
     if !(s.support_factor.is_finite() && s.support_factor > 0.5 && s.support_factor <= 4.0) {
         return bad(format!("support factor must be in (0.5, 4], got {}", s.support_factor));
     }
-    if s.volume_samples < 2 || s.volume_samples % 2 != 0 || s.volume_samples > 16 {
+    if s.volume_samples < 2 || !s.volume_samples.is_multiple_of(2) || s.volume_samples > 16 {
         return bad(format!("volume samples must be even, in [2, 16], got {}", s.volume_samples));
     }
     if !(s.min_volume_fraction.is_finite() && (0.0..1.0).contains(&s.min_volume_fraction)) {
@@ -46,10 +46,10 @@ fn validate_settings(s: &BuildSettings) -> Result<()> {
     if s.batch_rows == 0 {
         return bad("batch rows must be > 0".into());
     }
-    if let Some(c) = s.row_capacity {
-        if !(4..=64).contains(&c) {
-            return bad(format!("row capacity must be in [4, 64], got {c}"));
-        }
+    if let Some(c) = s.row_capacity
+        && !(4..=64).contains(&c)
+    {
+        return bad(format!("row capacity must be in [4, 64], got {c}"));
     }
     Ok(())
 }

@@ -487,6 +487,44 @@ impl<T: Real> EfgBody<T> {
         f
     }
 
+    /// The matrix-free product `out = K p` (linear stiffness with the hourglass penalty, or the
+    /// corotated stiffness with the current rotations), fixed nodes included: the kernel every CG
+    /// iteration runs, exposed for benchmarks and tests.
+    pub fn apply_stiffness(&mut self, p: &[Vec3<T>], out: &mut [Vec3<T>]) -> Result<()> {
+        self.check_len(p.len())?;
+        self.check_len(out.len())?;
+        let pool = self.pool.clone();
+        pool.install(|| {
+            let rot = match self.settings.elastic_model {
+                ElasticModel::Linear => None,
+                ElasticModel::Corotational => Some(self.rot.as_slice()),
+            };
+            kernels::point_forces(&self.model, rot, p, false, &mut self.slots);
+            kernels::gather(&self.model, &self.slots, out);
+            out.par_iter_mut().with_min_len(NODE_GRAIN).for_each(|o| {
+                for v in o.iter_mut() {
+                    *v = -*v;
+                }
+            });
+        });
+        Ok(())
+    }
+
+    /// Bytes one `K p` product must move at the least (each array read or written once): the
+    /// used part of the rows, the per-point constants, the per-slot force buffer written and read
+    /// back, the inverse adjacency, `p` read and `K p` written. Divided by the product's time it
+    /// gives the effective bandwidth the benchmark reports.
+    pub fn stiffness_product_bytes(&self) -> usize {
+        let t = std::mem::size_of::<T>();
+        let m = &self.model;
+        let slots: usize = (0..m.point_count()).map(|p| m.point_nodes.len(p)).sum();
+        let per_point = 4 + 5 * t; // row length, volume, penalty, position
+        slots * (4 + t + 3 * t)
+            + m.point_count() * per_point
+            + slots * (3 * t * 2 + 4)
+            + m.node_count() * (3 * t * 2 + 4)
+    }
+
     /// Kinetic, elastic and gravitational energy.
     pub fn energy(&self) -> Energy {
         let m = &self.model.mass;
