@@ -46,7 +46,6 @@ fn triad(threads: usize) -> f64 {
 }
 
 struct Row {
-    target: usize,
     cells: usize,
     nodes: usize,
     ms: [[f64; 2]; 2],     // [precision f64, f32][threads 1, 2]
@@ -126,7 +125,6 @@ fn main() {
         let h = cell_size_for(target);
         let steps = if quick { 5 } else { (200_000 / target).clamp(5, 40) };
         let mut row = Row {
-            target,
             cells: 0,
             nodes: 0,
             ms: [[0.0; 2]; 2],
