@@ -210,6 +210,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         point_volume: point_vol,
         point_cell,
         point_stab: Vec::new(),
+        point_symmetric: Vec::new(),
         point_nodes: PaddedRows::new(np, cap, settings.batch_rows, NO_INDEX)?,
         phi: PaddedRows::new(np, cap, settings.batch_rows, 0.0)?,
         grad: PaddedRows::new(np, cap, settings.batch_rows, [0.0; 3])?,
@@ -322,6 +323,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
     model.lambda = lambda;
     model.mu = mu;
     model.point_stab = (0..np).map(|p| stabilisation(&model, p)).collect();
+    model.point_symmetric = (0..np).map(|p| symmetric_row(&model, p)).collect();
     Ok(convert(model))
 }
 
@@ -331,6 +333,37 @@ pub(crate) fn stabilisation(model: &EfgModel<f64>, p: usize) -> f64 {
     let len = model.point_nodes.len(p).max(1) as f64;
     let h = model.grid.cell_size;
     model.settings.hourglass_alpha() * model.material.youngs_modulus * model.point_volume[p] / (h * h) * 8.0 / len
+}
+
+/// Whether point `p`'s row is 8 nodes placed symmetrically about it with equal shape values
+/// (`sum dx = 0`, `sum dx dx^T` isotropic, all `phi` equal, each to 1e-12 relative). For such a row
+/// the MLS gradient is exactly the least-squares slope `dx / sum |dx_a|^2`, so the residual of the
+/// linear fit is orthogonal to `1` and to `dx`: `S0 = sum r = 0` and `S1 = sum r dx^T = 0`.
+pub(crate) fn symmetric_row(model: &EfgModel<f64>, p: usize) -> bool {
+    let nodes = model.point_nodes.row(p);
+    if nodes.len() != 8 || model.point_stab[p] <= 0.0 {
+        return false;
+    }
+    let x = model.point_pos[p];
+    let h2 = model.grid.cell_size * model.grid.cell_size;
+    let mut s1 = [0.0; 3];
+    let mut s2 = [[0.0; 3]; 3];
+    for &n in nodes {
+        let xn = model.node_rest[n as usize];
+        let d = [xn[0] - x[0], xn[1] - x[1], xn[2] - x[2]];
+        for a in 0..3 {
+            s1[a] += d[a];
+            for b in 0..3 {
+                s2[a][b] += d[a] * d[b];
+            }
+        }
+    }
+    let iso = s2[0][0];
+    let tol = 1e-12;
+    let phi = model.phi.row(p);
+    s1.iter().all(|v| v.abs() <= tol * h2.sqrt())
+        && (0..3).all(|a| (0..3).all(|b| (s2[a][b] - if a == b { iso } else { 0.0 }).abs() <= tol * h2))
+        && phi.iter().all(|v| (v - 0.125).abs() <= tol)
 }
 
 fn convert_rows<T: Real>(r: PaddedRows<f64>) -> PaddedRows<T> {
@@ -364,6 +397,7 @@ fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
         point_volume: m.point_volume.iter().map(|v| T::from_f64(*v)).collect(),
         point_cell: m.point_cell,
         point_stab: m.point_stab.iter().map(|v| T::from_f64(*v)).collect(),
+        point_symmetric: m.point_symmetric,
         point_nodes: m.point_nodes,
         phi: convert_rows(m.phi),
         grad: convert_rows3(m.grad),

@@ -257,6 +257,9 @@ pub struct EfgModel<T: Real> {
     pub(crate) point_volume: Vec<T>,
     pub(crate) point_cell: Vec<u32>,
     pub(crate) point_stab: Vec<T>,
+    /// Whether the point's row is the 8 corners of its cell around it, symmetric: the hourglass
+    /// correction sums S0 and S1 then vanish identically and the kernel skips them.
+    pub(crate) point_symmetric: Vec<bool>,
     pub(crate) point_nodes: PaddedRows<u32>,
     pub(crate) phi: PaddedRows<T>,
     pub(crate) grad: PaddedRows<Vec3<T>>,

@@ -93,63 +93,100 @@ pub(crate) fn point_forces<T: Real>(
     slots: &mut [Vec3<T>],
 ) {
     let cap = model.point_nodes.capacity();
-    let (lambda, mu) = (model.lambda, model.mu);
     slots.par_chunks_mut(cap).with_min_len(POINT_GRAIN).enumerate().for_each(|(p, out)| {
-        let nodes = model.point_nodes.row(p);
-        let n = nodes.len();
-        let phi = model.phi.row(p);
-        let grad = model.grad.row(p);
-        let st = gather_point(model, p, u);
+        let n = model.point_nodes.len(p);
         let r = rot.map(|r| &r[p]);
-        let e = strain(&st.h, r, rest);
-        let sig = stress(&e, lambda, mu);
-        let pk = match r {
-            Some(r) => mat_mul(r, &sig),
-            None => sig,
-        };
-        let v = model.point_volume[p];
-        let k = model.point_stab[p];
-        // t = -V P (+ k S1 below); force_n = t grad_n + k phi_n S0 - k r_n
-        let mut t = zero33();
-        for a in 0..3 {
-            for b in 0..3 {
-                t[a][b] = -v * pk[a][b];
-            }
-        }
-        if k > T::ZERO {
-            let xc = model.point_pos[p];
-            let mut res = [[T::ZERO; 3]; 64];
-            let res = &mut res[..n.min(64)];
-            let mut s0 = [T::ZERO; 3];
-            for s in 0..res.len() {
-                let xn = model.node_rest[nodes[s] as usize];
-                let dx = [xn[0] - xc[0], xn[1] - xc[1], xn[2] - xc[2]];
-                let un = u[nodes[s] as usize];
-                for a in 0..3 {
-                    let lin = st.ubar[a] + st.h[a][0] * dx[0] + st.h[a][1] * dx[1] + st.h[a][2] * dx[2];
-                    let ra = un[a] - lin;
-                    res[s][a] = ra;
-                    s0[a] += ra;
-                    t[a][0] += k * ra * dx[0];
-                    t[a][1] += k * ra * dx[1];
-                    t[a][2] += k * ra * dx[2];
-                }
-            }
-            for s in 0..res.len() {
-                let g = grad[s];
-                for a in 0..3 {
-                    out[s][a] = t[a][0] * g[0] + t[a][1] * g[1] + t[a][2] * g[2] + k * (phi[s] * s0[a] - res[s][a]);
-                }
-            }
+        if n <= 8 {
+            point_kernel::<T, 8>(model, p, r, u, rest, out);
+        } else if n <= 16 {
+            point_kernel::<T, 16>(model, p, r, u, rest, out);
+        } else if n <= 32 {
+            point_kernel::<T, 32>(model, p, r, u, rest, out);
         } else {
-            for s in 0..n {
-                let g = grad[s];
-                for a in 0..3 {
-                    out[s][a] = t[a][0] * g[0] + t[a][1] * g[1] + t[a][2] * g[2];
-                }
-            }
+            point_kernel::<T, 64>(model, p, r, u, rest, out);
         }
     });
+}
+
+/// One point's forces. `N` bounds the row length (so the per-slot residuals live in a small
+/// stack array).
+#[inline(always)]
+fn point_kernel<T: Real, const N: usize>(
+    model: &EfgModel<T>,
+    p: usize,
+    rot: Option<&Mat3<T>>,
+    u: &[Vec3<T>],
+    rest: bool,
+    out: &mut [Vec3<T>],
+) {
+    let nodes = model.point_nodes.row(p);
+    let n = nodes.len();
+    let phi = model.phi.row(p);
+    let grad = model.grad.row(p);
+    let xc = model.point_pos[p];
+    let z = T::ZERO;
+    // Displacement gradient H[a][b] = sum u_a g_b, and the MLS value ubar.
+    let mut h = zero33();
+    let mut ubar = [z; 3];
+    for ((&node, g), &f) in nodes.iter().zip(grad).zip(phi) {
+        let un = u[node as usize];
+        for a in 0..3 {
+            h[a][0] += un[a] * g[0];
+            h[a][1] += un[a] * g[1];
+            h[a][2] += un[a] * g[2];
+            ubar[a] += f * un[a];
+        }
+    }
+    let e = strain(&h, rot, rest);
+    let sig = stress(&e, model.lambda, model.mu);
+    let pk = match rot {
+        Some(r) => mat_mul(r, &sig),
+        None => sig,
+    };
+    let v = model.point_volume[p];
+    let mut t = zero33();
+    for a in 0..3 {
+        for b in 0..3 {
+            t[a][b] = -v * pk[a][b];
+        }
+    }
+    let k = model.point_stab[p];
+    let out = &mut out[..n];
+    if k > z {
+        // Residual of the linear fit, r = u - ubar - H dx, kept as -k r.
+        let mut kr = [[z; 3]; N];
+        let mut s0 = [z; 3];
+        let symmetric = model.point_symmetric[p];
+        for (s, &node) in nodes.iter().enumerate() {
+            let un = u[node as usize];
+            let xn = model.node_rest[node as usize];
+            let dx = [xn[0] - xc[0], xn[1] - xc[1], xn[2] - xc[2]];
+            for a in 0..3 {
+                let r = un[a] - ubar[a] - (h[a][0] * dx[0] + h[a][1] * dx[1] + h[a][2] * dx[2]);
+                kr[s][a] = k * r;
+            }
+            if !symmetric {
+                // t += k S1 (S1 = sum r dx^T), s0 = k S0 (S0 = sum r)
+                for a in 0..3 {
+                    s0[a] += kr[s][a];
+                    t[a][0] += kr[s][a] * dx[0];
+                    t[a][1] += kr[s][a] * dx[1];
+                    t[a][2] += kr[s][a] * dx[2];
+                }
+            }
+        }
+        for (s, ((o, g), &f)) in out.iter_mut().zip(grad).zip(phi).enumerate() {
+            for a in 0..3 {
+                o[a] = t[a][0] * g[0] + t[a][1] * g[1] + t[a][2] * g[2] + f * s0[a] - kr[s][a];
+            }
+        }
+    } else {
+        for (o, g) in out.iter_mut().zip(grad) {
+            for a in 0..3 {
+                o[a] = t[a][0] * g[0] + t[a][1] * g[1] + t[a][2] * g[2];
+            }
+        }
+    }
 }
 
 /// Pass 2: `f[node] = sum of its slots`, in the fixed order of the inverse adjacency.
@@ -249,4 +286,66 @@ pub(crate) fn stiffness_diagonal<T: Real>(model: &EfgModel<T>) -> Vec<Vec3<T>> {
             acc.map(T::from_f64)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::prelude::*;
+
+    /// The shortcut for symmetric rows (S0 = S1 = 0 by construction) gives the same product as
+    /// the full formula, to 1e-12 of the force scale (f64 round-off of the vanishing sums).
+    #[test]
+    fn symmetric_shortcut_matches_full_formula() {
+        let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
+        let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+        let count = m.point_symmetric.iter().filter(|s| **s).count();
+        assert!(count > m.point_count() / 2, "{count} of {}", m.point_count());
+        let u: Vec<[f64; 3]> =
+            m.node_positions().iter().map(|x| [x[1] * x[2] * 40.0, x[0] * x[0] * 30.0, x[2].sin()]).collect();
+        let mut slots = vec![[0.0; 3]; m.point_count() * m.point_nodes.capacity()];
+        let mut fast = vec![[0.0; 3]; u.len()];
+        point_forces(&m, None, &u, false, &mut slots);
+        gather(&m, &slots, &mut fast);
+        m.point_symmetric.iter_mut().for_each(|s| *s = false);
+        let mut full = vec![[0.0; 3]; u.len()];
+        point_forces(&m, None, &u, false, &mut slots);
+        gather(&m, &slots, &mut full);
+        let scale = full.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+        let diff =
+            fast.iter().zip(&full).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0, f64::max);
+        assert!(diff <= 1e-12 * scale, "{diff:e} vs {scale:e}");
+    }
+}
+
+#[cfg(test)]
+mod probe {
+    use super::*;
+    use crate::prelude::*;
+    #[test]
+    #[ignore]
+    fn time_passes() {
+        let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+        let hg: f64 = std::env::var("HG").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0 / 6.0);
+        let m =
+            EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.0145).hourglass(hg)).unwrap();
+        let p: Vec<[f32; 3]> = m.node_positions().iter().map(|x| [x[1], x[2], x[0]]).collect();
+        let mut slots = vec![[0.0f32; 3]; m.point_count() * m.point_nodes.capacity()];
+        let mut out = vec![[0.0f32; 3]; p.len()];
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        pool.install(|| {
+            let (mut t1, mut t2) = (vec![], vec![]);
+            for _ in 0..100 {
+                let s = std::time::Instant::now();
+                point_forces(&m, None, &p, false, &mut slots);
+                t1.push(s.elapsed().as_secs_f64() * 1e3);
+                let s = std::time::Instant::now();
+                gather(&m, &slots, &mut out);
+                t2.push(s.elapsed().as_secs_f64() * 1e3);
+            }
+            t1.sort_by(|a, b| a.total_cmp(b));
+            t2.sort_by(|a, b| a.total_cmp(b));
+            println!("pass1 {:.3} ms, pass2 {:.3} ms", t1[10], t2[10]);
+        });
+    }
 }
