@@ -335,10 +335,11 @@ pub(crate) fn stabilisation(model: &EfgModel<f64>, p: usize) -> f64 {
     model.settings.hourglass_alpha() * model.material.youngs_modulus * model.point_volume[p] / (h * h) * 8.0 / len
 }
 
-/// Whether point `p`'s row is 8 nodes placed symmetrically about it with equal shape values
-/// (`sum dx = 0`, `sum dx dx^T` isotropic, all `phi` equal, each to 1e-12 relative). For such a row
-/// the MLS gradient is exactly the least-squares slope `dx / sum |dx_a|^2`, so the residual of the
-/// linear fit is orthogonal to `1` and to `dx`: `S0 = sum r = 0` and `S1 = sum r dx^T = 0`.
+/// Whether point `p`'s row is the 8 corners of the cube of edge `h` centred on it, with equal
+/// shape values (each to 1e-12 relative). For such a row the MLS gradient is exactly the
+/// least-squares slope `grad phi_n = dx_n / (2 h^2)` (the only gradient proportional to `dx_n` that
+/// reproduces linear fields), so the residual of the linear fit is orthogonal to `1` and to `dx`:
+/// `S0 = sum r = 0`, `S1 = sum r dx^T = 0`, and `dx_n = 2 h^2 grad phi_n` needs no node positions.
 pub(crate) fn symmetric_row(model: &EfgModel<f64>, p: usize) -> bool {
     let nodes = model.point_nodes.row(p);
     if nodes.len() != 8 || model.point_stab[p] <= 0.0 {
@@ -358,11 +359,17 @@ pub(crate) fn symmetric_row(model: &EfgModel<f64>, p: usize) -> bool {
             }
         }
     }
-    let iso = s2[0][0];
     let tol = 1e-12;
     let phi = model.phi.row(p);
-    s1.iter().all(|v| v.abs() <= tol * h2.sqrt())
-        && (0..3).all(|a| (0..3).all(|b| (s2[a][b] - if a == b { iso } else { 0.0 }).abs() <= tol * h2))
+    let h = h2.sqrt();
+    let corners = nodes.iter().all(|&n| {
+        let xn = model.node_rest[n as usize];
+        (0..3).all(|a| ((xn[a] - x[a]).abs() - 0.5 * h).abs() <= tol * h)
+    });
+    // the cube's corners: sum dx dx^T = 2 h^2 I
+    corners
+        && s1.iter().all(|v| v.abs() <= tol * h)
+        && (0..3).all(|a| (0..3).all(|b| (s2[a][b] - if a == b { 2.0 * h2 } else { 0.0 }).abs() <= tol * h2))
         && phi.iter().all(|v| (v - 0.125).abs() <= tol)
 }
 

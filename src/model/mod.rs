@@ -257,8 +257,9 @@ pub struct EfgModel<T: Real> {
     pub(crate) point_volume: Vec<T>,
     pub(crate) point_cell: Vec<u32>,
     pub(crate) point_stab: Vec<T>,
-    /// Whether the point's row is the 8 corners of its cell around it, symmetric: the hourglass
-    /// correction sums S0 and S1 then vanish identically and the kernel skips them.
+    /// Whether the point's row is the 8 corners of the cube of edge `h` around it (see
+    /// `build::symmetric_row`): the hourglass sums S0 and S1 then vanish identically and
+    /// `dx = 2 h^2 grad phi`, which the kernel's fast path uses.
     pub(crate) point_symmetric: Vec<bool>,
     pub(crate) point_nodes: PaddedRows<u32>,
     pub(crate) phi: PaddedRows<T>,

@@ -152,11 +152,25 @@ fn point_kernel<T: Real, const N: usize>(
     }
     let k = model.point_stab[p];
     let out = &mut out[..n];
-    if k > z {
+    if k > z && model.point_symmetric[p] {
+        // Symmetric 8-corner row: dx_n = 2h^2 grad_n, S0 = S1 = 0, so
+        // f_n = t g_n - k (u_n - ubar - H dx_n) = (t + 2 h^2 k H) g_n - k (u_n - ubar).
+        let c = T::from_f64(2.0 * model.grid.cell_size * model.grid.cell_size) * k;
+        for a in 0..3 {
+            for b in 0..3 {
+                t[a][b] += c * h[a][b];
+            }
+        }
+        for ((o, g), &node) in out.iter_mut().zip(grad).zip(nodes) {
+            let un = u[node as usize];
+            for a in 0..3 {
+                o[a] = t[a][0] * g[0] + t[a][1] * g[1] + t[a][2] * g[2] - k * (un[a] - ubar[a]);
+            }
+        }
+    } else if k > z {
         // Residual of the linear fit, r = u - ubar - H dx, kept as -k r.
         let mut kr = [[z; 3]; N];
         let mut s0 = [z; 3];
-        let symmetric = model.point_symmetric[p];
         for (s, &node) in nodes.iter().enumerate() {
             let un = u[node as usize];
             let xn = model.node_rest[node as usize];
@@ -165,14 +179,12 @@ fn point_kernel<T: Real, const N: usize>(
                 let r = un[a] - ubar[a] - (h[a][0] * dx[0] + h[a][1] * dx[1] + h[a][2] * dx[2]);
                 kr[s][a] = k * r;
             }
-            if !symmetric {
-                // t += k S1 (S1 = sum r dx^T), s0 = k S0 (S0 = sum r)
-                for a in 0..3 {
-                    s0[a] += kr[s][a];
-                    t[a][0] += kr[s][a] * dx[0];
-                    t[a][1] += kr[s][a] * dx[1];
-                    t[a][2] += kr[s][a] * dx[2];
-                }
+            // t += k S1 (S1 = sum r dx^T), s0 = k S0 (S0 = sum r)
+            for a in 0..3 {
+                s0[a] += kr[s][a];
+                t[a][0] += kr[s][a] * dx[0];
+                t[a][1] += kr[s][a] * dx[1];
+                t[a][2] += kr[s][a] * dx[2];
             }
         }
         for (s, ((o, g), &f)) in out.iter_mut().zip(grad).zip(phi).enumerate() {
@@ -293,8 +305,8 @@ mod tests {
     use super::*;
     use crate::prelude::*;
 
-    /// The shortcut for symmetric rows (S0 = S1 = 0 by construction) gives the same product as
-    /// the full formula, to 1e-12 of the force scale (f64 round-off of the vanishing sums).
+    /// The fast path for symmetric rows (S0 = S1 = 0 and dx = 2h^2 grad phi by construction)
+    /// gives the same product as the full formula, to 1e-12 of the force scale (f64 round-off).
     #[test]
     fn symmetric_shortcut_matches_full_formula() {
         let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };

@@ -250,8 +250,12 @@ fn pcg<T: Real>(
     w: &mut Work<T>,
 ) -> Result<CgResult> {
     let fixed = &op.model.fixed;
-    // r = b - A x
-    op.apply(&w.x, slots, &mut w.ap);
+    // r = b - A x (one product saved when x = 0: every step without prescribed motion)
+    if w.x.par_iter().any(|x| x.iter().any(|v| *v != T::ZERO)) {
+        op.apply(&w.x, slots, &mut w.ap);
+    } else {
+        w.ap.par_iter_mut().for_each(|v| *v = [T::ZERO; 3]);
+    }
     w.r.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, r)| {
         *r = if fixed[i] {
             [T::ZERO; 3]
