@@ -133,18 +133,15 @@ fn main() {
             bytes_per_cell: [0.0; 2],
         };
         for (ti, threads) in [1usize, 2].into_iter().enumerate() {
-            let (c, n, ms, kp, gbs, bpc) = measure::<f64>(h, threads, steps);
-            row.cells = c;
-            row.nodes = n;
-            row.ms[0][ti] = ms;
-            row.kp_ms[0][ti] = kp;
-            row.kp_gbs[0][ti] = gbs;
-            row.bytes_per_cell[0] = bpc;
-            let (_, _, ms, kp, gbs, bpc) = measure::<f32>(h, threads, steps);
-            row.ms[1][ti] = ms;
-            row.kp_ms[1][ti] = kp;
-            row.kp_gbs[1][ti] = gbs;
-            row.bytes_per_cell[1] = bpc;
+            for (pi, m) in
+                [measure::<f64>(h, threads, steps), measure::<f32>(h, threads, steps)].into_iter().enumerate()
+            {
+                (row.cells, row.nodes) = (m.0, m.1);
+                row.ms[pi][ti] = m.2;
+                row.kp_ms[pi][ti] = m.3;
+                row.kp_gbs[pi][ti] = m.4;
+                row.bytes_per_cell[pi] = m.5;
+            }
         }
         println!(
             "{:>6} cells ({:>6} nodes): step f64 {:>7.2} / {:>7.2} ms, f32 {:>7.2} / {:>7.2} ms (1 / 2 threads); K*p f32 2T {:.3} ms = {:.2} GB/s; {:.0} B/cell f32",

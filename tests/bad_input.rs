@@ -94,6 +94,10 @@ fn invalid_discretisations() {
     assert!(matches!(r, Err(EfgError::SingularMoment { .. })), "{r:?}");
     let r = build(&cube(), mat, BuildSettings::new(0.02).support_factor(2.5).row_capacity(16));
     assert!(matches!(r, Err(EfgError::RowOverflow { capacity: 16, .. })), "{r:?}");
+    // A thin plate: no cell is more than 10% inside, so none passes a 50% threshold.
+    let plate = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [0.1, 0.1, 0.001] };
+    let r = build(&plate, mat, BuildSettings { min_volume_fraction: 0.5, ..BuildSettings::new(0.02) });
+    assert_eq!(r.err(), Some(EfgError::NoCells));
     for s in [
         BuildSettings::new(0.02).support_factor(f64::NAN),
         BuildSettings::new(0.02).jitter(0.9, 1),

@@ -22,6 +22,18 @@ fn free_block<T: Real>(model: ElasticModel, threads: usize, iterations: usize) -
     body
 }
 
+/// Sets the displacements of a rigid rotation by `deg` degrees about z.
+fn rotate_rigidly(body: &mut EfgBody<f64>, deg: f64) {
+    let (s, c) = deg.to_radians().sin_cos();
+    let u: Vec<[f64; 3]> = body
+        .model()
+        .node_positions()
+        .iter()
+        .map(|p| [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0])
+        .collect();
+    body.set_displacements(&u).unwrap();
+}
+
 /// A free body with no external force: because the rows of K sum to zero, one step changes the
 /// momentum by exactly minus the sum of the CG residual. With CG capped at 5 iterations (far
 /// from converged) the residual is large, and `|dP + sum r|` must still be round-off: below
@@ -60,18 +72,10 @@ fn momentum_change_is_the_residual_sum() {
 #[test]
 fn corotational_rotation_is_force_free() {
     for deg in [5.0f64, 30.0, 90.0] {
-        let th = deg.to_radians();
-        let (s, c) = (th.sin(), th.cos());
         let mut norms = Vec::new();
         for model in [ElasticModel::Linear, ElasticModel::Corotational] {
             let mut body = free_block::<f64>(model, 2, 10);
-            let u: Vec<[f64; 3]> = body
-                .model()
-                .node_positions()
-                .iter()
-                .map(|p| [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0])
-                .collect();
-            body.set_displacements(&u).unwrap();
+            rotate_rigidly(&mut body, deg);
             let f = body.elastic_forces();
             norms.push(f.iter().flatten().map(|v| v * v).sum::<f64>().sqrt());
         }
@@ -88,17 +92,9 @@ fn corotational_rotation_is_force_free() {
 #[test]
 fn linear_rotation_energy_scales_as_one_minus_cos() {
     let energy = |deg: f64| {
-        let th = deg.to_radians();
-        let (s, c) = (th.sin(), th.cos());
         let mut body = free_block::<f64>(ElasticModel::Linear, 2, 10);
         body.set_velocities(&vec![[0.0; 3]; body.model().node_count()]).unwrap();
-        let u: Vec<[f64; 3]> = body
-            .model()
-            .node_positions()
-            .iter()
-            .map(|p| [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0])
-            .collect();
-        body.set_displacements(&u).unwrap();
+        rotate_rigidly(&mut body, deg);
         body.energy().elastic
     };
     let ratio = energy(30.0) / energy(5.0);
