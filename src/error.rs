@@ -122,6 +122,17 @@ pub enum EfgError {
         /// The offending `p^T A p`.
         curvature: f64,
     },
+    /// A blade needs at least two finite, distinct points.
+    #[error("invalid blade: {0}")]
+    InvalidBlade(String),
+    /// The blade moved farther between two poses than the limit: a teleport, not a cut.
+    #[error("the blade jumped {distance} m between poses (limit {limit} m)")]
+    BladeJump {
+        /// Largest displacement of a blade point.
+        distance: f64,
+        /// The limit.
+        limit: f64,
+    },
     /// The state became non-finite during a step; the state is restored to the start of the step.
     #[error("the step produced non-finite values; state restored")]
     Diverged,

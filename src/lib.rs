@@ -33,6 +33,7 @@
 //! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
 #![warn(missing_docs)]
 
+pub mod cut;
 pub mod error;
 pub mod math;
 pub mod model;
@@ -47,6 +48,7 @@ pub use solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
 
 /// The types most users need.
 pub mod prelude {
+    pub use crate::cut::{Blade, CutReport, CutSettings, Fragment, Pose};
     pub use crate::error::EfgError;
     pub use crate::math::Real;
     pub use crate::model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};

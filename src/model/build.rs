@@ -221,7 +221,25 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         mu: 0.0,
         shape_volume,
         active_cells: active.len(),
+        cell_of_grid: Vec::new(),
+        cell_points: Vec::new(),
+        point_support: vec![support; np],
+        node_dropped: Vec::new(),
+        cut: crate::cut::CutSurface::default(),
     };
+    let mut cell_of_grid = vec![NO_INDEX; dims[0] * dims[1] * dims[2]];
+    for (ci, (ijk, _, _)) in active.iter().enumerate() {
+        cell_of_grid[(ijk[2] * dims[1] + ijk[1]) * dims[0] + ijk[0]] = ci as u32;
+    }
+    model.cell_of_grid = cell_of_grid;
+    let mut cell_points = vec![0u32; active.len() + 1];
+    for &c in &model.point_cell {
+        cell_points[c as usize + 1] += 1;
+    }
+    for c in 0..active.len() {
+        cell_points[c + 1] += cell_points[c];
+    }
+    model.cell_points = cell_points;
 
     // --- MLS rows, in parallel, each row independent. ---
     type Row = (Vec<u32>, Vec<f64>, Vec<[f64; 3]>);
@@ -319,6 +337,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         return Err(EfgError::ZeroMass(i));
     }
     model.mass = mass;
+    model.node_dropped = vec![false; nn];
     let (lambda, mu) = material.lame();
     model.lambda = lambda;
     model.mu = mu;
@@ -329,10 +348,11 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
 
 /// The hourglass penalty of point `p`: `alpha E V / h^2`, scaled by `8 / row length` so that the
 /// penalty of a full row matches a cube's exact pure-bending energy at alpha = 1/6.
-pub(crate) fn stabilisation(model: &EfgModel<f64>, p: usize) -> f64 {
+pub(crate) fn stabilisation<T: Real>(model: &EfgModel<T>, p: usize) -> f64 {
     let len = model.point_nodes.len(p).max(1) as f64;
     let h = model.grid.cell_size;
-    model.settings.hourglass_alpha() * model.material.youngs_modulus * model.point_volume[p] / (h * h) * 8.0 / len
+    model.settings.hourglass_alpha() * model.material.youngs_modulus * model.point_volume[p].to_f64() / (h * h) * 8.0
+        / len
 }
 
 /// Whether point `p`'s row is the 8 corners of the cube of edge `h` centred on it, with equal
@@ -340,18 +360,24 @@ pub(crate) fn stabilisation(model: &EfgModel<f64>, p: usize) -> f64 {
 /// least-squares slope `grad phi_n = dx_n / (2 h^2)` (the only gradient proportional to `dx_n` that
 /// reproduces linear fields), so the residual of the linear fit is orthogonal to `1` and to `dx`:
 /// `S0 = sum r = 0`, `S1 = sum r dx^T = 0`, and `dx_n = 2 h^2 grad phi_n` needs no node positions.
-pub(crate) fn symmetric_row(model: &EfgModel<f64>, p: usize) -> bool {
+pub(crate) fn symmetric_row<T: Real>(model: &EfgModel<T>, p: usize) -> bool {
     let nodes = model.point_nodes.row(p);
-    if nodes.len() != 8 || model.point_stab[p] <= 0.0 {
+    if nodes.len() != 8 || model.point_stab[p] <= T::ZERO {
         return false;
     }
-    let x = model.point_pos[p];
-    let h2 = model.grid.cell_size * model.grid.cell_size;
+    let x = cast3::<T, f64>(model.point_pos[p]);
+    let h = model.grid.cell_size;
+    let h2 = h * h;
+    // f64 models are checked to 1e-12; f32 ones to what their storage holds.
+    let tol = if std::mem::size_of::<T>() == 4 { 1e-6 } else { 1e-12 };
     let mut s1 = [0.0; 3];
     let mut s2 = [[0.0; 3]; 3];
     for &n in nodes {
-        let xn = model.node_rest[n as usize];
+        let xn = cast3::<T, f64>(model.node_rest[n as usize]);
         let d = [xn[0] - x[0], xn[1] - x[1], xn[2] - x[2]];
+        if (0..3).any(|a| (d[a].abs() - 0.5 * h).abs() > tol * h) {
+            return false;
+        }
         for a in 0..3 {
             s1[a] += d[a];
             for b in 0..3 {
@@ -359,18 +385,10 @@ pub(crate) fn symmetric_row(model: &EfgModel<f64>, p: usize) -> bool {
             }
         }
     }
-    let tol = 1e-12;
-    let phi = model.phi.row(p);
-    let h = h2.sqrt();
-    let corners = nodes.iter().all(|&n| {
-        let xn = model.node_rest[n as usize];
-        (0..3).all(|a| ((xn[a] - x[a]).abs() - 0.5 * h).abs() <= tol * h)
-    });
-    // the cube's corners: sum dx dx^T = 2 h^2 I
-    corners
-        && s1.iter().all(|v| v.abs() <= tol * h)
+    // the cube's corners: sum dx = 0, sum dx dx^T = 2 h^2 I, all phi = 1/8
+    s1.iter().all(|v| v.abs() <= tol * h)
         && (0..3).all(|a| (0..3).all(|b| (s2[a][b] - if a == b { 2.0 * h2 } else { 0.0 }).abs() <= tol * h2))
-        && phi.iter().all(|v| (v - 0.125).abs() <= tol)
+        && model.phi.row(p).iter().all(|v| (v.to_f64() - 0.125).abs() <= tol)
 }
 
 fn convert_rows<T: Real>(r: PaddedRows<f64>) -> PaddedRows<T> {
@@ -415,5 +433,10 @@ fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
         mu: T::from_f64(m.mu),
         shape_volume: m.shape_volume,
         active_cells: m.active_cells,
+        cell_of_grid: m.cell_of_grid,
+        cell_points: m.cell_points,
+        point_support: m.point_support.iter().map(|v| T::from_f64(*v)).collect(),
+        node_dropped: m.node_dropped,
+        cut: m.cut,
     }
 }

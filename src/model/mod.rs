@@ -5,6 +5,7 @@
 //! [`Material`] and [`BuildSettings`]. Nothing here imports Bevy.
 
 mod build;
+pub(crate) use build::{stabilisation as build_stabilisation, symmetric_row as build_symmetric};
 pub mod mls;
 pub mod shape;
 
@@ -271,6 +272,17 @@ pub struct EfgModel<T: Real> {
     pub(crate) mu: T,
     pub(crate) shape_volume: f64,
     pub(crate) active_cells: usize,
+    /// Grid cell (linear index, x fastest) -> active cell, or [`NO_INDEX`].
+    pub(crate) cell_of_grid: Vec<u32>,
+    /// Points of active cell `c`: `cell_points[c]..cell_points[c + 1]` (points are in cell order).
+    pub(crate) cell_points: Vec<u32>,
+    /// Support radius each point's shape functions were computed with (grows when a cut refills
+    /// a row with farther nodes).
+    pub(crate) point_support: Vec<T>,
+    /// Nodes no longer attached to any point (cut off as dust): held still, reported.
+    pub(crate) node_dropped: Vec<bool>,
+    /// The persistent cut surface.
+    pub(crate) cut: crate::cut::CutSurface,
 }
 
 /// Bytes a batched and a full upload of the model's padded rows would move.
@@ -384,6 +396,26 @@ impl<T: Real> EfgModel<T> {
     /// Lamé parameters in the simulation precision.
     pub fn lame(&self) -> (T, T) {
         (self.lambda, self.mu)
+    }
+
+    /// The cut surface accumulated so far.
+    pub fn cut_surface(&self) -> &crate::cut::CutSurface {
+        &self.cut
+    }
+
+    /// Whether node `i` was dropped (no integration point sees it any more after a cut).
+    pub fn is_dropped(&self, i: usize) -> bool {
+        self.node_dropped[i]
+    }
+
+    /// Whether integration point `p` is active (a cut may deactivate a point it cannot support).
+    pub fn is_point_active(&self, p: usize) -> bool {
+        self.point_nodes.len(p) > 0
+    }
+
+    /// Support radius of point `p`'s shape functions.
+    pub fn point_support(&self, p: usize) -> f64 {
+        self.point_support[p].to_f64()
     }
 
     /// Whether node `i` is fixed.

@@ -254,50 +254,48 @@ pub(crate) fn elastic_energy<T: Real>(model: &EfgModel<T>, rot: Option<&[Mat3<T>
     parts.iter().sum()
 }
 
-/// The diagonal of the (unrotated) stiffness matrix, per node and component: the Jacobi
-/// preconditioner's stiffness part.
-pub(crate) fn stiffness_diagonal<T: Real>(model: &EfgModel<T>) -> Vec<Vec3<T>> {
-    let cap = model.point_nodes.capacity();
+/// The stiffness diagonal's contribution of slot `i` of point `p` (unrotated).
+fn slot_diagonal<T: Real>(model: &EfgModel<T>, p: usize, i: usize) -> [f64; 3] {
     let (lambda, mu) = (model.lambda.to_f64(), model.mu.to_f64());
-    let mut per_slot = vec![[0.0f64; 3]; model.point_count() * cap];
-    per_slot.par_chunks_mut(cap).with_min_len(POINT_GRAIN).enumerate().for_each(|(p, out)| {
-        let nodes = model.point_nodes.row(p);
-        let phi = model.phi.row(p);
-        let grad = model.grad.row(p);
-        let v = model.point_volume[p].to_f64();
-        let k = model.point_stab[p].to_f64();
-        let xc = model.point_pos[p];
-        for i in 0..nodes.len() {
-            let g = grad[i].map(|x| x.to_f64());
-            let gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
-            // Stabilisation: d r_n / d u_i = delta_ni - phi_i - grad_i . (x_n - x_c).
-            let mut stab = 0.0;
-            if k > 0.0 {
-                for (s, &n) in nodes.iter().enumerate() {
-                    let xn = model.node_rest[n as usize];
-                    let mut c = if s == i { 1.0 } else { 0.0 } - phi[i].to_f64();
-                    for b in 0..3 {
-                        c -= g[b] * (xn[b] - xc[b]).to_f64();
-                    }
-                    stab += c * c;
-                }
+    let nodes = model.point_nodes.row(p);
+    let phi = model.phi.row(p);
+    let g = model.grad.row(p)[i].map(|x| x.to_f64());
+    let v = model.point_volume[p].to_f64();
+    let k = model.point_stab[p].to_f64();
+    let xc = model.point_pos[p];
+    let gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+    // Stabilisation: d r_n / d u_i = delta_ni - phi_i - grad_i . (x_n - x_c).
+    let mut stab = 0.0;
+    if k > 0.0 {
+        for (s, &n) in nodes.iter().enumerate() {
+            let xn = model.node_rest[n as usize];
+            let mut c = if s == i { 1.0 } else { 0.0 } - phi[i].to_f64();
+            for b in 0..3 {
+                c -= g[b] * (xn[b] - xc[b]).to_f64();
             }
-            for a in 0..3 {
-                out[i][a] = v * (mu * gg + (lambda + mu) * g[a] * g[a]) + k * stab;
-            }
+            stab += c * c;
         }
-    });
-    (0..model.node_count())
-        .map(|i| {
-            let mut acc = [0.0; 3];
-            for &s in model.node_slots.row(i) {
-                for a in 0..3 {
-                    acc[a] += per_slot[s as usize][a];
-                }
-            }
-            acc.map(T::from_f64)
-        })
-        .collect()
+    }
+    [0, 1, 2].map(|a| v * (mu * gg + (lambda + mu) * g[a] * g[a]) + k * stab)
+}
+
+/// The diagonal of the (unrotated) stiffness matrix at node `n`: the Jacobi preconditioner's
+/// stiffness part.
+pub(crate) fn node_diagonal<T: Real>(model: &EfgModel<T>, n: usize) -> Vec3<T> {
+    let cap = model.point_nodes.capacity();
+    let mut acc = [0.0; 3];
+    for &s in model.node_slots.row(n) {
+        let d = slot_diagonal(model, s as usize / cap, s as usize % cap);
+        for a in 0..3 {
+            acc[a] += d[a];
+        }
+    }
+    acc.map(T::from_f64)
+}
+
+/// The stiffness diagonal of every node.
+pub(crate) fn stiffness_diagonal<T: Real>(model: &EfgModel<T>) -> Vec<Vec3<T>> {
+    (0..model.node_count()).into_par_iter().with_min_len(NODE_GRAIN).map(|n| node_diagonal(model, n)).collect()
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
+use crate::cut::{Blade, CutReport, CutSettings, Pose};
 use crate::error::{EfgError, Result};
 use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
 use crate::model::EfgModel;
@@ -489,6 +490,26 @@ impl<T: Real> EfgBody<T> {
             kernels::gather(&self.model, &self.slots, &mut f);
         });
         f
+    }
+
+    /// Cuts the body (see [`crate::cut`]): the model's rows are rewritten in place, the
+    /// preconditioner is refreshed for the nodes the cut touched, and nodes cut off as dust are
+    /// held still where they are (reported in [`CutReport::nodes_dropped`]). On error nothing is
+    /// cut.
+    pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
+        let was_dropped: Vec<bool> = self.model.node_dropped.clone();
+        let report = self.model.cut(blade, from, to, settings)?;
+        for &n in &report.touched_nodes {
+            self.kdiag[n as usize] = kernels::node_diagonal(&self.model, n as usize);
+        }
+        for (i, (now, before)) in self.model.node_dropped.iter().zip(was_dropped).enumerate() {
+            if *now && !before {
+                self.model.fixed[i] = true;
+                self.model.prescribed[i] = self.u[i];
+                self.v[i] = [T::ZERO; 3];
+            }
+        }
+        Ok(report)
     }
 
     /// The matrix-free product `out = K p` (linear stiffness with the hourglass penalty, or the

@@ -1,0 +1,540 @@
+//! Cutting: a blade (a polyline in its tool's frame) sweeps a surface between two poses; the
+//! swept triangles join the body's persistent cut surface; every integration point near them
+//! drops the nodes it can no longer see (the visibility criterion: the segment from the point to
+//! the node crosses the cut); a point left without 4 well-placed nodes is refilled with the
+//! nearest visible nodes (its support grows to reach them), or deactivated when none will do.
+//! Rows are rewritten in place, their batches go dirty, nothing is reallocated. Pieces that no
+//! longer connect are reported as fragments; dust too small to simulate is dropped.
+//!
+//! No Bevy imports here.
+
+mod surface;
+
+use std::time::Instant;
+
+use glam::{DQuat, DVec3};
+
+pub use surface::CutSurface;
+
+use crate::error::{EfgError, Result};
+use crate::math::{Real, Vec3, cast3};
+use crate::model::mls::shape_functions;
+use crate::model::{EfgModel, NO_INDEX, UploadBytes};
+
+/// A rigid pose: rotation then translation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    /// Translation (m).
+    pub translation: DVec3,
+    /// Rotation (unit quaternion).
+    pub rotation: DQuat,
+}
+
+impl Pose {
+    /// A pose from a translation and a rotation.
+    #[must_use]
+    pub fn new(translation: DVec3, rotation: DQuat) -> Self {
+        Self { translation, rotation }
+    }
+
+    /// A pure translation.
+    #[must_use]
+    pub fn from_translation(translation: DVec3) -> Self {
+        Self { translation, rotation: DQuat::IDENTITY }
+    }
+
+    /// Applies the pose to a point of the tool frame.
+    pub fn apply(&self, p: DVec3) -> DVec3 {
+        self.rotation * p + self.translation
+    }
+
+    fn is_finite(&self) -> bool {
+        self.translation.is_finite() && self.rotation.is_finite()
+    }
+
+    fn lerp(&self, other: &Pose, s: f64) -> Pose {
+        Pose {
+            translation: self.translation.lerp(other.translation, s),
+            rotation: self.rotation.slerp(other.rotation, s),
+        }
+    }
+}
+
+/// A cutting edge: a polyline in the tool's frame. Each of its segments sweeps a quad between two
+/// poses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Blade {
+    points: Vec<DVec3>,
+}
+
+impl Blade {
+    /// A blade through `points` (at least 2, finite, not all the same).
+    pub fn polyline(points: Vec<DVec3>) -> Result<Self> {
+        if points.len() < 2 || points.iter().any(|p| !p.is_finite()) {
+            return Err(EfgError::InvalidBlade(format!("a blade needs >= 2 finite points, got {points:?}")));
+        }
+        let length: f64 = points.windows(2).map(|w| w[0].distance(w[1])).sum();
+        if !(length > 0.0) {
+            return Err(EfgError::InvalidBlade("the blade has zero length".into()));
+        }
+        Ok(Self { points })
+    }
+
+    /// A straight blade from `a` to `b`.
+    pub fn straight(a: DVec3, b: DVec3) -> Result<Self> {
+        Self::polyline(vec![a, b])
+    }
+
+    /// The blade's points in the tool frame.
+    pub fn points(&self) -> &[DVec3] {
+        &self.points
+    }
+}
+
+/// A piece of the body that is connected through integration points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fragment {
+    /// Its nodes, ascending.
+    pub nodes: Vec<u32>,
+    /// Its active integration points.
+    pub points: usize,
+    /// Its mass (kg).
+    pub mass: f64,
+    /// Its integrated volume (m^3).
+    pub volume: f64,
+}
+
+/// What one cut did.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CutReport {
+    /// Swept triangles added to the cut surface.
+    pub triangles_added: usize,
+    /// Point-node connections the cut severed.
+    pub connections_removed: usize,
+    /// Rows rewritten.
+    pub points_changed: usize,
+    /// Rows that needed nodes added to stay well posed.
+    pub points_refilled: usize,
+    /// Points that could not be supported and were deactivated.
+    pub points_deactivated: usize,
+    /// Nodes dropped because nothing sees them any more (dust), this cut.
+    pub nodes_dropped: usize,
+    /// The connected pieces of the body after the cut, largest first.
+    pub fragments: Vec<Fragment>,
+    /// Bytes a batched upload of the dirty rows moves, against a full upload.
+    pub upload: UploadBytes,
+    /// Sweep and visibility tests (ms).
+    pub detect_ms: f64,
+    /// Row rewrite, refill, adjacency, fragments (ms).
+    pub topology_ms: f64,
+    /// Nodes whose rows or adjacency changed (for the solver's preconditioner).
+    pub(crate) touched_nodes: Vec<u32>,
+}
+
+/// Settings of the cut.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CutSettings {
+    /// Largest blade displacement accepted between two poses, as a multiple of the body's
+    /// bounding-box diagonal: a bigger jump is a teleport and is refused.
+    pub max_jump: f64,
+    /// Rotation per sweep sub-step (radians): a turning blade sweeps a curved surface, which is
+    /// approximated by this many flat quads.
+    pub max_angle_step: f64,
+    /// How far a refill may look for visible nodes, as a multiple of the base support radius.
+    pub refill_radius: f64,
+    /// Fragments with fewer nodes than this are dropped as dust.
+    pub min_fragment_nodes: usize,
+}
+
+impl Default for CutSettings {
+    fn default() -> Self {
+        Self { max_jump: 2.0, max_angle_step: 10f64.to_radians(), refill_radius: 2.0, min_fragment_nodes: 8 }
+    }
+}
+
+/// The swept triangles of `blade` between poses `from` and `to`, in the world frame.
+pub fn sweep(blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Vec<[DVec3; 3]> {
+    let angle = from.rotation.angle_between(to.rotation);
+    let steps = ((angle / settings.max_angle_step).ceil() as usize).clamp(1, 64);
+    let mut out = Vec::new();
+    for k in 0..steps {
+        let a = from.lerp(to, k as f64 / steps as f64);
+        let b = from.lerp(to, (k + 1) as f64 / steps as f64);
+        for w in blade.points.windows(2) {
+            let (p0, p1, q0, q1) = (a.apply(w[0]), a.apply(w[1]), b.apply(w[0]), b.apply(w[1]));
+            for tri in [[p0, p1, q1], [p0, q1, q0]] {
+                let area = (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
+                let scale = (tri[1] - tri[0]).length_squared().max((tri[2] - tri[0]).length_squared());
+                if area > 1e-12 * scale && scale > 0.0 {
+                    out.push(tri);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Segment `a`-`b` against triangle `t`: crosses strictly inside the segment (a node lying on the
+/// cut stays visible from both sides), edges of the triangle included.
+pub(crate) fn segment_crosses(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> bool {
+    let d = b - a;
+    let e1 = t[1] - t[0];
+    let e2 = t[2] - t[0];
+    let p = d.cross(e2);
+    let det = e1.dot(p);
+    let scale = e1.length() * e2.length() * d.length();
+    if det.abs() <= 1e-14 * scale {
+        return false; // parallel (or degenerate): a coplanar segment does not cross
+    }
+    let inv = 1.0 / det;
+    let s = a - t[0];
+    let u = s.dot(p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return false;
+    }
+    let q = s.cross(e1);
+    let v = d.dot(q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return false;
+    }
+    let tt = e2.dot(q) * inv;
+    tt > 1e-12 && tt < 1.0 - 1e-12
+}
+
+impl<T: Real> EfgModel<T> {
+    /// Cuts the body with `blade` moving from pose `from` to pose `to` (see the module docs).
+    /// A pose with NaN, or a blade jump larger than `max_jump` body diagonals, is refused and cuts
+    /// nothing.
+    pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
+        let t0 = Instant::now();
+        if !from.is_finite() || !to.is_finite() {
+            return Err(EfgError::NonFiniteInput(format!("blade pose {from:?} -> {to:?}")));
+        }
+        let g = self.grid;
+        let h = g.cell_size;
+        let lo = DVec3::from(g.origin);
+        let hi = lo + DVec3::new(g.dims[0] as f64, g.dims[1] as f64, g.dims[2] as f64) * h;
+        let diagonal = (hi - lo).length();
+        let jump = blade.points.iter().map(|p| from.apply(*p).distance(to.apply(*p))).fold(0.0, f64::max);
+        if jump > settings.max_jump * diagonal {
+            return Err(EfgError::BladeJump { distance: jump, limit: settings.max_jump * diagonal });
+        }
+        let base = self.support;
+        let reach = self.point_support.iter().fold(T::ZERO, |a, &b| a.max(b)).to_f64().max(base);
+        // Keep only the swept triangles that come near the body.
+        let margin = DVec3::splat(reach);
+        let new: Vec<[DVec3; 3]> = sweep(blade, from, to, settings)
+            .into_iter()
+            .filter(|t| {
+                let (tl, th) = tri_bounds(t);
+                tl.cmple(hi + margin).all() && th.cmpge(lo - margin).all()
+            })
+            .collect();
+        let mut report = CutReport { triangles_added: new.len(), ..Default::default() };
+        if new.is_empty() {
+            report.upload = self.upload_bytes();
+            report.fragments = self.fragments();
+            report.detect_ms = t0.elapsed().as_secs_f64() * 1e3;
+            return Ok(report);
+        }
+        // Candidate points: those in cells within `reach` of a new triangle.
+        let mut candidate = vec![false; self.point_count()];
+        for t in &new {
+            let (tl, th) = tri_bounds(t);
+            let (a, b) = (self.cell_range(tl - margin), self.cell_range(th + margin));
+            for k in a[2]..=b[2] {
+                for j in a[1]..=b[1] {
+                    for i in a[0]..=b[0] {
+                        let c = self.cell_of_grid[(k * g.dims[1] + j) * g.dims[0] + i];
+                        if c != NO_INDEX {
+                            for p in self.cell_points[c as usize]..self.cell_points[c as usize + 1] {
+                                candidate[p as usize] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // Visibility against the new triangles.
+        let mut changed: Vec<(usize, Vec<u32>)> = Vec::new();
+        for p in (0..self.point_count()).filter(|&p| candidate[p]) {
+            let x = DVec3::from(cast3::<T, f64>(self.point_pos[p]));
+            let row = self.point_nodes.row(p);
+            let kept: Vec<u32> = row
+                .iter()
+                .copied()
+                .filter(|&n| {
+                    let xn = DVec3::from(cast3::<T, f64>(self.node_rest[n as usize]));
+                    !new.iter().any(|t| segment_crosses(x, xn, t))
+                })
+                .collect();
+            if kept.len() != row.len() {
+                report.connections_removed += row.len() - kept.len();
+                changed.push((p, kept));
+            }
+        }
+        self.cut.extend(&new, &g);
+        let t1 = Instant::now();
+        report.detect_ms = (t1 - t0).as_secs_f64() * 1e3;
+
+        // Rewrite each changed row: MLS on what is left, refilled if that is not well posed.
+        let mut touched: Vec<u32> = Vec::new();
+        for (p, kept) in changed {
+            touched.extend_from_slice(self.point_nodes.row(p));
+            let (nodes, support, refilled) = self.well_posed_row(p, kept, settings);
+            report.points_changed += 1;
+            report.points_refilled += usize::from(refilled);
+            match nodes {
+                Some(nodes) => {
+                    touched.extend_from_slice(&nodes);
+                    self.rewrite_row(p, &nodes, support)?;
+                }
+                None => {
+                    report.points_deactivated += 1;
+                    self.rewrite_row(p, &[], support)?;
+                }
+            }
+        }
+        // Fragments; dust is dropped.
+        let mut fragments = self.fragments();
+        let before = self.node_dropped.iter().filter(|d| **d).count();
+        let attached = self.attached_nodes();
+        for (i, a) in attached.iter().enumerate() {
+            if !a {
+                self.node_dropped[i] = true;
+            }
+        }
+        fragments.retain(|f| {
+            if f.nodes.len() >= settings.min_fragment_nodes {
+                return true;
+            }
+            for &n in &f.nodes {
+                self.node_dropped[n as usize] = true;
+            }
+            false
+        });
+        // Points of dropped fragments no longer count.
+        for p in 0..self.point_count() {
+            if self.point_nodes.len(p) > 0 && self.point_nodes.row(p).iter().all(|&n| self.node_dropped[n as usize]) {
+                touched.extend_from_slice(self.point_nodes.row(p));
+                let s = self.point_support[p].to_f64();
+                self.rewrite_row(p, &[], s)?;
+                report.points_deactivated += 1;
+            }
+        }
+        report.nodes_dropped = self.node_dropped.iter().filter(|d| **d).count() - before;
+        report.fragments = fragments;
+        touched.sort_unstable();
+        touched.dedup();
+        report.touched_nodes = touched;
+        report.upload = self.upload_bytes();
+        report.topology_ms = t1.elapsed().as_secs_f64() * 1e3;
+        Ok(report)
+    }
+
+    /// Grid cell indices (clamped) containing `x`.
+    fn cell_range(&self, x: DVec3) -> [usize; 3] {
+        let g = &self.grid;
+        let mut out = [0; 3];
+        for k in 0..3 {
+            let c = ((x[k] - g.origin[k]) / g.cell_size).floor();
+            out[k] = if c.is_finite() { c.clamp(0.0, (g.dims[k] - 1) as f64) as usize } else { 0 };
+        }
+        out
+    }
+
+    /// MLS of `nodes` at point `p` with support `support`; `None` if not well posed.
+    fn try_mls(&self, p: usize, nodes: &[u32], support: f64) -> Option<(Vec<T>, Vec<Vec3<T>>)> {
+        if nodes.len() < 4 || nodes.len() > self.point_nodes.capacity() {
+            return None;
+        }
+        let pos: Vec<Vec3<T>> = nodes.iter().map(|&n| self.node_rest[n as usize]).collect();
+        let mut phi = vec![T::ZERO; nodes.len()];
+        let mut grad = vec![[T::ZERO; 3]; nodes.len()];
+        shape_functions(
+            self.point_pos[p],
+            &pos,
+            T::from_f64(support),
+            self.settings.weight,
+            self.settings.max_condition,
+            &mut phi,
+            &mut grad,
+        )
+        .ok()
+        .map(|_| (phi, grad))
+    }
+
+    /// The support a row needs: the base support, or 1.1 x its farthest node.
+    fn row_support(&self, p: usize, nodes: &[u32]) -> f64 {
+        let x = cast3::<T, f64>(self.point_pos[p]);
+        let far = nodes
+            .iter()
+            .map(|&n| {
+                let xn = cast3::<T, f64>(self.node_rest[n as usize]);
+                ((xn[0] - x[0]).powi(2) + (xn[1] - x[1]).powi(2) + (xn[2] - x[2]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        self.support.max(1.1 * far)
+    }
+
+    /// The nodes point `p` should keep after a cut: `kept` if it is well posed; otherwise `kept`
+    /// plus the nearest visible nodes, one at a time, until it is (within the row capacity and
+    /// the nodes' adjacency capacity). Returns `(nodes or None, support, refilled)`.
+    fn well_posed_row(&self, p: usize, mut kept: Vec<u32>, settings: &CutSettings) -> (Option<Vec<u32>>, f64, bool) {
+        let s = self.row_support(p, &kept);
+        if self.try_mls(p, &kept, s).is_some() {
+            return (Some(kept), s, false);
+        }
+        let x = cast3::<T, f64>(self.point_pos[p]);
+        let xv = DVec3::from(x);
+        let radius = settings.refill_radius * self.support;
+        let mut candidates: Vec<(f64, u32)> = self
+            .nodes_within(x, radius)
+            .into_iter()
+            .filter(|n| !kept.contains(n) && !self.node_dropped[*n as usize])
+            .filter(|&n| self.node_slots.len(n as usize) < self.node_slots.capacity())
+            .filter(|&n| !self.cut.blocks(xv, DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), &self.grid))
+            .map(|n| {
+                let xn = cast3::<T, f64>(self.node_rest[n as usize]);
+                (((xn[0] - x[0]).powi(2) + (xn[1] - x[1]).powi(2) + (xn[2] - x[2]).powi(2)).sqrt(), n)
+            })
+            .collect();
+        candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for (_, n) in candidates {
+            if kept.len() >= self.point_nodes.capacity() {
+                break;
+            }
+            kept.push(n);
+            kept.sort_unstable();
+            let s = self.row_support(p, &kept);
+            if self.try_mls(p, &kept, s).is_some() {
+                return (Some(kept), s, true);
+            }
+        }
+        (None, self.support, true)
+    }
+
+    /// Nodes within `radius` of `x` (any distance from the point's own support), ascending.
+    fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
+        let g = &self.grid;
+        let h = g.cell_size;
+        let mut out = Vec::new();
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for k in 0..3 {
+            lo[k] = ((x[k] - radius - g.origin[k]) / h).floor().max(0.0) as usize;
+            hi[k] = (((x[k] + radius - g.origin[k]) / h).ceil().max(0.0) as usize).min(g.dims[k]);
+        }
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let n = self.vertex_node[g.vertex_index(i, j, k)];
+                    if n == NO_INDEX {
+                        continue;
+                    }
+                    let p = cast3::<T, f64>(self.node_rest[n as usize]);
+                    if (0..3).map(|a| (p[a] - x[a]).powi(2)).sum::<f64>() < radius * radius {
+                        out.push(n);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+
+    /// Replaces point `p`'s row (nodes, values, gradients, inverse adjacency, penalty) in place.
+    /// An empty `nodes` deactivates the point (its volume no longer counts).
+    fn rewrite_row(&mut self, p: usize, nodes: &[u32], support: f64) -> Result<()> {
+        let cap = self.point_nodes.capacity();
+        // Remove the old row's entries from its nodes' adjacency.
+        for slot in 0..self.point_nodes.len(p) {
+            let n = self.point_nodes.row(p)[slot] as usize;
+            let flat = (p * cap + slot) as u32;
+            if let Some(pos) = self.node_slots.row(n).iter().position(|&s| s == flat) {
+                self.node_slots.swap_remove(n, pos);
+            }
+        }
+        let (phi, grad) = if nodes.is_empty() {
+            (Vec::new(), Vec::new())
+        } else {
+            self.try_mls(p, nodes, support).ok_or_else(|| EfgError::SingularMoment {
+                point: p,
+                reason: "a row rewritten by a cut is not well posed".into(),
+            })?
+        };
+        self.point_nodes.set_row(p, nodes)?;
+        self.phi.set_row(p, &phi)?;
+        self.grad.set_row(p, &grad)?;
+        for (slot, &n) in nodes.iter().enumerate() {
+            self.node_slots.push(n as usize, (p * cap + slot) as u32)?;
+        }
+        self.point_support[p] = T::from_f64(support);
+        if nodes.is_empty() {
+            self.point_volume[p] = T::ZERO;
+        }
+        self.point_stab[p] = T::from_f64(crate::model::build_stabilisation(self, p));
+        self.point_symmetric[p] = crate::model::build_symmetric(self, p);
+        Ok(())
+    }
+
+    /// Whether each node is still attached to an active point.
+    fn attached_nodes(&self) -> Vec<bool> {
+        (0..self.node_count()).map(|n| self.node_slots.len(n) > 0).collect()
+    }
+
+    /// The connected pieces of the body (nodes joined through active points), largest first;
+    /// dropped nodes are not in any.
+    pub fn fragments(&self) -> Vec<Fragment> {
+        let nn = self.node_count();
+        let mut parent: Vec<u32> = (0..nn as u32).collect();
+        fn find(parent: &mut [u32], mut i: u32) -> u32 {
+            while parent[i as usize] != i {
+                parent[i as usize] = parent[parent[i as usize] as usize];
+                i = parent[i as usize];
+            }
+            i
+        }
+        for p in 0..self.point_count() {
+            let row = self.point_nodes.row(p);
+            if let Some(&first) = row.first() {
+                let a = find(&mut parent, first);
+                for &n in &row[1..] {
+                    let b = find(&mut parent, n);
+                    if a != b {
+                        let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+                        parent[hi as usize] = lo;
+                    }
+                    let _ = find(&mut parent, a);
+                }
+            }
+        }
+        let mut by_root: std::collections::BTreeMap<u32, Fragment> = std::collections::BTreeMap::new();
+        for n in 0..nn {
+            if self.node_dropped[n] || self.node_slots.len(n) == 0 {
+                continue;
+            }
+            let r = find(&mut parent, n as u32);
+            let f =
+                by_root.entry(r).or_insert_with(|| Fragment { nodes: Vec::new(), points: 0, mass: 0.0, volume: 0.0 });
+            f.nodes.push(n as u32);
+            f.mass += self.mass[n].to_f64();
+        }
+        for p in 0..self.point_count() {
+            if let Some(&first) = self.point_nodes.row(p).first() {
+                let r = find(&mut parent, first);
+                if let Some(f) = by_root.get_mut(&r) {
+                    f.points += 1;
+                    f.volume += self.point_volume[p].to_f64();
+                }
+            }
+        }
+        let mut out: Vec<Fragment> = by_root.into_values().collect();
+        out.sort_by(|a, b| b.nodes.len().cmp(&a.nodes.len()).then(a.nodes[0].cmp(&b.nodes[0])));
+        out
+    }
+}
+
+fn tri_bounds(t: &[DVec3; 3]) -> (DVec3, DVec3) {
+    (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]))
+}

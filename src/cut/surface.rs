@@ -1,0 +1,70 @@
+//! The persistent cut surface: every swept triangle, hashed by the background cells its bounds
+//! overlap, so that "does this segment cross the cut?" looks at a few triangles only.
+
+use std::collections::HashMap;
+
+use glam::DVec3;
+
+use super::segment_crosses;
+use crate::model::BackgroundGrid;
+
+/// All triangles a blade has swept inside the body, with a cell hash.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CutSurface {
+    triangles: Vec<[DVec3; 3]>,
+    cells: HashMap<[i64; 3], Vec<u32>>,
+}
+
+impl CutSurface {
+    /// The triangles, in the order they were cut.
+    pub fn triangles(&self) -> &[[DVec3; 3]] {
+        &self.triangles
+    }
+
+    /// Whether there is no cut yet.
+    pub fn is_empty(&self) -> bool {
+        self.triangles.is_empty()
+    }
+
+    fn cell(x: DVec3, g: &BackgroundGrid) -> [i64; 3] {
+        let c = (x - DVec3::from(g.origin)) / g.cell_size;
+        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+    }
+
+    pub(crate) fn extend(&mut self, tris: &[[DVec3; 3]], g: &BackgroundGrid) {
+        for t in tris {
+            let id = self.triangles.len() as u32;
+            self.triangles.push(*t);
+            let lo = Self::cell(t[0].min(t[1]).min(t[2]), g);
+            let hi = Self::cell(t[0].max(t[1]).max(t[2]), g);
+            for k in lo[2]..=hi[2] {
+                for j in lo[1]..=hi[1] {
+                    for i in lo[0]..=hi[0] {
+                        self.cells.entry([i, j, k]).or_default().push(id);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Whether the segment `a`-`b` crosses any cut triangle.
+    pub fn blocks(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> bool {
+        if self.triangles.is_empty() {
+            return false;
+        }
+        let lo = Self::cell(a.min(b), g);
+        let hi = Self::cell(a.max(b), g);
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    if let Some(ids) = self.cells.get(&[i, j, k])
+                        && ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+}

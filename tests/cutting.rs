@@ -1,0 +1,226 @@
+//! Cutting: a blade that really separates the body, incisions that open, well-posed rows after
+//! any stroke, and batched uploads that move only what a cut touched.
+
+use bevy_efg::prelude::*;
+use glam::{DQuat, DVec3};
+
+const L: f64 = 0.1;
+const D: f64 = 0.02;
+
+fn bar(h: f64) -> EfgModel<f64> {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [L, D, D] };
+    EfgModel::<f64>::build(&shape, Material::new(5e4, 0.3, 1000.0), &BuildSettings::new(h)).unwrap()
+}
+
+/// A vertical blade (along z, in the plane x = `x`) swept from above the bar to `y_end`.
+fn vertical_stroke(x: f64, y_end: f64) -> (Blade, Pose, Pose) {
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, D + 0.01)).unwrap();
+    (blade, Pose::from_translation(DVec3::new(x, D + 0.01, 0.0)), Pose::from_translation(DVec3::new(x, y_end, 0.0)))
+}
+
+fn mean_y(body: &EfgBody<f64>, nodes: &[usize]) -> f64 {
+    nodes.iter().map(|&i| body.displacements()[i][1]).sum::<f64>() / nodes.len() as f64
+}
+
+/// A bar clamped at both ends, cut clean through at mid-span: two fragments, each on its own
+/// side; mass and volume conserved to round-off (1e-12 relative: the cut moves no mass and
+/// deactivates no point here). Afterwards each half is a cantilever: both cut faces fall
+/// (static solve) by more than 1.5x the uncut mid-span sag (beam theory: clamped-clamped
+/// qL^4/384EI = 1.5 mm against 4.6 mm at the tip of a half-length cantilever, ~3 mm at the right
+/// face, 4.5 cm from its clamp), and the faces rotate apart: the gap between their bottom edges
+/// grows by more than 20%.
+#[test]
+fn clean_cut_separates_into_two_falling_pieces() {
+    let h = 0.005;
+    let mut m = bar(h);
+    let (mass0, vol0) = (m.total_mass(), m.volume());
+    m.fix_nodes_where(|p| p[0] < 1e-9 || p[0] > L - 1e-9);
+    let left_face = m.nodes_where(|p| (p[0] - 0.05).abs() < 1e-9);
+    let right_face = m.nodes_where(|p| (p[0] - 0.055).abs() < 1e-9);
+    let bottom = |nodes: &[usize], m: &EfgModel<f64>| {
+        nodes.iter().copied().filter(|&i| m.node_positions()[i][1] < 1e-9).collect::<Vec<_>>()
+    };
+    let (lt, rt) = (bottom(&left_face, &m), bottom(&right_face, &m));
+    let mut body = EfgBody::new(m, SolverSettings::default()).unwrap();
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    body.solve_static(20_000, 1e-10).unwrap();
+    let sag_before = -mean_y(&body, &left_face);
+    let gap = |b: &EfgBody<f64>| {
+        let p = b.positions();
+        let c = |ns: &[usize]| ns.iter().map(|&i| DVec3::from(p[i])).sum::<DVec3>() / ns.len() as f64;
+        c(&lt).distance(c(&rt))
+    };
+    let gap_before = gap(&body);
+
+    let (blade, from, to) = vertical_stroke(0.0512, -0.01);
+    let report = body.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    println!(
+        "cut: {} triangles, {} connections removed, {} rows changed ({} refilled, {} deactivated), {} fragments",
+        report.triangles_added,
+        report.connections_removed,
+        report.points_changed,
+        report.points_refilled,
+        report.points_deactivated,
+        report.fragments.len()
+    );
+    assert_eq!(report.fragments.len(), 2, "{:?}", report.fragments.iter().map(|f| f.nodes.len()).collect::<Vec<_>>());
+    assert_eq!(report.points_deactivated, 0);
+    let mass: f64 = report.fragments.iter().map(|f| f.mass).sum();
+    let vol: f64 = report.fragments.iter().map(|f| f.volume).sum();
+    assert!((mass / mass0 - 1.0).abs() < 1e-12, "{mass} vs {mass0}");
+    assert!((vol / vol0 - 1.0).abs() < 1e-12, "{vol} vs {vol0}");
+    for f in &report.fragments {
+        let xs: Vec<f64> = f.nodes.iter().map(|&n| body.model().node_positions()[n as usize][0]).collect();
+        let left = xs.iter().all(|&x| x <= 0.0512);
+        let right = xs.iter().all(|&x| x >= 0.0512);
+        assert!(left || right, "a fragment straddles the cut");
+    }
+    body.solve_static(20_000, 1e-10).unwrap();
+    let (sag_l, sag_r) = (-mean_y(&body, &left_face), -mean_y(&body, &right_face));
+    let gap_after = gap(&body);
+    println!(
+        "face sag {sag_before:.3e} -> {sag_l:.3e} / {sag_r:.3e} m; bottom gap {gap_before:.4e} -> {gap_after:.4e} m"
+    );
+    assert!(sag_l > 1.5 * sag_before && sag_r > 1.5 * sag_before);
+    assert!(gap_after > gap_before * 1.2);
+    // And it keeps stepping.
+    for _ in 0..30 {
+        body.step(1.0 / 60.0).unwrap();
+    }
+    assert!(body.displacements().iter().flatten().all(|v| v.is_finite()));
+}
+
+/// A cantilever under its own weight with an incision from the top to mid-depth at mid-span:
+/// still one piece, and the incision opens: the top edges on either side of it move apart by
+/// more than 3x what the same two nodes do without the incision.
+#[test]
+fn incision_opens_without_separating() {
+    let h = 0.0025;
+    let opening = |cut: bool| {
+        let mut m = bar(h);
+        m.fix_nodes_where(|p| p[0] < 1e-9);
+        let a = m.nodes_where(|p| (p[0] - 0.05).abs() < 1e-9 && p[1] > D - 1e-9);
+        let b = m.nodes_where(|p| (p[0] - 0.0525).abs() < 1e-9 && p[1] > D - 1e-9);
+        let mut body = EfgBody::new(m, SolverSettings::default()).unwrap();
+        if cut {
+            let (blade, from, to) = vertical_stroke(0.0512, D / 2.0);
+            let r = body.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+            assert_eq!(r.fragments.len(), 1, "an incision separates nothing");
+            assert!(r.connections_removed > 0);
+        }
+        body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+        body.solve_static(50_000, 1e-10).unwrap();
+        let u = body.displacements();
+        let mean_x = |ns: &[usize]| ns.iter().map(|&i| u[i][0]).sum::<f64>() / ns.len() as f64;
+        mean_x(&b) - mean_x(&a)
+    };
+    let (plain, incised) = (opening(false), opening(true));
+    println!("top opening across x = 0.0512: uncut {plain:.3e} m, incised {incised:.3e} m");
+    assert!(incised > 3.0 * plain.abs() && incised > 0.0);
+}
+
+/// After a curved, rotating stroke through a torus every active row still has at least 4 nodes
+/// whose moment matrix passes the condition bound, no row exceeds its capacity, and the body
+/// steps without NaN.
+#[test]
+fn curved_rotating_stroke_keeps_rows_well_posed() {
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.06, minor: 0.025 };
+    let m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.006)).unwrap();
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(30)).unwrap();
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let blade =
+        Blade::polyline(vec![DVec3::new(0.0, -0.04, 0.0), DVec3::new(0.0, 0.0, 0.004), DVec3::new(0.0, 0.04, 0.0)])
+            .unwrap();
+    let mut total = 0;
+    let mut prev = Pose::new(DVec3::new(-0.09, 0.0, 0.03), DQuat::IDENTITY);
+    for k in 1..=20 {
+        let s = k as f64 / 20.0;
+        let pose = Pose::new(DVec3::new(-0.09 + 0.12 * s, 0.0, 0.03 - 0.05 * s * s), DQuat::from_rotation_y(1.2 * s));
+        let r = body.cut(&blade, &prev, &pose, &CutSettings::default()).unwrap();
+        total += r.connections_removed;
+        prev = pose;
+        body.step(1.0 / 60.0).unwrap();
+    }
+    println!("curved stroke: {total} connections removed");
+    assert!(total > 0);
+    let m = body.model();
+    for p in (0..m.point_count()).filter(|&p| m.is_point_active(p)) {
+        let n = m.point_nodes().len(p);
+        assert!(n >= 4 && n <= m.point_nodes().capacity());
+    }
+    assert_well_posed(m);
+    assert!(body.displacements().iter().flatten().all(|v| v.is_finite()));
+}
+
+/// Every active row's stored shape functions satisfy partition of unity and linear
+/// reproduction (to 1e-9: f64, conditioning bounded by the 1e7 guard): a row in use is never
+/// singular or near-singular.
+fn assert_well_posed(m: &EfgModel<f64>) {
+    for p in (0..m.point_count()).filter(|&p| m.is_point_active(p)) {
+        let x = m.point_positions()[p];
+        let mut s = 0.0;
+        let mut lin = [0.0; 3];
+        for (&n, &ph) in m.point_nodes().row(p).iter().zip(m.shape_values().row(p)) {
+            s += ph;
+            for a in 0..3 {
+                lin[a] += ph * (m.node_positions()[n as usize][a] - x[a]);
+            }
+        }
+        assert!((s - 1.0).abs() < 1e-9, "point {p}: sum phi = {s}");
+        assert!(lin.iter().all(|v| v.abs() < 1e-9 * m.point_support(p)), "point {p}: {lin:?}");
+    }
+}
+
+/// Bad strokes are refused and cut nothing: NaN poses, a teleport, a degenerate blade.
+#[test]
+fn bad_strokes_are_refused() {
+    let mut body = EfgBody::new(bar(0.005), SolverSettings::default()).unwrap();
+    let before = body.model().point_nodes().clone();
+    let (blade, from, _) = vertical_stroke(0.05, 0.0);
+    let nan = Pose::from_translation(DVec3::new(f64::NAN, 0.0, 0.0));
+    assert!(matches!(body.cut(&blade, &from, &nan, &CutSettings::default()), Err(EfgError::NonFiniteInput(_))));
+    let far = Pose::from_translation(DVec3::new(50.0, 0.0, 0.0));
+    assert!(matches!(body.cut(&blade, &from, &far, &CutSettings::default()), Err(EfgError::BladeJump { .. })));
+    assert_eq!(body.model().point_nodes(), &before);
+    assert!(body.model().cut_surface().is_empty());
+    assert!(matches!(Blade::straight(DVec3::ONE, DVec3::ONE), Err(EfgError::InvalidBlade(_))));
+    assert!(matches!(Blade::polyline(vec![DVec3::ZERO]), Err(EfgError::InvalidBlade(_))));
+    // A blade that stays still, or passes outside the body, cuts nothing.
+    let r = body.cut(&blade, &from, &from, &CutSettings::default()).unwrap();
+    assert_eq!((r.triangles_added, r.connections_removed), (0, 0));
+    let outside = Pose::from_translation(DVec3::new(0.5, 0.0, 0.0));
+    let r = body
+        .cut(&blade, &outside, &Pose::from_translation(DVec3::new(0.5, -0.05, 0.0)), &CutSettings::default())
+        .unwrap();
+    assert_eq!(r.connections_removed, 0);
+}
+
+/// A small cut on the 80k-cell torus dirties few batches: the batched upload moves at least 90%
+/// fewer bytes than a full upload of the same arrays (the paper saw 80-90%). Padded rows are
+/// never reallocated.
+#[test]
+fn small_cut_uploads_few_batches() {
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let mut m = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.0092)).unwrap();
+    println!("torus: {} cells", m.cell_count());
+    assert!(m.cell_count() > 75_000);
+    m.clear_dirty();
+    let ptr = m.point_nodes().data_ptr();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, 0.01)).unwrap();
+    let from = Pose::from_translation(DVec3::new(0.3, 0.1 + 0.005, 0.0));
+    let to = Pose::from_translation(DVec3::new(0.3, 0.06, 0.0));
+    let r = m.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    let saving = 1.0 - r.upload.batched as f64 / r.upload.full as f64;
+    println!(
+        "cut: {} rows changed; batched {} B vs full {} B: {:.2}% saved; detect {:.2} ms, topology {:.2} ms",
+        r.points_changed,
+        r.upload.batched,
+        r.upload.full,
+        saving * 100.0,
+        r.detect_ms,
+        r.topology_ms
+    );
+    assert!(r.points_changed > 0);
+    assert!(saving >= 0.9, "{saving}");
+    assert_eq!(m.point_nodes().data_ptr(), ptr);
+}
