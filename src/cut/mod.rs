@@ -220,7 +220,7 @@ impl<T: Real> EfgModel<T> {
             return Err(EfgError::BladeJump { distance: jump, limit: settings.max_jump * diagonal });
         }
         let base = self.support;
-        let reach = self.point_support.iter().fold(T::ZERO, |a, &b| a.max(b)).to_f64().max(base);
+        let reach = self.max_point_support.max(base);
         // Keep only the swept triangles that come near the body.
         let margin = DVec3::splat(reach);
         let new: Vec<[DVec3; 3]> = sweep(blade, from, to, settings)
@@ -233,12 +233,12 @@ impl<T: Real> EfgModel<T> {
         let mut report = CutReport { triangles_added: new.len(), ..Default::default() };
         if new.is_empty() {
             report.upload = self.upload_bytes();
-            report.fragments = self.fragments();
+            report.fragments = self.fragment_cache.clone();
             report.detect_ms = t0.elapsed().as_secs_f64() * 1e3;
             return Ok(report);
         }
         // Candidate points: those in cells within `reach` of a new triangle.
-        let mut candidate = vec![false; self.point_count()];
+        let mut candidates: Vec<u32> = Vec::new();
         for t in &new {
             let (tl, th) = tri_bounds(t);
             let (a, b) = (self.cell_range(tl - margin), self.cell_range(th + margin));
@@ -247,17 +247,17 @@ impl<T: Real> EfgModel<T> {
                     for i in a[0]..=b[0] {
                         let c = self.cell_of_grid[(k * g.dims[1] + j) * g.dims[0] + i];
                         if c != NO_INDEX {
-                            for p in self.cell_points[c as usize]..self.cell_points[c as usize + 1] {
-                                candidate[p as usize] = true;
-                            }
+                            candidates.extend(self.cell_points[c as usize]..self.cell_points[c as usize + 1]);
                         }
                     }
                 }
             }
         }
         // Visibility against the new triangles.
+        candidates.sort_unstable();
+        candidates.dedup();
         let mut changed: Vec<(usize, Vec<u32>)> = Vec::new();
-        for p in (0..self.point_count()).filter(|&p| candidate[p]) {
+        for p in candidates.into_iter().map(|p| p as usize) {
             let x = DVec3::from(cast3::<T, f64>(self.point_pos[p]));
             let row = self.point_nodes.row(p);
             let kept: Vec<u32> = row
@@ -279,8 +279,11 @@ impl<T: Real> EfgModel<T> {
 
         // Rewrite each changed row: MLS on what is left, refilled if that is not well posed.
         let mut touched: Vec<u32> = Vec::new();
+        let mut old_rows: Vec<Vec<u32>> = Vec::new();
+        let mut deactivated: Vec<(usize, Option<u32>, f64)> = Vec::new();
         for (p, kept) in changed {
             touched.extend_from_slice(self.point_nodes.row(p));
+            old_rows.push(self.point_nodes.row(p).to_vec());
             let (nodes, support, refilled) = self.well_posed_row(p, kept, settings);
             report.points_changed += 1;
             report.points_refilled += usize::from(refilled);
@@ -291,12 +294,30 @@ impl<T: Real> EfgModel<T> {
                 }
                 None => {
                     report.points_deactivated += 1;
+                    deactivated.push((
+                        p,
+                        old_rows.last().and_then(|r| r.first().copied()),
+                        self.point_volume[p].to_f64(),
+                    ));
                     self.rewrite_row(p, &[], support)?;
                 }
             }
         }
-        // Fragments; dust is dropped.
-        let mut fragments = self.fragments();
+        // Fragments; dust is dropped. The full pass is needed only when some rewritten row's old
+        // nodes may have stopped being connected to each other.
+        let mut fragments = if self.rows_still_connected(&old_rows) && !self.fragment_cache.is_empty() {
+            // Nothing split: the cached pieces stand, less the volume of deactivated points.
+            let mut f = self.fragment_cache.clone();
+            for &(_, node, volume) in &deactivated {
+                if let Some(l) = node.map(|n| self.fragment_of[n as usize]).filter(|&l| l != NO_INDEX) {
+                    f[l as usize].points -= 1;
+                    f[l as usize].volume -= volume;
+                }
+            }
+            f
+        } else {
+            self.fragments()
+        };
         let before = self.node_dropped.iter().filter(|d| **d).count();
         let attached = self.attached_nodes();
         for (i, a) in attached.iter().enumerate() {
@@ -313,8 +334,9 @@ impl<T: Real> EfgModel<T> {
             }
             false
         });
-        // Points of dropped fragments no longer count.
-        for p in 0..self.point_count() {
+        // Points of dropped fragments no longer count (only dust fragments need the scan).
+        let any_new_drop = self.node_dropped.iter().filter(|d| **d).count() > before;
+        for p in (0..self.point_count()).filter(|_| any_new_drop) {
             if self.point_nodes.len(p) > 0 && self.point_nodes.row(p).iter().all(|&n| self.node_dropped[n as usize]) {
                 touched.extend_from_slice(self.point_nodes.row(p));
                 let s = self.point_support[p].to_f64();
@@ -323,6 +345,11 @@ impl<T: Real> EfgModel<T> {
             }
         }
         report.nodes_dropped = self.node_dropped.iter().filter(|d| **d).count() - before;
+        if report.nodes_dropped > 0 {
+            // Dust left the body: relabel what remains.
+            fragments = self.fragments();
+        }
+        self.fragment_cache = fragments.clone();
         report.fragments = fragments;
         touched.sort_unstable();
         touched.dedup();
@@ -393,7 +420,6 @@ impl<T: Real> EfgModel<T> {
             .into_iter()
             .filter(|n| !kept.contains(n) && !self.node_dropped[*n as usize])
             .filter(|&n| self.node_slots.len(n as usize) < self.node_slots.capacity())
-            .filter(|&n| !self.cut.blocks(xv, DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), &self.grid))
             .map(|n| {
                 let xn = cast3::<T, f64>(self.node_rest[n as usize]);
                 (((xn[0] - x[0]).powi(2) + (xn[1] - x[1]).powi(2) + (xn[2] - x[2]).powi(2)).sqrt(), n)
@@ -403,6 +429,11 @@ impl<T: Real> EfgModel<T> {
         for (_, n) in candidates {
             if kept.len() >= self.point_nodes.capacity() {
                 break;
+            }
+            // Visibility is checked lazily, nearest first: most rows are well posed again after
+            // one to four nodes.
+            if self.cut.blocks(xv, DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), &self.grid) {
+                continue;
             }
             kept.push(n);
             kept.sort_unstable();
@@ -470,6 +501,7 @@ impl<T: Real> EfgModel<T> {
             self.node_slots.push(n as usize, (p * cap + slot) as u32)?;
         }
         self.point_support[p] = T::from_f64(support);
+        self.max_point_support = self.max_point_support.max(support);
         if nodes.is_empty() {
             self.point_volume[p] = T::ZERO;
         }
@@ -483,54 +515,128 @@ impl<T: Real> EfgModel<T> {
         (0..self.node_count()).map(|n| self.node_slots.len(n) > 0).collect()
     }
 
+    /// Whether, for every group, all its nodes are still connected to each other through active
+    /// points, found by a breadth-first search bounded to `LOCAL_SEARCH` nodes per group. If so,
+    /// no connected piece was split: every old path through a rewritten row can be rerouted.
+    /// `false` means "not shown", and the caller runs the full pass.
+    fn rows_still_connected(&mut self, groups: &[Vec<u32>]) -> bool {
+        const LOCAL_SEARCH: usize = 4096;
+        if self.fragment_of.len() != self.node_count() {
+            return false;
+        }
+        let cap = self.point_nodes.capacity();
+        let mut seen: std::collections::HashSet<u32> = std::collections::HashSet::new();
+        let mut queue: std::collections::VecDeque<u32> = std::collections::VecDeque::new();
+        for group in groups {
+            let Some(&start) = group.first() else { continue };
+            seen.clear();
+            queue.clear();
+            let mut missing: std::collections::HashSet<u32> = group[1..].iter().copied().collect();
+            missing.remove(&start);
+            seen.insert(start);
+            queue.push_back(start);
+            while !missing.is_empty() {
+                let Some(n) = queue.pop_front() else { return false };
+                if seen.len() > LOCAL_SEARCH {
+                    return false;
+                }
+                for &slot in self.node_slots.row(n as usize) {
+                    for &m in self.point_nodes.row(slot as usize / cap) {
+                        if seen.insert(m) {
+                            missing.remove(&m);
+                            queue.push_back(m);
+                        }
+                    }
+                }
+            }
+        }
+        true
+    }
+
+    /// Fragments from the node labels of the last full pass (the topology did not split since).
+    fn fragments_from_labels(&self) -> Vec<Fragment> {
+        let count = self.fragment_of.iter().filter(|&&l| l != NO_INDEX).map(|&l| l as usize + 1).max().unwrap_or(0);
+        let mut out = vec![Fragment { nodes: Vec::new(), points: 0, mass: 0.0, volume: 0.0 }; count];
+        for (n, &l) in self.fragment_of.iter().enumerate() {
+            if l != NO_INDEX && !self.node_dropped[n] && self.node_slots.len(n) > 0 {
+                out[l as usize].nodes.push(n as u32);
+                out[l as usize].mass += self.mass[n].to_f64();
+            }
+        }
+        for p in 0..self.point_count() {
+            if let Some(&first) = self.point_nodes.row(p).first() {
+                let l = self.fragment_of[first as usize];
+                if l != NO_INDEX {
+                    out[l as usize].points += 1;
+                    out[l as usize].volume += self.point_volume[p].to_f64();
+                }
+            }
+        }
+        out.retain(|f| !f.nodes.is_empty());
+        out
+    }
+
     /// The connected pieces of the body (nodes joined through active points), largest first;
-    /// dropped nodes are not in any.
-    pub fn fragments(&self) -> Vec<Fragment> {
+    /// dropped nodes are not in any. Also records each node's piece for the incremental check.
+    pub fn fragments(&mut self) -> Vec<Fragment> {
         let nn = self.node_count();
+        // Union-find by size with path halving, over flat arrays.
         let mut parent: Vec<u32> = (0..nn as u32).collect();
+        let mut size = vec![1u32; nn];
         fn find(parent: &mut [u32], mut i: u32) -> u32 {
             while parent[i as usize] != i {
-                parent[i as usize] = parent[parent[i as usize] as usize];
-                i = parent[i as usize];
+                let gp = parent[parent[i as usize] as usize];
+                parent[i as usize] = gp;
+                i = gp;
             }
             i
         }
         for p in 0..self.point_count() {
             let row = self.point_nodes.row(p);
-            if let Some(&first) = row.first() {
-                let a = find(&mut parent, first);
-                for &n in &row[1..] {
-                    let b = find(&mut parent, n);
-                    if a != b {
-                        let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-                        parent[hi as usize] = lo;
-                    }
-                    let _ = find(&mut parent, a);
+            let Some(&first) = row.first() else { continue };
+            let mut a = find(&mut parent, first);
+            for &n in &row[1..] {
+                let b = find(&mut parent, n);
+                if a != b {
+                    let (big, small) = if size[a as usize] >= size[b as usize] { (a, b) } else { (b, a) };
+                    parent[small as usize] = big;
+                    size[big as usize] += size[small as usize];
+                    a = big;
                 }
             }
         }
-        let mut by_root: std::collections::BTreeMap<u32, Fragment> = std::collections::BTreeMap::new();
+        // Order pieces by size (largest first), ties by smallest node: deterministic.
+        let mut roots: Vec<(u32, u32)> = Vec::new(); // (root, smallest node)
+        let mut label = vec![NO_INDEX; nn];
         for n in 0..nn {
             if self.node_dropped[n] || self.node_slots.len(n) == 0 {
                 continue;
             }
-            let r = find(&mut parent, n as u32);
-            let f =
-                by_root.entry(r).or_insert_with(|| Fragment { nodes: Vec::new(), points: 0, mass: 0.0, volume: 0.0 });
-            f.nodes.push(n as u32);
-            f.mass += self.mass[n].to_f64();
-        }
-        for p in 0..self.point_count() {
-            if let Some(&first) = self.point_nodes.row(p).first() {
-                let r = find(&mut parent, first);
-                if let Some(f) = by_root.get_mut(&r) {
-                    f.points += 1;
-                    f.volume += self.point_volume[p].to_f64();
-                }
+            let r = find(&mut parent, n as u32) as usize;
+            if label[r] == NO_INDEX {
+                label[r] = roots.len() as u32;
+                roots.push((r as u32, n as u32));
             }
         }
-        let mut out: Vec<Fragment> = by_root.into_values().collect();
-        out.sort_by(|a, b| b.nodes.len().cmp(&a.nodes.len()).then(a.nodes[0].cmp(&b.nodes[0])));
+        let mut order: Vec<usize> = (0..roots.len()).collect();
+        order.sort_by(|&a, &b| {
+            size[roots[b].0 as usize].cmp(&size[roots[a].0 as usize]).then(roots[a].1.cmp(&roots[b].1))
+        });
+        let mut rank = vec![0u32; roots.len()];
+        for (i, &o) in order.iter().enumerate() {
+            rank[o] = i as u32;
+        }
+        self.fragment_of = (0..nn)
+            .map(|n| {
+                if self.node_dropped[n] || self.node_slots.len(n) == 0 {
+                    NO_INDEX
+                } else {
+                    rank[label[find(&mut parent, n as u32) as usize] as usize]
+                }
+            })
+            .collect();
+        let out = self.fragments_from_labels();
+        self.fragment_cache = out.clone();
         out
     }
 }

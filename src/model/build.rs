@@ -226,6 +226,9 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         point_support: vec![support; np],
         node_dropped: Vec::new(),
         cut: crate::cut::CutSurface::default(),
+        fragment_of: Vec::new(),
+        fragment_cache: Vec::new(),
+        max_point_support: support,
     };
     let mut cell_of_grid = vec![NO_INDEX; dims[0] * dims[1] * dims[2]];
     for (ci, (ijk, _, _)) in active.iter().enumerate() {
@@ -343,7 +346,10 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
     model.mu = mu;
     model.point_stab = (0..np).map(|p| stabilisation(&model, p)).collect();
     model.point_symmetric = (0..np).map(|p| symmetric_row(&model, p)).collect();
-    Ok(convert(model))
+    let mut model = convert::<T>(model);
+    // Label the connected pieces once, so that cuts can check connectivity incrementally.
+    let _ = model.fragments();
+    Ok(model)
 }
 
 /// The hourglass penalty of point `p`: `alpha E V / h^2`, scaled by `8 / row length` so that the
@@ -438,5 +444,8 @@ fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
         point_support: m.point_support.iter().map(|v| T::from_f64(*v)).collect(),
         node_dropped: m.node_dropped,
         cut: m.cut,
+        fragment_of: m.fragment_of,
+        fragment_cache: m.fragment_cache,
+        max_point_support: m.max_point_support,
     }
 }

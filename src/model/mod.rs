@@ -283,6 +283,12 @@ pub struct EfgModel<T: Real> {
     pub(crate) node_dropped: Vec<bool>,
     /// The persistent cut surface.
     pub(crate) cut: crate::cut::CutSurface,
+    /// Node -> fragment index from the last full connectivity pass (empty before the first).
+    pub(crate) fragment_of: Vec<u32>,
+    /// The pieces as of the last cut.
+    pub(crate) fragment_cache: Vec<crate::cut::Fragment>,
+    /// Largest point support radius (m).
+    pub(crate) max_point_support: f64,
 }
 
 /// Bytes a batched and a full upload of the model's padded rows would move.
