@@ -1,0 +1,131 @@
+//! Property test over random bodies and 1,000 random cut sequences: no panic, no NaN, no row
+//! overflow, no singular or ill-conditioned moment matrix in use, a consistent inverse
+//! adjacency, and results identical on 1 and 2 threads.
+
+use bevy_efg::prelude::*;
+use glam::{DQuat, DVec3};
+use proptest::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Cases, and cases in which the strokes severed at least one connection (printed, and asserted
+/// below: a property test whose strokes all missed would prove nothing).
+static CASES: AtomicUsize = AtomicUsize::new(0);
+static CUTTING: AtomicUsize = AtomicUsize::new(0);
+static SPLIT: AtomicUsize = AtomicUsize::new(0);
+
+#[derive(Debug, Clone)]
+struct Stroke {
+    blade: Vec<[f64; 3]>,
+    from: ([f64; 3], [f64; 3]),
+    to: ([f64; 3], [f64; 3]),
+}
+
+fn shape_strategy() -> impl Strategy<Value = (Shape, f64)> {
+    prop_oneof![
+        (0.04..0.1f64, 0.02..0.05f64, 0.02..0.05f64)
+            .prop_map(|(a, b, c)| (Shape::Cuboid { min: [0.0; 3], max: [a, b, c] }, 0.01)),
+        (0.025..0.05f64).prop_map(|r| (Shape::Sphere { center: [0.03, 0.02, 0.02], radius: r }, 0.01)),
+        (0.035..0.05f64, 0.012..0.02f64)
+            .prop_map(|(big, small)| (Shape::Torus { center: [0.0; 3], major: big, minor: small }, 0.008)),
+    ]
+}
+
+fn stroke_strategy() -> impl Strategy<Value = Stroke> {
+    let p = || prop::array::uniform3(-0.08..0.12f64);
+    let rot = || prop::array::uniform3(-1.5..1.5f64);
+    (prop::collection::vec(prop::array::uniform3(-0.06..0.06f64), 2..4), p(), rot(), p(), rot())
+        .prop_map(|(blade, t0, r0, t1, r1)| Stroke { blade, from: (t0, r0), to: (t1, r1) })
+}
+
+fn pose(t: [f64; 3], r: [f64; 3]) -> Pose {
+    Pose::new(DVec3::from(t), DQuat::from_scaled_axis(DVec3::from(r)))
+}
+
+fn run(shape: &Shape, h: f64, strokes: &[Stroke], threads: usize) -> Result<Vec<[f64; 3]>, TestCaseError> {
+    let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &BuildSettings::new(h))
+        .expect("valid random body");
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(30).threads(threads)).unwrap();
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let mut removed = 0;
+    let mut pieces = 1;
+    for s in strokes {
+        let points: Vec<DVec3> = s.blade.iter().map(|p| DVec3::from(*p)).collect();
+        let Ok(blade) = Blade::polyline(points) else { continue };
+        match body.cut(&blade, &pose(s.from.0, s.from.1), &pose(s.to.0, s.to.1), &CutSettings::default()) {
+            Ok(r) => {
+                removed += r.connections_removed;
+                pieces = r.fragments.len();
+            }
+            Err(EfgError::BladeJump { .. }) => {}
+            Err(e) => return Err(TestCaseError::fail(format!("cut failed: {e}"))),
+        }
+        for _ in 0..2 {
+            body.step(1.0 / 60.0).map_err(|e| TestCaseError::fail(format!("step failed: {e}")))?;
+        }
+        check_rows(body.model())?;
+    }
+    if threads == 1 {
+        CASES.fetch_add(1, Ordering::Relaxed);
+        CUTTING.fetch_add(usize::from(removed > 0), Ordering::Relaxed);
+        SPLIT.fetch_add(usize::from(pieces > 1), Ordering::Relaxed);
+    }
+    let u = body.displacements().to_vec();
+    prop_assert!(u.iter().flatten().all(|v| v.is_finite()), "NaN in the state");
+    Ok(u)
+}
+
+/// Rows within capacity, every active row at least 4 nodes and consistent shape functions
+/// (partition of unity and linear reproduction to 1e-9, which a moment matrix past the 1e7
+/// condition guard would not give), and the inverse adjacency listing exactly the rows' slots.
+fn check_rows(m: &EfgModel<f64>) -> Result<(), TestCaseError> {
+    let rows = m.point_nodes();
+    let cap = rows.capacity();
+    let mut listed = 0usize;
+    for n in 0..m.node_count() {
+        for &s in m.node_slots().row(n) {
+            let (p, slot) = (s as usize / cap, s as usize % cap);
+            prop_assert!(slot < rows.len(p) && rows.row(p)[slot] as usize == n, "stale adjacency entry");
+            listed += 1;
+        }
+    }
+    let mut total = 0usize;
+    for p in 0..m.point_count() {
+        let len = rows.len(p);
+        total += len;
+        prop_assert!(len <= cap);
+        if len == 0 {
+            continue;
+        }
+        prop_assert!(len >= 4, "point {p} has {len} nodes");
+        let x = m.point_positions()[p];
+        let (mut sum, mut lin) = (0.0, [0.0f64; 3]);
+        for (&n, &ph) in rows.row(p).iter().zip(m.shape_values().row(p)) {
+            sum += ph;
+            for a in 0..3 {
+                lin[a] += ph * (m.node_positions()[n as usize][a] - x[a]);
+            }
+        }
+        prop_assert!((sum - 1.0).abs() < 1e-9, "point {p}: sum phi {sum}");
+        prop_assert!(lin.iter().all(|v| v.abs() < 1e-9 * m.point_support(p)), "point {p}: {lin:?}");
+    }
+    prop_assert_eq!(listed, total, "adjacency and rows disagree");
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1000, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// 1,000 random bodies, each cut by 1-3 random strokes (2-3 point blades, rotating poses),
+    /// stepped twice after each: every invariant holds, and 1 and 2 threads agree bit for bit.
+    #[test]
+    fn random_cuts_keep_the_body_sound((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
+        let one = run(&shape, h, &strokes, 1)?;
+        let two = run(&shape, h, &strokes, 2)?;
+        prop_assert_eq!(one, two);
+        let (n, c, s) = (CASES.load(Ordering::Relaxed), CUTTING.load(Ordering::Relaxed), SPLIT.load(Ordering::Relaxed));
+        if n == 1000 {
+            println!("{n} cases: {c} cut the body, {s} split it");
+            prop_assert!(c >= 300, "only {c} of {n} random sequences cut anything");
+        }
+    }
+}
