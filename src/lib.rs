@@ -39,6 +39,7 @@ pub mod math;
 pub mod model;
 pub mod rows;
 pub mod solver;
+pub mod surface;
 
 pub use error::{EfgError, Result};
 pub use math::Real;
@@ -54,6 +55,7 @@ pub mod prelude {
     pub use crate::model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
     pub use crate::rows::PaddedRows;
     pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
+    pub use crate::surface::SurfaceMapping;
 }
 
 /// The README's examples, compiled and run as doctests so they stay true.

@@ -109,6 +109,8 @@ pub struct Fragment {
 pub struct CutReport {
     /// Swept triangles added to the cut surface.
     pub triangles_added: usize,
+    /// Where they are in [`CutSurface::triangles`].
+    pub triangle_range: std::ops::Range<usize>,
     /// Point-node connections the cut severed.
     pub connections_removed: usize,
     /// Rows rewritten.
@@ -230,7 +232,9 @@ impl<T: Real> EfgModel<T> {
                 tl.cmple(hi + margin).all() && th.cmpge(lo - margin).all()
             })
             .collect();
-        let mut report = CutReport { triangles_added: new.len(), ..Default::default() };
+        let first = self.cut.triangles().len();
+        let mut report =
+            CutReport { triangles_added: new.len(), triangle_range: first..first + new.len(), ..Default::default() };
         if new.is_empty() {
             report.upload = self.upload_bytes();
             report.fragments = self.fragment_cache.clone();
@@ -446,7 +450,7 @@ impl<T: Real> EfgModel<T> {
     }
 
     /// Nodes within `radius` of `x` (any distance from the point's own support), ascending.
-    fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
+    pub(crate) fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
         let g = &self.grid;
         let h = g.cell_size;
         let mut out = Vec::new();

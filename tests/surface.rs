@@ -1,0 +1,110 @@
+//! The render surface mapped onto the nodes: linear fields reproduced, normals right, and after a
+//! cut each side of the surface mapped only to the nodes on its side.
+
+use bevy_efg::prelude::*;
+use glam::DVec3;
+
+fn sphere_body() -> (EfgModel<f64>, TriMesh) {
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
+    let m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.008)).unwrap();
+    (m, TriMesh::uv_sphere([0.0; 3], 0.0495, 48, 24))
+}
+
+/// MLS reproduces linear fields, so a linear displacement of the nodes moves every surface
+/// vertex exactly by that field: to 1e-12 of the field's size (f64 round-off).
+#[test]
+fn linear_field_moves_the_surface_exactly() {
+    let (m, mesh) = sphere_body();
+    let s = SurfaceMapping::new(&m, mesh).unwrap();
+    let field = |p: [f64; 3]| [0.1 * p[0] + 0.02 * p[1] + 1e-3, -0.05 * p[2] + 2e-3, 0.03 * p[0] - 0.04 * p[1]];
+    let u: Vec<[f64; 3]> = m.node_positions().iter().map(|p| field(*p)).collect();
+    let mut x = Vec::new();
+    s.positions_into(&u, &mut x);
+    for (v, p) in s.mesh().positions.iter().enumerate() {
+        let f = field(*p);
+        for a in 0..3 {
+            assert!((x[v][a] - (p[a] + f[a])).abs() < 1e-12 * 0.01, "vertex {v}");
+        }
+    }
+    let n = s.normals(&x);
+    let radial = s
+        .mesh()
+        .positions
+        .iter()
+        .zip(&n)
+        .map(|(p, n)| DVec3::from(*p).normalize().dot(DVec3::from(*n)))
+        .fold(1.0, f64::min);
+    // (the field stretches the sphere by at most 10%, so normals stay within ~6 degrees of radial)
+    assert!(radial > 0.99, "{radial}");
+}
+
+/// A 50k-triangle torus surface maps onto a 20k-cell torus body, every row within capacity; a
+/// small cut re-maps a few vertices, and the batched upload of the mapping moves at least 90%
+/// fewer bytes than a full one (vertices are in Morton order, so the touched ones share batches).
+#[test]
+fn fifty_thousand_triangle_surface_maps() {
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let mut m = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.0145)).unwrap();
+    let mesh = TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100);
+    assert_eq!(mesh.triangles.len(), 50_000);
+    let t = std::time::Instant::now();
+    let s = SurfaceMapping::new(&m, mesh).unwrap();
+    println!("mapped 50k triangles onto {} cells in {:.0} ms", m.cell_count(), t.elapsed().as_secs_f64() * 1e3);
+    let rows = s.vertex_nodes();
+    assert!((0..rows.rows()).all(|v| rows.len(v) >= 4 && rows.len(v) <= rows.capacity()));
+    let mut s = s;
+    s.clear_dirty();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, 0.01)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.3, 0.105, 0.0)),
+            &Pose::from_translation(DVec3::new(0.3, 0.07, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    let changed = s.update_after_cut(&m, &r).unwrap();
+    let up = s.upload_bytes();
+    let saving = 1.0 - up.batched as f64 / up.full as f64;
+    println!(
+        "small cut: {changed} vertices re-mapped, surface upload {} B vs {} B ({:.1}% saved)",
+        up.batched,
+        up.full,
+        saving * 100.0
+    );
+    assert!(changed > 0 && saving >= 0.9, "{saving}");
+}
+
+/// After a clean cut through the sphere at x = 0.0013, every vertex left of the cut is mapped
+/// only to nodes left of it (or on it) and vice versa.
+#[test]
+fn each_side_follows_its_own_nodes_after_a_cut() {
+    let (mut m, mesh) = sphere_body();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    s.clear_dirty();
+    let plane = 0.0013;
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.06), DVec3::new(0.0, 0.0, 0.06)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(plane, 0.07, 0.0)),
+            &Pose::from_translation(DVec3::new(plane, -0.07, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    assert_eq!(r.fragments.len(), 2);
+    let changed = s.update_after_cut(&m, &r).unwrap();
+    let up = s.upload_bytes();
+    println!("{changed} vertices re-mapped; surface upload {} B batched vs {} B full", up.batched, up.full);
+    assert!(changed > 0 && up.batched <= up.full);
+    for (v, p) in s.mesh().positions.iter().enumerate() {
+        for &n in s.vertex_nodes().row(v) {
+            let xn = m.node_positions()[n as usize][0];
+            if p[0] < plane - 1e-9 {
+                assert!(xn <= plane, "vertex {v} at x = {} sees node at x = {xn}", p[0]);
+            } else if p[0] > plane + 1e-9 {
+                assert!(xn >= plane, "vertex {v} at x = {} sees node at x = {xn}", p[0]);
+            }
+        }
+    }
+}
