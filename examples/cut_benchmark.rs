@@ -1,9 +1,10 @@
 //! Cutting benchmark: the paper's torus at ~20k and ~80k cells, cut by a straight blade along a
 //! predetermined stroke (down through the tube over 60 frames at 60 Hz) while it deforms under
 //! gravity. Prints, and writes to `docs/CUT_BENCHMARK.md`: per frame, the cut detection, the
-//! topology update and the deformation step (f32, 20 PCG iterations, 2 threads), medians and
-//! worst over the cutting frames, and the bytes a batched upload moves against a full one.
-//! The render-surface update is not measured: the surface mapping is not built yet.
+//! topology update, the render-surface update (re-mapping the vertices near the cut and
+//! computing the 50k-triangle surface's positions and normals) and the deformation step (f32,
+//! 20 PCG iterations, 2 threads), medians and worst over the cutting frames, and the bytes a
+//! batched upload (volume rows and surface rows) moves against a full one.
 //!
 //! ```text
 //! cargo run --release --example cut_benchmark [-- --quick] [--no-write]
@@ -24,6 +25,7 @@ struct Row {
     detect: (f64, f64),
     topology: (f64, f64),
     step: (f64, f64),
+    surface: (f64, f64),
     rows_per_frame: f64,
     batched: f64,
     full: usize,
@@ -38,27 +40,40 @@ fn run(h: f64) -> Row {
     let settings = SolverSettings::default().max_iterations(20).relative_tolerance(0.0).threads(2);
     let mut body = EfgBody::new(m, settings).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let mesh = TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100);
+    let mut surface = SurfaceMapping::new(body.model(), mesh).expect("surface");
+    let mut positions = Vec::new();
     body.model_mut().clear_dirty();
+    surface.clear_dirty();
     // A blade across the tube at x = 0.3 (along z, 0.3 m long), moving down from above it.
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
     let frames = 60;
     let pose = |k: usize| Pose::from_translation(DVec3::new(0.3, 0.12 - 0.2 * k as f64 / frames as f64, 0.0));
-    let (mut detect, mut topology, mut step, mut rows, mut batched) = (vec![], vec![], vec![], 0usize, 0usize);
+    let (mut detect, mut topology, mut step, mut surf, mut rows, mut batched) =
+        (vec![], vec![], vec![], vec![], 0usize, 0usize);
     let mut full = 0;
     let mut fragments = 1;
     for k in 1..=frames {
         let r = body.cut(&blade, &pose(k - 1), &pose(k), &CutSettings::default()).expect("cut");
         let s = body.step(1.0 / 60.0).expect("step");
+        let t = std::time::Instant::now();
+        surface.update_after_cut(body.model(), &r).expect("surface");
+        surface.positions_into(body.displacements(), &mut positions);
+        let normals = surface.normals(&positions);
+        let surface_ms = t.elapsed().as_secs_f64() * 1e3;
+        assert_eq!(normals.len(), positions.len());
         if r.points_changed > 0 {
             detect.push(r.detect_ms);
             topology.push(r.topology_ms);
             step.push(s.total_ms);
+            surf.push(surface_ms);
             rows += r.points_changed;
-            batched += r.upload.batched;
-            full = r.upload.full;
+            batched += r.upload.batched + surface.upload_bytes().batched;
+            full = r.upload.full + surface.upload_bytes().full;
         }
         fragments = r.fragments.len();
         body.model_mut().clear_dirty();
+        surface.clear_dirty();
     }
     let n = detect.len().max(1) as f64;
     Row {
@@ -66,6 +81,7 @@ fn run(h: f64) -> Row {
         detect: stats(detect),
         topology: stats(topology),
         step: stats(step),
+        surface: stats(surf),
         rows_per_frame: rows as f64 / n,
         batched: batched as f64 / n,
         full,
@@ -80,12 +96,13 @@ fn main() {
     for &h in sizes {
         let r = run(h);
         println!(
-            "{:>6} cells: detect {:.3} ms (worst {:.3}), topology {:.3} ms (worst {:.3}), step {:.2} ms; {:.0} rows/frame; upload {:.0} B batched vs {} B full ({:.2}% saved); {} fragments",
+            "{:>6} cells: detect {:.3} ms (worst {:.3}), topology {:.3} ms (worst {:.3}), surface {:.2} ms, step {:.2} ms; {:.0} rows/frame; upload {:.0} B batched vs {} B full ({:.2}% saved); {} fragments",
             r.cells,
             r.detect.0,
             r.detect.1,
             r.topology.0,
             r.topology.1,
+            r.surface.0,
             r.step.0,
             r.rows_per_frame,
             r.batched,
@@ -111,19 +128,21 @@ fn main() {
     );
     let _ = writeln!(
         md,
-        "| cells | detect (ms) | topology (ms) | detect + topology (ms) | deformation step (ms) | rows rewritten / frame | batched upload (B/frame) | full upload (B) | saved | fragments after |"
+        "| cells | detect (ms) | topology (ms) | detect + topology (ms) | surface update (ms) | deformation step (ms) | rows rewritten / frame | batched upload (B/frame) | full upload (B) | saved | fragments after |"
     );
-    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &out {
         let _ = writeln!(
             md,
-            "| {} | {:.3} ({:.3}) | {:.3} ({:.3}) | {:.3} | {:.2} ({:.2}) | {:.0} | {:.0} | {} | {:.2}% | {} |",
+            "| {} | {:.3} ({:.3}) | {:.3} ({:.3}) | {:.3} | {:.2} ({:.2}) | {:.2} ({:.2}) | {:.0} | {:.0} | {} | {:.2}% | {} |",
             r.cells,
             r.detect.0,
             r.detect.1,
             r.topology.0,
             r.topology.1,
             r.detect.0 + r.topology.0,
+            r.surface.0,
+            r.surface.1,
             r.step.0,
             r.step.1,
             r.rows_per_frame,

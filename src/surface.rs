@@ -133,6 +133,18 @@ impl<T: Real> SurfaceMapping<T> {
         }
         affected.sort_unstable();
         affected.dedup();
+        // Only vertices that can no longer see one of their nodes through the new triangles are
+        // re-mapped (a cut only ever removes visibility).
+        let affected: Vec<u32> = affected
+            .into_par_iter()
+            .filter(|&v| {
+                let x = DVec3::from(self.mesh.positions[v as usize]);
+                self.vertex_nodes.row(v as usize).iter().any(|&n| {
+                    let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+                    model.is_dropped(n as usize) || tris.iter().any(|t| crate::cut::segment_crosses(x, xn, t))
+                })
+            })
+            .collect();
         let mut changed = 0;
         for v in affected {
             let x = self.mesh.positions[v as usize];

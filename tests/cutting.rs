@@ -224,3 +224,28 @@ fn small_cut_uploads_few_batches() {
     assert!(saving >= 0.9, "{saving}");
     assert_eq!(m.point_nodes().data_ptr(), ptr);
 }
+
+/// A fast tool (the whole stroke in one frame) cuts exactly what the same stroke does in ten
+/// frames: the same rows, node for node. A blade that stops halfway through leaves the rest of
+/// the body connected (one piece), and entering and leaving (a stroke that passes through and
+/// out) separates it.
+#[test]
+fn fast_tool_cuts_like_a_slow_one() {
+    let rows_after = |frames: usize, y_end: f64| {
+        let mut m = bar(0.005);
+        let (blade, from, to) = vertical_stroke(0.0312, y_end);
+        let mut pieces = 0;
+        for k in 0..frames {
+            let a = Pose::from_translation(from.translation.lerp(to.translation, k as f64 / frames as f64));
+            let b = Pose::from_translation(from.translation.lerp(to.translation, (k + 1) as f64 / frames as f64));
+            pieces = m.cut(&blade, &a, &b, &CutSettings::default()).unwrap().fragments.len();
+        }
+        ((0..m.point_count()).map(|p| m.point_nodes().row(p).to_vec()).collect::<Vec<_>>(), pieces)
+    };
+    let (one, pieces_one) = rows_after(1, -0.01);
+    let (ten, pieces_ten) = rows_after(10, -0.01);
+    assert_eq!(one, ten);
+    assert_eq!((pieces_one, pieces_ten), (2, 2));
+    let (_, halfway) = rows_after(5, D / 2.0);
+    assert_eq!(halfway, 1);
+}
