@@ -5,6 +5,7 @@
 use bevy_efg::prelude::*;
 use glam::{DQuat, DVec3};
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Cases, and cases in which the strokes severed at least one connection (printed, and asserted
@@ -12,6 +13,15 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 static CASES: AtomicUsize = AtomicUsize::new(0);
 static CUTTING: AtomicUsize = AtomicUsize::new(0);
 static SPLIT: AtomicUsize = AtomicUsize::new(0);
+
+/// The RNG seed: `PROPTEST_RNG_SEED` if set, else a fixed one.
+fn seed() -> RngSeed {
+    std::env::var("PROPTEST_RNG_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .map(RngSeed::Fixed)
+        .unwrap_or(RngSeed::Fixed(0x5eed_efc0))
+}
 
 #[derive(Debug, Clone)]
 struct Stroke {
@@ -41,9 +51,15 @@ fn pose(t: [f64; 3], r: [f64; 3]) -> Pose {
     Pose::new(DVec3::from(t), DQuat::from_scaled_axis(DVec3::from(r)))
 }
 
-fn run(shape: &Shape, h: f64, strokes: &[Stroke], threads: usize) -> Result<Vec<[f64; 3]>, TestCaseError> {
-    let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &BuildSettings::new(h))
-        .expect("valid random body");
+fn run(
+    shape: &Shape,
+    h: f64,
+    strokes: &[Stroke],
+    threads: usize,
+    quadrature: Quadrature,
+) -> Result<Vec<[f64; 3]>, TestCaseError> {
+    let settings = BuildSettings::new(h).quadrature(quadrature);
+    let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &settings).expect("valid random body");
     let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(30).threads(threads)).unwrap();
     body.set_gravity([0.0, -9.81, 0.0]).unwrap();
     let mut removed = 0;
@@ -64,7 +80,7 @@ fn run(shape: &Shape, h: f64, strokes: &[Stroke], threads: usize) -> Result<Vec<
         }
         check_rows(body.model())?;
     }
-    if threads == 1 {
+    if threads == 1 && quadrature == Quadrature::OnePoint {
         CASES.fetch_add(1, Ordering::Relaxed);
         CUTTING.fetch_add(usize::from(removed > 0), Ordering::Relaxed);
         SPLIT.fetch_add(usize::from(pieces > 1), Ordering::Relaxed);
@@ -113,19 +129,72 @@ fn check_rows(m: &EfgModel<f64>) -> Result<(), TestCaseError> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 1000, failure_persistence: None, ..ProptestConfig::default() })]
+    // A fixed seed: CI runs the same 1,000 sequences every time (PROPTEST_RNG_SEED overrides).
+    #![proptest_config(ProptestConfig { cases: 1000, failure_persistence: None, rng_seed: seed(), ..ProptestConfig::default() })]
 
     /// 1,000 random bodies, each cut by 1-3 random strokes (2-3 point blades, rotating poses),
     /// stepped twice after each: every invariant holds, and 1 and 2 threads agree bit for bit.
     #[test]
     fn random_cuts_keep_the_body_sound((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
-        let one = run(&shape, h, &strokes, 1)?;
-        let two = run(&shape, h, &strokes, 2)?;
+        let one = run(&shape, h, &strokes, 1, Quadrature::OnePoint)?;
+        let two = run(&shape, h, &strokes, 2, Quadrature::OnePoint)?;
         prop_assert_eq!(one, two);
         let (n, c, s) = (CASES.load(Ordering::Relaxed), CUTTING.load(Ordering::Relaxed), SPLIT.load(Ordering::Relaxed));
         if n == 1000 {
             println!("{n} cases: {c} cut the body, {s} split it");
             prop_assert!(c >= 300, "only {c} of {n} random sequences cut anything");
+        }
+    }
+}
+
+/// f32 corotational bodies (100 cases) and Gauss 2x2x2 bodies (100 cases, the coarser shapes
+/// only, at 8x the rows) under random strokes: no panic, no NaN, no
+/// overflow, f32 state finite, Gauss rows well posed, and 1 and 2 threads agree.
+mod other_precisions_and_quadratures {
+    use super::*;
+
+    fn run_f32(shape: &Shape, h: f64, strokes: &[Stroke], threads: usize) -> Result<Vec<[f32; 3]>, TestCaseError> {
+        let m = EfgModel::<f32>::build(shape, Material::new(2e4, 0.4, 1000.0), &BuildSettings::new(h))
+            .expect("valid random body");
+        let mut body = EfgBody::new(
+            m,
+            SolverSettings::default().max_iterations(30).threads(threads).elastic_model(ElasticModel::Corotational),
+        )
+        .unwrap();
+        body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+        for s in strokes {
+            let points: Vec<DVec3> = s.blade.iter().map(|p| DVec3::from(*p)).collect();
+            let Ok(blade) = Blade::polyline(points) else { continue };
+            match body.cut(&blade, &pose(s.from.0, s.from.1), &pose(s.to.0, s.to.1), &CutSettings::default()) {
+                Ok(_) | Err(EfgError::BladeJump { .. }) => {}
+                Err(e) => return Err(TestCaseError::fail(format!("cut failed: {e}"))),
+            }
+            body.step(1.0 / 60.0).map_err(|e| TestCaseError::fail(format!("step failed: {e}")))?;
+            let m = body.model();
+            for p in 0..m.point_count() {
+                let n = m.point_nodes().len(p);
+                prop_assert!(n == 0 || (4..=m.point_nodes().capacity()).contains(&n));
+            }
+        }
+        let u = body.displacements().to_vec();
+        prop_assert!(u.iter().flatten().all(|v| v.is_finite()));
+        Ok(u)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 100, failure_persistence: None, rng_seed: seed(), ..ProptestConfig::default() })]
+
+        #[test]
+        fn f32_corotational_random_cuts((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
+            prop_assert_eq!(run_f32(&shape, h, &strokes, 1)?, run_f32(&shape, h, &strokes, 2)?);
+        }
+
+        #[test]
+        fn gauss_random_cuts((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..3)) {
+            let h = h * 1.5;
+            let one = run(&shape, h, &strokes, 1, Quadrature::Gauss2)?;
+            let two = run(&shape, h, &strokes, 2, Quadrature::Gauss2)?;
+            prop_assert_eq!(one, two);
         }
     }
 }
