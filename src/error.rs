@@ -133,6 +133,10 @@ pub enum EfgError {
         /// The limit.
         limit: f64,
     },
+    /// No usable GPU: no adapter, limits too low, a buffer too large, or the device was lost.
+    /// The CPU path is unaffected and can take over with the state intact.
+    #[error("GPU unavailable: {0}")]
+    NoGpu(String),
     /// The state became non-finite during a step; the state is restored to the start of the step.
     #[error("the step produced non-finite values; state restored")]
     Diverged,

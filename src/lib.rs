@@ -35,6 +35,7 @@
 
 pub mod cut;
 pub mod error;
+pub mod gpu;
 pub mod math;
 pub mod model;
 pub mod rows;

@@ -187,6 +187,22 @@ impl<T: Copy> PaddedRows<T> {
         self.dirty_row_ranges().iter().map(|(s, e)| (e - s) * row_bytes).sum()
     }
 
+    /// Bytes of the padded data alone (no lengths), for arrays that share another's lengths.
+    pub fn full_data_bytes(&self) -> usize {
+        self.data.len() * std::mem::size_of::<T>()
+    }
+
+    /// Bytes of the dirty batches' data alone (no lengths).
+    pub fn dirty_data_bytes(&self) -> usize {
+        let row_bytes = self.capacity * std::mem::size_of::<T>();
+        self.dirty_row_ranges().iter().map(|(s, e)| (e - s) * row_bytes).sum()
+    }
+
+    /// Number of rows in dirty batches.
+    pub fn dirty_rows(&self) -> usize {
+        self.dirty_row_ranges().iter().map(|(s, e)| e - s).sum()
+    }
+
     /// Clears every dirty mark (after an upload).
     pub fn clear_dirty(&mut self) {
         self.dirty.iter_mut().for_each(|d| *d = false);

@@ -158,11 +158,12 @@ impl<T: Real> SurfaceMapping<T> {
         Ok(changed)
     }
 
-    /// Bytes of the mapping a batched and a full upload move.
+    /// Bytes of the mapping a batched and a full upload move (the weights share the node rows'
+    /// lengths).
     pub fn upload_bytes(&self) -> UploadBytes {
         UploadBytes {
-            batched: self.vertex_nodes.dirty_upload_bytes() + self.weights.dirty_upload_bytes(),
-            full: self.vertex_nodes.full_upload_bytes() + self.weights.full_upload_bytes(),
+            batched: self.vertex_nodes.dirty_upload_bytes() + self.weights.dirty_data_bytes(),
+            full: self.vertex_nodes.full_upload_bytes() + self.weights.full_data_bytes(),
         }
     }
 

@@ -16,6 +16,9 @@ use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::rows::PaddedRows;
 
+/// Bytes of one point's constants in an upload: position, volume, penalty, flags, as 8 f32.
+pub const POINT_CONSTANT_BYTES: usize = 32;
+
 /// Marks an unused slot of a `u32` padded row.
 pub const NO_INDEX: u32 = u32::MAX;
 
@@ -523,16 +526,22 @@ impl<T: Real> EfgModel<T> {
         Ok(())
     }
 
-    /// Bytes of the padded rows a batched upload of the dirty batches, and a full upload, move.
+    /// Bytes a batched upload of the dirty batches, and a full upload, move: the point rows
+    /// (node indices and one length array shared by the three point arrays, shape values,
+    /// gradients), the per-point constants ([`POINT_CONSTANT_BYTES`] per row: position, volume,
+    /// penalty, flags) and the inverse adjacency with its lengths. This is exactly what
+    /// [`crate::gpu::GpuStiffness::upload`] writes for an f32 body.
     pub fn upload_bytes(&self) -> UploadBytes {
         UploadBytes {
             batched: self.point_nodes.dirty_upload_bytes()
-                + self.phi.dirty_upload_bytes()
-                + self.grad.dirty_upload_bytes()
+                + self.phi.dirty_data_bytes()
+                + self.grad.dirty_data_bytes()
+                + self.point_nodes.dirty_rows() * POINT_CONSTANT_BYTES
                 + self.node_slots.dirty_upload_bytes(),
             full: self.point_nodes.full_upload_bytes()
-                + self.phi.full_upload_bytes()
-                + self.grad.full_upload_bytes()
+                + self.phi.full_data_bytes()
+                + self.grad.full_data_bytes()
+                + self.point_nodes.rows() * POINT_CONSTANT_BYTES
                 + self.node_slots.full_upload_bytes(),
         }
     }

@@ -1,0 +1,387 @@
+//! The wgpu backend (first part): a buffer set mirroring the model's padded rows, filled by
+//! batched uploads of the dirty rows only, and the matrix-free `K p` product as two WGSL compute
+//! passes without float atomics: a point pass writing each point's force on each slot, a node
+//! pass gathering them over the inverse adjacency. It runs on any `wgpu::Device`: one this crate
+//! creates headless ([`GpuContext::headless`]) or one the caller owns (Bevy's `RenderDevice`).
+//! Every kernel has its CPU reference in `solver::kernels` and a parity test.
+//!
+//! Not built yet (see the GPU issue): the PCG loop on the GPU, the corotational kernel, the
+//! surface-mapping kernel, asynchronous readback.
+
+use bytemuck::{Pod, Zeroable};
+use wgpu::util::DeviceExt;
+
+use crate::error::{EfgError, Result};
+use crate::math::Vec3;
+use crate::model::EfgModel;
+
+/// The point pass's WGSL source.
+pub const KP_POINTS_WGSL: &str = include_str!("../../shaders/kp_points.wgsl");
+/// The node gather's WGSL source.
+pub const KP_GATHER_WGSL: &str = include_str!("../../shaders/kp_gather.wgsl");
+
+const WORKGROUP: u32 = 64;
+
+/// Whether the environment demands that GPU tests really run (`EFG_REQUIRE_GPU=1`).
+pub fn gpu_required() -> bool {
+    std::env::var("EFG_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
+/// A device and queue, with what the adapter said about itself.
+pub struct GpuContext {
+    /// The device.
+    pub device: wgpu::Device,
+    /// Its queue.
+    pub queue: wgpu::Queue,
+    /// Adapter name, backend and type (a software adapter says so here).
+    pub adapter: wgpu::AdapterInfo,
+}
+
+impl GpuContext {
+    /// A headless device on whatever adapter wgpu finds (a software one too). No adapter, or one
+    /// below the default limits (8 storage buffers per stage), is an [`EfgError::NoGpu`].
+    pub fn headless() -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+        }))
+        .map_err(|e| EfgError::NoGpu(format!("no adapter: {e}")))?;
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        if limits.max_storage_buffers_per_shader_stage < 8 {
+            return Err(EfgError::NoGpu(format!(
+                "adapter {} offers {} storage buffers per stage, 8 needed",
+                info.name, limits.max_storage_buffers_per_shader_stage
+            )));
+        }
+        let (device, queue) = pollster::block_on(
+            adapter.request_device(&wgpu::DeviceDescriptor {
+                label: Some("bevy_efg"),
+                required_features: wgpu::Features::empty(),
+                required_limits: wgpu::Limits {
+                    max_storage_buffers_per_shader_stage: 8,
+                    ..wgpu::Limits::downlevel_defaults()
+                }
+                .using_resolution(limits.clone()),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            }),
+        )
+        .map_err(|e| EfgError::NoGpu(format!("device request failed on {}: {e}", info.name)))?;
+        Ok(Self { device, queue, adapter: info })
+    }
+
+    /// The context for a GPU test: `Some` with a device, or `None` after printing why there is
+    /// none. Panics instead where `EFG_REQUIRE_GPU=1`, so that CI cannot pass silently.
+    pub fn for_tests() -> Option<Self> {
+        match Self::headless() {
+            Ok(c) => {
+                println!("GPU: {} ({:?}, {:?})", c.adapter.name, c.adapter.backend, c.adapter.device_type);
+                Some(c)
+            }
+            Err(e) if gpu_required() => panic!("EFG_REQUIRE_GPU=1 but {e}"),
+            Err(e) => {
+                println!("GPU test skipped (set EFG_REQUIRE_GPU=1 to make this fail): {e}");
+                None
+            }
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct PointParams {
+    point_count: u32,
+    cap: u32,
+    node_count: u32,
+    _pad: u32,
+    lambda: f32,
+    mu: f32,
+    two_h2: f32,
+    _pad2: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GatherParams {
+    point_count: u32,
+    cap: u32,
+    node_count: u32,
+    node_cap: u32,
+}
+
+/// The GPU copy of a body's padded rows and the `K p` pipelines. Buffers are created once, sized
+/// from the model, and never recreated; cuts reach them through [`GpuStiffness::upload`].
+pub struct GpuStiffness {
+    point_nodes: wgpu::Buffer,
+    point_lens: wgpu::Buffer,
+    phi: wgpu::Buffer,
+    grad: wgpu::Buffer,
+    point_info: wgpu::Buffer,
+    node_rest: wgpu::Buffer,
+    node_slots: wgpu::Buffer,
+    node_lens: wgpu::Buffer,
+    u: wgpu::Buffer,
+    out: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    points_pipeline: wgpu::ComputePipeline,
+    gather_pipeline: wgpu::ComputePipeline,
+    points_group: wgpu::BindGroup,
+    gather_group: wgpu::BindGroup,
+    point_count: u32,
+    node_count: u32,
+    cap: usize,
+    node_cap: usize,
+    buffers_created: usize,
+    uploaded_bytes: u64,
+}
+
+fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: bytes.max(16).next_multiple_of(4),
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+        mapped_at_creation: false,
+    })
+}
+
+impl GpuStiffness {
+    /// Allocates every buffer for `model` (f32), builds the pipelines and uploads the dirty rows
+    /// (all of them, for a fresh model). Fails with [`EfgError::NoGpu`] if a buffer would exceed
+    /// the device's limits: the caller then keeps the CPU path.
+    pub fn new(ctx: &GpuContext, model: &mut EfgModel<f32>) -> Result<Self> {
+        let d = &ctx.device;
+        let limits = d.limits();
+        let np = model.point_count();
+        let nn = model.node_count();
+        let cap = model.point_nodes().capacity();
+        let node_cap = model.node_slots().capacity();
+        let largest = (np * cap * 12).max(nn * node_cap * 4) as u64;
+        if largest > limits.max_storage_buffer_binding_size || largest > limits.max_buffer_size {
+            return Err(EfgError::NoGpu(format!(
+                "body needs a {largest}-byte buffer, device allows {}",
+                limits.max_storage_buffer_binding_size
+            )));
+        }
+        let b = |label: &str, bytes: usize| storage(d, label, bytes as u64);
+        let point_nodes = b("point_nodes", np * cap * 4);
+        let point_lens = b("point_lens", np * 4);
+        let phi = b("phi", np * cap * 4);
+        let grad = b("grad", np * cap * 12);
+        let point_info = b("point_info", np * 32);
+        let node_rest = b("node_rest", nn * 12);
+        let node_slots = b("node_slots", nn * node_cap * 4);
+        let node_lens = b("node_lens", nn * 4);
+        let u = b("u", nn * 12);
+        let out = b("kp", nn * 12);
+        let slots = b("slot_forces", np * cap * 12);
+        let readback = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("kp_readback"),
+            size: ((nn * 12) as u64).max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let (lambda, mu) = model.lame();
+        let h = model.grid().cell_size;
+        let pp = PointParams {
+            point_count: np as u32,
+            cap: cap as u32,
+            node_count: nn as u32,
+            _pad: 0,
+            lambda,
+            mu,
+            two_h2: (2.0 * h * h) as f32,
+            _pad2: 0.0,
+        };
+        let gp =
+            GatherParams { point_count: np as u32, cap: cap as u32, node_count: nn as u32, node_cap: node_cap as u32 };
+        let uniform = |label: &str, bytes: &[u8]| {
+            d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytes,
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+        };
+        let point_params = uniform("point_params", bytemuck::bytes_of(&pp));
+        let gather_params = uniform("gather_params", bytemuck::bytes_of(&gp));
+        let module = |label: &str, src: &str| {
+            d.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            })
+        };
+        let pipeline = |label: &str, m: &wgpu::ShaderModule| {
+            d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(label),
+                layout: None,
+                module: m,
+                entry_point: Some("main"),
+                compilation_options: wgpu::PipelineCompilationOptions::default(),
+                cache: None,
+            })
+        };
+        let points_pipeline = pipeline("WgKpPoints", &module("kp_points", KP_POINTS_WGSL));
+        let gather_pipeline = pipeline("WgKpGather", &module("kp_gather", KP_GATHER_WGSL));
+        fn entries<'a>(bufs: &[&'a wgpu::Buffer]) -> Vec<wgpu::BindGroupEntry<'a>> {
+            bufs.iter()
+                .enumerate()
+                .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+                .collect()
+        }
+        let points_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("kp_points"),
+            layout: &points_pipeline.get_bind_group_layout(0),
+            entries: &entries(&[
+                &point_params,
+                &point_nodes,
+                &point_lens,
+                &phi,
+                &grad,
+                &point_info,
+                &node_rest,
+                &u,
+                &slots,
+            ]),
+        });
+        let gather_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("kp_gather"),
+            layout: &gather_pipeline.get_bind_group_layout(0),
+            entries: &entries(&[&gather_params, &node_slots, &node_lens, &slots, &out]),
+        });
+        let mut me = Self {
+            point_nodes,
+            point_lens,
+            phi,
+            grad,
+            point_info,
+            node_rest,
+            node_slots,
+            node_lens,
+            u,
+            out,
+            readback,
+            points_pipeline,
+            gather_pipeline,
+            points_group,
+            gather_group,
+            point_count: np as u32,
+            node_count: nn as u32,
+            cap,
+            node_cap,
+            buffers_created: 14,
+            uploaded_bytes: 0,
+        };
+        let rest: Vec<f32> = model.node_positions().iter().flatten().copied().collect();
+        ctx.queue.write_buffer(&me.node_rest, 0, bytemuck::cast_slice(&rest));
+        me.uploaded_bytes += (rest.len() * 4) as u64;
+        me.upload(ctx, model);
+        Ok(me)
+    }
+
+    /// Uploads the dirty batches of the model's padded rows (coalesced into one write per range
+    /// of adjacent dirty batches, per array) and clears the dirty marks. Returns the bytes moved.
+    pub fn upload(&mut self, ctx: &GpuContext, model: &mut EfgModel<f32>) -> u64 {
+        let q = &ctx.queue;
+        let mut bytes = 0u64;
+        let cap = self.cap;
+        let mut write = |buf: &wgpu::Buffer, offset: usize, data: &[u8]| {
+            q.write_buffer(buf, offset as u64, data);
+            bytes += data.len() as u64;
+        };
+        for (s, e) in model.point_nodes().dirty_row_ranges() {
+            write(&self.point_nodes, s * cap * 4, bytemuck::cast_slice(&model.point_nodes().data()[s * cap..e * cap]));
+            write(&self.point_lens, s * 4, bytemuck::cast_slice(&model.point_nodes().lens()[s..e]));
+            let info: Vec<[f32; 8]> = (s..e).map(|p| model.gpu_point_info(p)).collect();
+            write(&self.point_info, s * 32, bytemuck::cast_slice(&info));
+        }
+        for (s, e) in model.shape_values().dirty_row_ranges() {
+            write(&self.phi, s * cap * 4, bytemuck::cast_slice(&model.shape_values().data()[s * cap..e * cap]));
+        }
+        for (s, e) in model.shape_gradients().dirty_row_ranges() {
+            let g: &[[f32; 3]] = &model.shape_gradients().data()[s * cap..e * cap];
+            write(&self.grad, s * cap * 12, bytemuck::cast_slice(g));
+        }
+        let nc = self.node_cap;
+        for (s, e) in model.node_slots().dirty_row_ranges() {
+            write(&self.node_slots, s * nc * 4, bytemuck::cast_slice(&model.node_slots().data()[s * nc..e * nc]));
+            write(&self.node_lens, s * 4, bytemuck::cast_slice(&model.node_slots().lens()[s..e]));
+        }
+        model.clear_dirty();
+        self.uploaded_bytes += bytes;
+        bytes
+    }
+
+    /// `K p` on the GPU (linear stiffness with the hourglass penalty, fixed nodes included, as
+    /// [`crate::EfgBody::apply_stiffness`] on the CPU), read back synchronously.
+    pub fn apply(&self, ctx: &GpuContext, p: &[Vec3<f32>]) -> Result<Vec<Vec3<f32>>> {
+        if p.len() != self.node_count as usize {
+            return Err(EfgError::InvalidSetting(format!(
+                "expected {} nodal values, got {}",
+                self.node_count,
+                p.len()
+            )));
+        }
+        ctx.queue.write_buffer(&self.u, 0, bytemuck::cast_slice(p));
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("kp") });
+        {
+            let mut pass =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("kp"), timestamp_writes: None });
+            pass.set_pipeline(&self.points_pipeline);
+            pass.set_bind_group(0, &self.points_group, &[]);
+            pass.dispatch_workgroups(self.point_count.div_ceil(WORKGROUP).max(1), 1, 1);
+            pass.set_pipeline(&self.gather_pipeline);
+            pass.set_bind_group(0, &self.gather_group, &[]);
+            pass.dispatch_workgroups(self.node_count.div_ceil(WORKGROUP).max(1), 1, 1);
+        }
+        let bytes = (self.node_count as u64 * 12).max(16);
+        enc.copy_buffer_to_buffer(&self.out, 0, &self.readback, 0, bytes);
+        ctx.queue.submit([enc.finish()]);
+        let slice = self.readback.slice(..bytes);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        ctx.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
+        rx.recv()
+            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?
+            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?;
+        let out: Vec<Vec3<f32>> = {
+            let view = slice.get_mapped_range();
+            bytemuck::cast_slice::<u8, [f32; 3]>(&view[..self.node_count as usize * 12]).to_vec()
+        };
+        self.readback.unmap();
+        Ok(out)
+    }
+
+    /// Buffers this set created (it never creates more after [`GpuStiffness::new`]).
+    pub fn buffers_created(&self) -> usize {
+        self.buffers_created
+    }
+
+    /// Bytes uploaded so far, initial upload included.
+    pub fn uploaded_bytes(&self) -> u64 {
+        self.uploaded_bytes
+    }
+}
+
+impl EfgModel<f32> {
+    /// Point `p`'s constants as the GPU reads them: `[x, y, z, volume, k, symmetric, 0, 0]`.
+    fn gpu_point_info(&self, p: usize) -> [f32; 8] {
+        let x = self.point_pos[p];
+        [
+            x[0],
+            x[1],
+            x[2],
+            self.point_volume[p],
+            self.point_stab[p],
+            if self.point_symmetric[p] { 1.0 } else { 0.0 },
+            0.0,
+            0.0,
+        ]
+    }
+}

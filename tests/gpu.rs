@@ -1,0 +1,107 @@
+//! The GPU backend against its CPU reference. Shader validation needs no GPU; the rest runs on
+//! whatever adapter wgpu finds (lavapipe in CI), prints why it did not run when there is none,
+//! and fails instead where `EFG_REQUIRE_GPU=1`.
+
+use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL};
+use bevy_efg::prelude::*;
+use glam::DVec3;
+
+/// Every WGSL file parses and validates with naga, on any machine.
+#[test]
+fn shaders_validate_without_a_gpu() {
+    for (name, src) in [("kp_points", KP_POINTS_WGSL), ("kp_gather", KP_GATHER_WGSL)] {
+        let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{name}: {e:?}"));
+    }
+}
+
+fn field(m: &EfgModel<f32>) -> Vec<[f32; 3]> {
+    m.node_positions()
+        .iter()
+        .map(|x| [x[1] * x[2] * 40.0 + 1e-3, x[0] * x[0] * 30.0, (x[2] * 20.0).sin() * 0.01])
+        .collect()
+}
+
+/// Largest |gpu - cpu| relative to the largest |cpu| entry.
+fn compare(ctx: &GpuContext, gpu: &GpuStiffness, model: &EfgModel<f32>) -> f64 {
+    let p = field(model);
+    let got = gpu.apply(ctx, &p).unwrap();
+    let mut body = EfgBody::new(model.clone(), SolverSettings::default()).unwrap();
+    let mut want = vec![[0.0f32; 3]; p.len()];
+    body.apply_stiffness(&p, &mut want).unwrap();
+    let scale = want.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs() as f64));
+    let diff =
+        got.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs() as f64)).fold(0.0, f64::max);
+    diff / scale
+}
+
+/// K p on the GPU equals the CPU f32 product on bodies whose point and node counts are not
+/// multiples of the workgroup size: a regular box (symmetric rows, fast path), a jittered sphere
+/// (general rows), and a torus after a cut (refilled rows). Tolerance 1e-5 of the largest entry:
+/// both run the same f32 formulas in the same order (the gather sums slots in adjacency order on
+/// both), so they differ only where the shader compiler fuses multiply-adds: about 20 roundings
+/// of 6e-8 per slot force.
+#[test]
+fn stiffness_product_matches_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let cases: Vec<(&str, EfgModel<f32>)> = vec![
+        (
+            "box",
+            EfgModel::build(
+                &Shape::Cuboid { min: [0.0; 3], max: [0.13, 0.05, 0.07] },
+                Material::soft_tissue(),
+                &BuildSettings::new(0.01),
+            )
+            .unwrap(),
+        ),
+        (
+            "jittered sphere",
+            EfgModel::build(
+                &Shape::Sphere { center: [0.0; 3], radius: 0.05 },
+                Material::soft_tissue(),
+                &BuildSettings::new(0.009).jitter(0.2, 4),
+            )
+            .unwrap(),
+        ),
+    ];
+    for (name, mut model) in cases {
+        assert!(model.point_count() % 64 != 0 && model.node_count() % 64 != 0, "{name}: pick an awkward size");
+        let gpu = GpuStiffness::new(&ctx, &mut model).unwrap();
+        let err = compare(&ctx, &gpu, &model);
+        println!("{name}: {} points, {} nodes, relative error {err:.2e}", model.point_count(), model.node_count());
+        assert!(err < 1e-5, "{name}: {err:e}");
+    }
+}
+
+/// After a cut only the dirty batches are uploaded (the byte count equals the model's batched
+/// count exactly), no buffer is recreated, and the product still matches the CPU.
+#[test]
+fn cut_uploads_only_dirty_batches() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.08, minor: 0.03 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.006)).unwrap();
+    let mut gpu = GpuStiffness::new(&ctx, &mut model).unwrap();
+    let created = gpu.buffers_created();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.02), DVec3::new(0.0, 0.0, 0.02)).unwrap();
+    let r = model
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.08, 0.04, 0.0)),
+            &Pose::from_translation(DVec3::new(0.08, 0.0, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    assert!(r.points_changed > 0);
+    let expected_rows = model.upload_bytes();
+    let moved = gpu.upload(&ctx, &mut model);
+    println!("cut: {} rows changed; uploaded {moved} B (full rows {} B)", r.points_changed, expected_rows.full);
+    assert_eq!(moved as usize, expected_rows.batched);
+    assert!((moved as usize) < expected_rows.full / 4);
+    assert_eq!(gpu.buffers_created(), created);
+    assert_eq!(model.upload_bytes().batched, 0, "upload clears the dirty marks");
+    let err = compare(&ctx, &gpu, &model);
+    println!("after the cut: relative error {err:.2e}");
+    assert!(err < 1e-5, "{err:e}");
+}
