@@ -2,14 +2,15 @@
 //! whatever adapter wgpu finds (lavapipe in CI), prints why it did not run when there is none,
 //! and fails instead where `EFG_REQUIRE_GPU=1`.
 
-use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL};
+use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, SURFACE_MAP_WGSL};
 use bevy_efg::prelude::*;
 use glam::DVec3;
 
 /// Every WGSL file parses and validates with naga, on any machine.
 #[test]
 fn shaders_validate_without_a_gpu() {
-    for (name, src) in [("kp_points", KP_POINTS_WGSL), ("kp_gather", KP_GATHER_WGSL)] {
+    for (name, src) in [("kp_points", KP_POINTS_WGSL), ("kp_gather", KP_GATHER_WGSL), ("surface_map", SURFACE_MAP_WGSL)]
+    {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
             .validate(&module)
@@ -104,4 +105,42 @@ fn cut_uploads_only_dirty_batches() {
     let err = compare(&ctx, &gpu, &model);
     println!("after the cut: relative error {err:.2e}");
     assert!(err < 1e-5, "{err:e}");
+}
+
+/// The surface mapping kernel equals the CPU mapping on a 50k-triangle torus surface (25,000
+/// vertices, not a multiple of 64), before and after a cut re-maps some vertices: to 1e-6 m
+/// (f32 positions of ~0.4 m carry 2.4e-8 m of rounding; the weighted sums add a few roundings of
+/// the displacement).
+#[test]
+fn surface_mapping_matches_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.02)).unwrap();
+    let mut surface = SurfaceMapping::new(&model, TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100)).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSurface::new(&ctx, &mut surface, model.node_count()).unwrap();
+    let check = |gpu: &bevy_efg::gpu::GpuSurface, surface: &SurfaceMapping<f32>, model: &EfgModel<f32>| {
+        let u = field(model);
+        let got = gpu.positions(&ctx, &u).unwrap();
+        let mut want = Vec::new();
+        surface.positions_into(&u, &mut want);
+        got.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0f32, f32::max)
+    };
+    let before = check(&gpu, &surface, &model);
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.05), DVec3::new(0.0, 0.0, 0.05)).unwrap();
+    let r = model
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.3, 0.12, 0.0)),
+            &Pose::from_translation(DVec3::new(0.3, 0.0, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    let changed = surface.update_after_cut(&model, &r).unwrap();
+    let moved = gpu.upload(&ctx, &mut surface);
+    let after = check(&gpu, &surface, &model);
+    println!(
+        "surface: max |gpu - cpu| {before:.2e} m, after a cut ({changed} vertices re-mapped, {moved} B uploaded) {after:.2e} m"
+    );
+    assert!(changed > 0 && moved > 0);
+    assert!(before < 1e-6 && after < 1e-6);
 }

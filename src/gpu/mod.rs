@@ -19,6 +19,11 @@ use crate::model::EfgModel;
 pub const KP_POINTS_WGSL: &str = include_str!("../../shaders/kp_points.wgsl");
 /// The node gather's WGSL source.
 pub const KP_GATHER_WGSL: &str = include_str!("../../shaders/kp_gather.wgsl");
+/// The surface mapping's WGSL source.
+pub const SURFACE_MAP_WGSL: &str = include_str!("../../shaders/surface_map.wgsl");
+
+mod surface;
+pub use surface::GpuSurface;
 
 const WORKGROUP: u32 = 64;
 
@@ -139,7 +144,7 @@ pub struct GpuStiffness {
     uploaded_bytes: u64,
 }
 
-fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
+pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: bytes.max(16).next_multiple_of(4),
@@ -337,25 +342,8 @@ impl GpuStiffness {
             pass.dispatch_workgroups(self.node_count.div_ceil(WORKGROUP).max(1), 1, 1);
         }
         let bytes = (self.node_count as u64 * 12).max(16);
-        enc.copy_buffer_to_buffer(&self.out, 0, &self.readback, 0, bytes);
-        ctx.queue.submit([enc.finish()]);
-        let slice = self.readback.slice(..bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        ctx.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
-        rx.recv()
-            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?
-            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?;
-        let out: Vec<Vec3<f32>> = {
-            let view = slice.get_mapped_range();
-            bytemuck::cast_slice::<u8, [f32; 3]>(&view[..self.node_count as usize * 12]).to_vec()
-        };
-        self.readback.unmap();
-        Ok(out)
+        let raw = read_back(ctx, &self.out, &self.readback, bytes, enc)?;
+        Ok(bytemuck::cast_slice::<u8, [f32; 3]>(&raw[..self.node_count as usize * 12]).to_vec())
     }
 
     /// Buffers this set created (it never creates more after [`GpuStiffness::new`]).
@@ -367,6 +355,38 @@ impl GpuStiffness {
     pub fn uploaded_bytes(&self) -> u64 {
         self.uploaded_bytes
     }
+}
+
+/// Bind group entries 0, 1, 2, ... for `bufs`.
+pub(crate) fn entries<'a>(bufs: &[&'a wgpu::Buffer]) -> Vec<wgpu::BindGroupEntry<'a>> {
+    bufs.iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+        .collect()
+}
+
+/// Copies `bytes` of `src` to a mappable buffer and reads them back, blocking.
+pub(crate) fn read_back(
+    ctx: &GpuContext,
+    src: &wgpu::Buffer,
+    staging: &wgpu::Buffer,
+    bytes: u64,
+    mut enc: wgpu::CommandEncoder,
+) -> Result<Vec<u8>> {
+    enc.copy_buffer_to_buffer(src, 0, staging, 0, bytes);
+    ctx.queue.submit([enc.finish()]);
+    let slice = staging.slice(..bytes);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
+    rx.recv()
+        .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?
+        .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?;
+    let out = slice.get_mapped_range().to_vec();
+    staging.unmap();
+    Ok(out)
 }
 
 impl EfgModel<f32> {

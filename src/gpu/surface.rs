@@ -1,0 +1,142 @@
+//! The surface mapping on the GPU: a buffer set mirroring [`SurfaceMapping`]'s padded rows,
+//! batched uploads, and one kernel computing the deformed vertex positions.
+
+use bytemuck::{Pod, Zeroable};
+use wgpu::util::DeviceExt;
+
+use super::{GpuContext, SURFACE_MAP_WGSL, entries, read_back, storage};
+use crate::error::Result;
+use crate::math::Vec3;
+use crate::surface::SurfaceMapping;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    vertex_count: u32,
+    cap: u32,
+    _pad: [u32; 2],
+}
+
+/// The GPU copy of a render surface's mapping, and the mapping kernel.
+pub struct GpuSurface {
+    vertex_nodes: wgpu::Buffer,
+    vertex_lens: wgpu::Buffer,
+    weights: wgpu::Buffer,
+    u: wgpu::Buffer,
+    positions: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    pipeline: wgpu::ComputePipeline,
+    group: wgpu::BindGroup,
+    vertex_count: u32,
+    node_count: usize,
+    cap: usize,
+}
+
+impl GpuSurface {
+    /// Allocates the buffers for `surface` on a body of `node_count` nodes and uploads it.
+    pub fn new(ctx: &GpuContext, surface: &mut SurfaceMapping<f32>, node_count: usize) -> Result<Self> {
+        let d = &ctx.device;
+        let nv = surface.mesh().positions.len();
+        let cap = surface.vertex_nodes().capacity();
+        let b = |label: &str, bytes: usize| storage(d, label, bytes as u64);
+        let vertex_nodes = b("vertex_nodes", nv * cap * 4);
+        let vertex_lens = b("vertex_lens", nv * 4);
+        let weights = b("weights", nv * cap * 4);
+        let rest = b("surface_rest", nv * 12);
+        let u = b("surface_u", node_count * 12);
+        let positions = b("surface_positions", nv * 12);
+        let readback = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("surface_readback"),
+            size: ((nv * 12) as u64).max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let params = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("surface_params"),
+            contents: bytemuck::bytes_of(&Params { vertex_count: nv as u32, cap: cap as u32, _pad: [0; 2] }),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("surface_map"),
+            source: wgpu::ShaderSource::Wgsl(SURFACE_MAP_WGSL.into()),
+        });
+        let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("WgSurfaceMap"),
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions::default(),
+            cache: None,
+        });
+        let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("surface_map"),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries(&[&params, &vertex_nodes, &vertex_lens, &weights, &rest, &u, &positions]),
+        });
+        let rest_data: Vec<f32> = surface.mesh().positions.iter().flatten().map(|v| *v as f32).collect();
+        ctx.queue.write_buffer(&rest, 0, bytemuck::cast_slice(&rest_data));
+        let mut me = Self {
+            vertex_nodes,
+            vertex_lens,
+            weights,
+            u,
+            positions,
+            readback,
+            pipeline,
+            group,
+            vertex_count: nv as u32,
+            node_count,
+            cap,
+        };
+        me.upload(ctx, surface);
+        Ok(me)
+    }
+
+    /// Uploads the dirty batches of the mapping and clears its dirty marks; returns the bytes.
+    pub fn upload(&mut self, ctx: &GpuContext, surface: &mut SurfaceMapping<f32>) -> u64 {
+        let mut bytes = 0u64;
+        let cap = self.cap;
+        for (s, e) in surface.vertex_nodes().dirty_row_ranges() {
+            let nodes: &[u32] = &surface.vertex_nodes().data()[s * cap..e * cap];
+            ctx.queue.write_buffer(&self.vertex_nodes, (s * cap * 4) as u64, bytemuck::cast_slice(nodes));
+            ctx.queue.write_buffer(
+                &self.vertex_lens,
+                (s * 4) as u64,
+                bytemuck::cast_slice(&surface.vertex_nodes().lens()[s..e]),
+            );
+            bytes += (nodes.len() * 4 + (e - s) * 4) as u64;
+        }
+        for (s, e) in surface.weights().dirty_row_ranges() {
+            let w: &[f32] = &surface.weights().data()[s * cap..e * cap];
+            ctx.queue.write_buffer(&self.weights, (s * cap * 4) as u64, bytemuck::cast_slice(w));
+            bytes += (w.len() * 4) as u64;
+        }
+        surface.clear_dirty();
+        bytes
+    }
+
+    /// Deformed vertex positions for nodal displacements `u`, computed on the GPU and read back.
+    pub fn positions(&self, ctx: &GpuContext, u: &[Vec3<f32>]) -> Result<Vec<Vec3<f32>>> {
+        if u.len() != self.node_count {
+            return Err(crate::error::EfgError::InvalidSetting(format!(
+                "expected {} nodal values, got {}",
+                self.node_count,
+                u.len()
+            )));
+        }
+        ctx.queue.write_buffer(&self.u, 0, bytemuck::cast_slice(u));
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_map") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("surface_map"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &self.group, &[]);
+            pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
+        }
+        let bytes = (self.vertex_count as u64 * 12).max(16);
+        let raw = read_back(ctx, &self.positions, &self.readback, bytes, enc)?;
+        Ok(bytemuck::cast_slice::<u8, [f32; 3]>(&raw[..self.vertex_count as usize * 12]).to_vec())
+    }
+}
