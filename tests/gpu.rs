@@ -2,15 +2,19 @@
 //! whatever adapter wgpu finds (lavapipe in CI), prints why it did not run when there is none,
 //! and fails instead where `EFG_REQUIRE_GPU=1`.
 
-use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, SURFACE_MAP_WGSL};
+use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, PCG_WGSL, SURFACE_MAP_WGSL};
 use bevy_efg::prelude::*;
 use glam::DVec3;
 
 /// Every WGSL file parses and validates with naga, on any machine.
 #[test]
 fn shaders_validate_without_a_gpu() {
-    for (name, src) in [("kp_points", KP_POINTS_WGSL), ("kp_gather", KP_GATHER_WGSL), ("surface_map", SURFACE_MAP_WGSL)]
-    {
+    for (name, src) in [
+        ("kp_points", KP_POINTS_WGSL),
+        ("kp_gather", KP_GATHER_WGSL),
+        ("surface_map", SURFACE_MAP_WGSL),
+        ("pcg", PCG_WGSL),
+    ] {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
             .validate(&module)
@@ -143,4 +147,56 @@ fn surface_mapping_matches_cpu() {
     );
     assert!(changed > 0 && moved > 0);
     assert!(before < 1e-6 && after < 1e-6);
+}
+
+/// The whole implicit step on the GPU against the CPU f32 step, 20 PCG iterations, gravity, a
+/// torus resting on fixed nodes: after 1 step, 30 steps, and 100 steps with a cut every 10
+/// steps, the displacements agree to 2e-3 of the largest displacement. Both run the same f32
+/// formulas; they differ in the order of the dot products' sums (chunks of 256 nodes on the GPU,
+/// 2048 on the CPU) and in multiply-add fusion, which perturbs CG's scalars at ~1e-6 relative per
+/// iteration; over 100 steps of a damped, converging system that stays well below the bound.
+#[test]
+fn gpu_step_matches_cpu_step() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.08, minor: 0.03 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.007)).unwrap();
+    model.fix_nodes_where(|p| p[1] < -0.03 + 0.004);
+    let settings = SolverSettings::default().max_iterations(20).relative_tolerance(1e-4);
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    cpu.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let mut gpu_model = model.clone();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut gpu_model, settings).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.02), DVec3::new(0.0, 0.0, 0.02)).unwrap();
+    let mut u_gpu = Vec::new();
+    let mut worst: f64 = 0.0;
+    for step in 1..=100 {
+        if step > 30 && step % 10 == 1 {
+            let k = (step / 10) as f64;
+            let a = Pose::from_translation(DVec3::new(0.08, 0.05 - 0.006 * (k - 3.0), 0.0));
+            let b = Pose::from_translation(DVec3::new(0.08, 0.05 - 0.006 * (k - 2.0), 0.0));
+            cpu.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+            gpu_model.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+            gpu.upload(&ctx, &mut gpu_model);
+            gpu.sync_constraints(&ctx, &gpu_model);
+        }
+        let s_cpu = cpu.step(1.0 / 60.0).unwrap();
+        let s_gpu = gpu.step(&ctx, &gpu_model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u_gpu).unwrap();
+        let u_cpu = cpu.displacements();
+        let umax = u_cpu.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs() as f64));
+        let diff = u_cpu
+            .iter()
+            .zip(&u_gpu)
+            .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs() as f64))
+            .fold(0.0, f64::max);
+        let rel = diff / umax;
+        worst = worst.max(rel);
+        if step == 1 || step == 30 || step == 100 {
+            println!(
+                "step {step}: max |u| {umax:.3e} m, max |u_gpu - u_cpu| {diff:.3e} m ({rel:.2e}); iterations cpu {} gpu {}",
+                s_cpu.iterations, s_gpu.iterations
+            );
+        }
+        assert!(rel < 2e-3, "step {step}: {rel:e}");
+    }
+    println!("worst relative difference over 100 steps: {worst:.2e}");
 }

@@ -19,10 +19,14 @@ use crate::model::EfgModel;
 pub const KP_POINTS_WGSL: &str = include_str!("../../shaders/kp_points.wgsl");
 /// The node gather's WGSL source.
 pub const KP_GATHER_WGSL: &str = include_str!("../../shaders/kp_gather.wgsl");
+/// The PCG loop's WGSL source.
+pub const PCG_WGSL: &str = include_str!("../../shaders/pcg.wgsl");
 /// The surface mapping's WGSL source.
 pub const SURFACE_MAP_WGSL: &str = include_str!("../../shaders/surface_map.wgsl");
 
+mod step;
 mod surface;
+pub use step::{GpuSolver, GpuStepStats};
 pub use surface::GpuSurface;
 
 const WORKGROUP: u32 = 64;
@@ -99,9 +103,9 @@ impl GpuContext {
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct PointParams {
-    point_count: u32,
-    cap: u32,
-    node_count: u32,
+    pub(crate) point_count: u32,
+    pub(crate) cap: u32,
+    pub(crate) node_count: u32,
     _pad: u32,
     lambda: f32,
     mu: f32,
@@ -115,33 +119,34 @@ struct GatherParams {
     point_count: u32,
     cap: u32,
     node_count: u32,
-    node_cap: u32,
+    pub(crate) node_cap: u32,
 }
 
 /// The GPU copy of a body's padded rows and the `K p` pipelines. Buffers are created once, sized
 /// from the model, and never recreated; cuts reach them through [`GpuStiffness::upload`].
 pub struct GpuStiffness {
-    point_nodes: wgpu::Buffer,
-    point_lens: wgpu::Buffer,
-    phi: wgpu::Buffer,
-    grad: wgpu::Buffer,
-    point_info: wgpu::Buffer,
-    node_rest: wgpu::Buffer,
-    node_slots: wgpu::Buffer,
-    node_lens: wgpu::Buffer,
-    u: wgpu::Buffer,
-    out: wgpu::Buffer,
-    readback: wgpu::Buffer,
-    points_pipeline: wgpu::ComputePipeline,
-    gather_pipeline: wgpu::ComputePipeline,
-    points_group: wgpu::BindGroup,
-    gather_group: wgpu::BindGroup,
+    pub(crate) point_nodes: wgpu::Buffer,
+    pub(crate) point_lens: wgpu::Buffer,
+    pub(crate) phi: wgpu::Buffer,
+    pub(crate) grad: wgpu::Buffer,
+    pub(crate) point_info: wgpu::Buffer,
+    pub(crate) node_rest: wgpu::Buffer,
+    pub(crate) node_slots: wgpu::Buffer,
+    pub(crate) node_lens: wgpu::Buffer,
+    pub(crate) u: wgpu::Buffer,
+    pub(crate) out: wgpu::Buffer,
+    pub(crate) readback: wgpu::Buffer,
+    pub(crate) slots: wgpu::Buffer,
+    pub(crate) points_pipeline: wgpu::ComputePipeline,
+    pub(crate) gather_pipeline: wgpu::ComputePipeline,
+    pub(crate) points_group: wgpu::BindGroup,
+    pub(crate) gather_group: wgpu::BindGroup,
     point_count: u32,
     node_count: u32,
     cap: usize,
     node_cap: usize,
-    buffers_created: usize,
-    uploaded_bytes: u64,
+    pub(crate) buffers_created: usize,
+    pub(crate) uploaded_bytes: u64,
 }
 
 pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
@@ -268,6 +273,7 @@ impl GpuStiffness {
             u,
             out,
             readback,
+            slots,
             points_pipeline,
             gather_pipeline,
             points_group,

@@ -10,7 +10,7 @@
 //! (without it the scheme is a symplectic-Euler variant that neither dissipates nor is
 //! guaranteed monotone).
 
-mod kernels;
+pub(crate) mod kernels;
 
 use std::sync::Arc;
 use std::time::Instant;

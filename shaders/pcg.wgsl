@@ -1,0 +1,252 @@
+// The implicit step's PCG loop on the GPU, after the point pass of kp_points.wgsl. All node
+// vectors live in one buffer `state` (vector k of node i, axis a at (k * n + i) * 3 + a); the
+// scalars of the solve (rho, curvature, alpha, beta, residual norms, a convergence latch) and
+// the dot products' partial sums live in `scalars`. Mirrors `step_inner` and `pcg` in
+// src/solver/mod.rs. Nothing is read back inside the loop.
+
+struct Params {
+    n: u32,            // nodes
+    node_cap: u32,     // inverse adjacency row capacity
+    src: u32,          // vector the gather's mass term reads (A p: P, A x: X)
+    dst: u32,          // vector the gather writes
+    mode: u32,         // gather: 0 = A src, 1 = raw force
+    va: u32,           // dot: first vector
+    vb: u32,           // dot: second vector
+    slot: u32,         // dot: scalar slot written
+    dt: f32,
+    cm: f32,           // 1 + dt alpha_m
+    ck: f32,           // dt^2 + dt beta_k
+    lead: f32,         // ck / dt
+    alpha_m: f32,
+    tol2: f32,         // relative tolerance squared
+    gx: f32,
+    gy: f32,
+    gz: f32,
+    _pad0: f32,
+    _pad1: f32,
+    _pad2: f32,
+}
+
+const U: u32 = 0u;
+const V: u32 = 1u;
+const X: u32 = 2u;
+const R: u32 = 3u;
+const Z: u32 = 4u;
+const P: u32 = 5u;
+const AP: u32 = 6u;
+const B: u32 = 7u;
+const TMP: u32 = 8u;
+const EXT: u32 = 9u;
+const PRESC: u32 = 10u;
+const KD: u32 = 11u;
+const DINV: u32 = 12u;
+const F: u32 = 13u;
+const MASS: u32 = 14u;   // (m, m, m)
+const FIXED: u32 = 15u;  // (1, 1, 1) where fixed
+
+// scalars
+const S_RHO: u32 = 0u;
+const S_D: u32 = 1u;
+const S_ALPHA: u32 = 2u;
+const S_BETA: u32 = 3u;
+const S_RHO_NEW: u32 = 4u;
+const S_RR: u32 = 5u;
+const S_BB: u32 = 6u;
+const S_DONE: u32 = 7u;
+const S_ITERS: u32 = 8u;
+const S_BREAK: u32 = 9u;
+const S_PARTIAL: u32 = 16u;
+
+const CHUNK: u32 = 256u;
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> node_slots: array<u32>;
+@group(0) @binding(2) var<storage, read> node_lens: array<u32>;
+@group(0) @binding(3) var<storage, read> slots: array<f32>;
+@group(0) @binding(4) var<storage, read_write> state: array<f32>;
+@group(0) @binding(5) var<storage, read_write> scalars: array<f32>;
+
+fn at(k: u32, i: u32) -> u32 {
+    return (k * params.n + i) * 3u;
+}
+
+fn vget(k: u32, i: u32) -> vec3<f32> {
+    let o = at(k, i);
+    return vec3<f32>(state[o], state[o + 1u], state[o + 2u]);
+}
+
+fn vput(k: u32, i: u32, v: vec3<f32>) {
+    let o = at(k, i);
+    state[o] = v.x;
+    state[o + 1u] = v.y;
+    state[o + 2u] = v.z;
+}
+
+fn is_fixed(i: u32) -> bool {
+    return state[at(FIXED, i)] != 0.0;
+}
+
+@compute @workgroup_size(64)
+fn gather(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    var acc = vec3<f32>(0.0);
+    let base = i * params.node_cap;
+    for (var s = 0u; s < node_lens[i]; s++) {
+        let f = node_slots[base + s];
+        acc += vec3<f32>(slots[3u * f], slots[3u * f + 1u], slots[3u * f + 2u]);
+    }
+    if (params.mode == 1u) {
+        vput(params.dst, i, acc);
+    } else if (is_fixed(i)) {
+        vput(params.dst, i, vec3<f32>(0.0));
+    } else {
+        let m = params.cm * state[at(MASS, i)];
+        vput(params.dst, i, m * vget(params.src, i) - params.ck * acc);
+    }
+}
+
+@compute @workgroup_size(64)
+fn prepare(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(TMP, i, vget(U, i) + params.lead * vget(V, i));
+}
+
+@compute @workgroup_size(64)
+fn rhs(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    let m = state[at(MASS, i)];
+    if (is_fixed(i)) {
+        vput(X, i, (vget(PRESC, i) - vget(U, i)) * (1.0 / params.dt) - vget(V, i));
+        vput(B, i, vec3<f32>(0.0));
+        vput(DINV, i, vec3<f32>(0.0));
+    } else {
+        let g = vec3<f32>(params.gx, params.gy, params.gz);
+        vput(B, i, params.dt * (vget(F, i) + vget(EXT, i) + m * g - params.alpha_m * m * vget(V, i)));
+        vput(X, i, vec3<f32>(0.0));
+        vput(DINV, i, vec3<f32>(1.0) / (params.cm * m + params.ck * vget(KD, i)));
+    }
+}
+
+@compute @workgroup_size(64)
+fn init_r(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    var r = vget(B, i) - vget(AP, i);
+    if (is_fixed(i)) {
+        r = vec3<f32>(0.0);
+    }
+    let z = vget(DINV, i) * r;
+    vput(R, i, r);
+    vput(Z, i, z);
+    vput(P, i, z);
+}
+
+// Dot product, stage 1: one invocation per chunk of CHUNK nodes, summed in order.
+@compute @workgroup_size(64)
+fn dot_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    let start = c * CHUNK;
+    if (start >= params.n) {
+        return;
+    }
+    let end = min(start + CHUNK, params.n);
+    var s = 0.0;
+    for (var i = start; i < end; i++) {
+        s += dot(vget(params.va, i), vget(params.vb, i));
+    }
+    scalars[S_PARTIAL + c] = s;
+}
+
+// Dot product, stage 2: the partials in order, into scalars[slot].
+@compute @workgroup_size(1)
+fn dot_final() {
+    let chunks = (params.n + CHUNK - 1u) / CHUNK;
+    var s = 0.0;
+    for (var c = 0u; c < chunks; c++) {
+        s += scalars[S_PARTIAL + c];
+    }
+    scalars[params.slot] = s;
+}
+
+// After the first rho and rr: the latch starts open unless the residual is already small.
+@compute @workgroup_size(1)
+fn start() {
+    scalars[S_RHO] = scalars[S_RHO_NEW];
+    scalars[S_ITERS] = 0.0;
+    scalars[S_BREAK] = 0.0;
+    scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] == 0.0);
+}
+
+@compute @workgroup_size(1)
+fn alpha() {
+    let d = scalars[S_D];
+    if (scalars[S_DONE] != 0.0) {
+        scalars[S_ALPHA] = 0.0;
+    } else if (!(d > 0.0)) {
+        // p^T A p <= 0: A is not positive definite. Stop, never divide by it.
+        scalars[S_ALPHA] = 0.0;
+        scalars[S_BREAK] = 1.0;
+        scalars[S_DONE] = 1.0;
+    } else {
+        scalars[S_ALPHA] = scalars[S_RHO] / d;
+        scalars[S_ITERS] += 1.0;
+    }
+}
+
+@compute @workgroup_size(64)
+fn update_xr(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    let a = scalars[S_ALPHA];
+    vput(X, i, vget(X, i) + a * vget(P, i));
+    let r = vget(R, i) - a * vget(AP, i);
+    vput(R, i, r);
+    vput(Z, i, vget(DINV, i) * r);
+}
+
+@compute @workgroup_size(1)
+fn beta() {
+    let rho = scalars[S_RHO];
+    scalars[S_BETA] = select(0.0, scalars[S_RHO_NEW] / rho, rho != 0.0);
+    scalars[S_RHO] = scalars[S_RHO_NEW];
+    if (scalars[S_RR] <= params.tol2 * scalars[S_BB]) {
+        scalars[S_DONE] = 1.0;
+    }
+}
+
+@compute @workgroup_size(64)
+fn update_p(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(P, i, vget(Z, i) + scalars[S_BETA] * vget(P, i));
+}
+
+@compute @workgroup_size(64)
+fn finish(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    let v = vget(V, i) + vget(X, i);
+    vput(V, i, v);
+    if (is_fixed(i)) {
+        vput(U, i, vget(PRESC, i));
+    } else {
+        vput(U, i, vget(U, i) + params.dt * v);
+    }
+}

@@ -1,0 +1,450 @@
+//! The implicit step on the GPU: the same backward-Euler PCG as the CPU path (linear model),
+//! with every vector resident on the device, no readback inside the loop (a convergence latch on
+//! the GPU turns the remaining iterations of a fixed budget into no-ops), and one readback of
+//! the displacements (plus the solve's scalars) per step.
+
+use bytemuck::{Pod, Zeroable};
+use wgpu::util::DeviceExt;
+
+use super::{GpuContext, GpuStiffness, PCG_WGSL};
+use crate::error::{EfgError, Result};
+use crate::math::Vec3;
+use crate::model::EfgModel;
+use crate::solver::SolverSettings;
+
+// Vector slots of the state buffer (see shaders/pcg.wgsl).
+const U: u32 = 0;
+const V: u32 = 1;
+const X: u32 = 2;
+const R: u32 = 3;
+const Z: u32 = 4;
+const P: u32 = 5;
+const AP: u32 = 6;
+const B: u32 = 7;
+const TMP: u32 = 8;
+const EXT: u32 = 9;
+const PRESC: u32 = 10;
+const KD: u32 = 11;
+const F: u32 = 13;
+const MASS: u32 = 14;
+const FIXED: u32 = 15;
+const VECTORS: u64 = 16;
+// Scalar slots.
+const S_D: u32 = 1;
+const S_RHO_NEW: u32 = 4;
+const S_RR: u32 = 5;
+const S_BB: u32 = 6;
+const S_PARTIAL: u64 = 16;
+const CHUNK: u32 = 256;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default)]
+struct Params {
+    n: u32,
+    node_cap: u32,
+    src: u32,
+    dst: u32,
+    mode: u32,
+    va: u32,
+    vb: u32,
+    slot: u32,
+    dt: f32,
+    cm: f32,
+    ck: f32,
+    lead: f32,
+    alpha_m: f32,
+    tol2: f32,
+    gx: f32,
+    gy: f32,
+    gz: f32,
+    _pad: [f32; 3],
+}
+
+/// What one GPU step did (read back with the displacements).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GpuStepStats {
+    /// CG iterations that changed the solution (the budget's rest were no-ops).
+    pub iterations: usize,
+    /// Final `|r| / |b|`.
+    pub relative_residual: f64,
+    /// Wall time of the step, readback included (ms).
+    pub total_ms: f64,
+}
+
+struct Pass {
+    pipeline: wgpu::ComputePipeline,
+    group: wgpu::BindGroup,
+    groups: u32,
+    uniform: wgpu::Buffer,
+    /// The pass's own fields (vectors, mode, scalar slot); the step's common fields are added.
+    template: Params,
+}
+
+/// Every pass of the step, built once.
+struct Passes {
+    prepare: Pass,
+    gather_f: Pass,
+    rhs: Pass,
+    gather_ax: Pass,
+    init_r: Pass,
+    dot_rz: (Pass, Pass),
+    dot_rr: (Pass, Pass),
+    dot_bb: (Pass, Pass),
+    dot_pap: (Pass, Pass),
+    start: Pass,
+    gather_ap: Pass,
+    alpha: Pass,
+    update_xr: Pass,
+    beta: Pass,
+    update_p: Pass,
+    finish: Pass,
+}
+
+impl Passes {
+    fn all(&self) -> Vec<&Pass> {
+        vec![
+            &self.prepare,
+            &self.gather_f,
+            &self.rhs,
+            &self.gather_ax,
+            &self.init_r,
+            &self.dot_rz.0,
+            &self.dot_rz.1,
+            &self.dot_rr.0,
+            &self.dot_rr.1,
+            &self.dot_bb.0,
+            &self.dot_bb.1,
+            &self.dot_pap.0,
+            &self.dot_pap.1,
+            &self.start,
+            &self.gather_ap,
+            &self.alpha,
+            &self.update_xr,
+            &self.beta,
+            &self.update_p,
+            &self.finish,
+        ]
+    }
+}
+
+/// The GPU copy of a body's state and the pipelines of its implicit step.
+pub struct GpuSolver {
+    stiffness: GpuStiffness,
+    state: wgpu::Buffer,
+    scalars: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    passes: Option<Passes>,
+    n: u32,
+    node_cap: u32,
+    settings: SolverSettings,
+}
+
+impl GpuSolver {
+    /// Uploads `model` (rows, masses, fixed nodes, stiffness diagonal) and a zero state.
+    pub fn new(ctx: &GpuContext, model: &mut EfgModel<f32>, settings: SolverSettings) -> Result<Self> {
+        let stiffness = GpuStiffness::new(ctx, model)?;
+        let d = &ctx.device;
+        let n = model.node_count() as u32;
+        let state_bytes = VECTORS * n as u64 * 12;
+        if state_bytes > d.limits().max_storage_buffer_binding_size {
+            return Err(EfgError::NoGpu(format!(
+                "state needs {state_bytes} bytes, device allows {}",
+                d.limits().max_storage_buffer_binding_size
+            )));
+        }
+        let state = super::storage(d, "pcg_state", state_bytes);
+        let chunks = n.div_ceil(CHUNK) as u64;
+        let scalars = super::storage(d, "pcg_scalars", (S_PARTIAL + chunks) * 4);
+        let staging = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("pcg_staging"),
+            size: (n as u64 * 12).max(16) + 64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let storage_entry = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let layout = d.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("pcg"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+                storage_entry(1, true),
+                storage_entry(2, true),
+                storage_entry(3, true),
+                storage_entry(4, false),
+                storage_entry(5, false),
+            ],
+        });
+        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("pcg"),
+            source: wgpu::ShaderSource::Wgsl(PCG_WGSL.into()),
+        });
+        let node_cap = stiffness.node_cap as u32;
+        let mut me = Self { stiffness, state, scalars, staging, passes: None, n, node_cap, settings };
+        me.passes = Some(me.build_passes(ctx, &layout, &module));
+        // Masses, fixed flags, prescribed displacements, stiffness diagonal.
+        let write_vec = |me: &Self, k: u32, data: &[Vec3<f32>]| {
+            ctx.queue.write_buffer(&me.state, k as u64 * n as u64 * 12, bytemuck::cast_slice(data))
+        };
+        let zeros = vec![[0.0f32; 3]; n as usize];
+        for k in 0..VECTORS as u32 {
+            write_vec(&me, k, &zeros);
+        }
+        let mass: Vec<Vec3<f32>> = model.masses().iter().map(|&m| [m; 3]).collect();
+        write_vec(&me, MASS, &mass);
+        me.sync_constraints(ctx, model);
+        let kd = crate::solver::kernels::stiffness_diagonal(model);
+        write_vec(&me, KD, &kd);
+        Ok(me)
+    }
+
+    /// Re-uploads fixed flags and prescribed displacements (after the caller changed them).
+    pub fn sync_constraints(&mut self, ctx: &GpuContext, model: &EfgModel<f32>) {
+        let fixed: Vec<Vec3<f32>> = model.fixed().iter().map(|&f| [if f { 1.0 } else { 0.0 }; 3]).collect();
+        self.write(ctx, FIXED, &fixed);
+        self.write(ctx, PRESC, model.prescribed());
+    }
+
+    fn write(&self, ctx: &GpuContext, k: u32, data: &[Vec3<f32>]) {
+        ctx.queue.write_buffer(&self.state, k as u64 * self.n as u64 * 12, bytemuck::cast_slice(data));
+    }
+
+    /// Sets displacements and velocities on the device.
+    pub fn set_state(&mut self, ctx: &GpuContext, u: &[Vec3<f32>], v: &[Vec3<f32>]) -> Result<()> {
+        if u.len() != self.n as usize || v.len() != self.n as usize {
+            return Err(EfgError::InvalidSetting(format!("expected {} nodal values", self.n)));
+        }
+        self.write(ctx, U, u);
+        self.write(ctx, V, v);
+        Ok(())
+    }
+
+    /// Sets the external nodal forces.
+    pub fn set_external(&mut self, ctx: &GpuContext, f: &[Vec3<f32>]) {
+        self.write(ctx, EXT, f);
+    }
+
+    /// After a cut: uploads the dirty row batches and the stiffness diagonal of the nodes in
+    /// dirty adjacency batches; returns the bytes moved. Nothing is reallocated.
+    pub fn upload(&mut self, ctx: &GpuContext, model: &mut EfgModel<f32>) -> u64 {
+        let ranges = model.node_slots().dirty_row_ranges();
+        let mut bytes = 0;
+        for (s, e) in ranges {
+            let kd: Vec<Vec3<f32>> = (s..e).map(|i| crate::solver::kernels::node_diagonal(model, i)).collect();
+            ctx.queue.write_buffer(&self.state, (KD as u64 * self.n as u64 + s as u64) * 12, bytemuck::cast_slice(&kd));
+            bytes += (kd.len() * 12) as u64;
+        }
+        bytes + self.stiffness.upload(ctx, model)
+    }
+
+    fn pass(
+        &self,
+        ctx: &GpuContext,
+        layout: &wgpu::BindGroupLayout,
+        module: &wgpu::ShaderModule,
+        entry: &str,
+        template: Params,
+        groups: u32,
+    ) -> Pass {
+        let d = &ctx.device;
+        let pl = d.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(entry),
+            bind_group_layouts: &[Some(layout)],
+            immediate_size: 0,
+        });
+        let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout: Some(&pl),
+            module,
+            entry_point: Some(entry),
+            compilation_options: wgpu::PipelineCompilationOptions::default(),
+            cache: None,
+        });
+        let uniform = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(entry),
+            contents: bytemuck::bytes_of(&template),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        });
+        let s = &self.stiffness;
+        let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(entry),
+            layout,
+            entries: &super::entries(&[&uniform, &s.node_slots, &s.node_lens, &s.slots, &self.state, &self.scalars]),
+        });
+        Pass { pipeline, group, groups, uniform, template }
+    }
+
+    fn build_passes(&self, ctx: &GpuContext, layout: &wgpu::BindGroupLayout, module: &wgpu::ShaderModule) -> Passes {
+        let base = Params { n: self.n, node_cap: self.node_cap, ..Params::default() };
+        let ng = self.n.div_ceil(64).max(1);
+        let dot_groups = self.n.div_ceil(CHUNK).div_ceil(64).max(1);
+        let mk = |entry: &str, p: Params, g: u32| self.pass(ctx, layout, module, entry, p, g);
+        let dot = |va: u32, vb: u32, slot: u32| {
+            let p = Params { va, vb, slot, ..base };
+            (mk("dot_partial", p, dot_groups), mk("dot_final", p, 1))
+        };
+        Passes {
+            prepare: mk("prepare", base, ng),
+            gather_f: mk("gather", Params { mode: 1, dst: F, ..base }, ng),
+            rhs: mk("rhs", base, ng),
+            gather_ax: mk("gather", Params { mode: 0, src: X, dst: AP, ..base }, ng),
+            init_r: mk("init_r", base, ng),
+            dot_rz: dot(R, Z, S_RHO_NEW),
+            dot_rr: dot(R, R, S_RR),
+            dot_bb: dot(B, B, S_BB),
+            dot_pap: dot(P, AP, S_D),
+            start: mk("start", base, 1),
+            gather_ap: mk("gather", Params { mode: 0, src: P, dst: AP, ..base }, ng),
+            alpha: mk("alpha", base, 1),
+            update_xr: mk("update_xr", base, ng),
+            beta: mk("beta", base, 1),
+            update_p: mk("update_p", base, ng),
+            finish: mk("finish", base, ng),
+        }
+    }
+
+    /// One implicit step of `dt` on the device (linear model, `max_iterations` PCG iterations at
+    /// most, stopping early on the relative tolerance through the latch), then reads back the
+    /// displacements into `u_out`.
+    pub fn step(
+        &mut self,
+        ctx: &GpuContext,
+        model: &EfgModel<f32>,
+        dt: f64,
+        gravity: [f64; 3],
+        u_out: &mut Vec<Vec3<f32>>,
+    ) -> Result<GpuStepStats> {
+        if !(dt.is_finite() && dt > 0.0 && gravity.iter().all(|g| g.is_finite())) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}, gravity {gravity:?}")));
+        }
+        let t0 = std::time::Instant::now();
+        let mat = model.material();
+        let ck = dt * dt + dt * mat.stiffness_damping;
+        let passes = self.passes.as_ref().expect("built in new");
+        for p in passes.all() {
+            let params = Params {
+                dt: dt as f32,
+                cm: (1.0 + dt * mat.mass_damping) as f32,
+                ck: ck as f32,
+                lead: (ck / dt) as f32,
+                alpha_m: mat.mass_damping as f32,
+                tol2: (self.settings.relative_tolerance * self.settings.relative_tolerance) as f32,
+                gx: gravity[0] as f32,
+                gy: gravity[1] as f32,
+                gz: gravity[2] as f32,
+                ..p.template
+            };
+            ctx.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&params));
+        }
+        let Passes {
+            prepare,
+            gather_f,
+            rhs,
+            gather_ax,
+            init_r,
+            dot_rz,
+            dot_rr,
+            dot_bb,
+            dot_pap,
+            start,
+            gather_ap,
+            alpha,
+            update_xr,
+            beta,
+            update_p,
+            finish,
+        } = passes;
+        let s = &self.stiffness;
+        let vec_bytes = self.n as u64 * 12;
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("gpu_step") });
+        let run = |enc: &mut wgpu::CommandEncoder, passes: &[&Pass]| {
+            let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            for p in passes {
+                cp.set_pipeline(&p.pipeline);
+                cp.set_bind_group(0, &p.group, &[]);
+                cp.dispatch_workgroups(p.groups, 1, 1);
+            }
+        };
+        let points = |enc: &mut wgpu::CommandEncoder, src: u32| {
+            enc.copy_buffer_to_buffer(&self.state, src as u64 * vec_bytes, &s.u, 0, vec_bytes);
+            let mut cp =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("points"), timestamp_writes: None });
+            cp.set_pipeline(&s.points_pipeline);
+            cp.set_bind_group(0, &s.points_group, &[]);
+            cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
+        };
+        run(&mut enc, &[prepare]);
+        points(&mut enc, TMP);
+        run(&mut enc, &[gather_f, rhs]);
+        points(&mut enc, X);
+        run(&mut enc, &[gather_ax, init_r, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
+        for _ in 0..self.settings.max_iterations {
+            points(&mut enc, P);
+            run(
+                &mut enc,
+                &[
+                    gather_ap, &dot_pap.0, &dot_pap.1, alpha, update_xr, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1,
+                    beta, update_p,
+                ],
+            );
+        }
+        run(&mut enc, &[finish]);
+        // One readback: u, then the first 16 scalars.
+        enc.copy_buffer_to_buffer(&self.state, U as u64 * vec_bytes, &self.staging, 0, vec_bytes);
+        let staging_scalars = vec_bytes.next_multiple_of(4);
+        enc.copy_buffer_to_buffer(&self.scalars, 0, &self.staging, staging_scalars, 64);
+        ctx.queue.submit([enc.finish()]);
+        let slice = self.staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        ctx.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
+        rx.recv()
+            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?
+            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?;
+        let (u, sc) = {
+            let view = slice.get_mapped_range();
+            let u = bytemuck::cast_slice::<u8, [f32; 3]>(&view[..vec_bytes as usize]).to_vec();
+            let sc = bytemuck::cast_slice::<u8, f32>(&view[staging_scalars as usize..staging_scalars as usize + 64])
+                .to_vec();
+            (u, sc)
+        };
+        self.staging.unmap();
+        if sc[9] != 0.0 {
+            return Err(EfgError::NotPositiveDefinite {
+                iteration: sc[8] as usize,
+                curvature: sc[S_D as usize] as f64,
+            });
+        }
+        if !u.iter().flatten().all(|v| v.is_finite()) {
+            return Err(EfgError::Diverged);
+        }
+        *u_out = u;
+        let bb = sc[S_BB as usize] as f64;
+        let rr = sc[S_RR as usize] as f64;
+        Ok(GpuStepStats {
+            iterations: sc[8] as usize,
+            relative_residual: if bb > 0.0 { (rr / bb).sqrt() } else { rr.sqrt() },
+            total_ms: t0.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+}
