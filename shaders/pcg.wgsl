@@ -58,6 +58,9 @@ const S_BREAK: u32 = 9u;
 const S_PARTIAL: u32 = 16u;
 
 const CHUNK: u32 = 256u;
+// Squared residuals below this are round-off of underflow, not residuals (as on the CPU:
+// f32 MIN_POSITIVE / EPSILON); GPUs flush subnormals, so p^T A p would read 0 past it.
+const TINY: f32 = 1e-31;
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> node_slots: array<u32>;
@@ -185,7 +188,7 @@ fn start() {
     scalars[S_RHO] = scalars[S_RHO_NEW];
     scalars[S_ITERS] = 0.0;
     scalars[S_BREAK] = 0.0;
-    scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] == 0.0);
+    scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] <= TINY);
 }
 
 @compute @workgroup_size(1)
@@ -193,6 +196,10 @@ fn alpha() {
     let d = scalars[S_D];
     if (scalars[S_DONE] != 0.0) {
         scalars[S_ALPHA] = 0.0;
+    } else if (!(d > 0.0) && scalars[S_RR] <= 1e6 * TINY) {
+        // The residual is at the edge of underflow: converged, nothing meaningful left.
+        scalars[S_ALPHA] = 0.0;
+        scalars[S_DONE] = 1.0;
     } else if (!(d > 0.0)) {
         // p^T A p <= 0: A is not positive definite. Stop, never divide by it.
         scalars[S_ALPHA] = 0.0;
@@ -222,7 +229,7 @@ fn beta() {
     let rho = scalars[S_RHO];
     scalars[S_BETA] = select(0.0, scalars[S_RHO_NEW] / rho, rho != 0.0);
     scalars[S_RHO] = scalars[S_RHO_NEW];
-    if (scalars[S_RR] <= params.tol2 * scalars[S_BB]) {
+    if (scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] <= TINY || rho == 0.0) {
         scalars[S_DONE] = 1.0;
     }
 }
