@@ -200,3 +200,60 @@ fn gpu_step_matches_cpu_step() {
     }
     println!("worst relative difference over 100 steps: {worst:.2e}");
 }
+
+/// The corotational step on the GPU against the CPU one under large rotation: the fixed nodes of
+/// a block are turned rigidly by 60 degrees over 60 steps, dragging the body round. The GPU's
+/// polar decomposition runs in f32 (the CPU's in f64); displacements agree to 2e-3 of the
+/// largest. The linear model, run alongside on the CPU, differs by far more (its spurious strain
+/// under rotation), which shows the rotations matter here.
+#[test]
+fn gpu_corotational_step_matches_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.12, 0.03, 0.03] };
+    let mut model = EfgModel::<f32>::build(
+        &shape,
+        Material::new(2e4, 0.4, 1000.0).with_damping(2.0, 0.0),
+        &BuildSettings::new(0.0075),
+    )
+    .unwrap();
+    let fixed = model.nodes_where(|p| p[0] < 1e-6);
+    for &i in &fixed {
+        model.prescribe(i, [0.0; 3]).unwrap();
+    }
+    let settings =
+        SolverSettings::default().max_iterations(30).relative_tolerance(1e-5).elastic_model(ElasticModel::Corotational);
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    let mut linear = EfgBody::new(model.clone(), settings.elastic_model(ElasticModel::Linear)).unwrap();
+    let mut gpu_model = model.clone();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut gpu_model, settings).unwrap();
+    let mut u_gpu = Vec::new();
+    let (mut worst, mut linear_gap): (f64, f64) = (0.0, 0.0);
+    for step in 1..=60 {
+        let th = (60.0f64 * step as f64 / 60.0).to_radians();
+        let (s, c) = th.sin_cos();
+        for &i in &fixed {
+            let p = model.node_positions()[i].map(|v| v as f64);
+            let d = [c * p[0] - s * p[1] - p[0], s * p[0] + c * p[1] - p[1], 0.0];
+            cpu.model_mut().prescribe(i, d).unwrap();
+            linear.model_mut().prescribe(i, d).unwrap();
+            gpu_model.prescribe(i, d).unwrap();
+        }
+        gpu.sync_constraints(&ctx, &gpu_model);
+        cpu.step(1.0 / 60.0).unwrap();
+        linear.step(1.0 / 60.0).unwrap();
+        gpu.step(&ctx, &gpu_model, 1.0 / 60.0, [0.0; 3], &mut u_gpu).unwrap();
+        let u = cpu.displacements();
+        let umax = u.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs() as f64));
+        let gap = |w: &[[f32; 3]]| {
+            u.iter().zip(w).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs() as f64)).fold(0.0, f64::max)
+                / umax
+        };
+        worst = worst.max(gap(&u_gpu));
+        linear_gap = linear_gap.max(gap(linear.displacements()));
+        assert!(worst < 2e-3, "step {step}: {worst:e}");
+    }
+    println!(
+        "corotational, 60 degrees: GPU vs CPU worst {worst:.2e} of max |u|; linear vs corotational {linear_gap:.2e}"
+    );
+    assert!(linear_gap > 50.0 * worst.max(1e-6));
+}

@@ -102,15 +102,15 @@ impl GpuContext {
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
-struct PointParams {
+pub(crate) struct PointParams {
     pub(crate) point_count: u32,
     pub(crate) cap: u32,
     pub(crate) node_count: u32,
-    _pad: u32,
-    lambda: f32,
-    mu: f32,
-    two_h2: f32,
-    _pad2: f32,
+    pub(crate) corot: u32,
+    pub(crate) lambda: f32,
+    pub(crate) mu: f32,
+    pub(crate) two_h2: f32,
+    pub(crate) rest: f32,
 }
 
 #[repr(C)]
@@ -126,7 +126,8 @@ struct GatherParams {
 /// from the model, and never recreated; cuts reach them through [`GpuStiffness::upload`].
 pub struct GpuStiffness {
     pub(crate) point_nodes: wgpu::Buffer,
-    pub(crate) point_lens: wgpu::Buffer,
+    pub(crate) rot: wgpu::Buffer,
+    pub(crate) point_params: PointParams,
     pub(crate) phi: wgpu::Buffer,
     pub(crate) grad: wgpu::Buffer,
     pub(crate) point_info: wgpu::Buffer,
@@ -178,7 +179,7 @@ impl GpuStiffness {
         }
         let b = |label: &str, bytes: usize| storage(d, label, bytes as u64);
         let point_nodes = b("point_nodes", np * cap * 4);
-        let point_lens = b("point_lens", np * 4);
+        let rot = b("rotations", np * 36);
         let phi = b("phi", np * cap * 4);
         let grad = b("grad", np * cap * 12);
         let point_info = b("point_info", np * 32);
@@ -200,11 +201,11 @@ impl GpuStiffness {
             point_count: np as u32,
             cap: cap as u32,
             node_count: nn as u32,
-            _pad: 0,
+            corot: 0,
             lambda,
             mu,
             two_h2: (2.0 * h * h) as f32,
-            _pad2: 0.0,
+            rest: 0.0,
         };
         let gp =
             GatherParams { point_count: np as u32, cap: cap as u32, node_count: nn as u32, node_cap: node_cap as u32 };
@@ -244,17 +245,7 @@ impl GpuStiffness {
         let points_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("kp_points"),
             layout: &points_pipeline.get_bind_group_layout(0),
-            entries: &entries(&[
-                &point_params,
-                &point_nodes,
-                &point_lens,
-                &phi,
-                &grad,
-                &point_info,
-                &node_rest,
-                &u,
-                &slots,
-            ]),
+            entries: &entries(&[&point_params, &point_nodes, &rot, &phi, &grad, &point_info, &node_rest, &u, &slots]),
         });
         let gather_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("kp_gather"),
@@ -263,7 +254,8 @@ impl GpuStiffness {
         });
         let mut me = Self {
             point_nodes,
-            point_lens,
+            rot,
+            point_params: pp,
             phi,
             grad,
             point_info,
@@ -285,6 +277,8 @@ impl GpuStiffness {
             buffers_created: 14,
             uploaded_bytes: 0,
         };
+        let identity: Vec<f32> = (0..np).flat_map(|_| [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).collect();
+        ctx.queue.write_buffer(&me.rot, 0, bytemuck::cast_slice(&identity));
         let rest: Vec<f32> = model.node_positions().iter().flatten().copied().collect();
         ctx.queue.write_buffer(&me.node_rest, 0, bytemuck::cast_slice(&rest));
         me.uploaded_bytes += (rest.len() * 4) as u64;
@@ -304,8 +298,7 @@ impl GpuStiffness {
         };
         for (s, e) in model.point_nodes().dirty_row_ranges() {
             write(&self.point_nodes, s * cap * 4, bytemuck::cast_slice(&model.point_nodes().data()[s * cap..e * cap]));
-            write(&self.point_lens, s * 4, bytemuck::cast_slice(&model.point_nodes().lens()[s..e]));
-            let info: Vec<[f32; 8]> = (s..e).map(|p| model.gpu_point_info(p)).collect();
+            let info: Vec<[u32; 8]> = (s..e).map(|p| model.gpu_point_info(p)).collect();
             write(&self.point_info, s * 32, bytemuck::cast_slice(&info));
         }
         for (s, e) in model.shape_values().dirty_row_ranges() {
@@ -396,18 +389,19 @@ pub(crate) fn read_back(
 }
 
 impl EfgModel<f32> {
-    /// Point `p`'s constants as the GPU reads them: `[x, y, z, volume, k, symmetric, 0, 0]`.
-    fn gpu_point_info(&self, p: usize) -> [f32; 8] {
+    /// Point `p`'s constants as the GPU reads them, in 32-bit words:
+    /// `[x, y, z, volume, k]` as f32 bits, then `symmetric (0/1), row length, 0` as integers.
+    fn gpu_point_info(&self, p: usize) -> [u32; 8] {
         let x = self.point_pos[p];
         [
-            x[0],
-            x[1],
-            x[2],
-            self.point_volume[p],
-            self.point_stab[p],
-            if self.point_symmetric[p] { 1.0 } else { 0.0 },
-            0.0,
-            0.0,
+            x[0].to_bits(),
+            x[1].to_bits(),
+            x[2].to_bits(),
+            self.point_volume[p].to_bits(),
+            self.point_stab[p].to_bits(),
+            u32::from(self.point_symmetric[p]),
+            self.point_nodes.len(p) as u32,
+            0,
         ]
     }
 }

@@ -1,4 +1,5 @@
-//! The implicit step on the GPU: the same backward-Euler PCG as the CPU path (linear model),
+//! The implicit step on the GPU: the same backward-Euler PCG as the CPU path (linear or
+//! corotational),
 //! with every vector resident on the device, no readback inside the loop (a convergence latch on
 //! the GPU turns the remaining iterations of a fixed budget into no-ops), and one readback of
 //! the displacements (plus the solve's scalars) per step.
@@ -130,6 +131,10 @@ impl Passes {
 /// The GPU copy of a body's state and the pipelines of its implicit step.
 pub struct GpuSolver {
     stiffness: GpuStiffness,
+    /// Point pass bind groups: the stiffness product, and the force at u (rest term).
+    points_kp: wgpu::BindGroup,
+    points_force: wgpu::BindGroup,
+    rotations: Option<(wgpu::ComputePipeline, wgpu::BindGroup)>,
     state: wgpu::Buffer,
     scalars: wgpu::Buffer,
     staging: wgpu::Buffer,
@@ -196,7 +201,85 @@ impl GpuSolver {
             source: wgpu::ShaderSource::Wgsl(PCG_WGSL.into()),
         });
         let node_cap = stiffness.node_cap as u32;
-        let mut me = Self { stiffness, state, scalars, staging, passes: None, n, node_cap, settings };
+        let corot = settings.elastic_model == crate::solver::ElasticModel::Corotational;
+        let points_group = |rest: bool| {
+            let pp = super::PointParams {
+                corot: u32::from(corot),
+                rest: if rest && corot { 1.0 } else { 0.0 },
+                ..stiffness.point_params
+            };
+            let ubuf = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("point_params"),
+                contents: bytemuck::bytes_of(&pp),
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+            let s = &stiffness;
+            (
+                d.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("points"),
+                    layout: &s.points_pipeline.get_bind_group_layout(0),
+                    entries: &super::entries(&[
+                        &ubuf,
+                        &s.point_nodes,
+                        &s.rot,
+                        &s.phi,
+                        &s.grad,
+                        &s.point_info,
+                        &s.node_rest,
+                        &s.u,
+                        &s.slots,
+                    ]),
+                }),
+                ubuf,
+            )
+        };
+        let (points_kp, kp_params) = points_group(false);
+        let (points_force, _) = points_group(true);
+        let rotations = corot.then(|| {
+            let m = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("kp_points"),
+                source: wgpu::ShaderSource::Wgsl(super::KP_POINTS_WGSL.into()),
+            });
+            let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some("WgRotations"),
+                layout: None,
+                module: &m,
+                entry_point: Some("rotations"),
+                compilation_options: wgpu::PipelineCompilationOptions::default(),
+                cache: None,
+            });
+            let s = &stiffness;
+            let l = pipeline.get_bind_group_layout(0);
+            fn e(binding: u32, b: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+                wgpu::BindGroupEntry { binding, resource: b.as_entire_binding() }
+            }
+            let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("rotations"),
+                layout: &l,
+                entries: &[
+                    e(0, &kp_params),
+                    e(1, &s.point_nodes),
+                    e(2, &s.rot),
+                    e(4, &s.grad),
+                    e(5, &s.point_info),
+                    e(7, &s.u),
+                ],
+            });
+            (pipeline, group)
+        });
+        let mut me = Self {
+            stiffness,
+            points_kp,
+            points_force,
+            rotations,
+            state,
+            scalars,
+            staging,
+            passes: None,
+            n,
+            node_cap,
+            settings,
+        };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
         let write_vec = |me: &Self, k: u32, data: &[Vec3<f32>]| {
@@ -319,8 +402,8 @@ impl GpuSolver {
         }
     }
 
-    /// One implicit step of `dt` on the device (linear model, `max_iterations` PCG iterations at
-    /// most, stopping early on the relative tolerance through the latch), then reads back the
+    /// One implicit step of `dt` on the device (the settings' elastic model, `max_iterations` PCG
+    /// iterations at most, stopping early on the relative tolerance through the latch), then reads back the
     /// displacements into `u_out`.
     pub fn step(
         &mut self,
@@ -381,21 +464,30 @@ impl GpuSolver {
                 cp.dispatch_workgroups(p.groups, 1, 1);
             }
         };
-        let points = |enc: &mut wgpu::CommandEncoder, src: u32| {
+        let points = |enc: &mut wgpu::CommandEncoder, src: u32, group: &wgpu::BindGroup| {
             enc.copy_buffer_to_buffer(&self.state, src as u64 * vec_bytes, &s.u, 0, vec_bytes);
             let mut cp =
                 enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("points"), timestamp_writes: None });
             cp.set_pipeline(&s.points_pipeline);
-            cp.set_bind_group(0, &s.points_group, &[]);
+            cp.set_bind_group(0, group, &[]);
             cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
         };
+        if let Some((pipeline, group)) = &self.rotations {
+            // The corotational frames from u at the start of the step (as the CPU does).
+            enc.copy_buffer_to_buffer(&self.state, U as u64 * vec_bytes, &s.u, 0, vec_bytes);
+            let mut cp = enc
+                .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("rotations"), timestamp_writes: None });
+            cp.set_pipeline(pipeline);
+            cp.set_bind_group(0, group, &[]);
+            cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
+        }
         run(&mut enc, &[prepare]);
-        points(&mut enc, TMP);
+        points(&mut enc, TMP, &self.points_force);
         run(&mut enc, &[gather_f, rhs]);
-        points(&mut enc, X);
+        points(&mut enc, X, &self.points_kp);
         run(&mut enc, &[gather_ax, init_r, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
         for _ in 0..self.settings.max_iterations {
-            points(&mut enc, P);
+            points(&mut enc, P, &self.points_kp);
             run(
                 &mut enc,
                 &[

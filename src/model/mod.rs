@@ -16,7 +16,8 @@ use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::rows::PaddedRows;
 
-/// Bytes of one point's constants in an upload: position, volume, penalty, flags, as 8 f32.
+/// Bytes of one point's constants in an upload: position, volume, penalty, flags, row length,
+/// as 8 four-byte words.
 pub const POINT_CONSTANT_BYTES: usize = 32;
 
 /// Marks an unused slot of a `u32` padded row.
@@ -527,18 +528,18 @@ impl<T: Real> EfgModel<T> {
     }
 
     /// Bytes a batched upload of the dirty batches, and a full upload, move: the point rows
-    /// (node indices and one length array shared by the three point arrays, shape values,
-    /// gradients), the per-point constants ([`POINT_CONSTANT_BYTES`] per row: position, volume,
-    /// penalty, flags) and the inverse adjacency with its lengths. This is exactly what
+    /// (node indices, shape values, gradients), the per-point constants
+    /// ([`POINT_CONSTANT_BYTES`] per row: position, volume, penalty, flags and the row length,
+    /// which the three point arrays share) and the inverse adjacency with its lengths. This is exactly what
     /// [`crate::gpu::GpuStiffness::upload`] writes for an f32 body.
     pub fn upload_bytes(&self) -> UploadBytes {
         UploadBytes {
-            batched: self.point_nodes.dirty_upload_bytes()
+            batched: self.point_nodes.dirty_data_bytes()
                 + self.phi.dirty_data_bytes()
                 + self.grad.dirty_data_bytes()
                 + self.point_nodes.dirty_rows() * POINT_CONSTANT_BYTES
                 + self.node_slots.dirty_upload_bytes(),
-            full: self.point_nodes.full_upload_bytes()
+            full: self.point_nodes.full_data_bytes()
                 + self.phi.full_data_bytes()
                 + self.grad.full_data_bytes()
                 + self.point_nodes.rows() * POINT_CONSTANT_BYTES
