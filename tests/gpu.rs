@@ -257,3 +257,49 @@ fn gpu_corotational_step_matches_cpu() {
     );
     assert!(linear_gap > 50.0 * worst.max(1e-6));
 }
+
+/// The asynchronous path gives the same result as the blocking one (submit, poll until the
+/// readback lands, collect), a second submit before collecting is refused, and the state read
+/// back from the device lets the CPU path go on exactly where the GPU left off: one more step
+/// on either agrees to 2e-3 of the largest displacement (the parity bound above).
+#[test]
+fn async_readback_and_cpu_fallback() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.04 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.008)).unwrap();
+    model.fix_nodes_where(|p| p[1] < -0.035);
+    let settings = SolverSettings::default().max_iterations(20).relative_tolerance(1e-5);
+    let mut a = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model.clone(), settings).unwrap();
+    let mut b = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model.clone(), settings).unwrap();
+    let (mut ua, mut ub) = (Vec::new(), Vec::new());
+    for _ in 0..10 {
+        a.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut ua).unwrap();
+        b.submit_step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0]).unwrap();
+        assert!(b.submit_step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0]).is_err(), "one step in flight at a time");
+        let mut polls = 0;
+        while b.try_collect(&ctx, &mut ub).unwrap().is_none() {
+            polls += 1;
+            assert!(polls < 1_000_000, "the readback never arrived");
+            std::thread::yield_now();
+        }
+        assert_eq!(ua, ub);
+    }
+    // Fall back to the CPU with the device's state.
+    let (u, v) = b.read_state(&ctx).unwrap();
+    assert_eq!(u, ub);
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    cpu.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    cpu.set_displacements(&u).unwrap();
+    cpu.set_velocities(&v).unwrap();
+    cpu.step(1.0 / 60.0).unwrap();
+    b.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut ub).unwrap();
+    let umax = ub.iter().flatten().fold(0.0f32, |m, x| m.max(x.abs()));
+    let diff = cpu
+        .displacements()
+        .iter()
+        .zip(&ub)
+        .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+        .fold(0.0f32, f32::max);
+    println!("fallback: one more step, CPU vs GPU {:.2e} of max |u|", diff / umax);
+    assert!(diff <= 2e-3 * umax);
+}

@@ -72,6 +72,11 @@ pub struct GpuStepStats {
     pub total_ms: f64,
 }
 
+struct Pending {
+    done: std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>,
+    started: std::time::Instant,
+}
+
 struct Pass {
     pipeline: wgpu::ComputePipeline,
     group: wgpu::BindGroup,
@@ -138,6 +143,8 @@ pub struct GpuSolver {
     state: wgpu::Buffer,
     scalars: wgpu::Buffer,
     staging: wgpu::Buffer,
+    /// A submitted step whose readback has not been collected yet.
+    pending: Option<Pending>,
     passes: Option<Passes>,
     n: u32,
     node_cap: u32,
@@ -275,6 +282,7 @@ impl GpuSolver {
             state,
             scalars,
             staging,
+            pending: None,
             passes: None,
             n,
             node_cap,
@@ -403,8 +411,9 @@ impl GpuSolver {
     }
 
     /// One implicit step of `dt` on the device (the settings' elastic model, `max_iterations` PCG
-    /// iterations at most, stopping early on the relative tolerance through the latch), then reads back the
-    /// displacements into `u_out`.
+    /// iterations at most, stopping early on the relative tolerance through the latch), then reads
+    /// back the displacements into `u_out`, blocking. [`GpuSolver::submit_step`] and
+    /// [`GpuSolver::try_collect`] do the same without blocking.
     pub fn step(
         &mut self,
         ctx: &GpuContext,
@@ -413,6 +422,23 @@ impl GpuSolver {
         gravity: [f64; 3],
         u_out: &mut Vec<Vec3<f32>>,
     ) -> Result<GpuStepStats> {
+        self.submit_step(ctx, model, dt, gravity)?;
+        ctx.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
+        match self.try_collect(ctx, u_out)? {
+            Some(stats) => Ok(stats),
+            None => Err(EfgError::NoGpu("the readback did not complete after waiting for the device".into())),
+        }
+    }
+
+    /// Encodes and submits one step and starts the asynchronous readback of the displacements;
+    /// returns at once. Collect it with [`GpuSolver::try_collect`] (a frame later, typically).
+    /// A step submitted while another is uncollected is refused.
+    pub fn submit_step(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
+        if self.pending.is_some() {
+            return Err(EfgError::InvalidSetting("the previous GPU step has not been collected".into()));
+        }
         if !(dt.is_finite() && dt > 0.0 && gravity.iter().all(|g| g.is_finite())) {
             return Err(EfgError::NonFiniteInput(format!("time step {dt}, gravity {gravity:?}")));
         }
@@ -502,19 +528,40 @@ impl GpuSolver {
         let staging_scalars = vec_bytes.next_multiple_of(4);
         enc.copy_buffer_to_buffer(&self.scalars, 0, &self.staging, staging_scalars, 64);
         ctx.queue.submit([enc.finish()]);
-        let slice = self.staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
+        self.staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        ctx.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
-        rx.recv()
-            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?
-            .map_err(|e| EfgError::NoGpu(format!("readback: {e}")))?;
+        self.pending = Some(Pending { done: rx, started: t0 });
+        Ok(())
+    }
+
+    /// The submitted step's result if its readback has arrived (`Ok(None)` if not yet): polls the
+    /// device without blocking, copies the displacements into `u_out` and returns the solve's
+    /// figures. Reports a CG breakdown or non-finite state as an error.
+    pub fn try_collect(&mut self, ctx: &GpuContext, u_out: &mut Vec<Vec3<f32>>) -> Result<Option<GpuStepStats>> {
+        let Some(pending) = &self.pending else {
+            return Err(EfgError::InvalidSetting("no GPU step was submitted".into()));
+        };
+        ctx.device.poll(wgpu::PollType::Poll).map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
+        match pending.done.try_recv() {
+            Err(std::sync::mpsc::TryRecvError::Empty) => return Ok(None),
+            Err(e) => {
+                self.pending = None;
+                return Err(EfgError::NoGpu(format!("readback: {e}")));
+            }
+            Ok(Err(e)) => {
+                self.pending = None;
+                return Err(EfgError::NoGpu(format!("readback: {e}")));
+            }
+            Ok(Ok(())) => {}
+        }
+        let started = pending.started;
+        self.pending = None;
+        let vec_bytes = self.n as u64 * 12;
+        let staging_scalars = vec_bytes.next_multiple_of(4);
         let (u, sc) = {
-            let view = slice.get_mapped_range();
+            let view = self.staging.slice(..).get_mapped_range();
             let u = bytemuck::cast_slice::<u8, [f32; 3]>(&view[..vec_bytes as usize]).to_vec();
             let sc = bytemuck::cast_slice::<u8, f32>(&view[staging_scalars as usize..staging_scalars as usize + 64])
                 .to_vec();
@@ -533,10 +580,29 @@ impl GpuSolver {
         *u_out = u;
         let bb = sc[S_BB as usize] as f64;
         let rr = sc[S_RR as usize] as f64;
-        Ok(GpuStepStats {
+        Ok(Some(GpuStepStats {
             iterations: sc[8] as usize,
             relative_residual: if bb > 0.0 { (rr / bb).sqrt() } else { rr.sqrt() },
-            total_ms: t0.elapsed().as_secs_f64() * 1e3,
-        })
+            total_ms: started.elapsed().as_secs_f64() * 1e3,
+        }))
+    }
+
+    /// Displacements and velocities as they are on the device, read back blocking: what a caller
+    /// hands to [`crate::EfgBody::set_displacements`] / [`crate::EfgBody::set_velocities`] to go on
+    /// on the CPU with the state intact.
+    pub fn read_state(&self, ctx: &GpuContext) -> Result<(Vec<Vec3<f32>>, Vec<Vec3<f32>>)> {
+        let bytes = self.n as u64 * 12;
+        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("state_readback"),
+            size: (2 * bytes).max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        // U and V are vectors 0 and 1: contiguous at the start of the state buffer.
+        let enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("state_readback") });
+        let raw = super::read_back(ctx, &self.state, &staging, 2 * bytes, enc)?;
+        let all = bytemuck::cast_slice::<u8, [f32; 3]>(&raw);
+        let n = self.n as usize;
+        Ok((all[..n].to_vec(), all[n..2 * n].to_vec()))
     }
 }
