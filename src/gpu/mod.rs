@@ -26,7 +26,7 @@ pub const SURFACE_MAP_WGSL: &str = include_str!("../../shaders/surface_map.wgsl"
 
 mod step;
 mod surface;
-pub use step::{GpuSolver, GpuStepStats};
+pub use step::{GpuSolver, GpuStepStats, NodalField};
 pub use surface::GpuSurface;
 
 const WORKGROUP: u32 = 64;

@@ -61,6 +61,9 @@ struct Params {
     _pad: [f32; 3],
 }
 
+/// One 3-vector per node (displacements, velocities), f32.
+pub type NodalField = Vec<Vec3<f32>>;
+
 /// What one GPU step did (read back with the displacements).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct GpuStepStats {
@@ -590,7 +593,7 @@ impl GpuSolver {
     /// Displacements and velocities as they are on the device, read back blocking: what a caller
     /// hands to [`crate::EfgBody::set_displacements`] / [`crate::EfgBody::set_velocities`] to go on
     /// on the CPU with the state intact.
-    pub fn read_state(&self, ctx: &GpuContext) -> Result<(Vec<Vec3<f32>>, Vec<Vec3<f32>>)> {
+    pub fn read_state(&self, ctx: &GpuContext) -> Result<(NodalField, NodalField)> {
         let bytes = self.n as u64 * 12;
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("state_readback"),
