@@ -303,3 +303,20 @@ fn async_readback_and_cpu_fallback() {
     println!("fallback: one more step, CPU vs GPU {:.2e} of max |u|", diff / umax);
     assert!(diff <= 2e-3 * umax);
 }
+
+/// A body larger than the device's buffer limits is a clear `NoGpu` error at set-up (the caller
+/// keeps the CPU path), not a crash: a device capped at 256 KiB per storage binding refuses a
+/// 20k-cell torus, and the CPU body built from the same model still steps.
+#[test]
+fn body_too_large_for_the_device_is_refused() {
+    let Some(_) = GpuContext::for_tests() else { return };
+    let ctx = GpuContext::headless_with_limits(Some(256 << 10)).unwrap();
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.0145)).unwrap();
+    let r = GpuStiffness::new(&ctx, &mut model);
+    assert!(matches!(r, Err(EfgError::NoGpu(_))), "{:?}", r.err());
+    let r = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, SolverSettings::default());
+    assert!(matches!(r, Err(EfgError::NoGpu(_))));
+    let mut cpu = EfgBody::new(model, SolverSettings::default().max_iterations(5)).unwrap();
+    assert!(cpu.step(1.0 / 60.0).is_ok());
+}

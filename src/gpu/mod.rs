@@ -47,9 +47,28 @@ pub struct GpuContext {
 }
 
 impl GpuContext {
+    /// A context on a device the caller owns (Bevy's `RenderDevice` and `RenderQueue` wrap
+    /// these), so the kernels run beside the renderer's work. Refused if the device offers fewer
+    /// than 8 storage buffers per shader stage.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, adapter: wgpu::AdapterInfo) -> Result<Self> {
+        if device.limits().max_storage_buffers_per_shader_stage < 8 {
+            return Err(EfgError::NoGpu(format!(
+                "device {} offers fewer than 8 storage buffers per stage",
+                adapter.name
+            )));
+        }
+        Ok(Self { device, queue, adapter })
+    }
+
     /// A headless device on whatever adapter wgpu finds (a software one too). No adapter, or one
     /// below the default limits (8 storage buffers per stage), is an [`EfgError::NoGpu`].
     pub fn headless() -> Result<Self> {
+        Self::headless_with_limits(None)
+    }
+
+    /// [`GpuContext::headless`] with a cap on the storage-buffer binding size (tests of the
+    /// too-large-body path, or budgeting device memory).
+    pub fn headless_with_limits(max_storage_binding: Option<u64>) -> Result<Self> {
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
@@ -65,20 +84,22 @@ impl GpuContext {
                 info.name, limits.max_storage_buffers_per_shader_stage
             )));
         }
-        let (device, queue) = pollster::block_on(
-            adapter.request_device(&wgpu::DeviceDescriptor {
-                label: Some("bevy_efg"),
-                required_features: wgpu::Features::empty(),
-                required_limits: wgpu::Limits {
-                    max_storage_buffers_per_shader_stage: 8,
-                    ..wgpu::Limits::downlevel_defaults()
-                }
-                .using_resolution(limits.clone()),
-                experimental_features: wgpu::ExperimentalFeatures::disabled(),
-                memory_hints: wgpu::MemoryHints::Performance,
-                trace: wgpu::Trace::Off,
-            }),
-        )
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("bevy_efg"),
+            required_features: wgpu::Features::empty(),
+            required_limits: {
+                let mut l =
+                    wgpu::Limits { max_storage_buffers_per_shader_stage: 8, ..wgpu::Limits::downlevel_defaults() }
+                        .using_resolution(limits.clone());
+                l.max_storage_buffer_binding_size = max_storage_binding
+                    .unwrap_or(limits.max_storage_buffer_binding_size)
+                    .min(limits.max_storage_buffer_binding_size);
+                l
+            },
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
         .map_err(|e| EfgError::NoGpu(format!("device request failed on {}: {e}", info.name)))?;
         Ok(Self { device, queue, adapter: info })
     }

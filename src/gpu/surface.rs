@@ -115,6 +115,13 @@ impl GpuSurface {
         bytes
     }
 
+    /// The buffer the mapping kernel writes the deformed positions into (3 f32 per vertex, in
+    /// the numbering of [`SurfaceMapping::mesh`]): a renderer can read its vertices from it
+    /// without a round trip through the CPU.
+    pub fn positions_buffer(&self) -> &wgpu::Buffer {
+        &self.positions
+    }
+
     /// Deformed vertex positions for nodal displacements `u`, computed on the GPU and read back.
     pub fn positions(&self, ctx: &GpuContext, u: &[Vec3<f32>]) -> Result<Vec<Vec3<f32>>> {
         if u.len() != self.node_count {
