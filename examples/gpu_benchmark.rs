@@ -54,9 +54,13 @@ fn main() {
     );
     let _ = writeln!(
         md,
-        "| cells | K p GPU (ms) | K p CPU f32 2T (ms) | GPU / CPU | cut upload batched (B) | full (B) | batched (ms) | full (ms) |"
+        "Step: the implicit step at 1/60 s with exactly 20 PCG iterations (tolerance 0) on the torus resting on its lowest nodes under gravity, the whole PCG loop on the device, one readback of the displacements per step (included in the GPU time); medians of 10 steps after 2 warm-up steps.\n"
     );
-    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(
+        md,
+        "| cells | step GPU (ms) | step CPU f32 2T (ms) | step GPU / CPU | K p GPU (ms) | K p CPU f32 2T (ms) | K p GPU / CPU | cut upload batched (B) | full (B) | batched (ms) | full (ms) |"
+    );
+    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for &h in sizes {
         let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
         let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
@@ -120,14 +124,15 @@ fn main() {
         );
         let _ = writeln!(
             md,
-            "| {cells} | {g:.3} | {c:.3} | {:.2} | {batched} | {} | {tb:.2} | {tf:.2} |",
+            "| {cells} | {stg:.2} | {stc:.2} | {:.2} | {g:.3} | {c:.3} | {:.2} | {batched} | {} | {tb:.2} | {tf:.2} |",
+            stg / stc,
             g / c,
             sizes_now.full
         );
     }
     let _ = writeln!(
         md,
-        "\nThe full-upload time includes creating the buffers and pipelines (what a non-batched implementation that reallocates would pay); the batched time includes one `K p` to wait for the queue. The whole-PCG-on-GPU step, and its time against the CPU step, come with the rest of the GPU issue."
+        "\nThe full-upload time includes creating the buffers and pipelines (what a non-batched implementation that reallocates would pay); the batched time includes one `K p` to wait for the queue. Not measured yet: the dispatch and readback overhead apart from compute, and any real GPU (none was lent to this task)."
     );
     if !std::env::args().any(|a| a == "--no-write") {
         match std::fs::create_dir_all("docs").and_then(|_| std::fs::write("docs/GPU_BENCHMARK.md", md)) {
