@@ -2,7 +2,9 @@
 //! whatever adapter wgpu finds (lavapipe in CI), prints why it did not run when there is none,
 //! and fails instead where `EFG_REQUIRE_GPU=1`.
 
-use bevy_efg::gpu::{GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, PCG_WGSL, SURFACE_MAP_WGSL};
+use bevy_efg::gpu::{
+    GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, PCG_WGSL, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL,
+};
 use bevy_efg::prelude::*;
 use glam::DVec3;
 
@@ -14,6 +16,7 @@ fn shaders_validate_without_a_gpu() {
         ("kp_gather", KP_GATHER_WGSL),
         ("surface_map", SURFACE_MAP_WGSL),
         ("pcg", PCG_WGSL),
+        ("surface_normals", SURFACE_NORMALS_WGSL),
     ] {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
@@ -319,4 +322,23 @@ fn body_too_large_for_the_device_is_refused() {
     assert!(matches!(r, Err(EfgError::NoGpu(_))));
     let mut cpu = EfgBody::new(model, SolverSettings::default().max_iterations(5)).unwrap();
     assert!(cpu.step(1.0 / 60.0).is_ok());
+}
+
+/// Vertex normals on the GPU equal the CPU's (area-weighted, unit) on the deformed 50k-triangle
+/// torus surface, to 5e-5 per component: both sum the same cross products, the CPU in f64 over
+/// f32 positions, the GPU in f32; edges of ~1 cm at ~0.4 m from the origin carry a relative
+/// rounding of ~2e-6, which a unit normal sees amplified a few times at most.
+#[test]
+fn surface_normals_match_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.02)).unwrap();
+    let mut surface = SurfaceMapping::new(&model, TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100)).unwrap();
+    let gpu = bevy_efg::gpu::GpuSurface::new(&ctx, &mut surface, model.node_count()).unwrap();
+    let u = field(&model);
+    let (x, n) = gpu.positions_and_normals(&ctx, &u).unwrap();
+    let want = surface.normals(&x);
+    let worst = n.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0f32, f32::max);
+    println!("normals: max |gpu - cpu| {worst:.2e}");
+    assert!(worst < 5e-5, "{worst:e}");
 }

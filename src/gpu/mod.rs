@@ -23,6 +23,8 @@ pub const KP_GATHER_WGSL: &str = include_str!("../../shaders/kp_gather.wgsl");
 pub const PCG_WGSL: &str = include_str!("../../shaders/pcg.wgsl");
 /// The surface mapping's WGSL source.
 pub const SURFACE_MAP_WGSL: &str = include_str!("../../shaders/surface_map.wgsl");
+/// The surface normals' WGSL source.
+pub const SURFACE_NORMALS_WGSL: &str = include_str!("../../shaders/surface_normals.wgsl");
 
 mod step;
 mod surface;

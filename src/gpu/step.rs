@@ -61,7 +61,7 @@ struct Params {
     _pad: [f32; 3],
 }
 
-/// One 3-vector per node (displacements, velocities), f32.
+/// One 3-vector per node or vertex (displacements, velocities, positions, normals), f32.
 pub type NodalField = Vec<Vec3<f32>>;
 
 /// What one GPU step did (read back with the displacements).

@@ -4,7 +4,7 @@
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
 
-use super::{GpuContext, SURFACE_MAP_WGSL, entries, read_back, storage};
+use super::{GpuContext, NodalField, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, entries, read_back, storage};
 use crate::error::Result;
 use crate::math::Vec3;
 use crate::surface::SurfaceMapping;
@@ -27,6 +27,9 @@ pub struct GpuSurface {
     readback: wgpu::Buffer,
     pipeline: wgpu::ComputePipeline,
     group: wgpu::BindGroup,
+    normals: wgpu::Buffer,
+    normals_pipeline: wgpu::ComputePipeline,
+    normals_group: wgpu::BindGroup,
     vertex_count: u32,
     node_count: usize,
     cap: usize,
@@ -73,6 +76,51 @@ impl GpuSurface {
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries(&[&params, &vertex_nodes, &vertex_lens, &weights, &rest, &u, &positions]),
         });
+        // Normals: vertex -> triangle adjacency as padded rows (capacity = the largest valence),
+        // fixed for the mesh's life (cuts re-map vertices; they do not change the triangles).
+        let mesh = surface.mesh();
+        let mut valence = vec![0usize; nv];
+        for t in &mesh.triangles {
+            for &i in t {
+                valence[i as usize] += 1;
+            }
+        }
+        let tcap = valence.iter().copied().max().unwrap_or(1).max(1);
+        let mut vertex_tris = crate::rows::PaddedRows::new(nv, tcap, 64, u32::MAX)?;
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            for &i in tri {
+                vertex_tris.push(i as usize, t as u32)?;
+            }
+        }
+        let vt = b("vertex_tris", nv * tcap * 4);
+        let vt_lens = b("vertex_tri_lens", nv * 4);
+        let tris = b("triangles", mesh.triangles.len() * 12);
+        let normals = b("surface_normals", nv * 12);
+        ctx.queue.write_buffer(&vt, 0, bytemuck::cast_slice(vertex_tris.data()));
+        ctx.queue.write_buffer(&vt_lens, 0, bytemuck::cast_slice(vertex_tris.lens()));
+        ctx.queue.write_buffer(&tris, 0, bytemuck::cast_slice(&mesh.triangles));
+        let nparams = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("normal_params"),
+            contents: bytemuck::bytes_of(&Params { vertex_count: nv as u32, cap: tcap as u32, _pad: [0; 2] }),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let nmodule = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("surface_normals"),
+            source: wgpu::ShaderSource::Wgsl(SURFACE_NORMALS_WGSL.into()),
+        });
+        let normals_pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("WgSurfaceNormals"),
+            layout: None,
+            module: &nmodule,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions::default(),
+            cache: None,
+        });
+        let normals_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("surface_normals"),
+            layout: &normals_pipeline.get_bind_group_layout(0),
+            entries: &entries(&[&nparams, &vt, &vt_lens, &tris, &positions, &normals]),
+        });
         let rest_data: Vec<f32> = surface.mesh().positions.iter().flatten().map(|v| *v as f32).collect();
         ctx.queue.write_buffer(&rest, 0, bytemuck::cast_slice(&rest_data));
         let mut me = Self {
@@ -84,6 +132,9 @@ impl GpuSurface {
             readback,
             pipeline,
             group,
+            normals,
+            normals_pipeline,
+            normals_group,
             vertex_count: nv as u32,
             node_count,
             cap,
@@ -120,6 +171,31 @@ impl GpuSurface {
     /// without a round trip through the CPU.
     pub fn positions_buffer(&self) -> &wgpu::Buffer {
         &self.positions
+    }
+
+    /// The buffer the normals kernel writes (3 f32 per vertex), for a renderer.
+    pub fn normals_buffer(&self) -> &wgpu::Buffer {
+        &self.normals
+    }
+
+    /// Positions and unit vertex normals for nodal displacements `u`, both computed on the GPU,
+    /// read back (normals) together with the positions.
+    pub fn positions_and_normals(&self, ctx: &GpuContext, u: &[Vec3<f32>]) -> Result<(NodalField, NodalField)> {
+        let x = self.positions(ctx, u)?;
+        let mut enc =
+            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_normals") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("surface_normals"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&self.normals_pipeline);
+            pass.set_bind_group(0, &self.normals_group, &[]);
+            pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
+        }
+        let bytes = (self.vertex_count as u64 * 12).max(16);
+        let raw = read_back(ctx, &self.normals, &self.readback, bytes, enc)?;
+        Ok((x, bytemuck::cast_slice::<u8, [f32; 3]>(&raw[..self.vertex_count as usize * 12]).to_vec()))
     }
 
     /// Deformed vertex positions for nodal displacements `u`, computed on the GPU and read back.
