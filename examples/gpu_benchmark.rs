@@ -61,6 +61,7 @@ fn main() {
         "| cells | step GPU (ms) | step CPU f32 2T (ms) | step GPU / CPU | K p GPU (ms) | K p CPU f32 2T (ms) | K p GPU / CPU | cut upload batched (B) | full (B) | batched (ms) | full (ms) |"
     );
     let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let mut overhead = Vec::new();
     for &h in sizes {
         let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
         let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
@@ -97,6 +98,26 @@ fn main() {
             }
         }
         let (stg, stc) = (median(sg), median(sc));
+        // Overhead: the same step with a budget of 1 iteration, and the state readback alone.
+        let mut one = GpuSolver::new(&ctx, &mut step_model.clone(), settings.max_iterations(1)).expect("gpu solver");
+        let mut t1 = Vec::new();
+        for k in 0..12 {
+            let a = one.step(&ctx, &step_model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).expect("gpu step");
+            if k >= 2 {
+                t1.push(a.total_ms);
+            }
+        }
+        let t1 = median(t1);
+        let per_iteration = (stg - t1) / 19.0;
+        let fixed = t1 - per_iteration;
+        let mut tr = Vec::new();
+        for _ in 0..10 {
+            let t = Instant::now();
+            let _ = one.read_state(&ctx).expect("readback");
+            tr.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let readback = median(tr);
+        overhead.push((cells, fixed, per_iteration, readback));
         // A small cut, then the batched upload; then a full upload of the same arrays.
         let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, 0.01)).expect("blade");
         model
@@ -132,8 +153,19 @@ fn main() {
     }
     let _ = writeln!(
         md,
-        "\nThe full-upload time includes creating the buffers and pipelines (what a non-batched implementation that reallocates would pay); the batched time includes one `K p` to wait for the queue. Not measured yet: the dispatch and readback overhead apart from compute, and any real GPU (none was lent to this task)."
+        "\nThe full-upload time includes creating the buffers and pipelines (what a non-batched implementation that reallocates would pay); the batched time includes one `K p` to wait for the queue.\n"
     );
+    let _ = writeln!(
+        md,
+        "Per-frame overhead of the GPU step, from the same run: the step with a budget of 1 iteration against 20 gives the cost of one PCG iteration and the fixed cost of a step (right-hand side, two `K p`, dispatch of ~15 passes, submit and the one readback); the state readback (u and v) is timed alone.\n"
+    );
+    let _ = writeln!(md, "| cells | fixed per step (ms) | per PCG iteration (ms) | state readback (ms) |");
+    let _ = writeln!(md, "|---:|---:|---:|---:|");
+    for (cells, fixed, per, rb) in &overhead {
+        let _ = writeln!(md, "| {cells} | {fixed:.2} | {per:.3} | {rb:.3} |");
+        println!("{cells:>6} cells: fixed {fixed:.2} ms per step, {per:.3} ms per iteration, readback {rb:.3} ms");
+    }
+    let _ = writeln!(md, "\nNot measured: any real GPU (none was lent to this task).");
     if !std::env::args().any(|a| a == "--no-write") {
         match std::fs::create_dir_all("docs").and_then(|_| std::fs::write("docs/GPU_BENCHMARK.md", md)) {
             Ok(()) => println!("wrote docs/GPU_BENCHMARK.md"),

@@ -342,3 +342,22 @@ fn surface_normals_match_cpu() {
     println!("normals: max |gpu - cpu| {worst:.2e}");
     assert!(worst < 5e-5, "{worst:e}");
 }
+
+/// A lost device (destroyed under the solver) is an error from the step, not a panic or a hang,
+/// and the CPU path can take over from the last state the GPU returned.
+#[test]
+fn lost_device_is_an_error() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.04 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, SolverSettings::default()).unwrap();
+    let mut u = Vec::new();
+    gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+    ctx.device.destroy();
+    let r = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u);
+    println!("after destroy: {r:?}");
+    assert!(matches!(r, Err(EfgError::NoGpu(_))), "{r:?}");
+    let mut cpu = EfgBody::new(model, SolverSettings::default()).unwrap();
+    cpu.set_displacements(&u).unwrap();
+    assert!(cpu.step(1.0 / 60.0).is_ok());
+}
