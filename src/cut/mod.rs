@@ -449,35 +449,6 @@ impl<T: Real> EfgModel<T> {
         (None, self.support, true)
     }
 
-    /// Nodes within `radius` of `x` (any distance from the point's own support), ascending.
-    pub(crate) fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
-        let g = &self.grid;
-        let h = g.cell_size;
-        let mut out = Vec::new();
-        let mut lo = [0usize; 3];
-        let mut hi = [0usize; 3];
-        for k in 0..3 {
-            lo[k] = ((x[k] - radius - g.origin[k]) / h).floor().max(0.0) as usize;
-            hi[k] = (((x[k] + radius - g.origin[k]) / h).ceil().max(0.0) as usize).min(g.dims[k]);
-        }
-        for k in lo[2]..=hi[2] {
-            for j in lo[1]..=hi[1] {
-                for i in lo[0]..=hi[0] {
-                    let n = self.vertex_node[g.vertex_index(i, j, k)];
-                    if n == NO_INDEX {
-                        continue;
-                    }
-                    let p = cast3::<T, f64>(self.node_rest[n as usize]);
-                    if (0..3).map(|a| (p[a] - x[a]).powi(2)).sum::<f64>() < radius * radius {
-                        out.push(n);
-                    }
-                }
-            }
-        }
-        out.sort_unstable();
-        out
-    }
-
     /// Replaces point `p`'s row (nodes, values, gradients, inverse adjacency, penalty) in place.
     /// An empty `nodes` deactivates the point (its volume no longer counts).
     fn rewrite_row(&mut self, p: usize, nodes: &[u32], support: f64) -> Result<()> {

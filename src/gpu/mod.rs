@@ -232,33 +232,10 @@ impl GpuStiffness {
         };
         let gp =
             GatherParams { point_count: np as u32, cap: cap as u32, node_count: nn as u32, node_cap: node_cap as u32 };
-        let uniform = |label: &str, bytes: &[u8]| {
-            d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytes,
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
-        };
-        let point_params = uniform("point_params", bytemuck::bytes_of(&pp));
-        let gather_params = uniform("gather_params", bytemuck::bytes_of(&gp));
-        let module = |label: &str, src: &str| {
-            d.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(src.into()),
-            })
-        };
-        let pipeline = |label: &str, m: &wgpu::ShaderModule| {
-            d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: m,
-                entry_point: Some("main"),
-                compilation_options: wgpu::PipelineCompilationOptions::default(),
-                cache: None,
-            })
-        };
-        let points_pipeline = pipeline("WgKpPoints", &module("kp_points", KP_POINTS_WGSL));
-        let gather_pipeline = pipeline("WgKpGather", &module("kp_gather", KP_GATHER_WGSL));
+        let point_params = uniform(d, "point_params", &pp, false);
+        let gather_params = uniform(d, "gather_params", &gp, false);
+        let points_pipeline = compute_pipeline(d, "WgKpPoints", KP_POINTS_WGSL, "main", None);
+        let gather_pipeline = compute_pipeline(d, "WgKpGather", KP_GATHER_WGSL, "main", None);
         fn entries<'a>(bufs: &[&'a wgpu::Buffer]) -> Vec<wgpu::BindGroupEntry<'a>> {
             bufs.iter()
                 .enumerate()
@@ -377,6 +354,40 @@ impl GpuStiffness {
     pub fn uploaded_bytes(&self) -> u64 {
         self.uploaded_bytes
     }
+}
+
+/// A compute pipeline for entry point `entry` of the WGSL `src`, with the given layout or one
+/// derived from the shader.
+pub(crate) fn compute_pipeline(
+    d: &wgpu::Device,
+    label: &str,
+    src: &str,
+    entry: &str,
+    layout: Option<&wgpu::PipelineLayout>,
+) -> wgpu::ComputePipeline {
+    let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(label),
+        source: wgpu::ShaderSource::Wgsl(src.into()),
+    });
+    d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(label),
+        layout,
+        module: &module,
+        entry_point: Some(entry),
+        compilation_options: wgpu::PipelineCompilationOptions::default(),
+        cache: None,
+    })
+}
+
+/// A uniform buffer holding `value` (rewritable when `writable`).
+pub(crate) fn uniform<P: Pod>(d: &wgpu::Device, label: &str, value: &P, writable: bool) -> wgpu::Buffer {
+    let usage =
+        if writable { wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST } else { wgpu::BufferUsages::UNIFORM };
+    d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: bytemuck::bytes_of(value),
+        usage,
+    })
 }
 
 /// Bind group entries 0, 1, 2, ... for `bufs`.

@@ -246,18 +246,7 @@ impl GpuSolver {
         let (points_kp, kp_params) = points_group(false);
         let (points_force, _) = points_group(true);
         let rotations = corot.then(|| {
-            let m = d.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("kp_points"),
-                source: wgpu::ShaderSource::Wgsl(super::KP_POINTS_WGSL.into()),
-            });
-            let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some("WgRotations"),
-                layout: None,
-                module: &m,
-                entry_point: Some("rotations"),
-                compilation_options: wgpu::PipelineCompilationOptions::default(),
-                cache: None,
-            });
+            let pipeline = super::compute_pipeline(d, "WgRotations", super::KP_POINTS_WGSL, "rotations", None);
             let s = &stiffness;
             let l = pipeline.get_bind_group_layout(0);
             fn e(binding: u32, b: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {

@@ -2,9 +2,11 @@
 //! batched uploads, and one kernel computing the deformed vertex positions.
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
-use super::{GpuContext, NodalField, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, entries, read_back, storage};
+use super::{
+    GpuContext, NodalField, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, compute_pipeline, entries, read_back, storage,
+    uniform,
+};
 use crate::error::Result;
 use crate::math::Vec3;
 use crate::surface::SurfaceMapping;
@@ -54,23 +56,9 @@ impl GpuSurface {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let params = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("surface_params"),
-            contents: bytemuck::bytes_of(&Params { vertex_count: nv as u32, cap: cap as u32, _pad: [0; 2] }),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("surface_map"),
-            source: wgpu::ShaderSource::Wgsl(SURFACE_MAP_WGSL.into()),
-        });
-        let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("WgSurfaceMap"),
-            layout: None,
-            module: &module,
-            entry_point: Some("main"),
-            compilation_options: wgpu::PipelineCompilationOptions::default(),
-            cache: None,
-        });
+        let params =
+            uniform(d, "surface_params", &Params { vertex_count: nv as u32, cap: cap as u32, _pad: [0; 2] }, false);
+        let pipeline = compute_pipeline(d, "WgSurfaceMap", SURFACE_MAP_WGSL, "main", None);
         let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("surface_map"),
             layout: &pipeline.get_bind_group_layout(0),
@@ -99,23 +87,9 @@ impl GpuSurface {
         ctx.queue.write_buffer(&vt, 0, bytemuck::cast_slice(vertex_tris.data()));
         ctx.queue.write_buffer(&vt_lens, 0, bytemuck::cast_slice(vertex_tris.lens()));
         ctx.queue.write_buffer(&tris, 0, bytemuck::cast_slice(&mesh.triangles));
-        let nparams = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("normal_params"),
-            contents: bytemuck::bytes_of(&Params { vertex_count: nv as u32, cap: tcap as u32, _pad: [0; 2] }),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let nmodule = d.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("surface_normals"),
-            source: wgpu::ShaderSource::Wgsl(SURFACE_NORMALS_WGSL.into()),
-        });
-        let normals_pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("WgSurfaceNormals"),
-            layout: None,
-            module: &nmodule,
-            entry_point: Some("main"),
-            compilation_options: wgpu::PipelineCompilationOptions::default(),
-            cache: None,
-        });
+        let nparams =
+            uniform(d, "normal_params", &Params { vertex_count: nv as u32, cap: tcap as u32, _pad: [0; 2] }, false);
+        let normals_pipeline = compute_pipeline(d, "WgSurfaceNormals", SURFACE_NORMALS_WGSL, "main", None);
         let normals_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("surface_normals"),
             layout: &normals_pipeline.get_bind_group_layout(0),

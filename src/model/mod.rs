@@ -569,9 +569,15 @@ impl<T: Real> EfgModel<T> {
 
     /// Nodes whose support covers `x`, ascending.
     pub(crate) fn support_nodes(&self, x: [f64; 3]) -> Vec<u32> {
+        self.nodes_within(x, self.support)
+    }
+
+    /// Nodes (at their actual, possibly jittered, positions) strictly within `radius` of `x`,
+    /// ascending; none if `x` is off the grid by more than `radius`.
+    pub(crate) fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
         let g = &self.grid;
         let h = g.cell_size;
-        let reach = self.support + self.settings.jitter * h;
+        let reach = radius + self.settings.jitter * h;
         let mut lo = [0usize; 3];
         let mut hi = [0usize; 3];
         for k in 0..3 {
@@ -583,7 +589,7 @@ impl<T: Real> EfgModel<T> {
             lo[k] = a.max(0.0) as usize;
             hi[k] = (b as usize).min(g.dims[k]);
         }
-        let d2 = self.support * self.support;
+        let r2 = radius * radius;
         let mut out = Vec::new();
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
@@ -593,8 +599,8 @@ impl<T: Real> EfgModel<T> {
                         continue;
                     }
                     let p = self.node_rest[n as usize];
-                    let r2: f64 = (0..3).map(|a| (p[a].to_f64() - x[a]).powi(2)).sum();
-                    if r2 < d2 {
+                    let d2: f64 = (0..3).map(|a| (p[a].to_f64() - x[a]).powi(2)).sum();
+                    if d2 < r2 {
                         out.push(n);
                     }
                 }
