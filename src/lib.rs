@@ -5,8 +5,9 @@
 //! for cuttable meshless soft bodies.
 //!
 //! This release holds the engine-free core: building a body from a closed mesh or a primitive
-//! ([`model`]), the paper's padded rows with batched-upload accounting ([`rows`]), and the CPU
-//! step in f32 or f64 ([`solver`]). Nothing in these modules imports Bevy.
+//! ([`model`]), the paper's padded rows with batched-upload accounting ([`rows`]), the CPU step
+//! in f32 or f64 ([`solver`]), cutting ([`cut`]), the render surface mapped onto the nodes
+//! ([`surface`]) and the wgpu backend ([`gpu`]). Nothing in these modules imports Bevy.
 //!
 //! ```
 //! use bevy_efg::prelude::*;
@@ -30,6 +31,9 @@
 //! | [`model`] | [`Material`], [`Shape`] / [`TriMesh`], [`BuildSettings`], [`EfgModel`], MLS shape functions |
 //! | [`rows`] | [`PaddedRows`]: fixed-capacity rows, row lengths, dirty batches, upload byte counts |
 //! | [`solver`] | [`EfgBody`]: implicit step, static solve, explicit baseline, energy, critical step |
+//! | [`cut`] | [`Blade`](cut::Blade), [`Pose`](cut::Pose), the swept cut surface, visibility update, refill, fragments |
+//! | [`surface`] | [`SurfaceMapping`](surface::SurfaceMapping): render mesh -> node weights in padded rows |
+//! | [`gpu`] | [`GpuSolver`](gpu::GpuSolver), [`GpuStiffness`](gpu::GpuStiffness), [`GpuSurface`](gpu::GpuSurface): WGSL kernels on any `wgpu::Device` |
 //! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
 #![warn(missing_docs)]
 
