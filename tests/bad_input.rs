@@ -129,6 +129,11 @@ fn invalid_runtime_input() {
     assert!(matches!(body.set_gravity([0.0, f64::NAN, 0.0]), Err(EfgError::NonFiniteInput(_))));
     assert!(body.set_displacements(&vec![[f64::INFINITY; 3]; n]).is_err());
     assert!(body.set_velocities(&vec![[0.0; 3]; n + 1]).is_err());
+    // A NaN external force is named as such, in the step and in the static solve.
+    body.external_forces_mut()[0] = [f32::NAN as f64, 0.0, 0.0];
+    assert!(matches!(body.step(1.0 / 60.0), Err(EfgError::NonFiniteInput(_))));
+    assert!(matches!(body.solve_static(10, 1e-6), Err(EfgError::NonFiniteInput(_))));
+    body.clear_external_forces();
     // the body is untouched and still steps
     assert!(body.step(1.0 / 60.0).is_ok());
     assert!(body.displacements().iter().flatten().all(|v| v.is_finite()));

@@ -602,6 +602,9 @@ impl<T: Real> EfgBody<T> {
     }
 
     fn step_inner(&mut self, dt_f: f64, t0: Instant) -> Result<StepStats> {
+        if !finite(&self.external) {
+            return Err(EfgError::NonFiniteInput("external nodal forces".into()));
+        }
         let corot = self.settings.elastic_model == ElasticModel::Corotational;
         if corot {
             self.update_rotations();
@@ -700,6 +703,9 @@ impl<T: Real> EfgBody<T> {
     pub fn solve_static(&mut self, max_iterations: usize, relative_tolerance: f64) -> Result<StepStats> {
         let t0 = Instant::now();
         let pool = self.pool.clone();
+        if !finite(&self.external) {
+            return Err(EfgError::NonFiniteInput("external nodal forces".into()));
+        }
         pool.install(|| {
             let model = &self.model;
             let (u, ext, g) = (&self.u, &self.external, self.gravity);
