@@ -353,6 +353,11 @@ fn lost_device_is_an_error() {
     let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, SolverSettings::default()).unwrap();
     let mut u = Vec::new();
     gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+    assert!(matches!(
+        gpu.set_external(&ctx, &vec![[f32::NAN, 0.0, 0.0]; model.node_count()]),
+        Err(EfgError::NonFiniteInput(_))
+    ));
+    assert!(gpu.set_external(&ctx, &[[0.0; 3]]).is_err());
     ctx.device.destroy();
     let r = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u);
     println!("after destroy: {r:?}");

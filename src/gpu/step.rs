@@ -318,9 +318,16 @@ impl GpuSolver {
         Ok(())
     }
 
-    /// Sets the external nodal forces.
-    pub fn set_external(&mut self, ctx: &GpuContext, f: &[Vec3<f32>]) {
+    /// Sets the external nodal forces (finite, one per node).
+    pub fn set_external(&mut self, ctx: &GpuContext, f: &[Vec3<f32>]) -> Result<()> {
+        if f.len() != self.n as usize {
+            return Err(EfgError::InvalidSetting(format!("expected {} nodal values, got {}", self.n, f.len())));
+        }
+        if !f.iter().flatten().all(|v| v.is_finite()) {
+            return Err(EfgError::NonFiniteInput("external nodal forces".into()));
+        }
         self.write(ctx, EXT, f);
+        Ok(())
     }
 
     /// After a cut: uploads the dirty row batches and the stiffness diagonal of the nodes in
