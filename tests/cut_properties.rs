@@ -57,8 +57,25 @@ fn run(
     strokes: &[Stroke],
     threads: usize,
     quadrature: Quadrature,
-) -> Result<Vec<[f64; 3]>, TestCaseError> {
-    let settings = BuildSettings::new(h).quadrature(quadrature);
+) -> Result<Outcome, TestCaseError> {
+    run_with(shape, BuildSettings::new(h).quadrature(quadrature), strokes, threads)
+}
+
+/// The final displacements, and whether the strokes cut and split the body.
+#[derive(Debug, PartialEq)]
+struct Outcome {
+    u: Vec<[f64; 3]>,
+    cut: bool,
+    split: bool,
+}
+
+fn run_with(
+    shape: &Shape,
+    settings: BuildSettings,
+    strokes: &[Stroke],
+    threads: usize,
+) -> Result<Outcome, TestCaseError> {
+    let quadrature = settings.quadrature;
     let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &settings).expect("valid random body");
     let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(30).threads(threads)).unwrap();
     body.set_gravity([0.0, -9.81, 0.0]).unwrap();
@@ -80,14 +97,10 @@ fn run(
         }
         check_rows(body.model())?;
     }
-    if threads == 1 && quadrature == Quadrature::OnePoint {
-        CASES.fetch_add(1, Ordering::Relaxed);
-        CUTTING.fetch_add(usize::from(removed > 0), Ordering::Relaxed);
-        SPLIT.fetch_add(usize::from(pieces > 1), Ordering::Relaxed);
-    }
+    let _ = quadrature;
     let u = body.displacements().to_vec();
     prop_assert!(u.iter().flatten().all(|v| v.is_finite()), "NaN in the state");
-    Ok(u)
+    Ok(Outcome { u, cut: removed > 0, split: pieces > 1 })
 }
 
 /// Rows within capacity, every active row at least 4 nodes and consistent shape functions
@@ -138,6 +151,9 @@ proptest! {
     fn random_cuts_keep_the_body_sound((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
         let one = run(&shape, h, &strokes, 1, Quadrature::OnePoint)?;
         let two = run(&shape, h, &strokes, 2, Quadrature::OnePoint)?;
+        CASES.fetch_add(1, Ordering::Relaxed);
+        CUTTING.fetch_add(usize::from(one.cut), Ordering::Relaxed);
+        SPLIT.fetch_add(usize::from(one.split), Ordering::Relaxed);
         prop_assert_eq!(one, two);
         let (n, c, s) = (CASES.load(Ordering::Relaxed), CUTTING.load(Ordering::Relaxed), SPLIT.load(Ordering::Relaxed));
         if n == 1000 {
@@ -187,6 +203,17 @@ mod other_precisions_and_quadratures {
         #[test]
         fn f32_corotational_random_cuts((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
             prop_assert_eq!(run_f32(&shape, h, &strokes, 1)?, run_f32(&shape, h, &strokes, 2)?);
+        }
+
+        /// Node adjacency rows at exactly the capacity the build needs (8 on the one-point
+        /// lattice): refills compete for the few nodes with room, and a node that runs out of room
+        /// within one cut is left out rather than overflowing.
+        #[test]
+        fn full_adjacency_random_cuts((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
+            let settings = BuildSettings { node_row_capacity: Some(8), ..BuildSettings::new(h) };
+            let one = run_with(&shape, settings, &strokes, 1)?;
+            let two = run_with(&shape, settings, &strokes, 2)?;
+            prop_assert_eq!(one, two);
         }
 
         #[test]

@@ -131,6 +131,8 @@ pub struct CutReport {
     pub topology_ms: f64,
     /// Nodes whose rows or adjacency changed (for the solver's preconditioner).
     pub(crate) touched_nodes: Vec<u32>,
+    /// Nodes dropped by this cut (for the solver, which holds them still).
+    pub(crate) newly_dropped: Vec<u32>,
 }
 
 /// Settings of the cut.
@@ -291,6 +293,19 @@ impl<T: Real> EfgModel<T> {
             let (nodes, support, refilled) = self.well_posed_row(p, kept, settings);
             report.points_changed += 1;
             report.points_refilled += usize::from(refilled);
+            // Several points of one cut may pick the same refill node: a node whose adjacency
+            // row has no room left is left out (the row must stay well posed without it).
+            let nodes = nodes.and_then(|nodes| {
+                let old = old_rows.last().map(Vec::as_slice).unwrap_or(&[]);
+                let full = |n: &u32| !old.contains(n) && self.node_slots.len(*n as usize) >= self.node_slots.capacity();
+                if !nodes.iter().any(full) {
+                    return Some(nodes);
+                }
+                let kept: Vec<u32> = nodes.into_iter().filter(|n| !full(n)).collect();
+                let s = self.row_support(p, &kept);
+                self.try_mls(p, &kept, s).map(|_| kept)
+            });
+            let support = nodes.as_ref().map_or(support, |n| self.row_support(p, n));
             match nodes {
                 Some(nodes) => {
                     touched.extend_from_slice(&nodes);
@@ -322,11 +337,14 @@ impl<T: Real> EfgModel<T> {
         } else {
             self.fragments()
         };
-        let before = self.node_dropped.iter().filter(|d| **d).count();
-        let attached = self.attached_nodes();
-        for (i, a) in attached.iter().enumerate() {
-            if !a {
-                self.node_dropped[i] = true;
+        // Only a node of a rewritten row can have lost its last point.
+        touched.sort_unstable();
+        touched.dedup();
+        let mut dropped: Vec<u32> = Vec::new();
+        for &n in &touched {
+            if self.node_slots.len(n as usize) == 0 && !self.node_dropped[n as usize] {
+                self.node_dropped[n as usize] = true;
+                dropped.push(n);
             }
         }
         fragments.retain(|f| {
@@ -334,12 +352,15 @@ impl<T: Real> EfgModel<T> {
                 return true;
             }
             for &n in &f.nodes {
-                self.node_dropped[n as usize] = true;
+                if !self.node_dropped[n as usize] {
+                    self.node_dropped[n as usize] = true;
+                    dropped.push(n);
+                }
             }
             false
         });
-        // Points of dropped fragments no longer count (only dust fragments need the scan).
-        let any_new_drop = self.node_dropped.iter().filter(|d| **d).count() > before;
+        // Points of dropped fragments no longer count (only dust needs the scan).
+        let any_new_drop = !dropped.is_empty();
         for p in (0..self.point_count()).filter(|_| any_new_drop) {
             if self.point_nodes.len(p) > 0 && self.point_nodes.row(p).iter().all(|&n| self.node_dropped[n as usize]) {
                 touched.extend_from_slice(self.point_nodes.row(p));
@@ -348,7 +369,8 @@ impl<T: Real> EfgModel<T> {
                 report.points_deactivated += 1;
             }
         }
-        report.nodes_dropped = self.node_dropped.iter().filter(|d| **d).count() - before;
+        report.nodes_dropped = dropped.len();
+        report.newly_dropped = dropped;
         if report.nodes_dropped > 0 {
             // Dust left the body: relabel what remains.
             fragments = self.fragments();
@@ -483,11 +505,6 @@ impl<T: Real> EfgModel<T> {
         self.point_stab[p] = T::from_f64(crate::model::build_stabilisation(self, p));
         self.point_symmetric[p] = crate::model::build_symmetric(self, p);
         Ok(())
-    }
-
-    /// Whether each node is still attached to an active point.
-    fn attached_nodes(&self) -> Vec<bool> {
-        (0..self.node_count()).map(|n| self.node_slots.len(n) > 0).collect()
     }
 
     /// Whether, for every group, all its nodes are still connected to each other through active

@@ -494,20 +494,18 @@ impl<T: Real> EfgBody<T> {
 
     /// Cuts the body (see [`crate::cut`]): the model's rows are rewritten in place, the
     /// preconditioner is refreshed for the nodes the cut touched, and nodes cut off as dust are
-    /// held still where they are (reported in [`CutReport::nodes_dropped`]). On error nothing is
-    /// cut.
+    /// held still where they are (reported in [`CutReport::nodes_dropped`]). Invalid poses are
+    /// refused before anything changes.
     pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
-        let was_dropped: Vec<bool> = self.model.node_dropped.clone();
         let report = self.model.cut(blade, from, to, settings)?;
         for &n in &report.touched_nodes {
             self.kdiag[n as usize] = kernels::node_diagonal(&self.model, n as usize);
         }
-        for (i, (now, before)) in self.model.node_dropped.iter().zip(was_dropped).enumerate() {
-            if *now && !before {
-                self.model.fixed[i] = true;
-                self.model.prescribed[i] = self.u[i];
-                self.v[i] = [T::ZERO; 3];
-            }
+        for &n in &report.newly_dropped {
+            let i = n as usize;
+            self.model.fixed[i] = true;
+            self.model.prescribed[i] = self.u[i];
+            self.v[i] = [T::ZERO; 3];
         }
         Ok(report)
     }
