@@ -58,8 +58,8 @@ fn run(h: f64) -> Row {
         let s = body.step(1.0 / 60.0).expect("step");
         let t = std::time::Instant::now();
         surface.update_after_cut(body.model(), &r).expect("surface");
-        surface.positions_into(body.displacements(), &mut positions);
-        let normals = surface.normals(&positions);
+        surface.positions_into(body.displacements(), &mut positions).expect("positions");
+        let normals = surface.normals(&positions).expect("normals");
         let surface_ms = t.elapsed().as_secs_f64() * 1e3;
         assert_eq!(normals.len(), positions.len());
         if r.points_changed > 0 {

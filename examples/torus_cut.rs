@@ -85,6 +85,7 @@ fn run() -> Result<(), EfgError> {
     let mut worst = 0.0f64;
     let mut bytes = (0usize, 0usize);
     let mut pieces = 1;
+    let mut dust: Vec<u32> = Vec::new();
     for frame in 1..=frames {
         let t0 = Instant::now();
         let (detect_topology, upload) = if (31..=120).contains(&frame) {
@@ -94,6 +95,7 @@ fn run() -> Result<(), EfgError> {
             };
             surface.update_after_cut(if gpu.is_some() { &model } else { cpu.model() }, &r)?;
             pieces = r.fragments.len();
+            dust.extend_from_slice(&r.dropped_nodes);
             let up = r.upload;
             let s = surface.upload_bytes();
             (r.detect_ms + r.topology_ms, (up.batched + s.batched, up.full + s.full))
@@ -104,7 +106,11 @@ fn run() -> Result<(), EfgError> {
         let (iterations, step_ms) = match &mut gpu {
             Some((ctx, solver)) => {
                 solver.upload(ctx, &mut model);
-                solver.sync_constraints(ctx, &model);
+                if !dust.is_empty() {
+                    // Nodes a cut left as dust are held where they are, as the CPU body does.
+                    solver.hold_nodes(ctx, &dust, &u)?;
+                    dust.clear();
+                }
                 let s = solver.step(ctx, &model, dt, [0.0, -9.81, 0.0], &mut u)?;
                 (s.iterations, s.total_ms)
             }
@@ -117,8 +123,8 @@ fn run() -> Result<(), EfgError> {
             }
         };
         let t2 = Instant::now();
-        surface.positions_into(&u, &mut x);
-        let _normals = surface.normals(&x);
+        surface.positions_into(&u, &mut x)?;
+        let _normals = surface.normals(&x)?;
         surface.clear_dirty();
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;

@@ -157,8 +157,8 @@ fn det3(a: vec3<f32>, b: vec3<f32>, c: vec3<f32>) -> f32 {
 }
 
 // The polar rotation of F = I + grad u per point, by Higham's scaled Newton iteration in f32
-// (the CPU runs the same iteration in f64). An inverted or singular F (det <= 1e-6) keeps the
-// previous rotation, as on the CPU.
+// (the CPU runs the same iteration in f64). An inverted, singular or non-finite F (det <= 1e-9,
+// or NaN) keeps the previous rotation, as on the CPU.
 @compute @workgroup_size(64)
 fn rotations(@builtin(global_invocation_id) gid: vec3<u32>) {
     let p = gid.x;
@@ -177,7 +177,8 @@ fn rotations(@builtin(global_invocation_id) gid: vec3<u32>) {
         f1 += un.y * g;
         f2 += un.z * g;
     }
-    if (!(det3(f0, f1, f2) > 1e-6)) {
+    let d0 = det3(f0, f1, f2);
+    if (!(d0 > 1e-9) || !(d0 < 1e30)) {
         return;
     }
     var x0 = f0;

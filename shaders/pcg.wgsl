@@ -55,6 +55,7 @@ const S_BB: u32 = 6u;
 const S_DONE: u32 = 7u;
 const S_ITERS: u32 = 8u;
 const S_BREAK: u32 = 9u;
+const S_FAIL_D: u32 = 10u;
 const S_PARTIAL: u32 = 16u;
 
 const CHUNK: u32 = 256u;
@@ -182,13 +183,19 @@ fn dot_final() {
     scalars[params.slot] = s;
 }
 
+// |b|^2 for the relative test; 1 when b = 0 (motion driven only by prescribed nodes), which makes
+// the test absolute, as on the CPU.
+fn reference() -> f32 {
+    return select(scalars[S_BB], 1.0, scalars[S_BB] == 0.0);
+}
+
 // After the first rho and rr: the latch starts open unless the residual is already small.
 @compute @workgroup_size(1)
 fn start() {
     scalars[S_RHO] = scalars[S_RHO_NEW];
     scalars[S_ITERS] = 0.0;
     scalars[S_BREAK] = 0.0;
-    scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] <= TINY);
+    scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * reference() || scalars[S_RR] <= TINY);
 }
 
 @compute @workgroup_size(1)
@@ -204,6 +211,7 @@ fn alpha() {
         // p^T A p <= 0: A is not positive definite. Stop, never divide by it.
         scalars[S_ALPHA] = 0.0;
         scalars[S_BREAK] = 1.0;
+        scalars[S_FAIL_D] = d;
         scalars[S_DONE] = 1.0;
     } else {
         scalars[S_ALPHA] = scalars[S_RHO] / d;
@@ -229,7 +237,7 @@ fn beta() {
     let rho = scalars[S_RHO];
     scalars[S_BETA] = select(0.0, scalars[S_RHO_NEW] / rho, rho != 0.0);
     scalars[S_RHO] = scalars[S_RHO_NEW];
-    if (scalars[S_RR] <= params.tol2 * scalars[S_BB] || scalars[S_RR] <= TINY || rho == 0.0) {
+    if (scalars[S_RR] <= params.tol2 * reference() || scalars[S_RR] <= TINY || scalars[S_RHO] == 0.0) {
         scalars[S_DONE] = 1.0;
     }
 }

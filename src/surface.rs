@@ -26,6 +26,7 @@ pub struct SurfaceMapping<T: Real> {
     vertex_nodes: PaddedRows<u32>,
     weights: PaddedRows<T>,
     cells: HashMap<[i64; 3], Vec<u32>>,
+    node_count: usize,
 }
 
 /// Row capacity of a vertex (nodes it may be mapped to).
@@ -61,7 +62,7 @@ impl<T: Real> SurfaceMapping<T> {
             cells.entry([c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]).or_default().push(v as u32);
         }
         let rest = mesh.positions.iter().map(|p| cast3(*p)).collect();
-        Ok(Self { mesh, rest, vertex_nodes, weights, cells })
+        Ok(Self { mesh, rest, vertex_nodes, weights, cells, node_count: model.node_count() })
     }
 
     /// The mesh (rest positions and triangles).
@@ -79,8 +80,16 @@ impl<T: Real> SurfaceMapping<T> {
         &self.weights
     }
 
-    /// Deformed vertex positions for nodal displacements `u`, written into `out`.
-    pub fn positions_into(&self, u: &[Vec3<T>], out: &mut Vec<Vec3<T>>) {
+    /// Deformed vertex positions for nodal displacements `u` (one per node of the body the
+    /// mapping was built on), written into `out`.
+    pub fn positions_into(&self, u: &[Vec3<T>], out: &mut Vec<Vec3<T>>) -> Result<()> {
+        if u.len() != self.node_count {
+            return Err(EfgError::InvalidSetting(format!(
+                "expected {} nodal values, got {}",
+                self.node_count,
+                u.len()
+            )));
+        }
         out.resize(self.rest.len(), [T::ZERO; 3]);
         out.par_iter_mut().with_min_len(1024).enumerate().for_each(|(v, o)| {
             let mut x = self.rest[v];
@@ -92,10 +101,18 @@ impl<T: Real> SurfaceMapping<T> {
             }
             *o = x;
         });
+        Ok(())
     }
 
-    /// Area-weighted vertex normals of the deformed positions `x`, unit length.
-    pub fn normals(&self, x: &[Vec3<T>]) -> Vec<Vec3<T>> {
+    /// Area-weighted vertex normals of the deformed positions `x` (one per vertex), unit length.
+    pub fn normals(&self, x: &[Vec3<T>]) -> Result<Vec<Vec3<T>>> {
+        if x.len() != self.rest.len() {
+            return Err(EfgError::InvalidSetting(format!(
+                "expected {} vertex positions, got {}",
+                self.rest.len(),
+                x.len()
+            )));
+        }
         let mut acc = vec![DVec3::ZERO; x.len()];
         for t in &self.mesh.triangles {
             let p = t.map(|i| DVec3::from(cast3::<T, f64>(x[i as usize])));
@@ -104,7 +121,7 @@ impl<T: Real> SurfaceMapping<T> {
                 acc[i as usize] += n;
             }
         }
-        acc.into_iter().map(|n| cast3(n.normalize_or_zero().to_array())).collect()
+        Ok(acc.into_iter().map(|n| cast3(n.normalize_or_zero().to_array())).collect())
     }
 
     /// Re-maps the vertices near the triangles a cut added (see [`CutReport::triangle_range`]) to
@@ -119,8 +136,13 @@ impl<T: Real> SurfaceMapping<T> {
         let reach = 3.0 * model.support_radius();
         let mut affected: Vec<u32> = Vec::new();
         for t in tris {
-            let lo = ((t[0].min(t[1]).min(t[2]) - DVec3::splat(reach) - origin) / h).floor();
-            let hi = ((t[0].max(t[1]).max(t[2]) + DVec3::splat(reach) - origin) / h).floor();
+            // Clamped to the grid: vertices outside it were never hashed.
+            let dims =
+                DVec3::new(model.grid().dims[0] as f64, model.grid().dims[1] as f64, model.grid().dims[2] as f64);
+            let lo =
+                ((t[0].min(t[1]).min(t[2]) - DVec3::splat(reach) - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
+            let hi =
+                ((t[0].max(t[1]).max(t[2]) + DVec3::splat(reach) - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
             for k in lo.z as i64..=hi.z as i64 {
                 for j in lo.y as i64..=hi.y as i64 {
                     for i in lo.x as i64..=hi.x as i64 {
@@ -145,10 +167,19 @@ impl<T: Real> SurfaceMapping<T> {
                 })
             })
             .collect();
+        // Compute every new row first, then commit: a vertex the cut leaves without a
+        // well-posed visible support follows its nearest visible node (or stays at rest if it
+        // sees none), so the update never stops halfway.
+        let rows: Vec<(u32, Vec<u32>, Vec<T>)> = affected
+            .into_par_iter()
+            .map(|v| {
+                let x = self.mesh.positions[v as usize];
+                let (nodes, w) = map_vertex(model, v as usize, x).unwrap_or_else(|_| nearest_visible(model, x));
+                (v, nodes, w)
+            })
+            .collect();
         let mut changed = 0;
-        for v in affected {
-            let x = self.mesh.positions[v as usize];
-            let (nodes, w) = map_vertex(model, v as usize, x)?;
+        for (v, nodes, w) in rows {
             if nodes.as_slice() != self.vertex_nodes.row(v as usize) {
                 self.vertex_nodes.set_row(v as usize, &nodes)?;
                 self.weights.set_row(v as usize, &w)?;
@@ -172,6 +203,19 @@ impl<T: Real> SurfaceMapping<T> {
         self.vertex_nodes.clear_dirty();
         self.weights.clear_dirty();
     }
+}
+
+/// The nearest node visible from `x` within 3 supports, with weight 1; none if there is none.
+fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3]) -> (Vec<u32>, Vec<T>) {
+    let xv = DVec3::from(x);
+    model
+        .nodes_within(x, 3.0 * model.support_radius())
+        .into_iter()
+        .filter(|&n| !model.is_dropped(n as usize))
+        .map(|n| (DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])), n))
+        .filter(|(xn, _)| !model.cut_surface().blocks(xv, *xn, model.grid()))
+        .min_by(|a, b| a.0.distance(xv).total_cmp(&b.0.distance(xv)).then(a.1.cmp(&b.1)))
+        .map_or((Vec::new(), Vec::new()), |(_, n)| (vec![n], vec![T::ONE]))
 }
 
 /// Interleaves the low 21 bits of three cell coordinates.

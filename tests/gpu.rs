@@ -129,7 +129,7 @@ fn surface_mapping_matches_cpu() {
         let u = field(model);
         let got = gpu.positions(&ctx, &u).unwrap();
         let mut want = Vec::new();
-        surface.positions_into(&u, &mut want);
+        surface.positions_into(&u, &mut want).unwrap();
         got.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0f32, f32::max)
     };
     let before = check(&gpu, &surface, &model);
@@ -178,9 +178,11 @@ fn gpu_step_matches_cpu_step() {
             let a = Pose::from_translation(DVec3::new(0.08, 0.05 - 0.006 * (k - 3.0), 0.0));
             let b = Pose::from_translation(DVec3::new(0.08, 0.05 - 0.006 * (k - 2.0), 0.0));
             cpu.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
-            gpu_model.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+            let r = gpu_model.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
             gpu.upload(&ctx, &mut gpu_model);
-            gpu.sync_constraints(&ctx, &gpu_model);
+            if !r.dropped_nodes.is_empty() {
+                gpu.hold_nodes(&ctx, &r.dropped_nodes, &u_gpu).unwrap();
+            }
         }
         let s_cpu = cpu.step(1.0 / 60.0).unwrap();
         let s_gpu = gpu.step(&ctx, &gpu_model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u_gpu).unwrap();
@@ -337,7 +339,7 @@ fn surface_normals_match_cpu() {
     let gpu = bevy_efg::gpu::GpuSurface::new(&ctx, &mut surface, model.node_count()).unwrap();
     let u = field(&model);
     let (x, n) = gpu.positions_and_normals(&ctx, &u).unwrap();
-    let want = surface.normals(&x);
+    let want = surface.normals(&x).unwrap();
     let worst = n.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0f32, f32::max);
     println!("normals: max |gpu - cpu| {worst:.2e}");
     assert!(worst < 5e-5, "{worst:e}");
@@ -365,4 +367,25 @@ fn lost_device_is_an_error() {
     let mut cpu = EfgBody::new(model, SolverSettings::default()).unwrap();
     cpu.set_displacements(&u).unwrap();
     assert!(cpu.step(1.0 / 60.0).is_ok());
+}
+
+/// A step that fails on the device (a displacement of 3e38 overflows the forces to infinity)
+/// reports an error and leaves u and v as they were before it, as the CPU step does.
+#[test]
+fn failed_gpu_step_leaves_the_state_unchanged() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.04 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, SolverSettings::default()).unwrap();
+    let n = model.node_count();
+    let mut u0 = vec![[0.0f32; 3]; n];
+    u0[n / 2] = [3e38, 0.0, 0.0];
+    let v0 = vec![[0.5f32, 0.0, 0.0]; n];
+    gpu.set_state(&ctx, &u0, &v0).unwrap();
+    let mut u = Vec::new();
+    let r = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u);
+    println!("overflowing step: {r:?}");
+    assert!(matches!(r, Err(EfgError::Diverged) | Err(EfgError::NotPositiveDefinite { .. })), "{r:?}");
+    let (u1, v1) = gpu.read_state(&ctx).unwrap();
+    assert_eq!((u1, v1), (u0, v0));
 }

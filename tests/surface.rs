@@ -19,14 +19,14 @@ fn linear_field_moves_the_surface_exactly() {
     let field = |p: [f64; 3]| [0.1 * p[0] + 0.02 * p[1] + 1e-3, -0.05 * p[2] + 2e-3, 0.03 * p[0] - 0.04 * p[1]];
     let u: Vec<[f64; 3]> = m.node_positions().iter().map(|p| field(*p)).collect();
     let mut x = Vec::new();
-    s.positions_into(&u, &mut x);
+    s.positions_into(&u, &mut x).unwrap();
     for (v, p) in s.mesh().positions.iter().enumerate() {
         let f = field(*p);
         for a in 0..3 {
             assert!((x[v][a] - (p[a] + f[a])).abs() < 1e-12 * 0.01, "vertex {v}");
         }
     }
-    let n = s.normals(&x);
+    let n = s.normals(&x).unwrap();
     let radial = s
         .mesh()
         .positions

@@ -131,8 +131,9 @@ pub struct CutReport {
     pub topology_ms: f64,
     /// Nodes whose rows or adjacency changed (for the solver's preconditioner).
     pub(crate) touched_nodes: Vec<u32>,
-    /// Nodes dropped by this cut (for the solver, which holds them still).
-    pub(crate) newly_dropped: Vec<u32>,
+    /// The nodes this cut dropped (dust): a solver holds them still ([`crate::EfgBody::cut`]
+    /// does; with the GPU solver call [`crate::gpu::GpuSolver::hold_nodes`]).
+    pub dropped_nodes: Vec<u32>,
 }
 
 /// Settings of the cut.
@@ -370,7 +371,7 @@ impl<T: Real> EfgModel<T> {
             }
         }
         report.nodes_dropped = dropped.len();
-        report.newly_dropped = dropped;
+        report.dropped_nodes = dropped;
         if report.nodes_dropped > 0 {
             // Dust left the body: relabel what remains.
             fragments = self.fragments();
@@ -475,13 +476,9 @@ impl<T: Real> EfgModel<T> {
     /// An empty `nodes` deactivates the point (its volume no longer counts).
     fn rewrite_row(&mut self, p: usize, nodes: &[u32], support: f64) -> Result<()> {
         let cap = self.point_nodes.capacity();
-        // Remove the old row's entries from its nodes' adjacency.
-        for slot in 0..self.point_nodes.len(p) {
-            let n = self.point_nodes.row(p)[slot] as usize;
-            let flat = (p * cap + slot) as u32;
-            if let Some(pos) = self.node_slots.row(n).iter().position(|&s| s == flat) {
-                self.node_slots.swap_remove(n, pos);
-            }
+        // Everything that can fail is checked before anything changes.
+        if nodes.len() > cap {
+            return Err(EfgError::RowOverflow { row: p, needed: nodes.len(), capacity: cap });
         }
         let (phi, grad) = if nodes.is_empty() {
             (Vec::new(), Vec::new())
@@ -491,6 +488,23 @@ impl<T: Real> EfgModel<T> {
                 reason: "a row rewritten by a cut is not well posed".into(),
             })?
         };
+        let old: Vec<u32> = self.point_nodes.row(p).to_vec();
+        if let Some(&n) =
+            nodes.iter().find(|n| !old.contains(n) && self.node_slots.len(**n as usize) >= self.node_slots.capacity())
+        {
+            return Err(EfgError::RowOverflow {
+                row: n as usize,
+                needed: self.node_slots.capacity() + 1,
+                capacity: self.node_slots.capacity(),
+            });
+        }
+        // Remove the old row's entries from its nodes' adjacency.
+        for (slot, &n) in old.iter().enumerate() {
+            let flat = (p * cap + slot) as u32;
+            if let Some(pos) = self.node_slots.row(n as usize).iter().position(|&s| s == flat) {
+                self.node_slots.swap_remove(n as usize, pos);
+            }
+        }
         self.point_nodes.set_row(p, nodes)?;
         self.phi.set_row(p, &phi)?;
         self.grad.set_row(p, &grad)?;

@@ -26,9 +26,12 @@ impl CutSurface {
         self.triangles.is_empty()
     }
 
+    /// The grid cell of `x`, clamped to the grid (one cell of margin): cells outside are never
+    /// looked up, so a blade far longer than the body costs no more than the grid.
     fn cell(x: DVec3, g: &BackgroundGrid) -> [i64; 3] {
         let c = (x - DVec3::from(g.origin)) / g.cell_size;
-        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+        let clamp = |v: f64, k: usize| if v.is_finite() { (v.floor() as i64).clamp(-1, g.dims[k] as i64) } else { -1 };
+        [clamp(c.x, 0), clamp(c.y, 1), clamp(c.z, 2)]
     }
 
     pub(crate) fn extend(&mut self, tris: &[[DVec3; 3]], g: &BackgroundGrid) {

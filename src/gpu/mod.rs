@@ -32,6 +32,8 @@ pub use step::{GpuSolver, GpuStepStats, NodalField};
 pub use surface::GpuSurface;
 
 const WORKGROUP: u32 = 64;
+/// Invocations one 1D dispatch reaches with the default limit of 65,535 workgroups.
+pub(crate) const MAX_INVOCATIONS: usize = 65_535 * WORKGROUP as usize;
 
 /// Whether the environment demands that GPU tests really run (`EFG_REQUIRE_GPU=1`).
 pub fn gpu_required() -> bool {
@@ -193,6 +195,9 @@ impl GpuStiffness {
         let nn = model.node_count();
         let cap = model.point_nodes().capacity();
         let node_cap = model.node_slots().capacity();
+        if np.max(nn) > MAX_INVOCATIONS {
+            return Err(EfgError::NoGpu(format!("{} points / {nn} nodes exceed one dispatch ({MAX_INVOCATIONS})", np)));
+        }
         let largest = (np * cap * 12).max(nn * node_cap * 4) as u64;
         if largest > limits.max_storage_buffer_binding_size || largest > limits.max_buffer_size {
             return Err(EfgError::NoGpu(format!(

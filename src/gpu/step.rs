@@ -35,6 +35,7 @@ const S_D: u32 = 1;
 const S_RHO_NEW: u32 = 4;
 const S_RR: u32 = 5;
 const S_BB: u32 = 6;
+const S_FAIL_D: usize = 10;
 const S_PARTIAL: u64 = 16;
 const CHUNK: u32 = 256;
 
@@ -146,6 +147,8 @@ pub struct GpuSolver {
     state: wgpu::Buffer,
     scalars: wgpu::Buffer,
     staging: wgpu::Buffer,
+    /// u and v at the start of the step in flight, restored if it fails.
+    backup: wgpu::Buffer,
     /// A submitted step whose readback has not been collected yet.
     pending: Option<Pending>,
     passes: Option<Passes>,
@@ -168,6 +171,7 @@ impl GpuSolver {
             )));
         }
         let state = super::storage(d, "pcg_state", state_bytes);
+        let backup = super::storage(d, "pcg_backup", 2 * n as u64 * 12);
         let chunks = n.div_ceil(CHUNK) as u64;
         let scalars = super::storage(d, "pcg_scalars", (S_PARTIAL + chunks) * 4);
         let staging = d.create_buffer(&wgpu::BufferDescriptor {
@@ -274,6 +278,7 @@ impl GpuSolver {
             state,
             scalars,
             staging,
+            backup,
             pending: None,
             passes: None,
             n,
@@ -481,6 +486,8 @@ impl GpuSolver {
         let s = &self.stiffness;
         let vec_bytes = self.n as u64 * 12;
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("gpu_step") });
+        // Keep u and v (vectors 0 and 1, contiguous) to restore them if the step fails.
+        enc.copy_buffer_to_buffer(&self.state, 0, &self.backup, 0, 2 * vec_bytes);
         let run = |enc: &mut wgpu::CommandEncoder, passes: &[&Pass]| {
             let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
             for p in passes {
@@ -568,12 +575,11 @@ impl GpuSolver {
         };
         self.staging.unmap();
         if sc[9] != 0.0 {
-            return Err(EfgError::NotPositiveDefinite {
-                iteration: sc[8] as usize,
-                curvature: sc[S_D as usize] as f64,
-            });
+            self.restore(ctx);
+            return Err(EfgError::NotPositiveDefinite { iteration: sc[8] as usize, curvature: sc[S_FAIL_D] as f64 });
         }
         if !u.iter().flatten().all(|v| v.is_finite()) {
+            self.restore(ctx);
             return Err(EfgError::Diverged);
         }
         *u_out = u;
@@ -584,6 +590,30 @@ impl GpuSolver {
             relative_residual: if bb > 0.0 { (rr / bb).sqrt() } else { rr.sqrt() },
             total_ms: started.elapsed().as_secs_f64() * 1e3,
         }))
+    }
+
+    /// Puts back u and v as they were before the step that failed.
+    fn restore(&self, ctx: &GpuContext) {
+        let vec_bytes = self.n as u64 * 12;
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("restore") });
+        enc.copy_buffer_to_buffer(&self.backup, 0, &self.state, 0, 2 * vec_bytes);
+        ctx.queue.submit([enc.finish()]);
+    }
+
+    /// Holds `nodes` still at the displacements `u` (one per node; typically the last step's):
+    /// what a cut's dust ([`crate::cut::CutReport::dropped_nodes`]) needs, as
+    /// [`crate::EfgBody::cut`] does on the CPU.
+    pub fn hold_nodes(&mut self, ctx: &GpuContext, nodes: &[u32], u: &[Vec3<f32>]) -> Result<()> {
+        if u.len() != self.n as usize || nodes.iter().any(|&i| i >= self.n) {
+            return Err(EfgError::InvalidSetting(format!("hold_nodes: {} nodes, {} displacements", self.n, u.len())));
+        }
+        let at = |k: u32, i: u32| (k as u64 * self.n as u64 + i as u64) * 12;
+        for &i in nodes {
+            ctx.queue.write_buffer(&self.state, at(FIXED, i), bytemuck::cast_slice(&[[1.0f32; 3]]));
+            ctx.queue.write_buffer(&self.state, at(PRESC, i), bytemuck::cast_slice(&[u[i as usize]]));
+            ctx.queue.write_buffer(&self.state, at(V, i), bytemuck::cast_slice(&[[0.0f32; 3]]));
+        }
+        Ok(())
     }
 
     /// Displacements and velocities as they are on the device, read back blocking: what a caller

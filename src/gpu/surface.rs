@@ -42,6 +42,9 @@ impl GpuSurface {
     pub fn new(ctx: &GpuContext, surface: &mut SurfaceMapping<f32>, node_count: usize) -> Result<Self> {
         let d = &ctx.device;
         let nv = surface.mesh().positions.len();
+        if nv > super::MAX_INVOCATIONS {
+            return Err(crate::error::EfgError::NoGpu(format!("{nv} vertices exceed one dispatch")));
+        }
         let cap = surface.vertex_nodes().capacity();
         let b = |label: &str, bytes: usize| storage(d, label, bytes as u64);
         let vertex_nodes = b("vertex_nodes", nv * cap * 4);

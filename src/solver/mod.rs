@@ -501,7 +501,7 @@ impl<T: Real> EfgBody<T> {
         for &n in &report.touched_nodes {
             self.kdiag[n as usize] = kernels::node_diagonal(&self.model, n as usize);
         }
-        for &n in &report.newly_dropped {
+        for &n in &report.dropped_nodes {
             let i = n as usize;
             self.model.fixed[i] = true;
             self.model.prescribed[i] = self.u[i];
