@@ -249,3 +249,33 @@ fn fast_tool_cuts_like_a_slow_one() {
     let (_, halfway) = rows_after(5, D / 2.0);
     assert_eq!(halfway, 1);
 }
+
+/// A blade far longer than the body (2 km) cuts like a short one and does not blow up the cut
+/// surface's hash (cells are clamped to the grid): the same rows as a 4 cm blade, in well under
+/// a second.
+#[test]
+fn very_long_blade_is_harmless() {
+    let cut_with = |half: f64| {
+        let mut m = bar(0.005);
+        let blade = Blade::straight(DVec3::new(0.0, 0.0, -half), DVec3::new(0.0, 0.0, half)).unwrap();
+        let t = std::time::Instant::now();
+        let r = m
+            .cut(
+                &blade,
+                &Pose::from_translation(DVec3::new(0.0312, D + 0.01, 0.0)),
+                &Pose::from_translation(DVec3::new(0.0312, -0.01, 0.0)),
+                &CutSettings::default(),
+            )
+            .unwrap();
+        (
+            r.connections_removed,
+            (0..m.point_count()).map(|p| m.point_nodes().row(p).to_vec()).collect::<Vec<_>>(),
+            t.elapsed(),
+        )
+    };
+    let (short_removed, short_rows, _) = cut_with(0.02);
+    let (long_removed, long_rows, took) = cut_with(1000.0);
+    println!("2 km blade: {long_removed} connections removed in {took:?}");
+    assert_eq!((short_removed, &short_rows), (long_removed, &long_rows));
+    assert!(took.as_secs_f64() < 1.0);
+}
