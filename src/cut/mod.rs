@@ -94,8 +94,9 @@ impl Blade {
 /// A piece of the body that is connected through integration points.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fragment {
-    /// Its nodes, ascending.
-    pub nodes: Vec<u32>,
+    /// Its nodes, ascending (shared: reports of later cuts reuse the list while the piece is
+    /// unchanged).
+    pub nodes: std::sync::Arc<[u32]>,
     /// Its active integration points.
     pub points: usize,
     /// Its mass (kg).
@@ -352,7 +353,7 @@ impl<T: Real> EfgModel<T> {
             if f.nodes.len() >= settings.min_fragment_nodes {
                 return true;
             }
-            for &n in &f.nodes {
+            for &n in f.nodes.iter() {
                 if !self.node_dropped[n as usize] {
                     self.node_dropped[n as usize] = true;
                     dropped.push(n);
@@ -562,24 +563,30 @@ impl<T: Real> EfgModel<T> {
     /// Fragments from the node labels of the last full pass (the topology did not split since).
     fn fragments_from_labels(&self) -> Vec<Fragment> {
         let count = self.fragment_of.iter().filter(|&&l| l != NO_INDEX).map(|&l| l as usize + 1).max().unwrap_or(0);
-        let mut out = vec![Fragment { nodes: Vec::new(), points: 0, mass: 0.0, volume: 0.0 }; count];
+        let mut nodes: Vec<Vec<u32>> = vec![Vec::new(); count];
+        let mut mass = vec![0.0f64; count];
+        let (mut points, mut volume) = (vec![0usize; count], vec![0.0f64; count]);
         for (n, &l) in self.fragment_of.iter().enumerate() {
             if l != NO_INDEX && !self.node_dropped[n] && self.node_slots.len(n) > 0 {
-                out[l as usize].nodes.push(n as u32);
-                out[l as usize].mass += self.mass[n].to_f64();
+                nodes[l as usize].push(n as u32);
+                mass[l as usize] += self.mass[n].to_f64();
             }
         }
         for p in 0..self.point_count() {
             if let Some(&first) = self.point_nodes.row(p).first() {
                 let l = self.fragment_of[first as usize];
                 if l != NO_INDEX {
-                    out[l as usize].points += 1;
-                    out[l as usize].volume += self.point_volume[p].to_f64();
+                    points[l as usize] += 1;
+                    volume[l as usize] += self.point_volume[p].to_f64();
                 }
             }
         }
-        out.retain(|f| !f.nodes.is_empty());
-        out
+        nodes
+            .into_iter()
+            .enumerate()
+            .filter(|(_, n)| !n.is_empty())
+            .map(|(l, n)| Fragment { nodes: n.into(), points: points[l], mass: mass[l], volume: volume[l] })
+            .collect()
     }
 
     /// The connected pieces of the body (nodes joined through active points), largest first;
