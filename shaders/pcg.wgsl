@@ -22,7 +22,7 @@ struct Params {
     gx: f32,
     gy: f32,
     gz: f32,
-    _pad0: f32,
+    curv_tol: f32,     // the paper's threshold 2: stop when p^T A p <= curv_tol * (first p^T A p)
     _pad1: f32,
     _pad2: f32,
 }
@@ -56,6 +56,7 @@ const S_DONE: u32 = 7u;
 const S_ITERS: u32 = 8u;
 const S_BREAK: u32 = 9u;
 const S_FAIL_D: u32 = 10u;
+const S_D0: u32 = 11u;
 const S_PARTIAL: u32 = 16u;
 
 const CHUNK: u32 = 256u;
@@ -195,6 +196,7 @@ fn start() {
     scalars[S_RHO] = scalars[S_RHO_NEW];
     scalars[S_ITERS] = 0.0;
     scalars[S_BREAK] = 0.0;
+    scalars[S_D0] = -1.0;
     scalars[S_DONE] = select(0.0, 1.0, scalars[S_RR] <= params.tol2 * reference() || scalars[S_RR] <= TINY);
 }
 
@@ -216,6 +218,9 @@ fn alpha() {
     } else {
         scalars[S_ALPHA] = scalars[S_RHO] / d;
         scalars[S_ITERS] += 1.0;
+        if (scalars[S_D0] < 0.0) {
+            scalars[S_D0] = d;
+        }
     }
 }
 
@@ -238,6 +243,9 @@ fn beta() {
     scalars[S_BETA] = select(0.0, scalars[S_RHO_NEW] / rho, rho != 0.0);
     scalars[S_RHO] = scalars[S_RHO_NEW];
     if (scalars[S_RR] <= params.tol2 * reference() || scalars[S_RR] <= TINY || scalars[S_RHO] == 0.0) {
+        scalars[S_DONE] = 1.0;
+    }
+    if (params.curv_tol > 0.0 && scalars[S_DONE] == 0.0 && scalars[S_D] <= params.curv_tol * scalars[S_D0]) {
         scalars[S_DONE] = 1.0;
     }
 }

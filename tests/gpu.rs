@@ -389,3 +389,30 @@ fn failed_gpu_step_leaves_the_state_unchanged() {
     let (u1, v1) = gpu.read_state(&ctx).unwrap();
     assert_eq!((u1, v1), (u0, v0));
 }
+
+/// The paper's second threshold (stop when p^T A p falls below a fraction of its first value)
+/// stops the GPU solve where it stops the CPU one: with only that threshold active (relative
+/// tolerance 0), the iteration counts agree to one (f32 rounding can move the crossing by one
+/// iteration) and both stop well before the cap.
+#[test]
+fn curvature_threshold_stops_gpu_like_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.04 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.008)).unwrap();
+    model.fix_nodes_where(|p| p[1] < -0.035);
+    let settings = SolverSettings {
+        curvature_tolerance: 1e-2,
+        ..SolverSettings::default().max_iterations(200).relative_tolerance(0.0)
+    };
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    cpu.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model.clone(), settings).unwrap();
+    let mut u = Vec::new();
+    for _ in 0..3 {
+        let c = cpu.step(1.0 / 60.0).unwrap();
+        let g = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+        println!("curvature threshold: cpu {} iterations, gpu {}", c.iterations, g.iterations);
+        assert!(c.iterations < 200 && g.iterations < 200);
+        assert!((c.iterations as i64 - g.iterations as i64).abs() <= 1);
+    }
+}

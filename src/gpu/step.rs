@@ -59,7 +59,8 @@ struct Params {
     gx: f32,
     gy: f32,
     gz: f32,
-    _pad: [f32; 3],
+    curv_tol: f32,
+    _pad: [f32; 2],
 }
 
 /// One 3-vector per node or vertex (displacements, velocities, positions, normals), f32.
@@ -461,6 +462,7 @@ impl GpuSolver {
                 gx: gravity[0] as f32,
                 gy: gravity[1] as f32,
                 gz: gravity[2] as f32,
+                curv_tol: self.settings.curvature_tolerance as f32,
                 ..p.template
             };
             ctx.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&params));
