@@ -346,7 +346,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
     model.mu = mu;
     model.point_stab = (0..np).map(|p| stabilisation(&model, p)).collect();
     model.point_symmetric = (0..np).map(|p| symmetric_row(&model, p)).collect();
-    let mut model = convert::<T>(model);
+    let mut model = convert::<T>(model)?;
     // Label the connected pieces once, so that cuts can check connectivity incrementally.
     let _ = model.fragments();
     Ok(model)
@@ -397,26 +397,26 @@ pub(crate) fn symmetric_row<T: Real>(model: &EfgModel<T>, p: usize) -> bool {
         && model.phi.row(p).iter().all(|v| (v.to_f64() - 0.125).abs() <= tol)
 }
 
-fn convert_rows<T: Real>(r: PaddedRows<f64>) -> PaddedRows<T> {
-    let mut out = PaddedRows::new(r.rows(), r.capacity(), r.batch_rows(), T::ZERO).expect("same shape");
+fn convert_rows<T: Real>(r: PaddedRows<f64>) -> Result<PaddedRows<T>> {
+    let mut out = PaddedRows::new(r.rows(), r.capacity(), r.batch_rows(), T::ZERO)?;
     for i in 0..r.rows() {
         let row: Vec<T> = r.row(i).iter().map(|v| T::from_f64(*v)).collect();
-        out.set_row(i, &row).expect("same capacity");
+        out.set_row(i, &row)?;
     }
-    out
+    Ok(out)
 }
 
-fn convert_rows3<T: Real>(r: PaddedRows<[f64; 3]>) -> PaddedRows<[T; 3]> {
-    let mut out = PaddedRows::new(r.rows(), r.capacity(), r.batch_rows(), [T::ZERO; 3]).expect("same shape");
+fn convert_rows3<T: Real>(r: PaddedRows<[f64; 3]>) -> Result<PaddedRows<[T; 3]>> {
+    let mut out = PaddedRows::new(r.rows(), r.capacity(), r.batch_rows(), [T::ZERO; 3])?;
     for i in 0..r.rows() {
         let row: Vec<[T; 3]> = r.row(i).iter().map(|v| cast3(*v)).collect();
-        out.set_row(i, &row).expect("same capacity");
+        out.set_row(i, &row)?;
     }
-    out
+    Ok(out)
 }
 
-fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
-    EfgModel {
+fn convert<T: Real>(m: EfgModel<f64>) -> Result<EfgModel<T>> {
+    Ok(EfgModel {
         material: m.material,
         settings: m.settings,
         grid: m.grid,
@@ -430,8 +430,8 @@ fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
         point_stab: m.point_stab.iter().map(|v| T::from_f64(*v)).collect(),
         point_symmetric: m.point_symmetric,
         point_nodes: m.point_nodes,
-        phi: convert_rows(m.phi),
-        grad: convert_rows3(m.grad),
+        phi: convert_rows(m.phi)?,
+        grad: convert_rows3(m.grad)?,
         node_slots: m.node_slots,
         fixed: m.fixed,
         prescribed: m.prescribed.iter().map(|p| cast3(*p)).collect(),
@@ -447,5 +447,5 @@ fn convert<T: Real>(m: EfgModel<f64>) -> EfgModel<T> {
         fragment_of: m.fragment_of,
         fragment_cache: m.fragment_cache,
         max_point_support: m.max_point_support,
-    }
+    })
 }
