@@ -220,6 +220,24 @@ fn dot<T: Real>(a: &[Vec3<T>], b: &[Vec3<T>]) -> T {
     parts.into_iter().fold(T::ZERO, |acc, v| acc + v)
 }
 
+/// `(a . b, a . a)` in one pass, summed over the same fixed chunks as [`dot`] (so each equals
+/// what `dot` gives, bit for bit).
+fn dot_and_norm<T: Real>(a: &[Vec3<T>], b: &[Vec3<T>]) -> (T, T) {
+    let parts: Vec<(T, T)> = a
+        .par_chunks(DOT_CHUNK)
+        .zip(b.par_chunks(DOT_CHUNK))
+        .map(|(x, y)| {
+            let (mut s, mut n) = (T::ZERO, T::ZERO);
+            for (xi, yi) in x.iter().zip(y) {
+                s += xi[0] * yi[0] + xi[1] * yi[1] + xi[2] * yi[2];
+                n += xi[0] * xi[0] + xi[1] * xi[1] + xi[2] * xi[2];
+            }
+            (s, n)
+        })
+        .collect();
+    parts.into_iter().fold((T::ZERO, T::ZERO), |(s, n), (a, b)| (s + a, n + b))
+}
+
 fn set_preconditioner<T: Real>(model: &EfgModel<T>, kd: &[Vec3<T>], dinv: &mut [Vec3<T>], cm: T, ck: T) {
     dinv.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, d)| {
         if model.fixed[i] {
@@ -264,25 +282,14 @@ fn pcg<T: Real>(
             [w.b[i][0] - w.ap[i][0], w.b[i][1] - w.ap[i][1], w.b[i][2] - w.ap[i][2]]
         };
     });
-    let bb: f64 = dot(&w.b, &w.b).to_f64();
-    // |b| over free DOFs.
-    let b_free: f64 =
-        w.b.iter()
-            .zip(fixed)
-            .filter(|(_, f)| !**f)
-            .map(|(b, _)| b.iter().map(|v| v.to_f64().powi(2)).sum::<f64>())
-            .sum::<f64>()
-            .min(bb)
-            .sqrt();
-    let precondition = |r: &[Vec3<T>], z: &mut [Vec3<T>], dinv: &[Vec3<T>]| {
-        z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
-            *zi = [r[i][0] * dinv[i][0], r[i][1] * dinv[i][1], r[i][2] * dinv[i][2]];
-        });
-    };
-    precondition(&w.r, &mut w.z, &w.dinv);
+    // Callers zero b at fixed nodes, so |b| is already the norm over the free DOFs.
+    let b_free = dot(&w.b, &w.b).to_f64().sqrt();
+    w.z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
+        *zi = [w.r[i][0] * w.dinv[i][0], w.r[i][1] * w.dinv[i][1], w.r[i][2] * w.dinv[i][2]];
+    });
     w.p.copy_from_slice(&w.z);
-    let mut rho = dot(&w.r, &w.z);
-    let mut rr = dot(&w.r, &w.r).to_f64();
+    let (mut rho, rr0) = dot_and_norm(&w.r, &w.z);
+    let mut rr = rr0.to_f64();
     let rel = |rr: f64| if b_free > 0.0 { rr.sqrt() / b_free } else { rr.sqrt() };
     // Squared norms below this are round-off of underflow, not residuals (1e-31 in f32).
     let tiny = (T::MIN_POSITIVE / T::EPSILON).to_f64();
@@ -317,8 +324,8 @@ fn pcg<T: Real>(
                 }
             });
         it += 1;
-        let rho_new = dot(&w.r, &w.z);
-        rr = dot(&w.r, &w.r).to_f64();
+        let (rho_new, rr_new) = dot_and_norm(&w.r, &w.z);
+        rr = rr_new.to_f64();
         if settings.curvature_tolerance > 0.0 && d.to_f64() <= settings.curvature_tolerance * d0 {
             return Ok(CgResult { iterations: it, relative_residual: rel(rr), converged: true });
         }
