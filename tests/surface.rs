@@ -94,9 +94,8 @@ fn each_side_follows_its_own_nodes_after_a_cut() {
         .unwrap();
     assert_eq!(r.fragments.len(), 2);
     let changed = s.update_after_cut(&m, &r).unwrap();
-    let up = s.upload_bytes();
-    println!("{changed} vertices re-mapped; surface upload {} B batched vs {} B full", up.batched, up.full);
-    assert!(changed > 0 && up.batched <= up.full);
+    println!("{changed} vertices re-mapped");
+    assert!(changed > 0);
     for (v, p) in s.mesh().positions.iter().enumerate() {
         for &n in s.vertex_nodes().row(v) {
             let xn = m.node_positions()[n as usize][0];

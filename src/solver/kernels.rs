@@ -327,35 +327,3 @@ mod tests {
         assert!(diff <= 1e-12 * scale, "{diff:e} vs {scale:e}");
     }
 }
-
-#[cfg(test)]
-mod probe {
-    use super::*;
-    use crate::prelude::*;
-    #[test]
-    #[ignore]
-    fn time_passes() {
-        let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
-        let hg: f64 = std::env::var("HG").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0 / 6.0);
-        let m =
-            EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.0145).hourglass(hg)).unwrap();
-        let p: Vec<[f32; 3]> = m.node_positions().iter().map(|x| [x[1], x[2], x[0]]).collect();
-        let mut slots = vec![[0.0f32; 3]; m.point_count() * m.point_nodes.capacity()];
-        let mut out = vec![[0.0f32; 3]; p.len()];
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        pool.install(|| {
-            let (mut t1, mut t2) = (vec![], vec![]);
-            for _ in 0..100 {
-                let s = std::time::Instant::now();
-                point_forces(&m, None, &p, false, &mut slots);
-                t1.push(s.elapsed().as_secs_f64() * 1e3);
-                let s = std::time::Instant::now();
-                gather(&m, &slots, &mut out);
-                t2.push(s.elapsed().as_secs_f64() * 1e3);
-            }
-            t1.sort_by(|a, b| a.total_cmp(b));
-            t2.sort_by(|a, b| a.total_cmp(b));
-            println!("pass1 {:.3} ms, pass2 {:.3} ms", t1[10], t2[10]);
-        });
-    }
-}
