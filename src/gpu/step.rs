@@ -40,7 +40,7 @@ const S_PARTIAL: u64 = 16;
 const CHUNK: u32 = 256;
 
 #[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable, Default)]
+#[derive(Clone, Copy, Pod, Zeroable, Default, PartialEq)]
 struct Params {
     n: u32,
     node_cap: u32,
@@ -152,6 +152,8 @@ pub struct GpuSolver {
     backup: wgpu::Buffer,
     /// A submitted step whose readback has not been collected yet.
     pending: Option<Pending>,
+    /// The step-wide uniform values last written (a step with the same ones writes none).
+    last_common: Option<Params>,
     passes: Option<Passes>,
     n: u32,
     node_cap: u32,
@@ -281,6 +283,7 @@ impl GpuSolver {
             staging,
             backup,
             pending: None,
+            last_common: None,
             passes: None,
             n,
             node_cap,
@@ -450,22 +453,37 @@ impl GpuSolver {
         let t0 = std::time::Instant::now();
         let mat = model.material();
         let ck = dt * dt + dt * mat.stiffness_damping;
+        let common = Params {
+            dt: dt as f32,
+            cm: (1.0 + dt * mat.mass_damping) as f32,
+            ck: ck as f32,
+            lead: (ck / dt) as f32,
+            alpha_m: mat.mass_damping as f32,
+            tol2: (self.settings.relative_tolerance * self.settings.relative_tolerance) as f32,
+            gx: gravity[0] as f32,
+            gy: gravity[1] as f32,
+            gz: gravity[2] as f32,
+            curv_tol: self.settings.curvature_tolerance as f32,
+            ..Params::default()
+        };
         let passes = self.passes.as_ref().expect("built in new");
-        for p in passes.all() {
-            let params = Params {
-                dt: dt as f32,
-                cm: (1.0 + dt * mat.mass_damping) as f32,
-                ck: ck as f32,
-                lead: (ck / dt) as f32,
-                alpha_m: mat.mass_damping as f32,
-                tol2: (self.settings.relative_tolerance * self.settings.relative_tolerance) as f32,
-                gx: gravity[0] as f32,
-                gy: gravity[1] as f32,
-                gz: gravity[2] as f32,
-                curv_tol: self.settings.curvature_tolerance as f32,
-                ..p.template
-            };
-            ctx.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&params));
+        // The passes' uniforms change only with dt, gravity, damping or tolerances.
+        if self.last_common.as_ref() != Some(&common) {
+            for p in passes.all() {
+                let params = Params {
+                    n: p.template.n,
+                    node_cap: p.template.node_cap,
+                    src: p.template.src,
+                    dst: p.template.dst,
+                    mode: p.template.mode,
+                    va: p.template.va,
+                    vb: p.template.vb,
+                    slot: p.template.slot,
+                    ..common
+                };
+                ctx.queue.write_buffer(&p.uniform, 0, bytemuck::bytes_of(&params));
+            }
+            self.last_common = Some(common);
         }
         let Passes {
             prepare,
