@@ -42,6 +42,8 @@ pub mod error;
 pub mod gpu;
 pub mod math;
 pub mod model;
+#[cfg(feature = "plugin")]
+pub mod plugin;
 pub mod rows;
 pub mod solver;
 pub mod surface;

@@ -53,6 +53,12 @@ pub struct SolverSettings {
     pub elastic_model: ElasticModel,
     /// Worker threads; 0 means one per core.
     pub threads: usize,
+    /// Start each CG solve from the last step's velocity change instead of zero: a capped CG
+    /// then carries what it left unsolved into the next step instead of dropping it. Needed where
+    /// contact projections reset the state every step (from zero, a body resting on a table lost
+    /// 43% of gravity's impulse per step at 20 iterations); off by default in the core, on in the
+    /// Bevy plugin.
+    pub warm_start: bool,
 }
 
 impl Default for SolverSettings {
@@ -63,6 +69,7 @@ impl Default for SolverSettings {
             curvature_tolerance: 0.0,
             elastic_model: ElasticModel::Linear,
             threads: 0,
+            warm_start: false,
         }
     }
 }
@@ -86,6 +93,14 @@ impl SolverSettings {
     #[must_use]
     pub fn elastic_model(mut self, m: ElasticModel) -> Self {
         self.elastic_model = m;
+        self
+    }
+
+    /// Warm-starts each CG solve from the last step's velocity change (see
+    /// [`SolverSettings::warm_start`]).
+    #[must_use]
+    pub fn warm_start(mut self, on: bool) -> Self {
+        self.warm_start = on;
         self
     }
 
@@ -603,7 +618,12 @@ impl<T: Real> EfgBody<T> {
         }
         let t0 = Instant::now();
         let pool = self.pool.clone();
-        pool.install(|| self.step_inner(dt, t0))
+        let r = pool.install(|| self.step_inner(dt, t0));
+        if r.is_err() {
+            // a failed solve must not seed the next one
+            self.work.x.iter_mut().for_each(|x| *x = [T::ZERO; 3]);
+        }
+        r
     }
 
     fn step_inner(&mut self, dt_f: f64, t0: Instant) -> Result<StepStats> {
@@ -636,6 +656,7 @@ impl<T: Real> EfgBody<T> {
         {
             let model = &self.model;
             let (u, v, ext, g) = (&self.u, &self.v, &self.external, self.gravity);
+            let warm = self.settings.warm_start;
             let inv_dt = T::ONE / dt;
             self.work.b.par_iter_mut().zip(self.work.x.par_iter_mut()).with_min_len(NODE_GRAIN).enumerate().for_each(
                 |(i, (b, x))| {
@@ -647,9 +668,12 @@ impl<T: Real> EfgBody<T> {
                             b[a] = T::ZERO;
                         }
                     } else {
+                        // with a warm start x keeps the last step's velocity change
                         for a in 0..3 {
                             b[a] = dt * (b[a] + ext[i][a] + m * g[a] - alpha_m * m * v[i][a]);
-                            x[a] = T::ZERO;
+                            if !warm {
+                                x[a] = T::ZERO;
+                            }
                         }
                     }
                 },
@@ -740,6 +764,8 @@ impl<T: Real> EfgBody<T> {
             let residual_sum = self.residual_sum();
             self.u.copy_from_slice(&self.work.x);
             self.v.iter_mut().for_each(|v| *v = [T::ZERO; 3]);
+            // x held displacements: no warm start for the next dynamic step
+            self.work.x.iter_mut().for_each(|x| *x = [T::ZERO; 3]);
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
             Ok(StepStats {
                 iterations: cg.iterations,

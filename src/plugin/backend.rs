@@ -1,0 +1,349 @@
+//! One simulated body behind one interface, whatever runs it: the CPU in f32 or f64, or the GPU.
+//! The plugin's systems see only [`Simulation`]; nothing here imports Bevy.
+
+use std::sync::Arc;
+
+use crate::cut::{Blade, CutReport, CutSettings, Fragment, Pose};
+use crate::error::Result;
+use crate::gpu::{GpuContext, GpuSolver};
+use crate::math::{Real, Vec3, cast3};
+use crate::model::{EfgModel, UploadBytes};
+use crate::solver::{EfgBody, SolverSettings};
+use crate::surface::SurfaceMapping;
+
+/// Per-node vectors in f64.
+pub(crate) type Nodal64 = Vec<[f64; 3]>;
+
+/// Which engine runs a body.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BackendKind {
+    /// The CPU, single precision.
+    CpuF32,
+    /// The CPU, double precision.
+    CpuF64,
+    /// The GPU (wgpu compute), single precision.
+    Gpu,
+}
+
+/// What one step did, whatever ran it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepInfo {
+    /// PCG iterations.
+    pub iterations: usize,
+    /// Relative residual reached.
+    pub relative_residual: f64,
+    /// Wall time of the step (ms), the GPU readback included.
+    pub ms: f64,
+    /// Bytes uploaded to the GPU before the step (dirty row batches; 0 on the CPU).
+    pub uploaded_bytes: u64,
+}
+
+/// A body being simulated: model, solver and render-surface mapping.
+pub(crate) trait Simulation: Send {
+    fn kind(&self) -> BackendKind;
+    fn node_count(&self) -> usize;
+    fn total_mass(&self) -> f64;
+    fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo>;
+    /// Cuts the body and re-maps the surface vertices the cut touched.
+    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport>;
+    /// Bytes a batched and a full upload of the changed rows (model and surface) move.
+    fn upload_bytes(&self) -> UploadBytes;
+    fn fragments(&mut self) -> Vec<Fragment>;
+    /// Surface vertex positions (surface numbering), world frame.
+    fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()>;
+    fn vertex_normals(&self, x: &[[f32; 3]]) -> Result<Vec<[f32; 3]>>;
+    /// The surface vertex's nodes and weights.
+    fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>);
+    fn vertex_count(&self) -> usize;
+    fn rest_mesh(&self) -> &crate::model::TriMesh;
+    /// Node positions (current) and velocities, f64.
+    fn node_state(&mut self) -> Result<(Nodal64, Nodal64)>;
+    /// Adds `du` to the displacements and `dv` to the velocities (contact projection).
+    fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()>;
+    fn masses(&self) -> Vec<f64>;
+    fn is_fixed(&self, i: usize) -> bool;
+    /// Holds node `i` at displacement `disp` (a grasp); `None` releases it.
+    fn hold(&mut self, i: usize, disp: Option<[f64; 3]>) -> Result<()>;
+    fn rest_node(&self, i: usize) -> [f64; 3];
+    fn displacement(&self, i: usize) -> [f64; 3];
+    fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32>;
+    fn set_solver(&mut self, s: SolverSettings) -> Result<()>;
+}
+
+/// A CPU body in `T` precision.
+pub(crate) struct CpuSim<T: Real> {
+    pub body: EfgBody<T>,
+    pub surface: SurfaceMapping<T>,
+    gravity: Option<[f64; 3]>,
+}
+
+impl<T: Real> CpuSim<T> {
+    pub fn new(body: EfgBody<T>, surface: SurfaceMapping<T>) -> Self {
+        Self { body, surface, gravity: None }
+    }
+}
+
+impl<T: Real> Simulation for CpuSim<T> {
+    fn kind(&self) -> BackendKind {
+        if T::NAME == "f64" { BackendKind::CpuF64 } else { BackendKind::CpuF32 }
+    }
+    fn node_count(&self) -> usize {
+        self.body.model().node_count()
+    }
+    fn total_mass(&self) -> f64 {
+        self.body.model().total_mass()
+    }
+    fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo> {
+        if self.gravity != Some(gravity) {
+            self.body.set_gravity(gravity)?;
+            self.gravity = Some(gravity);
+        }
+        let s = self.body.step(dt)?;
+        self.body.model_mut().clear_dirty();
+        self.surface.clear_dirty();
+        Ok(StepInfo {
+            iterations: s.iterations,
+            relative_residual: s.relative_residual,
+            ms: s.total_ms,
+            uploaded_bytes: 0,
+        })
+    }
+    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
+        let r = self.body.cut(blade, from, to, settings)?;
+        self.surface.update_after_cut(self.body.model(), &r)?;
+        Ok(r)
+    }
+    fn upload_bytes(&self) -> UploadBytes {
+        let (a, b) = (self.body.model().upload_bytes(), self.surface.upload_bytes());
+        UploadBytes { batched: a.batched + b.batched, full: a.full + b.full }
+    }
+    fn fragments(&mut self) -> Vec<Fragment> {
+        self.body.model_mut().fragments()
+    }
+    fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()> {
+        let mut x = Vec::new();
+        self.surface.positions_into(self.body.displacements(), &mut x)?;
+        out.clear();
+        out.extend(x.iter().map(|p| cast3::<T, f32>(*p)));
+        Ok(())
+    }
+    fn vertex_normals(&self, x: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
+        let xt: Vec<Vec3<T>> = x.iter().map(|p| cast3::<f32, T>(*p)).collect();
+        Ok(self.surface.normals(&xt)?.into_iter().map(cast3::<T, f32>).collect())
+    }
+    fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
+        nodes.clear();
+        weights.clear();
+        nodes.extend_from_slice(self.surface.vertex_nodes().row(v));
+        weights.extend(self.surface.weights().row(v).iter().map(|w| w.to_f64()));
+    }
+    fn vertex_count(&self) -> usize {
+        self.surface.mesh().positions.len()
+    }
+    fn rest_mesh(&self) -> &crate::model::TriMesh {
+        self.surface.mesh()
+    }
+    fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
+        let x = self.body.positions().into_iter().map(cast3::<T, f64>).collect();
+        let v = self.body.velocities().iter().map(|v| cast3::<T, f64>(*v)).collect();
+        Ok((x, v))
+    }
+    fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()> {
+        let u: Vec<Vec3<T>> = self
+            .body
+            .displacements()
+            .iter()
+            .zip(du)
+            .map(|(u, d)| std::array::from_fn(|a| u[a] + T::from_f64(d[a])))
+            .collect();
+        let v: Vec<Vec3<T>> = self
+            .body
+            .velocities()
+            .iter()
+            .zip(dv)
+            .map(|(v, d)| std::array::from_fn(|a| v[a] + T::from_f64(d[a])))
+            .collect();
+        self.body.set_displacements(&u)?;
+        self.body.set_velocities(&v)
+    }
+    fn masses(&self) -> Vec<f64> {
+        self.body.model().masses().iter().map(|m| m.to_f64()).collect()
+    }
+    fn is_fixed(&self, i: usize) -> bool {
+        self.body.model().is_fixed(i)
+    }
+    fn hold(&mut self, i: usize, disp: Option<[f64; 3]>) -> Result<()> {
+        match disp {
+            Some(d) => self.body.model_mut().prescribe(i, d),
+            None => self.body.model_mut().free(i),
+        }
+    }
+    fn rest_node(&self, i: usize) -> [f64; 3] {
+        cast3(self.body.model().node_positions()[i])
+    }
+    fn displacement(&self, i: usize) -> [f64; 3] {
+        cast3(self.body.displacements()[i])
+    }
+    fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32> {
+        self.body.model().nodes_within(x, r)
+    }
+    fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
+        self.body.set_settings(s)
+    }
+}
+
+/// A GPU body: the model stays on the CPU (cuts rewrite its rows), the state on the device.
+pub(crate) struct GpuSim {
+    ctx: Arc<GpuContext>,
+    model: EfgModel<f32>,
+    solver: GpuSolver,
+    surface: SurfaceMapping<f32>,
+    u: Vec<Vec3<f32>>,
+    dust: Vec<u32>,
+    constraints_dirty: bool,
+    pending_upload: u64,
+}
+
+impl GpuSim {
+    pub fn with_surface(
+        ctx: Arc<GpuContext>,
+        model: &mut EfgModel<f32>,
+        settings: SolverSettings,
+        surface: SurfaceMapping<f32>,
+    ) -> Result<Self> {
+        let solver = GpuSolver::new(&ctx, model, settings)?;
+        let u = vec![[0.0; 3]; model.node_count()];
+        Ok(Self {
+            ctx,
+            model: model.clone(),
+            solver,
+            surface,
+            u,
+            dust: Vec::new(),
+            constraints_dirty: false,
+            pending_upload: 0,
+        })
+    }
+}
+
+impl Simulation for GpuSim {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Gpu
+    }
+    fn node_count(&self) -> usize {
+        self.model.node_count()
+    }
+    fn total_mass(&self) -> f64 {
+        self.model.total_mass()
+    }
+    fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo> {
+        let up = self.solver.upload(&self.ctx, &mut self.model) + self.pending_upload;
+        self.pending_upload = 0;
+        if self.constraints_dirty {
+            self.solver.sync_constraints(&self.ctx, &self.model);
+            self.constraints_dirty = false;
+        }
+        if !self.dust.is_empty() {
+            self.solver.hold_nodes(&self.ctx, &self.dust, &self.u)?;
+            self.dust.clear();
+        }
+        let t = std::time::Instant::now();
+        let s = self.solver.step(&self.ctx, &self.model, dt, gravity, &mut self.u)?;
+        self.surface.clear_dirty();
+        Ok(StepInfo {
+            iterations: s.iterations,
+            relative_residual: s.relative_residual,
+            ms: t.elapsed().as_secs_f64() * 1e3,
+            uploaded_bytes: up,
+        })
+    }
+    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
+        let r = self.model.cut(blade, from, to, settings)?;
+        self.surface.update_after_cut(&self.model, &r)?;
+        for &n in &r.dropped_nodes {
+            // held still on the device before the next step, as the CPU body does at once
+            self.model.fixed[n as usize] = true;
+            self.model.prescribed[n as usize] = self.u[n as usize];
+        }
+        self.dust.extend_from_slice(&r.dropped_nodes);
+        Ok(r)
+    }
+    fn upload_bytes(&self) -> UploadBytes {
+        let (a, b) = (self.model.upload_bytes(), self.surface.upload_bytes());
+        UploadBytes { batched: a.batched + b.batched, full: a.full + b.full }
+    }
+    fn fragments(&mut self) -> Vec<Fragment> {
+        self.model.fragments()
+    }
+    fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()> {
+        self.surface.positions_into(&self.u, out)
+    }
+    fn vertex_normals(&self, x: &[[f32; 3]]) -> Result<Vec<[f32; 3]>> {
+        self.surface.normals(x)
+    }
+    fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
+        nodes.clear();
+        weights.clear();
+        nodes.extend_from_slice(self.surface.vertex_nodes().row(v));
+        weights.extend(self.surface.weights().row(v).iter().map(|&w| w as f64));
+    }
+    fn vertex_count(&self) -> usize {
+        self.surface.mesh().positions.len()
+    }
+    fn rest_mesh(&self) -> &crate::model::TriMesh {
+        self.surface.mesh()
+    }
+    fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
+        let (u, v) = self.solver.read_state(&self.ctx)?;
+        self.u = u;
+        let x = self
+            .model
+            .node_positions()
+            .iter()
+            .zip(&self.u)
+            .map(|(x, u)| std::array::from_fn(|a| (x[a] + u[a]) as f64))
+            .collect();
+        Ok((x, v.iter().map(|v| cast3::<f32, f64>(*v)).collect()))
+    }
+    fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()> {
+        let (u, v) = self.solver.read_state(&self.ctx)?;
+        let u: Vec<Vec3<f32>> = u.iter().zip(du).map(|(u, d)| std::array::from_fn(|a| u[a] + d[a] as f32)).collect();
+        let v: Vec<Vec3<f32>> = v.iter().zip(dv).map(|(v, d)| std::array::from_fn(|a| v[a] + d[a] as f32)).collect();
+        self.solver.set_state(&self.ctx, &u, &v)?;
+        self.u = u;
+        Ok(())
+    }
+    fn masses(&self) -> Vec<f64> {
+        self.model.masses().iter().map(|&m| m as f64).collect()
+    }
+    fn is_fixed(&self, i: usize) -> bool {
+        self.model.is_fixed(i)
+    }
+    fn hold(&mut self, i: usize, disp: Option<[f64; 3]>) -> Result<()> {
+        match disp {
+            Some(d) => self.model.prescribe(i, d)?,
+            None => self.model.free(i)?,
+        }
+        self.constraints_dirty = true;
+        Ok(())
+    }
+    fn rest_node(&self, i: usize) -> [f64; 3] {
+        cast3(self.model.node_positions()[i])
+    }
+    fn displacement(&self, i: usize) -> [f64; 3] {
+        cast3(self.u[i])
+    }
+    fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32> {
+        self.model.nodes_within(x, r)
+    }
+    fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
+        // The solver's settings are baked into its passes: build a new one and carry the state.
+        let (u, v) = self.solver.read_state(&self.ctx)?;
+        let mut solver = GpuSolver::new(&self.ctx, &mut self.model, s)?;
+        solver.set_state(&self.ctx, &u, &v)?;
+        solver.hold_nodes(&self.ctx, &self.dust, &u)?;
+        self.dust.clear();
+        self.solver = solver;
+        Ok(())
+    }
+}

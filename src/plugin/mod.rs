@@ -1,0 +1,648 @@
+//! The Bevy plugin: cuttable soft bodies as components, simulated every fixed step.
+//!
+//! ```no_run
+//! use bevy::prelude::*;
+//! use bevy_efg::plugin::*;
+//! use bevy_efg::prelude::*;
+//!
+//! App::new()
+//!     .add_plugins((MinimalPlugins, AssetPlugin::default(), bevy::mesh::MeshPlugin))
+//!     .add_plugins(EfgPlugins::default())
+//!     .add_systems(Startup, |mut commands: Commands| {
+//!         // a soft cube sitting on its lowest nodes, cut by a blade that moves through it
+//!         commands.spawn(
+//!             SoftBody::from_shape(Shape::Cuboid { min: [-0.1; 3], max: [0.1; 3] })
+//!                 .with_material(Material::soft_tissue())
+//!                 .with_cell_size(0.02)
+//!                 .fixed_below(-0.09),
+//!         );
+//!         let blade = Blade::straight([0.0, 0.0, -0.2].into(), [0.0, 0.0, 0.2].into()).unwrap();
+//!         commands.spawn((CuttingTool::new(blade), Transform::from_xyz(0.0, 0.3, 0.0)));
+//!     })
+//!     .run();
+//! ```
+//!
+//! # Phases
+//!
+//! Each fixed step (the schedule is [`FixedUpdate`] unless [`EfgPlugins::in_schedule`] says
+//! otherwise) runs the sets of [`EfgSystems`] in order: `Spawn` builds the bodies added since the
+//! last step, `Tools` reads the tools' poses and grasps, `Cut` cuts, `Step` advances every body by
+//! the schedule's time step, `Contact` pushes the bodies' surfaces out of rapier colliders and
+//! hands the reaction to dynamic bodies (feature `rapier`). `Writeback` runs in [`PostUpdate`]:
+//! it writes positions and normals into the body's mesh, and new indices when a cut split it.
+//!
+//! # Frames
+//!
+//! A body is simulated in world coordinates: at spawn its entity's [`GlobalTransform`] is baked
+//! into the rest shape and its [`Transform`] reset to identity, so the mesh it renders holds world
+//! positions. Spawn bodies at the top level of the hierarchy.
+//!
+//! # What a scene learns
+//!
+//! [`BodyReady`] when a body is built (with the backend and resolution it got), [`BodySpawnFailed`]
+//! when its input was wrong (the rest of the app goes on), [`BodyCut`] when a tool cut it, and
+//! [`FragmentSeparated`] when a piece came off: the piece is its own entity ([`EfgFragment`]) with
+//! its own mesh, still simulated by its body.
+
+mod backend;
+#[cfg(feature = "rapier")]
+mod contact;
+mod spawn;
+mod systems;
+
+use std::sync::Arc;
+
+use bevy::app::{PluginGroupBuilder, PostUpdate};
+use bevy::ecs::intern::Interned;
+use bevy::ecs::schedule::ScheduleLabel;
+use bevy::prelude::*;
+
+pub use backend::{BackendKind, StepInfo};
+#[cfg(feature = "rapier")]
+pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
+
+use crate::cut::{Blade, CutSettings, Pose};
+use crate::gpu::GpuContext;
+use crate::model::{Material, Quadrature, Shape};
+use crate::solver::SolverSettings;
+
+/// Where a body runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Backend {
+    /// The GPU when wgpu finds a hardware adapter (a software one only with
+    /// [`EfgSettings::allow_software_gpu`]), the CPU otherwise; the log says which and why.
+    #[default]
+    Auto,
+    /// Always the CPU.
+    Cpu,
+    /// The GPU; without one the body falls back to the CPU and an error is logged.
+    Gpu,
+}
+
+/// Floating-point precision of the CPU path (the GPU path is always f32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// Single precision: half the memory traffic, the GPU's precision.
+    #[default]
+    F32,
+    /// Double precision.
+    F64,
+}
+
+/// When a body at rest stops costing anything.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SleepSettings {
+    /// Whether bodies may sleep at all.
+    pub enabled: bool,
+    /// Below this surface speed (m/s) a body counts as still.
+    pub speed: f32,
+    /// Consecutive still steps before it sleeps.
+    pub steps: u32,
+}
+
+impl Default for SleepSettings {
+    fn default() -> Self {
+        Self { enabled: true, speed: 1e-3, steps: 60 }
+    }
+}
+
+/// Global simulation settings (a resource; change it at run time and the bodies follow).
+#[derive(Resource, Debug, Clone)]
+pub struct EfgSettings {
+    /// Where new bodies run.
+    pub backend: Backend,
+    /// CPU precision of new bodies.
+    pub precision: Precision,
+    /// Let [`Backend::Auto`] use a software adapter (e.g. lavapipe), usually slower than the CPU.
+    pub allow_software_gpu: bool,
+    /// PCG iterations, tolerance, linear or corotational elasticity, threads.
+    pub solver: SolverSettings,
+    /// Gravity (m/s^2), world frame.
+    pub gravity: Vec3,
+    /// Longest time step taken at once (s): a longer frame is clamped to it.
+    pub max_dt: f32,
+    /// Stops every body (the scene still renders).
+    pub paused: bool,
+    /// Sleeping bodies.
+    pub sleep: SleepSettings,
+}
+
+impl Default for EfgSettings {
+    fn default() -> Self {
+        Self {
+            backend: Backend::Auto,
+            precision: Precision::F32,
+            allow_software_gpu: false,
+            solver: SolverSettings::default().max_iterations(20).warm_start(true),
+            gravity: Vec3::new(0.0, -9.81, 0.0),
+            max_dt: 1.0 / 30.0,
+            paused: false,
+            sleep: SleepSettings::default(),
+        }
+    }
+}
+
+/// The phases of one simulation step, in order (see the [module docs](self)).
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum EfgSystems {
+    /// Builds bodies whose [`SoftBody`] was added.
+    Spawn,
+    /// Reads tool poses; grasps and releases.
+    Tools,
+    /// Cuts bodies with the tools' swept blades.
+    Cut,
+    /// Advances every awake body by the time step.
+    Step,
+    /// Contact with rapier colliders (feature `rapier`).
+    Contact,
+    /// Writes positions, normals and indices into the meshes (in [`PostUpdate`]).
+    Writeback,
+}
+
+/// The schedule the simulation runs in (a resource the sub-plugins read).
+#[derive(Resource, Debug, Clone, Copy)]
+pub struct EfgSchedule(pub Interned<dyn ScheduleLabel>);
+
+/// The device the GPU backend uses, if one was found (a resource).
+#[derive(Resource, Clone, Default)]
+pub struct EfgGpu {
+    /// The context; `None` when no adapter was found or none was asked for.
+    pub context: Option<Arc<GpuContext>>,
+    /// Why there is no context, or which adapter it is.
+    pub note: String,
+}
+
+/// Everything the crate adds to an app: the core (spawn, step, writeback, tools), cutting and,
+/// with feature `rapier`, contact. Disable a part with Bevy's usual
+/// `EfgPlugins::default().build().disable::<EfgCutPlugin>()`.
+pub struct EfgPlugins {
+    schedule: Interned<dyn ScheduleLabel>,
+    settings: EfgSettings,
+}
+
+impl Default for EfgPlugins {
+    fn default() -> Self {
+        Self { schedule: FixedUpdate.intern(), settings: EfgSettings::default() }
+    }
+}
+
+impl EfgPlugins {
+    /// Runs the simulation in `schedule` instead of [`FixedUpdate`] (its `Time` delta is the step).
+    pub fn in_schedule(mut self, schedule: impl ScheduleLabel) -> Self {
+        self.schedule = schedule.intern();
+        self
+    }
+
+    /// All settings at once.
+    pub fn with_settings(mut self, settings: EfgSettings) -> Self {
+        self.settings = settings;
+        self
+    }
+
+    /// Where bodies run.
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.settings.backend = backend;
+        self
+    }
+
+    /// CPU precision.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.settings.precision = precision;
+        self
+    }
+
+    /// Solver iterations, tolerance and elasticity model.
+    pub fn with_solver(mut self, solver: SolverSettings) -> Self {
+        self.settings.solver = solver;
+        self
+    }
+
+    /// Gravity, world frame.
+    pub fn with_gravity(mut self, gravity: Vec3) -> Self {
+        self.settings.gravity = gravity;
+        self
+    }
+}
+
+impl PluginGroup for EfgPlugins {
+    fn build(self) -> PluginGroupBuilder {
+        let g = PluginGroupBuilder::start::<Self>()
+            .add(EfgCorePlugin { schedule: self.schedule, settings: self.settings })
+            .add(EfgCutPlugin);
+        #[cfg(feature = "rapier")]
+        let g = g.add(EfgContactPlugin);
+        g
+    }
+}
+
+/// Spawning, stepping, tools (grasping), writeback, messages.
+pub struct EfgCorePlugin {
+    /// The schedule the simulation runs in.
+    pub schedule: Interned<dyn ScheduleLabel>,
+    /// Initial settings.
+    pub settings: EfgSettings,
+}
+
+impl Plugin for EfgCorePlugin {
+    fn build(&self, app: &mut App) {
+        let s = self.schedule;
+        let gpu = match self.settings.backend {
+            Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into() },
+            Backend::Auto | Backend::Gpu => match GpuContext::headless() {
+                Ok(ctx) => {
+                    let note =
+                        format!("{} ({:?}, {:?})", ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type);
+                    EfgGpu { context: Some(Arc::new(ctx)), note }
+                }
+                Err(e) => EfgGpu { context: None, note: e.to_string() },
+            },
+        };
+        app.insert_resource(self.settings.clone())
+            .insert_resource(gpu)
+            .insert_resource(EfgSchedule(s))
+            .init_resource::<EfgFrameStats>()
+            .add_message::<BodyReady>()
+            .add_message::<BodySpawnFailed>()
+            .add_message::<BodyCut>()
+            .add_message::<FragmentSeparated>()
+            .configure_sets(
+                s,
+                (EfgSystems::Spawn, EfgSystems::Tools, EfgSystems::Cut, EfgSystems::Step, EfgSystems::Contact).chain(),
+            )
+            .add_systems(s, spawn::spawn_bodies.in_set(EfgSystems::Spawn))
+            .add_systems(s, (systems::apply_settings, systems::grasp).chain().in_set(EfgSystems::Tools))
+            .add_systems(s, systems::step_bodies.in_set(EfgSystems::Step))
+            .add_systems(PostUpdate, systems::writeback.in_set(EfgSystems::Writeback));
+    }
+}
+
+/// Cutting bodies with [`CuttingTool`]s.
+pub struct EfgCutPlugin;
+
+impl Plugin for EfgCutPlugin {
+    fn build(&self, app: &mut App) {
+        let s = app.world().get_resource::<EfgSchedule>().map(|s| s.0).unwrap_or_else(|| FixedUpdate.intern());
+        app.add_systems(s, systems::cut_bodies.in_set(EfgSystems::Cut));
+    }
+}
+
+/// An entity's world transform as of now: its `Transform` for a top-level entity (its
+/// `GlobalTransform` is only propagated in `PostUpdate`, after the simulation ran), its
+/// `GlobalTransform` for a child.
+pub(crate) fn world_transform(local: &Transform, global: &GlobalTransform, is_child: bool) -> GlobalTransform {
+    if is_child { *global } else { GlobalTransform::from(*local) }
+}
+
+/// How finely a body is resolved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Resolution {
+    /// Background cell size (m).
+    CellSize(f64),
+    /// About this many cells.
+    Cells(usize),
+    /// The finest resolution whose step fits this many milliseconds, from a step timed on a
+    /// coarse probe of the same body on the same backend (the step's cost is linear in cells).
+    FrameBudgetMs(f64),
+}
+
+/// Nodes held fixed, world frame at spawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FixedRegion {
+    /// Nodes below this height (m).
+    Below(f32),
+    /// Nodes inside this box.
+    Box {
+        /// Lower corner.
+        min: Vec3,
+        /// Upper corner.
+        max: Vec3,
+    },
+}
+
+/// What a body is made from.
+#[derive(Debug, Clone)]
+pub enum BodySource {
+    /// A closed triangle mesh (vertices that share a position are welded); its attributes
+    /// (UVs, colours) are kept in the body's own copy of the mesh.
+    Mesh(Handle<Mesh>),
+    /// A primitive; its render surface is generated.
+    Shape(Shape),
+}
+
+/// A cuttable soft body: add it to an entity (with a [`Transform`]) and it is built at the next
+/// step. Its mesh goes into the entity's [`Mesh3d`] (replaced by the body's own copy).
+#[derive(Component, Debug, Clone)]
+#[require(Transform)]
+pub struct SoftBody {
+    /// What it is made from.
+    pub source: BodySource,
+    /// Its material.
+    pub material: Material,
+    /// Its resolution.
+    pub resolution: Resolution,
+    /// One point per cell (fast) or 2x2x2 Gauss points (accurate).
+    pub quadrature: Quadrature,
+    /// Regions held fixed.
+    pub fixed: Vec<FixedRegion>,
+    /// Friction coefficient against colliders (combined with the collider's by averaging).
+    pub friction: f32,
+    /// Triangles of the generated surface per full turn (primitive sources).
+    pub surface_segments: u32,
+}
+
+impl SoftBody {
+    fn with_source(source: BodySource) -> Self {
+        Self {
+            source,
+            material: Material::soft_tissue(),
+            resolution: Resolution::Cells(5_000),
+            quadrature: Quadrature::OnePoint,
+            fixed: Vec::new(),
+            friction: 0.5,
+            surface_segments: 64,
+        }
+    }
+
+    /// A body from a closed mesh.
+    pub fn from_mesh(mesh: Handle<Mesh>) -> Self {
+        Self::with_source(BodySource::Mesh(mesh))
+    }
+
+    /// A body from a primitive.
+    pub fn from_shape(shape: Shape) -> Self {
+        Self::with_source(BodySource::Shape(shape))
+    }
+
+    /// Its material.
+    pub fn with_material(mut self, material: Material) -> Self {
+        self.material = material;
+        self
+    }
+
+    /// Background cell size (m).
+    pub fn with_cell_size(mut self, h: f64) -> Self {
+        self.resolution = Resolution::CellSize(h);
+        self
+    }
+
+    /// About `n` cells.
+    pub fn with_cells(mut self, n: usize) -> Self {
+        self.resolution = Resolution::Cells(n);
+        self
+    }
+
+    /// The finest resolution whose step fits `ms` (see [`Resolution::FrameBudgetMs`]).
+    pub fn with_frame_budget_ms(mut self, ms: f64) -> Self {
+        self.resolution = Resolution::FrameBudgetMs(ms);
+        self
+    }
+
+    /// Holds the nodes below height `y` (world, at spawn).
+    pub fn fixed_below(mut self, y: f32) -> Self {
+        self.fixed.push(FixedRegion::Below(y));
+        self
+    }
+
+    /// Holds the nodes inside a box (world, at spawn).
+    pub fn fixed_in_box(mut self, min: Vec3, max: Vec3) -> Self {
+        self.fixed.push(FixedRegion::Box { min, max });
+        self
+    }
+
+    /// Quadrature.
+    pub fn with_quadrature(mut self, q: Quadrature) -> Self {
+        self.quadrature = q;
+        self
+    }
+
+    /// Friction against colliders.
+    pub fn with_friction(mut self, mu: f32) -> Self {
+        self.friction = mu;
+        self
+    }
+}
+
+/// Per-body measurements of the last step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BodyStats {
+    /// What runs the body.
+    pub backend: Option<BackendKind>,
+    /// Cells (integration points / quadrature points per cell).
+    pub cells: usize,
+    /// Nodes.
+    pub nodes: usize,
+    /// Surface vertices.
+    pub vertices: usize,
+    /// The last step.
+    pub step: StepInfo,
+    /// Cut detection and topology update in the last step (ms).
+    pub cut_ms: f64,
+    /// Contact in the last step (ms).
+    pub contact_ms: f64,
+    /// Writeback in the last frame (ms).
+    pub writeback_ms: f64,
+    /// Bytes a batched upload of the last cut moved, and what a full upload would have.
+    pub upload_batched: usize,
+    /// See `upload_batched`.
+    pub upload_full: usize,
+    /// Connected pieces.
+    pub pieces: usize,
+    /// Whether the body sleeps.
+    pub sleeping: bool,
+    /// Surface vertices in contact in the last step.
+    pub contacts: usize,
+}
+
+/// Totals over all bodies for the last step (a resource, e.g. for a panel).
+#[derive(Resource, Debug, Clone, Copy, PartialEq, Default)]
+pub struct EfgFrameStats {
+    /// Bodies simulated.
+    pub bodies: usize,
+    /// Sum of step times (ms).
+    pub step_ms: f64,
+    /// Sum of cut times (ms).
+    pub cut_ms: f64,
+    /// Sum of contact times (ms).
+    pub contact_ms: f64,
+    /// Most PCG iterations of any body.
+    pub iterations: usize,
+    /// Bytes uploaded.
+    pub uploaded_bytes: u64,
+}
+
+/// A piece of a body separated by a cut (the body's entity keeps the largest piece).
+#[derive(Component, Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EfgFragment {
+    /// The body it came from (which simulates it).
+    pub body: Entity,
+}
+
+/// The simulation state of a built body (added by the plugin next to [`SoftBody`]).
+#[derive(Component)]
+pub struct EfgBodyState {
+    sim: bevy::platform::cell::SyncCell<Box<dyn backend::Simulation>>,
+    kind: BackendKind,
+    total_mass: f64,
+    mesh: Handle<Mesh>,
+    /// Bevy vertex -> surface vertex.
+    vertex_map: Vec<u32>,
+    /// Surface vertex positions after the last step, world frame.
+    positions: Vec<[f32; 3]>,
+    /// Surface vertex positions one step earlier.
+    previous: Vec<[f32; 3]>,
+    pieces: Vec<systems::Piece>,
+    /// The mesh's triangles as spawned (Bevy numbering).
+    all_indices: Vec<u32>,
+    topology_changed: bool,
+    moved: bool,
+    still_steps: u32,
+    wake: bool,
+    friction: f32,
+    cell_size: f64,
+    /// Per node: how far outside the rest surface it lies (contact), computed on first contact.
+    node_offset: Vec<f32>,
+    stats: BodyStats,
+}
+
+impl EfgBodyState {
+    /// The last step's measurements.
+    pub fn stats(&self) -> &BodyStats {
+        &self.stats
+    }
+
+    /// What runs it.
+    pub fn backend(&self) -> BackendKind {
+        self.kind
+    }
+
+    /// Surface vertex positions (the body's surface numbering), world frame.
+    pub fn surface_positions(&self) -> &[[f32; 3]] {
+        &self.positions
+    }
+
+    /// The handle of the body's own mesh.
+    pub fn mesh(&self) -> &Handle<Mesh> {
+        &self.mesh
+    }
+
+    /// Total mass (kg).
+    pub fn total_mass(&self) -> f64 {
+        self.total_mass
+    }
+
+    /// Background cell size (m).
+    pub fn cell_size(&self) -> f64 {
+        self.cell_size
+    }
+
+    /// Wakes a sleeping body.
+    pub fn wake(&mut self) {
+        self.wake = true;
+    }
+
+    /// World axis-aligned bounds of the surface.
+    pub fn bounds(&self) -> (Vec3, Vec3) {
+        let mut lo = Vec3::splat(f32::INFINITY);
+        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        for p in &self.positions {
+            lo = lo.min(Vec3::from(*p));
+            hi = hi.max(Vec3::from(*p));
+        }
+        (lo, hi)
+    }
+}
+
+/// A blade: its segments (in the entity's frame) cut every body they sweep through between two
+/// steps. Put it on any entity with a transform (a rapier kinematic body, typically).
+#[derive(Component, Debug, Clone)]
+#[require(Transform)]
+pub struct CuttingTool {
+    /// The cutting edge, in the entity's frame.
+    pub blade: Blade,
+    /// Cuts only while enabled.
+    pub enabled: bool,
+    /// Sweep limits and fragment size.
+    pub settings: CutSettings,
+    last: Option<Pose>,
+}
+
+impl CuttingTool {
+    /// An enabled tool with the default cut settings.
+    pub fn new(blade: Blade) -> Self {
+        Self { blade, enabled: true, settings: CutSettings::default(), last: None }
+    }
+}
+
+/// Forceps: while `closed`, the body nodes that were within `radius` of the entity when it
+/// closed follow it rigidly; opening releases them.
+#[derive(Component, Debug, Clone, Default)]
+#[require(Transform)]
+pub struct Grasper {
+    /// Grasp radius (m).
+    pub radius: f32,
+    /// Closed (holding) or open.
+    pub closed: bool,
+    held: Vec<(Entity, Vec<(u32, Vec3)>)>,
+}
+
+impl Grasper {
+    /// Open forceps grasping within `radius`.
+    pub fn new(radius: f32) -> Self {
+        Self { radius, closed: false, held: Vec::new() }
+    }
+
+    /// How many nodes it holds.
+    pub fn held_nodes(&self) -> usize {
+        self.held.iter().map(|(_, n)| n.len()).sum()
+    }
+}
+
+/// A body was built.
+#[derive(Message, Debug, Clone)]
+pub struct BodyReady {
+    /// Its entity.
+    pub entity: Entity,
+    /// What runs it.
+    pub backend: BackendKind,
+    /// Cells.
+    pub cells: usize,
+    /// Cell size (m).
+    pub cell_size: f64,
+    /// Surface vertices.
+    pub vertices: usize,
+}
+
+/// A body could not be built from its input; the entity stays, without simulation.
+#[derive(Message, Debug, Clone)]
+pub struct BodySpawnFailed {
+    /// Its entity.
+    pub entity: Entity,
+    /// Why.
+    pub error: crate::EfgError,
+}
+
+/// A tool cut a body.
+#[derive(Message, Debug, Clone)]
+pub struct BodyCut {
+    /// The body.
+    pub body: Entity,
+    /// The tool.
+    pub tool: Entity,
+    /// Cut-surface triangles added.
+    pub triangles_added: usize,
+    /// Connected pieces after the cut.
+    pub pieces: usize,
+}
+
+/// A piece came off a body and became its own entity.
+#[derive(Message, Debug, Clone)]
+pub struct FragmentSeparated {
+    /// The body.
+    pub body: Entity,
+    /// The new piece's entity ([`EfgFragment`], [`Mesh3d`]).
+    pub fragment: Entity,
+    /// Its mass (kg).
+    pub mass: f64,
+    /// Its nodes.
+    pub nodes: usize,
+}

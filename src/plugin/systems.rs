@@ -1,0 +1,353 @@
+//! The per-step systems: settings, grasping, cutting, stepping, sleeping, writeback, fragments.
+
+use std::time::Instant;
+
+use bevy::math::DVec3;
+use bevy::mesh::Indices;
+use bevy::prelude::*;
+
+use super::*;
+use crate::cut::Pose;
+
+/// A piece of a body: which entity shows it (the body's own for piece 0) and a node of it, to
+/// follow the piece through later cuts (which renumber pieces, largest first).
+#[derive(Debug, Clone)]
+pub(crate) struct Piece {
+    entity: Entity,
+    mesh: Handle<Mesh>,
+    anchor: u32,
+}
+
+fn pose_of(t: &GlobalTransform) -> Pose {
+    let (_, r, tr) = t.to_scale_rotation_translation();
+    Pose::new(tr.as_dvec3(), r.as_dquat())
+}
+
+/// Pushes live settings changes (solver) into the bodies.
+pub(crate) fn apply_settings(settings: Res<EfgSettings>, mut bodies: Query<(Entity, &mut EfgBodyState)>) {
+    if !settings.is_changed() || settings.is_added() {
+        return;
+    }
+    for (e, mut b) in &mut bodies {
+        if let Err(err) = b.sim.get().set_solver(settings.solver) {
+            error!("EFG body {e}: solver settings refused: {err}");
+        }
+        b.wake = true;
+    }
+}
+
+/// Closes and opens graspers; held nodes follow their grasper.
+pub(crate) fn grasp(
+    mut graspers: Query<(&mut Grasper, &Transform, &GlobalTransform, Has<ChildOf>)>,
+    mut bodies: Query<(Entity, &mut EfgBodyState)>,
+) {
+    for (mut g, l, t, child) in &mut graspers {
+        let pose = pose_of(&world_transform(l, t, child));
+        if !pose.translation.is_finite() || !pose.rotation.is_finite() {
+            continue;
+        }
+        if g.closed && g.held.is_empty() {
+            let r = g.radius.max(0.0) as f64;
+            for (e, mut b) in &mut bodies {
+                let c = pose.translation.to_array();
+                // the nodes' current positions within r (rest within r + the largest displacement)
+                let reach = r + b.cell_size * 4.0;
+                let candidates = b.sim.get().nodes_within(c, reach);
+                let mut held = Vec::new();
+                for n in candidates {
+                    if b.sim.get().is_fixed(n as usize) {
+                        continue;
+                    }
+                    let x = DVec3::from(b.sim.get().rest_node(n as usize))
+                        + DVec3::from(b.sim.get().displacement(n as usize));
+                    if x.distance(pose.translation) <= r {
+                        let local = pose.rotation.inverse() * (x - pose.translation);
+                        held.push((n, local.as_vec3()));
+                    }
+                }
+                if !held.is_empty() {
+                    b.wake = true;
+                    g.held.push((e, held));
+                }
+            }
+        } else if !g.closed && !g.held.is_empty() {
+            for (e, nodes) in std::mem::take(&mut g.held) {
+                if let Ok((_, mut b)) = bodies.get_mut(e) {
+                    for (n, _) in nodes {
+                        if let Err(err) = b.sim.get().hold(n as usize, None) {
+                            error!("EFG body {e}: release: {err}");
+                        }
+                    }
+                    b.wake = true;
+                }
+            }
+        }
+        for (e, nodes) in &g.held {
+            let Ok((_, mut b)) = bodies.get_mut(*e) else { continue };
+            for &(n, local) in nodes {
+                let x = pose.translation + pose.rotation * local.as_dvec3();
+                let d = x - DVec3::from(b.sim.get().rest_node(n as usize));
+                if let Err(err) = b.sim.get().hold(n as usize, Some(d.to_array())) {
+                    error!("EFG body {e}: grasp: {err}");
+                }
+            }
+            b.wake = true;
+        }
+    }
+}
+
+/// Cuts every body a tool's blade swept through since the last step.
+pub(crate) fn cut_bodies(
+    mut tools: Query<(Entity, &mut CuttingTool, &Transform, &GlobalTransform, Has<ChildOf>)>,
+    mut bodies: Query<(Entity, &mut EfgBodyState)>,
+    mut cuts: MessageWriter<BodyCut>,
+) {
+    for (tool, mut ct, l, t, child) in &mut tools {
+        let pose = pose_of(&world_transform(l, t, child));
+        let last = ct.last.replace(pose);
+        if !ct.enabled {
+            continue;
+        }
+        let Some(from) = last else { continue };
+        // the sweep's bounds
+        let mut lo = DVec3::splat(f64::INFINITY);
+        let mut hi = DVec3::splat(f64::NEG_INFINITY);
+        for p in ct.blade.points() {
+            for q in [from.apply(*p), pose.apply(*p)] {
+                lo = lo.min(q);
+                hi = hi.max(q);
+            }
+        }
+        if !lo.is_finite() || !hi.is_finite() {
+            warn!("EFG tool {tool}: non-finite pose; not cutting");
+            ct.last = None;
+            continue;
+        }
+        for (body, mut b) in &mut bodies {
+            let (blo, bhi) = b.bounds();
+            let m = b.cell_size;
+            if (0..3).any(|k| lo[k] > bhi[k] as f64 + m || hi[k] < blo[k] as f64 - m) {
+                continue;
+            }
+            let t0 = Instant::now();
+            match b.sim.get().cut(&ct.blade, &from, &pose, &ct.settings) {
+                Ok(r) => {
+                    let ms = t0.elapsed().as_secs_f64() * 1e3;
+                    b.stats.cut_ms += ms;
+                    if r.triangles_added > 0 {
+                        let up = b.sim.get().upload_bytes();
+                        b.stats.upload_batched = up.batched;
+                        b.stats.upload_full = up.full;
+                        b.wake = true;
+                        if r.fragments.len() != b.stats.pieces || r.nodes_dropped > 0 || r.points_changed > 0 {
+                            b.topology_changed = true;
+                        }
+                        b.stats.pieces = r.fragments.len();
+                        cuts.write(BodyCut {
+                            body,
+                            tool,
+                            triangles_added: r.triangles_added,
+                            pieces: r.fragments.len(),
+                        });
+                    }
+                }
+                Err(err) => {
+                    warn!("EFG tool {tool} on body {body}: cut refused: {err}");
+                    // start afresh from the current pose next step
+                }
+            }
+        }
+    }
+}
+
+/// Advances every awake body by the schedule's time step.
+pub(crate) fn step_bodies(
+    time: Res<Time>,
+    settings: Res<EfgSettings>,
+    mut frame: ResMut<EfgFrameStats>,
+    mut bodies: Query<(Entity, &mut EfgBodyState)>,
+) {
+    let dt = (time.delta_secs()).min(settings.max_dt) as f64;
+    *frame = EfgFrameStats::default();
+    if settings.paused || dt <= 0.0 {
+        return;
+    }
+    let g = settings.gravity.as_dvec3().to_array();
+    for (e, mut b) in &mut bodies {
+        let b = &mut *b;
+        if b.stats.sleeping && !b.wake {
+            continue;
+        }
+        if b.wake {
+            b.stats.sleeping = false;
+            b.still_steps = 0;
+            b.wake = false;
+        }
+        match b.sim.get().step(dt, g) {
+            Ok(s) => {
+                b.stats.step = s;
+                frame.bodies += 1;
+                frame.step_ms += s.ms;
+                frame.cut_ms += b.stats.cut_ms;
+                frame.iterations = frame.iterations.max(s.iterations);
+                frame.uploaded_bytes += s.uploaded_bytes;
+            }
+            Err(err) => {
+                error!("EFG body {e}: step failed: {err}");
+                continue;
+            }
+        }
+        std::mem::swap(&mut b.previous, &mut b.positions);
+        if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
+            error!("EFG body {e}: {err}");
+        }
+        b.moved = true;
+        // sleep: the surface moved less than `speed * dt` everywhere for `steps` steps
+        let limit = settings.sleep.speed as f64 * dt;
+        let still = b
+            .positions
+            .iter()
+            .zip(&b.previous)
+            .all(|(a, p)| Vec3::from(*a).distance_squared(Vec3::from(*p)) as f64 <= limit * limit);
+        b.still_steps = if still { b.still_steps + 1 } else { 0 };
+        if settings.sleep.enabled && b.still_steps >= settings.sleep.steps {
+            b.stats.sleeping = true;
+        }
+        b.stats.cut_ms = 0.0;
+    }
+}
+
+/// Writes positions and normals into the meshes of bodies that moved; rebuilds indices (and the
+/// fragment entities) after a cut changed the topology.
+pub(crate) fn writeback(
+    mut commands: Commands,
+    mut bodies: Query<(Entity, &mut EfgBodyState)>,
+    mut meshes: ResMut<Assets<Mesh>>,
+    mut separated: MessageWriter<FragmentSeparated>,
+) {
+    for (e, mut b) in &mut bodies {
+        let b = &mut *b;
+        if !b.moved && !b.topology_changed {
+            continue;
+        }
+        let t0 = Instant::now();
+        if b.topology_changed {
+            b.topology_changed = false;
+            repartition(&mut commands, e, b, &mut meshes, &mut separated);
+        }
+        b.moved = false;
+        let normals = match b.sim.get().vertex_normals(&b.positions) {
+            Ok(n) => n,
+            Err(err) => {
+                error!("EFG body {e}: {err}");
+                continue;
+            }
+        };
+        let pos: Vec<[f32; 3]> = b.vertex_map.iter().map(|&v| b.positions[v as usize]).collect();
+        let nor: Vec<[f32; 3]> = b.vertex_map.iter().map(|&v| normals[v as usize]).collect();
+        let handles = std::iter::once(b.mesh.clone()).chain(b.pieces.iter().skip(1).map(|p| p.mesh.clone()));
+        for h in handles {
+            if let Some(mut m) = meshes.get_mut(&h) {
+                let ok = m.try_insert_attribute(Mesh::ATTRIBUTE_POSITION, pos.clone()).is_ok()
+                    && m.try_insert_attribute(Mesh::ATTRIBUTE_NORMAL, nor.clone()).is_ok();
+                if !ok {
+                    warn!("EFG body {e}: its mesh data is not in the main world (RenderAssetUsages); not updated");
+                }
+            }
+        }
+        b.stats.writeback_ms = t0.elapsed().as_secs_f64() * 1e3;
+    }
+}
+
+/// After a cut: which piece each triangle belongs to; piece 0 stays on the body's entity, the
+/// others get (or keep) their own entity and mesh; dust (nodes the cut dropped) is hidden.
+fn repartition(
+    commands: &mut Commands,
+    body: Entity,
+    b: &mut EfgBodyState,
+    meshes: &mut Assets<Mesh>,
+    separated: &mut MessageWriter<FragmentSeparated>,
+) {
+    const NONE: u32 = u32::MAX;
+    let fragments = b.sim.get().fragments();
+    let mut node_piece = vec![NONE; b.sim.get().node_count()];
+    for (k, f) in fragments.iter().enumerate() {
+        for &n in f.nodes.iter() {
+            node_piece[n as usize] = k as u32;
+        }
+    }
+    // a vertex belongs to the piece of its heaviest node
+    let (mut nodes, mut weights) = (Vec::new(), Vec::new());
+    let vertex_piece: Vec<u32> = (0..b.sim.get().vertex_count())
+        .map(|v| {
+            b.sim.get().vertex_row(v, &mut nodes, &mut weights);
+            let mut best = (NONE, f64::NEG_INFINITY);
+            for (&n, &w) in nodes.iter().zip(&weights) {
+                let p = node_piece[n as usize];
+                if p != NONE && w > best.1 {
+                    best = (p, w);
+                }
+            }
+            best.0
+        })
+        .collect();
+    let Some(base) = meshes.get(&b.mesh).cloned() else { return };
+    let all = &b.all_indices;
+    let mut per_piece: Vec<Vec<u32>> = vec![Vec::new(); fragments.len().max(1)];
+    for t in all.chunks_exact(3) {
+        let p = [t[0], t[1], t[2]].map(|i| vertex_piece[b.vertex_map[i as usize] as usize]);
+        // majority of the three, else the first that has one
+        let piece = if p[1] == p[2] { p[1] } else { p[0] };
+        let piece = if piece == NONE { p.into_iter().find(|&x| x != NONE).unwrap_or(NONE) } else { piece };
+        if piece != NONE {
+            per_piece[piece as usize].extend_from_slice(t);
+        }
+    }
+    // follow existing pieces through the renumbering by their anchor node
+    let old = std::mem::take(&mut b.pieces);
+    let mut new_pieces: Vec<Piece> = Vec::with_capacity(per_piece.len());
+    for (k, idx) in per_piece.into_iter().enumerate() {
+        let anchor = fragments.get(k).and_then(|f| f.nodes.first().copied()).unwrap_or(0);
+        let existing = if k == 0 {
+            Some(Piece { entity: body, mesh: b.mesh.clone(), anchor })
+        } else {
+            old.iter()
+                .skip(1)
+                .find(|p| node_piece.get(p.anchor as usize) == Some(&(k as u32)))
+                .filter(|p| !new_pieces.iter().any(|q| q.entity == p.entity))
+                .cloned()
+        };
+        let piece = match existing {
+            Some(p) => p,
+            None => {
+                let mut m = base.clone();
+                m.insert_indices(Indices::U32(Vec::new()));
+                let mesh = meshes.add(m);
+                let entity = commands.spawn((Mesh3d(mesh.clone()), Transform::IDENTITY, EfgFragment { body })).id();
+                let f = &fragments[k];
+                separated.write(FragmentSeparated { body, fragment: entity, mass: f.mass, nodes: f.nodes.len() });
+                Piece { entity, mesh, anchor }
+            }
+        };
+        if let Some(mut m) = meshes.get_mut(&piece.mesh) {
+            m.insert_indices(Indices::U32(idx));
+        }
+        new_pieces.push(Piece { anchor, ..piece });
+    }
+    // pieces that vanished (became dust)
+    for p in old.iter().skip(1) {
+        if !new_pieces.iter().any(|q| q.entity == p.entity) {
+            commands.entity(p.entity).despawn();
+        }
+    }
+    b.pieces = new_pieces;
+}
+
+/// A mesh's triangle indices as u32 (a list without indices counts its vertices in order).
+pub(crate) fn indices_of(m: &Mesh) -> Vec<u32> {
+    match m.try_indices_option() {
+        Ok(Some(Indices::U16(i))) => i.iter().map(|&i| i as u32).collect(),
+        Ok(Some(Indices::U32(i))) => i.clone(),
+        _ => (0..m.count_vertices() as u32).collect(),
+    }
+}

@@ -1,0 +1,467 @@
+//! The Bevy plugin in headless apps (`MinimalPlugins`, manual time steps of exactly 1/60 s):
+//! spawning, resting on a rapier table, cutting with messages and fragment entities, two-way
+//! contact with a dynamic ball, backends, bad input, sleeping, grasping, frame budgets.
+#![cfg(all(feature = "plugin", feature = "rapier"))]
+
+use std::time::Duration;
+
+use bevy::ecs::message::{Message, MessageCursor, Messages};
+use bevy::mesh::{Indices, MeshPlugin, VertexAttributeValues};
+use bevy::prelude::*;
+use bevy::time::TimeUpdateStrategy;
+use bevy::transform::TransformPlugin;
+use bevy_efg::plugin::*;
+use bevy_efg::prelude::*;
+use bevy_rapier3d::prelude::*;
+
+const STEP: Duration = Duration::from_micros(16_667);
+const G: f32 = 9.81;
+
+fn app(backend: Backend) -> App {
+    app_with(EfgPlugins::default().with_backend(backend))
+}
+
+fn app_with(plugins: EfgPlugins) -> App {
+    let mut app = App::new();
+    app.add_plugins((MinimalPlugins, AssetPlugin::default(), MeshPlugin, TransformPlugin))
+        .add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
+        .add_plugins(plugins)
+        .insert_resource(TimeUpdateStrategy::ManualDuration(STEP))
+        .insert_resource(Time::<Fixed>::from_duration(STEP))
+        .insert_resource(TimestepMode::Fixed { dt: STEP.as_secs_f32(), substeps: 1 });
+    app.update(); // startup; the first frame has no elapsed time
+    app
+}
+
+/// Collects the messages of one type over the updates it is polled after.
+struct Inbox<M: Message> {
+    cursor: MessageCursor<M>,
+    got: Vec<M>,
+}
+
+impl<M: Message + Clone> Inbox<M> {
+    fn new() -> Self {
+        Self { cursor: MessageCursor::default(), got: Vec::new() }
+    }
+    fn poll(&mut self, app: &App) {
+        let msgs = app.world().resource::<Messages<M>>();
+        self.got.extend(self.cursor.read(msgs).cloned());
+    }
+}
+
+fn state(app: &mut App, e: Entity) -> &EfgBodyState {
+    app.world().get::<EfgBodyState>(e).expect("the body was built")
+}
+
+fn lowest(app: &mut App, e: Entity) -> f32 {
+    state(app, e).surface_positions().iter().map(|p| p[1]).fold(f32::INFINITY, f32::min)
+}
+
+fn index_count(app: &App, h: &Handle<Mesh>) -> usize {
+    match app.world().resource::<Assets<Mesh>>().get(h).and_then(|m| m.indices()) {
+        Some(Indices::U32(i)) => i.len(),
+        Some(Indices::U16(i)) => i.len(),
+        None => 0,
+    }
+}
+
+fn mesh_mean_y(app: &App, h: &Handle<Mesh>) -> f32 {
+    let meshes = app.world().resource::<Assets<Mesh>>();
+    let m = meshes.get(h).unwrap();
+    let Some(VertexAttributeValues::Float32x3(p)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
+    let used: Vec<u32> = match m.indices() {
+        Some(Indices::U32(i)) => i.clone(),
+        _ => panic!("indexed"),
+    };
+    used.iter().map(|&i| p[i as usize][1]).sum::<f32>() / used.len().max(1) as f32
+}
+
+/// Invariant: a body spawned from a Bevy mesh (an icosphere, whose welded surface is closed)
+/// falls onto a fixed rapier cuboid, comes to rest on it, and the table then carries its weight.
+/// Tolerances: the projection contact leaves the surface within one step's fall under gravity
+/// (g dt^2 = 2.7 mm) of the table top, plus 1 mm of elastic settling; the force the body puts on
+/// the table, averaged over the last 30 steps, matches the weight within 10% (the body still
+/// rings slightly: Rayleigh damping only).
+#[test]
+fn body_from_mesh_rests_on_a_rapier_table() {
+    let mut app = app(Backend::Cpu);
+    let table = app
+        .world_mut()
+        .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
+        .id();
+    let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(0.08).mesh().ico(3).unwrap());
+    let body =
+        app.world_mut().spawn((SoftBody::from_mesh(mesh).with_cells(1500), Transform::from_xyz(0.0, 0.1, 0.0))).id();
+    app.update();
+    assert!(app.world().get::<EfgBodyState>(body).is_some(), "built in the first step");
+    let mass = state(&mut app, body).total_mass() as f32;
+    let mut force = Vec::new();
+    for k in 0..240 {
+        app.update();
+        if k % 20 == 0 {
+            println!(
+                "step {k}: lowest {:.2} mm, table force {:?}",
+                lowest(&mut app, body) * 1e3,
+                app.world().get::<ContactForce>(table)
+            );
+        }
+        if k >= 210 {
+            force.push(app.world().get::<ContactForce>(table).map(|f| f.force.y).unwrap_or(0.0));
+        }
+    }
+    let low = lowest(&mut app, body);
+    let mean = force.iter().sum::<f32>() / force.len() as f32;
+    println!(
+        "lowest vertex {:.2} mm from the table top; table force {mean:.3} N against weight {:.3} N",
+        low * 1e3,
+        mass * G
+    );
+    assert!(low > -0.0027 - 0.001 && low < 0.001 + 0.0027, "lowest vertex at {low} m");
+    // the force on the table is downward (the body pushes it down)
+    assert!((-mean - mass * G).abs() < 0.1 * mass * G, "table carries {mean} N, weight {} N", mass * G);
+}
+
+/// Invariant: a kinematic blade moved down through a box fixed on its left emits a cut message,
+/// changes the body mesh's index count, and separates the right part as its own entity, which
+/// falls (its vertices' mean height drops by more than 5 cm in the 0.5 s after the cut; free
+/// fall would be 1.2 m, and Rayleigh damping slows it).
+#[test]
+fn blade_cuts_off_a_fragment_entity_that_falls() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.1, -0.05, -0.05], max: [0.1, 0.05, 0.05] })
+                .with_cell_size(0.0125)
+                .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.08, 0.2, 0.2)),
+        )
+        .id();
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app
+        .world_mut()
+        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(0.03, 0.1, 0.0)))
+        .id();
+    app.update();
+    let mesh = state(&mut app, body).mesh().clone();
+    let before = index_count(&app, &mesh);
+    let mut cuts = Inbox::<BodyCut>::new();
+    let mut seps = Inbox::<FragmentSeparated>::new();
+    for k in 0..30 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
+        app.update();
+        cuts.poll(&app);
+        seps.poll(&app);
+    }
+    assert!(!cuts.got.is_empty(), "cut messages");
+    assert!(cuts.got.iter().all(|c| c.body == body && c.tool == tool));
+    assert_eq!(cuts.got.last().unwrap().pieces, 2, "the box is in two pieces");
+    assert_eq!(seps.got.len(), 1, "one fragment separated: {:?}", seps.got);
+    let frag = seps.got[0].fragment;
+    assert_eq!(app.world().get::<EfgFragment>(frag).unwrap().body, body);
+    let fmesh = app.world().get::<Mesh3d>(frag).unwrap().0.clone();
+    let (after, fcount) = (index_count(&app, &mesh), index_count(&app, &fmesh));
+    println!("indices: {before} before, {after} body + {fcount} fragment after");
+    assert!(after < before && fcount > 0, "the body's index count changed and the fragment has triangles");
+    let y0 = mesh_mean_y(&app, &fmesh);
+    for _ in 0..30 {
+        app.update();
+    }
+    let y1 = mesh_mean_y(&app, &fmesh);
+    println!("fragment mean height: {y0:.4} -> {y1:.4} m");
+    assert!(y0 - y1 > 0.05, "the fragment fell {} m", y0 - y1);
+}
+
+/// Ball radius (m): three cells of the organ, so that the ball cannot slip between its nodes.
+const R: f32 = 0.06;
+
+/// Runs a 0.2 kg ball (radius 6 cm, restitution 0.6) dropped from 5 cm above a surface at y = 0:
+/// the soft organ's top, or a rigid floor. Returns (the highest point of the ball after its first
+/// bounce, the lowest the organ's top went, the mean force the organ put on the ball over the last
+/// 30 steps).
+fn drop_ball(soft: bool) -> (f32, f32, f32) {
+    let mut app = app(Backend::Cpu);
+    if soft {
+        app.world_mut().spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.15, -0.1, -0.15], max: [0.15, 0.0, 0.15] })
+                .with_cell_size(0.02)
+                .with_material(Material::new(5e4, 0.4, 1000.0).with_damping(0.5, 0.01))
+                .fixed_below(-0.095),
+        );
+    } else {
+        app.world_mut().spawn((
+            Collider::cuboid(0.15, 0.05, 0.15),
+            Transform::from_xyz(0.0, -0.05, 0.0),
+            RigidBody::Fixed,
+            Restitution { coefficient: 0.6, combine_rule: CoefficientCombineRule::Max },
+        ));
+    }
+    let ball = app
+        .world_mut()
+        .spawn((
+            RigidBody::Dynamic,
+            Collider::ball(R),
+            ColliderMassProperties::Mass(0.2),
+            Restitution { coefficient: 0.6, combine_rule: CoefficientCombineRule::Max },
+            Transform::from_xyz(0.0, R + 0.05, 0.0),
+            Velocity::zero(),
+        ))
+        .id();
+    let (mut touched, mut rising, mut apex, mut dent, mut force) =
+        (false, false, f32::NEG_INFINITY, 0.0f32, Vec::new());
+    for k in 0..300 {
+        app.update();
+        let y = app.world().get::<Transform>(ball).unwrap().translation.y;
+        let vy = app.world().get::<Velocity>(ball).unwrap().linear.y;
+        if y < R + 0.005 {
+            touched = true;
+        }
+        if touched && vy > 0.0 {
+            rising = true;
+        }
+        if rising && apex == f32::NEG_INFINITY && vy <= 0.0 {
+            apex = y - R; // the ball's lowest point at the top of its first bounce
+        }
+        if soft {
+            let mut q = app.world_mut().query::<&EfgBodyState>();
+            let top = q
+                .iter(app.world())
+                .next()
+                .unwrap()
+                .surface_positions()
+                .iter()
+                .filter(|p| p[0].abs() < 0.02 && p[2].abs() < 0.02)
+                .map(|p| p[1])
+                .fold(f32::NEG_INFINITY, f32::max);
+            dent = dent.min(top);
+            if k >= 270 {
+                force.push(app.world().get::<ContactForce>(ball).map(|f| f.force.y).unwrap_or(0.0));
+            }
+        }
+    }
+    let mean = force.iter().sum::<f32>() / force.len().max(1) as f32;
+    (apex, dent, mean)
+}
+
+/// Invariant: two-way coupling. A dynamic ball dropped on the organ dents it (the top goes down by
+/// more than 2 mm), bounces back less than off a rigid floor with the same restitution (the
+/// tissue absorbs energy), and at rest the force the organ reports on the ball equals its
+/// weight within 10% (the momentum the contact takes from the organ is given to the ball).
+#[test]
+fn ball_on_organ_dents_it_and_bounces_less_than_off_a_rigid_floor() {
+    let (soft_apex, dent, force) = drop_ball(true);
+    let (rigid_apex, ..) = drop_ball(false);
+    let weight = 0.2 * G;
+    println!(
+        "bounce: {:.1} mm off the organ, {:.1} mm off the floor; dent {:.1} mm; force on the ball {force:.3} N (weight {weight:.3} N)",
+        soft_apex * 1e3,
+        rigid_apex * 1e3,
+        -dent * 1e3
+    );
+    assert!(dent < -0.002, "the organ was dented: top at {dent} m");
+    assert!(rigid_apex > 0.01, "the rigid floor bounced the ball: apex {rigid_apex}");
+    assert!(soft_apex < rigid_apex, "organ bounce {soft_apex} m vs rigid {rigid_apex} m");
+    assert!((force - weight).abs() < 0.1 * weight, "organ holds the ball with {force} N, weight {weight} N");
+}
+
+/// Invariant: with `Backend::Auto` the body runs on the GPU only where a hardware adapter was
+/// found; otherwise (no adapter, or a software one) on the CPU, and `EfgGpu::note` says why.
+#[test]
+fn auto_backend_falls_back_to_the_cpu_and_says_why() {
+    let mut app = app(Backend::Auto);
+    let body = app
+        .world_mut()
+        .spawn(SoftBody::from_shape(Shape::Sphere { center: [0.0; 3], radius: 0.05 }).with_cells(500))
+        .id();
+    let mut ready = Inbox::<BodyReady>::new();
+    app.update();
+    ready.poll(&app);
+    let gpu = app.world().resource::<EfgGpu>().clone();
+    let hardware = gpu.context.as_ref().is_some_and(|c| c.adapter.device_type != wgpu::DeviceType::Cpu);
+    let kind = state(&mut app, body).backend();
+    println!("adapter: {}; backend {kind:?}", gpu.note);
+    assert!(!gpu.note.is_empty());
+    assert_eq!(ready.got.len(), 1);
+    assert_eq!(kind, if hardware { BackendKind::Gpu } else { BackendKind::CpuF32 });
+}
+
+/// Invariant: the GPU backend inside a Bevy app agrees with the CPU f32 one: 30 steps of a
+/// sagging beam, surface positions within 1% of the largest displacement. (The kernels agree to
+/// 5e-4 per step, see tests/gpu.rs; 30 steps of PCG capped at 20 iterations in f32 in two
+/// different summation orders drift further apart, so 1% is the stated bound.) Runs on whatever
+/// adapter wgpu finds; with none it says so and returns, unless EFG_REQUIRE_GPU=1.
+#[test]
+fn gpu_backend_in_an_app_agrees_with_the_cpu() {
+    let probe = app(Backend::Gpu);
+    if probe.world().resource::<EfgGpu>().context.is_none() {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+        return;
+    }
+    drop(probe);
+    let run = |backend: Backend| {
+        let mut settings = EfgSettings { backend, allow_software_gpu: true, ..default() };
+        settings.sleep.enabled = false;
+        let mut app = app_with(EfgPlugins::default().with_settings(settings));
+        let body = app
+            .world_mut()
+            .spawn(
+                SoftBody::from_shape(Shape::Cuboid { min: [0.0, -0.02, -0.02], max: [0.2, 0.02, 0.02] })
+                    .with_cell_size(0.01)
+                    .fixed_in_box(Vec3::splat(-1.0), Vec3::new(0.001, 1.0, 1.0)),
+            )
+            .id();
+        for _ in 0..31 {
+            app.update();
+        }
+        let s = state(&mut app, body);
+        (s.backend(), s.surface_positions().to_vec())
+    };
+    let (kg, xg) = run(Backend::Gpu);
+    let (kc, xc) = run(Backend::Cpu);
+    assert_eq!((kg, kc), (BackendKind::Gpu, BackendKind::CpuF32));
+    let diff = xg.iter().zip(&xc).map(|(a, b)| Vec3::from(*a).distance(Vec3::from(*b))).fold(0.0f32, f32::max);
+    let sag = xc.iter().map(|p| -p[1] - 0.02).fold(0.0f32, f32::max).max(1e-6);
+    println!("GPU vs CPU after 30 steps: max difference {diff:.2e} m, tip sag ~{sag:.2e} m");
+    assert!(diff < 0.01 * sag.max(1e-3), "difference {diff} m");
+}
+
+/// Invariant: bad input at spawn time (an open mesh, a Poisson ratio of 0.5) gives each bad
+/// entity a `BodySpawnFailed` message with the reason and no simulation; a good body in the same
+/// app is built and keeps stepping.
+#[test]
+fn bad_input_at_spawn_is_refused_per_entity() {
+    let mut app = app(Backend::Cpu);
+    let open = Mesh::new(bevy::mesh::PrimitiveTopology::TriangleList, bevy::asset::RenderAssetUsages::default())
+        .with_inserted_attribute(Mesh::ATTRIBUTE_POSITION, vec![[0.0f32, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
+        .with_inserted_indices(Indices::U32(vec![0, 1, 2]));
+    let open = app.world_mut().resource_mut::<Assets<Mesh>>().add(open);
+    let a = app.world_mut().spawn(SoftBody::from_mesh(open)).id();
+    let b = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Sphere { center: [0.0; 3], radius: 0.05 })
+                .with_material(Material::new(1e4, 0.5, 1000.0)),
+        )
+        .id();
+    let nan = app
+        .world_mut()
+        .spawn((
+            SoftBody::from_shape(Shape::Sphere { center: [0.0; 3], radius: 0.05 }),
+            Transform::from_xyz(f32::NAN, 0.0, 0.0),
+        ))
+        .id();
+    let good = app
+        .world_mut()
+        .spawn(SoftBody::from_shape(Shape::Sphere { center: [0.0; 3], radius: 0.05 }).with_cells(300))
+        .id();
+    let mut failed = Inbox::<BodySpawnFailed>::new();
+    for _ in 0..3 {
+        app.update();
+        failed.poll(&app);
+    }
+    let mut who: Vec<Entity> = failed.got.iter().map(|f| f.entity).collect();
+    who.sort();
+    let mut want = vec![a, b, nan];
+    want.sort();
+    for f in &failed.got {
+        println!("refused {}: {}", f.entity, f.error);
+    }
+    assert_eq!(who, want, "exactly the three bad bodies were refused, once each");
+    for e in [a, b, nan] {
+        assert!(app.world().get::<EfgBodyState>(e).is_none());
+    }
+    assert!(state(&mut app, good).stats().step.iterations > 0, "the good body steps");
+}
+
+/// Invariant: a body at rest falls asleep (its step is no longer run: the stats stop changing)
+/// and a tool sweeping into it wakes it.
+#[test]
+fn a_body_at_rest_sleeps_until_a_tool_touches_it() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05; 3], max: [0.05; 3] })
+                .with_cell_size(0.01)
+                .with_material(Material::soft_tissue().with_damping(20.0, 0.0))
+                .fixed_below(0.0),
+        )
+        .id();
+    let mut slept_at = None;
+    for k in 0..600 {
+        app.update();
+        if state(&mut app, body).stats().sleeping {
+            slept_at = Some(k);
+            break;
+        }
+    }
+    let slept_at = slept_at.expect("the body fell asleep within 10 s");
+    println!("asleep after {slept_at} steps");
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.0, 0.2, 0.0))).id();
+    for _ in 0..5 {
+        app.update();
+        assert!(state(&mut app, body).stats().sleeping, "asleep while the tool is away");
+    }
+    for k in 0..10 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.2 - 0.02 * (k as f32 + 1.0);
+        app.update();
+    }
+    assert!(!state(&mut app, body).stats().sleeping, "the cut woke the body");
+}
+
+/// Invariant: forceps closed on the top of a body fixed at its base and lifted by 2 cm pull the
+/// surface under them up by more than 1 cm (the grasped nodes follow exactly; the surface around
+/// them interpolates); opening releases the nodes.
+#[test]
+fn forceps_pinch_and_pull() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, -0.05, -0.05], max: [0.05, 0.05, 0.05] })
+                .with_cell_size(0.01)
+                .fixed_below(-0.045),
+        )
+        .id();
+    let forceps = app.world_mut().spawn((Grasper::new(0.015), Transform::from_xyz(0.0, 0.05, 0.0))).id();
+    app.update();
+    let top0 = top_centre(&mut app, body);
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for k in 0..20 {
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = 0.05 + 0.02 * (k as f32 + 1.0) / 20.0;
+        app.update();
+    }
+    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let top1 = top_centre(&mut app, body);
+    println!("forceps hold {held} nodes; top centre {top0:.4} -> {top1:.4} m");
+    assert!(held > 0);
+    assert!(top1 - top0 > 0.01, "the surface rose {} m", top1 - top0);
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = false;
+    app.update();
+    assert_eq!(app.world().get::<Grasper>(forceps).unwrap().held_nodes(), 0);
+}
+
+fn top_centre(app: &mut App, e: Entity) -> f32 {
+    state(app, e)
+        .surface_positions()
+        .iter()
+        .filter(|p| p[0].abs() < 0.006 && p[2].abs() < 0.006)
+        .map(|p| p[1])
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// Invariant: a frame budget picks a resolution from a step timed on a probe: a budget four
+/// times larger never gives fewer cells (the timing is noisy, so only the order is asserted;
+/// the expected ratio, 4x, is printed).
+#[test]
+fn frame_budget_picks_a_finer_body_for_a_larger_budget() {
+    let mut app = app(Backend::Cpu);
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
+    let small = app.world_mut().spawn(SoftBody::from_shape(shape.clone()).with_frame_budget_ms(1.0)).id();
+    let large = app.world_mut().spawn(SoftBody::from_shape(shape).with_frame_budget_ms(4.0)).id();
+    app.update();
+    let (a, b) = (state(&mut app, small).stats().cells, state(&mut app, large).stats().cells);
+    println!("1 ms -> {a} cells, 4 ms -> {b} cells (ratio {:.2})", b as f64 / a as f64);
+    assert!(a >= 300 && b >= a, "{a} and {b} cells");
+}
