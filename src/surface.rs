@@ -3,8 +3,14 @@
 //! `x_v = X_v + sum_i w_vi u_i`. After a cut, the vertices near the new cut triangles are
 //! re-mapped to the nodes visible from them, so each side of a cut follows its own side.
 //!
-//! Not built yet (see the cutting issue): splitting the surface triangles a cut crosses and
-//! closing each piece with faces from the cut surface.
+//! A cut splits the surface: every mesh edge the cut surface crosses (an odd number of times)
+//! gets a vertex on each side at the crossing, the triangles it crosses are split along the cut,
+//! and each loop of new boundary edges is closed by a fan of cap triangles around a centre on the
+//! cut. Every piece's surface stays closed and consistently oriented by construction: each
+//! boundary edge gets exactly one cap triangle using it the other way round. A cut that ends
+//! inside a triangle opens it as far as its far vertex (the crack tip). The split is rebuilt from
+//! the uncut mesh after every cut (its first `base` vertices never change numbering); the new
+//! vertices live in rows reserved at creation, so nothing is reallocated.
 
 use std::collections::HashMap;
 
@@ -22,6 +28,15 @@ use crate::rows::PaddedRows;
 #[derive(Debug, Clone)]
 pub struct SurfaceMapping<T: Real> {
     mesh: TriMesh,
+    /// The mesh as mapped at creation (Morton order): what every split starts from.
+    base: TriMesh,
+    /// Base vertex -> the base triangles using it.
+    base_vertex_tris: Vec<Vec<u32>>,
+    /// Splits that did not fit the reserved rows (the previous split was kept).
+    splits_skipped: usize,
+    /// Per vertex past the base ones: the base vertex it was made from (its side's end of the
+    /// crossed edge; for a cap centre, a vertex of its loop's).
+    origin: Vec<u32>,
     rest: Vec<Vec3<T>>,
     vertex_nodes: PaddedRows<u32>,
     weights: PaddedRows<T>,
@@ -45,8 +60,10 @@ impl<T: Real> SurfaceMapping<T> {
         let mesh = morton_order(mesh, model);
         let n = mesh.positions.len();
         let batch = model.settings().batch_rows;
-        let mut vertex_nodes = PaddedRows::new(n, VERTEX_CAPACITY, batch, NO_INDEX)?;
-        let mut weights = PaddedRows::new(n, VERTEX_CAPACITY, batch, T::ZERO)?;
+        // rows for the vertices cuts add (two per crossed edge, one per cap)
+        let rows_total = n + n / 2 + 1024;
+        let mut vertex_nodes = PaddedRows::new(rows_total, VERTEX_CAPACITY, batch, NO_INDEX)?;
+        let mut weights = PaddedRows::new(rows_total, VERTEX_CAPACITY, batch, T::ZERO)?;
         let rows: Vec<Result<(Vec<u32>, Vec<T>)>> =
             mesh.positions.par_iter().enumerate().map(|(v, x)| map_vertex(model, v, *x)).collect();
         for (v, r) in rows.into_iter().enumerate() {
@@ -62,12 +79,47 @@ impl<T: Real> SurfaceMapping<T> {
             cells.entry([c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]).or_default().push(v as u32);
         }
         let rest = mesh.positions.iter().map(|p| cast3(*p)).collect();
-        Ok(Self { mesh, rest, vertex_nodes, weights, cells, node_count: model.node_count() })
+        let mut base_vertex_tris = vec![Vec::new(); n];
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            for &v in tri {
+                base_vertex_tris[v as usize].push(t as u32);
+            }
+        }
+        Ok(Self {
+            base: mesh.clone(),
+            mesh,
+            base_vertex_tris,
+            splits_skipped: 0,
+            origin: Vec::new(),
+            rest,
+            vertex_nodes,
+            weights,
+            cells,
+            node_count: model.node_count(),
+        })
     }
 
-    /// The mesh (rest positions and triangles).
+    /// The mesh (rest positions and triangles), split along the cuts so far.
     pub fn mesh(&self) -> &TriMesh {
         &self.mesh
+    }
+
+    /// The mesh as it was before any cut; its vertices are the first ones of [`Self::mesh`].
+    pub fn base_mesh(&self) -> &TriMesh {
+        &self.base
+    }
+
+    /// The base vertex whose attributes (UVs, colours) vertex `v` should copy: `v` itself for a
+    /// base vertex, the vertex it was split from for one a cut added.
+    pub fn vertex_origin(&self, v: usize) -> u32 {
+        let n0 = self.base.positions.len();
+        if v < n0 { v as u32 } else { self.origin.get(v - n0).copied().unwrap_or(0) }
+    }
+
+    /// Splits that needed more vertices than the rows reserved at creation (half the mesh's
+    /// vertices plus 1,024) and were skipped, keeping the previous split.
+    pub fn splits_skipped(&self) -> usize {
+        self.splits_skipped
     }
 
     /// Vertex -> nodes rows.
@@ -126,6 +178,7 @@ impl<T: Real> SurfaceMapping<T> {
 
     /// Re-maps the vertices near the triangles a cut added (see [`CutReport::triangle_range`]) to
     /// the nodes visible from them; their batches go dirty. Returns how many vertices changed.
+    /// Then rebuilds the split of the mesh along the whole cut surface (see the module docs).
     pub fn update_after_cut(&mut self, model: &EfgModel<T>, report: &CutReport) -> Result<usize> {
         let tris = &model.cut_surface().triangles()[report.triangle_range.clone()];
         if tris.is_empty() {
@@ -186,7 +239,231 @@ impl<T: Real> SurfaceMapping<T> {
                 changed += 1;
             }
         }
+        changed += self.split(model)?;
         Ok(changed)
+    }
+
+    /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
+    /// (re)mapped.
+    fn split(&mut self, model: &EfgModel<T>) -> Result<usize> {
+        let cut = model.cut_surface();
+        if cut.is_empty() {
+            return Ok(0);
+        }
+        let g = model.grid();
+        let n0 = self.base.positions.len();
+        let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
+        // 1. base edges near the cut, and where each crosses it (odd crossings only)
+        let h = g.cell_size;
+        let origin = DVec3::from(g.origin);
+        let mut near: Vec<u32> = Vec::new();
+        for t in cut.triangles() {
+            let lo = ((t[0].min(t[1]).min(t[2]) - origin) / h).floor() - DVec3::ONE;
+            let hi = ((t[0].max(t[1]).max(t[2]) - origin) / h).floor() + DVec3::ONE;
+            let (lo, hi) = (lo.max(DVec3::splat(-2.0)), hi.min(DVec3::from(g.dims.map(|d| d as f64 + 1.0))));
+            for k in lo.z as i64..=hi.z as i64 {
+                for j in lo.y as i64..=hi.y as i64 {
+                    for i in lo.x as i64..=hi.x as i64 {
+                        if let Some(vs) = self.cells.get(&[i, j, k]) {
+                            near.extend_from_slice(vs);
+                        }
+                    }
+                }
+            }
+        }
+        near.sort_unstable();
+        near.dedup();
+        let mut edges: Vec<(u32, u32)> = Vec::new();
+        for &v in &near {
+            for &t in &self.base_vertex_tris[v as usize] {
+                let tri = self.base.triangles[t as usize];
+                for k in 0..3 {
+                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                    edges.push((a.min(b), a.max(b)));
+                }
+            }
+        }
+        edges.sort_unstable();
+        edges.dedup();
+        let hits: Vec<Option<f64>> = edges
+            .par_iter()
+            .map(|&(a, b)| {
+                let ts = cut.crossings(pos(a), pos(b), g);
+                (ts.len() % 2 == 1).then(|| ts[ts.len() / 2])
+            })
+            .collect();
+        let mut crossed: HashMap<(u32, u32), f64> =
+            edges.iter().zip(hits).filter_map(|(e, t)| t.map(|t| (*e, t))).collect();
+        if crossed.is_empty() {
+            self.origin.clear();
+            return self.commit_split(model, Vec::new(), Vec::new(), self.base.triangles.clone());
+        }
+        let key = |a: u32, b: u32| (a.min(b), a.max(b));
+        // 2. a triangle with all three edges crossed has no consistent sides: its edges stay
+        // whole (and their other triangles see them uncrossed), until none is left
+        let mut tris: Vec<u32> = Vec::new();
+        for e in crossed.keys() {
+            tris.extend_from_slice(&self.base_vertex_tris[e.0 as usize]);
+        }
+        tris.sort_unstable();
+        tris.dedup();
+        loop {
+            let mut removed = false;
+            for &t in &tris {
+                let tri = self.base.triangles[t as usize];
+                if (0..3).all(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3]))) {
+                    for k in 0..3 {
+                        crossed.remove(&key(tri[k], tri[(k + 1) % 3]));
+                    }
+                    removed = true;
+                }
+            }
+            if !removed {
+                break;
+            }
+        }
+        // 3. split: a vertex per crossed edge and side, shared by the edge's two triangles
+        let mut extra: Vec<[f64; 3]> = Vec::new(); // rest positions of new vertices
+        let mut at: Vec<[f64; 3]> = Vec::new(); // where each is mapped (nudged to its side)
+        let mut origin: Vec<u32> = Vec::new(); // the base vertex each copies
+        let mut copies: HashMap<((u32, u32), u32), u32> = HashMap::new();
+        let mut copy = |e: (u32, u32), side: u32, extra: &mut Vec<[f64; 3]>, at: &mut Vec<[f64; 3]>| -> u32 {
+            *copies.entry((e, side)).or_insert_with(|| {
+                let t = crossed[&e];
+                let p = pos(e.0).lerp(pos(e.1), t);
+                extra.push(p.to_array());
+                at.push(p.lerp(pos(side), 1e-3).to_array());
+                origin.push(side);
+                (n0 + extra.len() - 1) as u32
+            })
+        };
+        let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(self.base.triangles.len() + 64);
+        for tri in &self.base.triangles {
+            let c = [0, 1, 2].map(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3])));
+            match c.iter().filter(|&&x| x).count() {
+                1 => {
+                    // the crack tip: open the crossed edge as far as the opposite vertex
+                    let r = c.iter().position(|&x| x).unwrap_or(0);
+                    let [v0, v1, v2] = [tri[r], tri[(r + 1) % 3], tri[(r + 2) % 3]];
+                    let e = key(v0, v1);
+                    let p0 = copy(e, v0, &mut extra, &mut at);
+                    let p1 = copy(e, v1, &mut extra, &mut at);
+                    triangles.push([v0, p0, v2]);
+                    triangles.push([p1, v1, v2]);
+                }
+                2 => {
+                    // the lone vertex v0 is the one both crossed edges share
+                    let r = (0..3).find(|&k| c[k] && c[(k + 2) % 3]).unwrap_or(0);
+                    let [v0, v1, v2] = [tri[r], tri[(r + 1) % 3], tri[(r + 2) % 3]];
+                    let (e0, e2) = (key(v0, v1), key(v2, v0));
+                    let a0 = copy(e0, v0, &mut extra, &mut at);
+                    let a2 = copy(e2, v0, &mut extra, &mut at);
+                    let b0 = copy(e0, v1, &mut extra, &mut at);
+                    let b2 = copy(e2, v2, &mut extra, &mut at);
+                    triangles.push([v0, a0, a2]);
+                    triangles.push([b0, v1, v2]);
+                    triangles.push([b0, v2, b2]);
+                }
+                _ => triangles.push(*tri),
+            }
+        }
+        // 4. caps: the new boundary edges form loops; each loop gets a fan around its centre
+        let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
+        for t in &triangles {
+            for k in 0..3 {
+                *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
+            }
+        }
+        let mut boundary: Vec<(u32, u32)> =
+            directed.keys().filter(|&&(a, b)| !directed.contains_key(&(b, a))).copied().collect();
+        boundary.sort_unstable();
+        let mut out_of: HashMap<u32, Vec<u32>> = HashMap::new();
+        for &(a, b) in &boundary {
+            out_of.entry(a).or_default().push(b);
+        }
+        let all = |v: u32, extra: &Vec<[f64; 3]>| -> DVec3 {
+            if (v as usize) < n0 { pos(v) } else { DVec3::from(extra[v as usize - n0]) }
+        };
+        let mapped_at = |v: u32, at: &Vec<[f64; 3]>| -> DVec3 {
+            if (v as usize) < n0 { pos(v) } else { DVec3::from(at[v as usize - n0]) }
+        };
+        // walk the boundary into simple cycles (a vertex where two loops touch is cut there)
+        let mut loops: Vec<Vec<(u32, u32)>> = Vec::new();
+        for &(a0, _) in &boundary {
+            let mut path: Vec<(u32, u32)> = Vec::new();
+            let mut seen: HashMap<u32, usize> = HashMap::from([(a0, 0)]);
+            let mut cur = a0;
+            while let Some(next) = out_of.get_mut(&cur).and_then(|o| o.pop()) {
+                path.push((cur, next));
+                if let Some(&i) = seen.get(&next) {
+                    let cycle: Vec<(u32, u32)> = path.drain(i..).collect();
+                    for e in &cycle {
+                        seen.remove(&e.0);
+                    }
+                    loops.push(cycle);
+                }
+                seen.insert(next, path.len());
+                cur = next;
+            }
+            if !path.is_empty() {
+                loops.push(path); // cannot happen on a split closed mesh (in = out everywhere)
+            }
+        }
+        for lp in loops {
+            let centre = lp.iter().map(|e| all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
+            let nudge = lp.iter().map(|e| mapped_at(e.0, &at) - all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
+            extra.push(centre.to_array());
+            at.push((centre + nudge).to_array());
+            let first = lp[0].0 as usize;
+            origin.push(if first < n0 { first as u32 } else { origin[first - n0] });
+            let c = (n0 + extra.len() - 1) as u32;
+            for &(u, v) in &lp {
+                triangles.push([v, u, c]);
+            }
+        }
+        let skipped = self.splits_skipped;
+        self.commit_split(model, extra, at, triangles)?;
+        if self.splits_skipped == skipped {
+            self.origin = origin;
+        }
+        Ok(self.mesh.positions.len() - n0)
+    }
+
+    /// Installs a split: new vertices (rest positions and where to map them) and triangles.
+    fn commit_split(
+        &mut self,
+        model: &EfgModel<T>,
+        extra: Vec<[f64; 3]>,
+        at: Vec<[f64; 3]>,
+        triangles: Vec<[u32; 3]>,
+    ) -> Result<usize> {
+        let n0 = self.base.positions.len();
+        if n0 + extra.len() > self.vertex_nodes.rows() {
+            self.splits_skipped += 1;
+            return Ok(0);
+        }
+        let old_total = self.mesh.positions.len();
+        let rows: Vec<(Vec<u32>, Vec<T>)> = at
+            .par_iter()
+            .enumerate()
+            .map(|(k, x)| map_vertex(model, n0 + k, *x).unwrap_or_else(|_| nearest_visible(model, *x)))
+            .collect();
+        for (k, (nodes, w)) in rows.iter().enumerate() {
+            if nodes.as_slice() != self.vertex_nodes.row(n0 + k) || w.as_slice() != self.weights.row(n0 + k) {
+                self.vertex_nodes.set_row(n0 + k, nodes)?;
+                self.weights.set_row(n0 + k, w)?;
+            }
+        }
+        for v in n0 + extra.len()..old_total {
+            self.vertex_nodes.set_row(v, &[])?;
+            self.weights.set_row(v, &[])?;
+        }
+        self.mesh.positions.truncate(n0);
+        self.mesh.positions.extend_from_slice(&extra);
+        self.mesh.triangles = triangles;
+        self.rest.truncate(n0);
+        self.rest.extend(extra.iter().map(|p| cast3::<f64, T>(*p)));
+        Ok(extra.len())
     }
 
     /// Bytes of the mapping a batched and a full upload move (the weights share the node rows'

@@ -1,6 +1,7 @@
 //! Property test over random bodies and 1,000 random cut sequences: no panic, no NaN, no row
 //! overflow, no singular or ill-conditioned moment matrix in use, a consistent inverse
-//! adjacency, and results identical on 1 and 2 threads.
+//! adjacency, results identical on 1 and 2 threads, and a render surface that stays closed and
+//! consistently oriented however the cuts split it.
 
 use bevy_efg::prelude::*;
 use glam::{DQuat, DVec3};
@@ -13,6 +14,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 static CASES: AtomicUsize = AtomicUsize::new(0);
 static CUTTING: AtomicUsize = AtomicUsize::new(0);
 static SPLIT: AtomicUsize = AtomicUsize::new(0);
+/// Cases whose render surface was checked closed and oriented after every cut, and cuts that
+/// split it (added vertices).
+static SURFACES: AtomicUsize = AtomicUsize::new(0);
+static SURFACE_SPLITS: AtomicUsize = AtomicUsize::new(0);
 
 /// The RNG seed: `PROPTEST_RNG_SEED` if set, else a fixed one.
 fn seed() -> RngSeed {
@@ -81,6 +86,17 @@ fn run_with(
     body.set_gravity([0.0, -9.81, 0.0]).unwrap();
     let mut removed = 0;
     let mut pieces = 1;
+    // the render surface (a slightly smaller copy of the shape's, so every vertex is inside)
+    let mut mesh = shape.surface(24);
+    let (lo, hi) = mesh.bounds();
+    let c = (lo + hi) * 0.5;
+    for p in &mut mesh.positions {
+        *p = (c + (DVec3::from(*p) - c) * 0.98).to_array();
+    }
+    let mut surface = SurfaceMapping::new(body.model(), mesh).ok();
+    if surface.is_some() && threads == 1 {
+        SURFACES.fetch_add(1, Ordering::Relaxed);
+    }
     for s in strokes {
         let points: Vec<DVec3> = s.blade.iter().map(|p| DVec3::from(*p)).collect();
         let Ok(blade) = Blade::polyline(points) else { continue };
@@ -88,6 +104,19 @@ fn run_with(
             Ok(r) => {
                 removed += r.connections_removed;
                 pieces = r.fragments.len();
+                if let Some(surface) = &mut surface {
+                    let before = surface.mesh().positions.len();
+                    surface
+                        .update_after_cut(body.model(), &r)
+                        .map_err(|e| TestCaseError::fail(format!("surface: {e}")))?;
+                    prop_assert_eq!(surface.splits_skipped(), 0, "a split did not fit the reserved rows");
+                    if let Err(e) = surface.mesh().validate() {
+                        return Err(TestCaseError::fail(format!("surface not closed after a cut: {e}")));
+                    }
+                    if surface.mesh().positions.len() > before && threads == 1 {
+                        SURFACE_SPLITS.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
             }
             Err(EfgError::BladeJump { .. }) => {}
             Err(e) => return Err(TestCaseError::fail(format!("cut failed: {e}"))),
@@ -99,6 +128,11 @@ fn run_with(
     }
     let _ = quadrature;
     let u = body.displacements().to_vec();
+    if let Some(surface) = &surface {
+        let mut x = Vec::new();
+        surface.positions_into(&u, &mut x).unwrap();
+        prop_assert!(x.iter().flatten().all(|v| v.is_finite()), "NaN on the surface");
+    }
     prop_assert!(u.iter().flatten().all(|v| v.is_finite()), "NaN in the state");
     Ok(Outcome { u, cut: removed > 0, split: pieces > 1 })
 }
@@ -157,8 +191,10 @@ proptest! {
         prop_assert_eq!(one, two);
         let (n, c, s) = (CASES.load(Ordering::Relaxed), CUTTING.load(Ordering::Relaxed), SPLIT.load(Ordering::Relaxed));
         if n == 1000 {
-            println!("{n} cases: {c} cut the body, {s} split it");
+            let (sc, ss) = (SURFACES.load(Ordering::Relaxed), SURFACE_SPLITS.load(Ordering::Relaxed));
+            println!("{n} cases: {c} cut the body, {s} split it; {sc} surfaces checked closed after every cut, {ss} cuts split them");
             prop_assert!(c >= 300, "only {c} of {n} random sequences cut anything");
+            prop_assert!(sc >= 900 && ss >= 300, "surfaces checked {sc}, split {ss}");
         }
     }
 }

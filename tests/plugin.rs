@@ -65,6 +65,19 @@ fn index_count(app: &App, h: &Handle<Mesh>) -> usize {
     }
 }
 
+/// A Bevy mesh's triangles as a `TriMesh` (to validate closedness).
+fn closed_mesh(app: &App, h: &Handle<Mesh>) -> TriMesh {
+    let m = app.world().resource::<Assets<Mesh>>().get(h).unwrap();
+    let Some(VertexAttributeValues::Float32x3(p)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
+    let Some(Indices::U32(i)) = m.indices() else { panic!("u32 indices") };
+    let used: std::collections::BTreeSet<u32> = i.iter().copied().collect();
+    let remap: std::collections::HashMap<u32, u32> = used.iter().enumerate().map(|(k, &v)| (v, k as u32)).collect();
+    TriMesh::new(
+        used.iter().map(|&v| p[v as usize].map(|c| c as f64)).collect(),
+        i.chunks_exact(3).map(|t| [remap[&t[0]], remap[&t[1]], remap[&t[2]]]).collect(),
+    )
+}
+
 fn mesh_mean_y(app: &App, h: &Handle<Mesh>) -> f32 {
     let meshes = app.world().resource::<Assets<Mesh>>();
     let m = meshes.get(h).unwrap();
@@ -122,7 +135,8 @@ fn body_from_mesh_rests_on_a_rapier_table() {
 }
 
 /// Invariant: a kinematic blade moved down through a box fixed on its left emits a cut message,
-/// changes the body mesh's index count, and separates the right part as its own entity, which
+/// changes the body mesh's index count (the surface is split and capped: both pieces' meshes are
+/// closed), and separates the right part as its own entity, which
 /// falls (its vertices' mean height drops by more than 5 cm in the 0.5 s after the cut; free
 /// fall would be 1.2 m, and Rayleigh damping slows it).
 #[test]
@@ -161,7 +175,11 @@ fn blade_cuts_off_a_fragment_entity_that_falls() {
     let fmesh = app.world().get::<Mesh3d>(frag).unwrap().0.clone();
     let (after, fcount) = (index_count(&app, &mesh), index_count(&app, &fmesh));
     println!("indices: {before} before, {after} body + {fcount} fragment after");
-    assert!(after < before && fcount > 0, "the body's index count changed and the fragment has triangles");
+    assert!(after != before && fcount > 0, "the body's index count changed and the fragment has triangles");
+    // both pieces' meshes are closed surfaces (the cut split the surface and capped each side)
+    for h in [&mesh, &fmesh] {
+        closed_mesh(&app, h).validate().expect("a closed, oriented piece");
+    }
     let y0 = mesh_mean_y(&app, &fmesh);
     for _ in 0..30 {
         app.update();

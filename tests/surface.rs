@@ -51,7 +51,7 @@ fn fifty_thousand_triangle_surface_maps() {
     let s = SurfaceMapping::new(&m, mesh).unwrap();
     println!("mapped 50k triangles onto {} cells in {:.0} ms", m.cell_count(), t.elapsed().as_secs_f64() * 1e3);
     let rows = s.vertex_nodes();
-    assert!((0..rows.rows()).all(|v| rows.len(v) >= 4 && rows.len(v) <= rows.capacity()));
+    assert!((0..s.mesh().positions.len()).all(|v| rows.len(v) >= 4 && rows.len(v) <= rows.capacity()));
     let mut s = s;
     s.clear_dirty();
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, 0.01)).unwrap();
@@ -106,4 +106,110 @@ fn each_side_follows_its_own_nodes_after_a_cut() {
             }
         }
     }
+}
+
+/// The connected pieces of a mesh (triangles sharing a vertex), each as its own mesh.
+fn pieces(m: &TriMesh) -> Vec<TriMesh> {
+    let n = m.positions.len();
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    for t in &m.triangles {
+        let a = find(&mut parent, t[0] as usize);
+        for &v in &t[1..] {
+            let b = find(&mut parent, v as usize);
+            parent[b] = a;
+        }
+    }
+    let mut groups: std::collections::BTreeMap<usize, Vec<[u32; 3]>> = Default::default();
+    for t in &m.triangles {
+        let r = find(&mut parent, t[0] as usize);
+        groups.entry(r).or_default().push(*t);
+    }
+    groups.into_values().map(|tris| TriMesh::new(m.positions.clone(), tris)).collect()
+}
+
+/// Invariant: a blade swept clean through the sphere splits its render surface into two pieces,
+/// each closed and consistently oriented (every edge used once each way), and the volume they
+/// enclose together equals the uncut surface's to 1e-9 relative: the two caps are the same
+/// triangles with opposite orientations, so they cancel up to f64 round-off. Each cap vertex
+/// follows its own side: pulling the two halves apart opens a gap between the caps.
+#[test]
+fn a_cut_through_splits_the_surface_into_closed_pieces() {
+    let (mut m, mesh) = sphere_body();
+    let v0 = mesh.signed_volume();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.1), DVec3::new(0.0, 0.0, 0.1)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.003, 0.08, 0.0)),
+            &Pose::from_translation(DVec3::new(0.003, -0.08, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    assert_eq!(r.fragments.len(), 2);
+    s.update_after_cut(&m, &r).unwrap();
+    assert_eq!(s.splits_skipped(), 0);
+    let split = s.mesh();
+    split.validate().expect("closed and oriented after the cut");
+    let p = pieces(split);
+    assert_eq!(p.len(), 2, "two pieces");
+    for piece in &p {
+        piece.validate().expect("each piece closed");
+    }
+    let v1: f64 = p.iter().map(|q| q.signed_volume()).sum();
+    println!(
+        "cut through: {} -> {} vertices, {} -> {} triangles; piece volumes {:.4e} + {:.4e} = {:.6e} (uncut {v0:.6e})",
+        s.base_mesh().positions.len(),
+        split.positions.len(),
+        s.base_mesh().triangles.len(),
+        split.triangles.len(),
+        p[0].signed_volume(),
+        p[1].signed_volume(),
+        v1
+    );
+    assert!((v1 - v0).abs() < 1e-9 * v0, "volume {v1} vs {v0}");
+    // pull the halves apart: nodes right of the cut move +x by 1 cm, left ones -x
+    let u: Vec<[f64; 3]> =
+        m.node_positions().iter().map(|p| [if p[0] > 0.003 { 0.01 } else { -0.01 }, 0.0, 0.0]).collect();
+    let mut x = Vec::new();
+    s.positions_into(&u, &mut x).unwrap();
+    let opened = p.iter().map(|q| TriMesh::new(x.clone(), q.triangles.clone()));
+    let xs: Vec<(f64, f64)> = opened
+        .map(|q| {
+            let used: Vec<f64> = q.triangles.iter().flatten().map(|&v| q.positions[v as usize][0]).collect();
+            (used.iter().cloned().fold(f64::INFINITY, f64::min), used.iter().cloned().fold(f64::NEG_INFINITY, f64::max))
+        })
+        .collect();
+    let gap = (xs[0].0 - xs[1].1).max(xs[1].0 - xs[0].1);
+    println!("pieces span x {:?}: gap {gap:.4} m", xs);
+    assert!(gap > 0.015, "the caps separate with their sides: gap {gap}");
+}
+
+/// Invariant: a cut that stops halfway (an incision) leaves the surface closed, oriented and in
+/// one piece.
+#[test]
+fn an_incision_keeps_the_surface_closed_and_whole() {
+    let (mut m, mesh) = sphere_body();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.1), DVec3::new(0.0, 0.0, 0.1)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.003, 0.08, 0.0)),
+            &Pose::from_translation(DVec3::new(0.003, 0.01, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    assert_eq!(r.fragments.len(), 1);
+    s.update_after_cut(&m, &r).unwrap();
+    s.mesh().validate().expect("closed and oriented");
+    assert!(s.mesh().positions.len() > s.base_mesh().positions.len(), "the incision split triangles");
+    assert_eq!(pieces(s.mesh()).len(), 1);
 }

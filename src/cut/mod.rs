@@ -183,6 +183,12 @@ pub fn sweep(blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> V
 /// Segment `a`-`b` against triangle `t`: crosses strictly inside the segment (a node lying on the
 /// cut stays visible from both sides), edges of the triangle included.
 pub(crate) fn segment_crosses(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> bool {
+    segment_parameter(a, b, t).is_some()
+}
+
+/// Where segment `a`-`b` crosses triangle `t` (as in [`segment_crosses`]): the parameter along
+/// the segment.
+pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
     let d = b - a;
     let e1 = t[1] - t[0];
     let e2 = t[2] - t[0];
@@ -190,21 +196,21 @@ pub(crate) fn segment_crosses(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> bool {
     let det = e1.dot(p);
     let scale = e1.length() * e2.length() * d.length();
     if det.abs() <= 1e-14 * scale {
-        return false; // parallel (or degenerate): a coplanar segment does not cross
+        return None; // parallel (or degenerate): a coplanar segment does not cross
     }
     let inv = 1.0 / det;
     let s = a - t[0];
     let u = s.dot(p) * inv;
     if !(0.0..=1.0).contains(&u) {
-        return false;
+        return None;
     }
     let q = s.cross(e1);
     let v = d.dot(q) * inv;
     if v < 0.0 || u + v > 1.0 {
-        return false;
+        return None;
     }
     let tt = e2.dot(q) * inv;
-    tt > 1e-12 && tt < 1.0 - 1e-12
+    (tt > 1e-12 && tt < 1.0 - 1e-12).then_some(tt)
 }
 
 impl<T: Real> EfgModel<T> {

@@ -70,4 +70,31 @@ impl CutSurface {
         }
         false
     }
+
+    /// Where the segment `a`-`b` crosses the cut: the segment parameters in (0, 1), ascending,
+    /// each crossing once (a segment through the shared edge of two cut triangles counts once).
+    pub fn crossings(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Vec<f64> {
+        let mut ids: Vec<u32> = Vec::new();
+        if self.triangles.is_empty() {
+            return Vec::new();
+        }
+        let lo = Self::cell(a.min(b), g);
+        let hi = Self::cell(a.max(b), g);
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    if let Some(c) = self.cells.get(&[i, j, k]) {
+                        ids.extend_from_slice(c);
+                    }
+                }
+            }
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        let mut ts: Vec<f64> =
+            ids.iter().filter_map(|&t| super::segment_parameter(a, b, &self.triangles[t as usize])).collect();
+        ts.sort_by(f64::total_cmp);
+        ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
+        ts
+    }
 }

@@ -33,6 +33,7 @@ pub struct GpuSurface {
     normals_pipeline: wgpu::ComputePipeline,
     normals_group: wgpu::BindGroup,
     vertex_count: u32,
+    triangle_count: usize,
     node_count: usize,
     cap: usize,
 }
@@ -46,10 +47,12 @@ impl GpuSurface {
             return Err(crate::error::EfgError::NoGpu(format!("{nv} vertices exceed one dispatch")));
         }
         let cap = surface.vertex_nodes().capacity();
+        // the rows include those reserved for the vertices a cut's split adds
+        let rows = surface.vertex_nodes().rows();
         let b = |label: &str, bytes: usize| storage(d, label, bytes as u64);
-        let vertex_nodes = b("vertex_nodes", nv * cap * 4);
-        let vertex_lens = b("vertex_lens", nv * 4);
-        let weights = b("weights", nv * cap * 4);
+        let vertex_nodes = b("vertex_nodes", rows * cap * 4);
+        let vertex_lens = b("vertex_lens", rows * 4);
+        let weights = b("weights", rows * cap * 4);
         let rest = b("surface_rest", nv * 12);
         let u = b("surface_u", node_count * 12);
         let positions = b("surface_positions", nv * 12);
@@ -68,7 +71,8 @@ impl GpuSurface {
             entries: &entries(&[&params, &vertex_nodes, &vertex_lens, &weights, &rest, &u, &positions]),
         });
         // Normals: vertex -> triangle adjacency as padded rows (capacity = the largest valence),
-        // fixed for the mesh's life (cuts re-map vertices; they do not change the triangles).
+        // of the mesh as it is now: a cut that splits the surface afterwards adds vertices and
+        // triangles this set does not compute (see `is_current`).
         let mesh = surface.mesh();
         let mut valence = vec![0usize; nv];
         for t in &mesh.triangles {
@@ -113,11 +117,19 @@ impl GpuSurface {
             normals_pipeline,
             normals_group,
             vertex_count: nv as u32,
+            triangle_count: mesh.triangles.len(),
             node_count,
             cap,
         };
         me.upload(ctx, surface);
         Ok(me)
+    }
+
+    /// Whether this buffer set still covers `surface`: false once a cut has split it (new
+    /// vertices and triangles); build a new one then.
+    pub fn is_current(&self, surface: &SurfaceMapping<f32>) -> bool {
+        surface.mesh().positions.len() == self.vertex_count as usize
+            && surface.mesh().triangles.len() == self.triangle_count
     }
 
     /// Uploads the dirty batches of the mapping and clears its dirty marks; returns the bytes.

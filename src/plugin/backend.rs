@@ -56,6 +56,8 @@ pub(crate) trait Simulation: Send {
     fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>);
     fn vertex_count(&self) -> usize;
     fn rest_mesh(&self) -> &crate::model::TriMesh;
+    /// The uncut surface's vertex whose attributes vertex `v` copies.
+    fn vertex_origin(&self, v: usize) -> u32;
     /// Node positions (current) and velocities, f64.
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)>;
     /// Adds `du` to the displacements and `dv` to the velocities (contact projection).
@@ -142,6 +144,9 @@ impl<T: Real> Simulation for CpuSim<T> {
     }
     fn rest_mesh(&self) -> &crate::model::TriMesh {
         self.surface.mesh()
+    }
+    fn vertex_origin(&self, v: usize) -> u32 {
+        self.surface.vertex_origin(v)
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let x = self.body.positions().into_iter().map(cast3::<T, f64>).collect();
@@ -292,6 +297,9 @@ impl Simulation for GpuSim {
     }
     fn rest_mesh(&self) -> &crate::model::TriMesh {
         self.surface.mesh()
+    }
+    fn vertex_origin(&self, v: usize) -> u32 {
+        self.surface.vertex_origin(v)
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let (u, v) = self.solver.read_state(&self.ctx)?;

@@ -60,6 +60,7 @@ use bevy::prelude::*;
 pub use backend::{BackendKind, StepInfo};
 #[cfg(feature = "rapier")]
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
+pub use spawn::subdivided_cuboid;
 
 use crate::cut::{Blade, CutSettings, Pose};
 use crate::gpu::GpuContext;
@@ -491,8 +492,14 @@ pub struct EfgBodyState {
     /// Surface vertex positions one step earlier.
     previous: Vec<[f32; 3]>,
     pieces: Vec<systems::Piece>,
-    /// The mesh's triangles as spawned (Bevy numbering).
+    /// The mesh's triangles (Bevy numbering; the surface's once generated).
     all_indices: Vec<u32>,
+    /// Surface vertices before any cut.
+    base_vertices: usize,
+    /// Whether the mesh is generated from the split surface (after the first splitting cut).
+    generated: bool,
+    /// UVs per uncut surface vertex, from the source mesh.
+    uv: Option<Vec<[f32; 2]>>,
     topology_changed: bool,
     moved: bool,
     still_steps: u32,

@@ -48,6 +48,17 @@ pub(crate) fn spawn_bodies(
         match build(body, &transform, source_mesh, &settings, &gpu) {
             Ok(built) => {
                 let all_indices = super::systems::indices_of(&built.mesh);
+                let uv = match built.mesh.try_attribute(Mesh::ATTRIBUTE_UV_0) {
+                    Ok(VertexAttributeValues::Float32x2(t)) => {
+                        let mut uv = vec![[0.0f32; 2]; built.sim.vertex_count()];
+                        for (i, &v) in built.vertex_map.iter().enumerate() {
+                            uv[v as usize] = t[i];
+                        }
+                        Some(uv)
+                    }
+                    _ => None,
+                };
+                let base_vertices = built.sim.vertex_count();
                 let handle = meshes.add(built.mesh);
                 let sim = built.sim;
                 let stats = BodyStats {
@@ -92,6 +103,9 @@ pub(crate) fn spawn_bodies(
                         positions,
                         pieces: Vec::new(),
                         all_indices,
+                        base_vertices,
+                        generated: false,
+                        uv,
                         topology_changed: false,
                         moved: true,
                         still_steps: 0,

@@ -139,9 +139,8 @@ pub(crate) fn cut_bodies(
                         b.stats.upload_batched = up.batched;
                         b.stats.upload_full = up.full;
                         b.wake = true;
-                        if r.fragments.len() != b.stats.pieces || r.nodes_dropped > 0 || r.points_changed > 0 {
-                            b.topology_changed = true;
-                        }
+                        // the surface is split anew with every cut triangle: its mesh follows
+                        b.topology_changed = true;
                         b.stats.pieces = r.fragments.len();
                         cuts.write(BodyCut {
                             body,
@@ -231,6 +230,13 @@ pub(crate) fn writeback(
             continue;
         }
         let t0 = Instant::now();
+        if b.positions.len() != b.sim.get().vertex_count() {
+            // a cut changed the surface since the last step (paused, say)
+            if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
+                error!("EFG body {e}: {err}");
+                continue;
+            }
+        }
         if b.topology_changed {
             b.topology_changed = false;
             repartition(&mut commands, e, b, &mut meshes, &mut separated);
@@ -291,15 +297,47 @@ fn repartition(
             best.0
         })
         .collect();
+    if b.generated || b.sim.get().vertex_count() != b.base_vertices {
+        regenerate(b, meshes);
+    }
     let Some(base) = meshes.get(&b.mesh).cloned() else { return };
     let all = &b.all_indices;
+    // Whole connected components of the surface go to one piece each (the majority of their
+    // vertices' pieces), so that every piece's mesh is closed when the surface is.
+    let nv = b.sim.get().vertex_count();
+    let mut parent: Vec<u32> = (0..nv as u32).collect();
+    fn find(p: &mut [u32], mut i: u32) -> u32 {
+        while p[i as usize] != i {
+            p[i as usize] = p[p[i as usize] as usize];
+            i = p[i as usize];
+        }
+        i
+    }
+    let sv = |i: u32| b.vertex_map[i as usize];
+    for t in all.chunks_exact(3) {
+        let r = find(&mut parent, sv(t[0]));
+        for &i in &t[1..] {
+            let q = find(&mut parent, sv(i));
+            parent[q as usize] = r;
+        }
+    }
+    let mut votes: std::collections::HashMap<(u32, u32), usize> = std::collections::HashMap::new();
+    for v in 0..nv as u32 {
+        if vertex_piece[v as usize] != NONE {
+            *votes.entry((find(&mut parent, v), vertex_piece[v as usize])).or_insert(0) += 1;
+        }
+    }
+    let mut component_piece: std::collections::HashMap<u32, (usize, u32)> = std::collections::HashMap::new();
+    for ((c, p), n) in votes {
+        let e = component_piece.entry(c).or_insert((0, p));
+        if n > e.0 || (n == e.0 && p < e.1) {
+            *e = (n, p);
+        }
+    }
     let mut per_piece: Vec<Vec<u32>> = vec![Vec::new(); fragments.len().max(1)];
     for t in all.chunks_exact(3) {
-        let p = [t[0], t[1], t[2]].map(|i| vertex_piece[b.vertex_map[i as usize] as usize]);
-        // majority of the three, else the first that has one
-        let piece = if p[1] == p[2] { p[1] } else { p[0] };
-        let piece = if piece == NONE { p.into_iter().find(|&x| x != NONE).unwrap_or(NONE) } else { piece };
-        if piece != NONE {
+        let c = find(&mut parent, sv(t[0]));
+        if let Some(&(_, piece)) = component_piece.get(&c) {
             per_piece[piece as usize].extend_from_slice(t);
         }
     }
@@ -341,6 +379,31 @@ fn repartition(
         }
     }
     b.pieces = new_pieces;
+}
+
+/// Once a cut has split the surface, the body's mesh is generated from the surface itself (its
+/// vertices, the cut's new ones included, and its triangles); UVs follow each vertex's origin.
+fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
+    let sim = b.sim.get();
+    let nv = sim.vertex_count();
+    let mut m = Mesh::new(bevy::mesh::PrimitiveTopology::TriangleList, bevy::asset::RenderAssetUsages::default());
+    m.insert_attribute(Mesh::ATTRIBUTE_POSITION, b.positions.clone());
+    m.insert_attribute(Mesh::ATTRIBUTE_NORMAL, vec![[0.0f32, 1.0, 0.0]; nv]);
+    if let Some(uv) = &b.uv {
+        let uvs: Vec<[f32; 2]> =
+            (0..nv).map(|v| uv.get(sim.vertex_origin(v) as usize).copied().unwrap_or([0.0; 2])).collect();
+        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, uvs);
+    }
+    let all: Vec<u32> = sim.rest_mesh().triangles.iter().flatten().copied().collect();
+    m.insert_indices(Indices::U32(all.clone()));
+    for h in std::iter::once(b.mesh.clone()).chain(b.pieces.iter().skip(1).map(|p| p.mesh.clone())) {
+        if let Some(mut slot) = meshes.get_mut(&h) {
+            *slot = m.clone();
+        }
+    }
+    b.all_indices = all;
+    b.vertex_map = (0..nv as u32).collect();
+    b.generated = true;
 }
 
 /// A mesh's triangle indices as u32 (a list without indices counts its vertices in order).
