@@ -124,7 +124,7 @@ fn main() {
     );
     let _ = writeln!(
         md,
-        "The paper's torus (R = 0.3 m, r = 0.1 m, soft tissue) resting on its lowest nodes, cut by a straight 0.3 m blade moving down through the tube at x = 0.3 m over 60 frames, one implicit step (f32, 20 PCG iterations, 2 threads) per frame, and a 50k-triangle render surface re-mapped near the cut and recomputed (positions and normals) every frame. Medians (worst) over the frames in which the cut changed rows. Uploads count the volume rows and the surface rows. The surface is not yet split along the cut (see the cutting issue).\n"
+        "The paper's torus (R = 0.3 m, r = 0.1 m, soft tissue) resting on its lowest nodes, cut by a straight 0.3 m blade moving down through the tube at x = 0.3 m over 60 frames, one implicit step (f32, 20 PCG iterations, 2 threads) per frame, and a 50k-triangle render surface re-mapped near the cut, split along the whole cut surface (crossed triangles split with a vertex per side, each boundary loop capped; rebuilt from the uncut mesh every cut frame) and recomputed (positions and normals) every frame: the surface update column includes the split. Medians (worst) over the frames in which the cut changed rows. Uploads count the volume rows and the surface rows.\n"
     );
     let _ = writeln!(
         md,

@@ -337,9 +337,22 @@ impl<T: Real> SurfaceMapping<T> {
                 (n0 + extra.len() - 1) as u32
             })
         };
+        // only the triangles around crossed edges can change
+        let mut touched = vec![false; self.base.triangles.len()];
+        for e in crossed.keys() {
+            for &t in &self.base_vertex_tris[e.0 as usize] {
+                touched[t as usize] = true;
+            }
+        }
         let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(self.base.triangles.len() + 64);
-        for tri in &self.base.triangles {
+        let mut subs: Vec<[u32; 3]> = Vec::new(); // the triangles the split made
+        for (t, tri) in self.base.triangles.iter().enumerate() {
+            if !touched[t] {
+                triangles.push(*tri);
+                continue;
+            }
             let c = [0, 1, 2].map(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3])));
+            let before = triangles.len();
             match c.iter().filter(|&&x| x).count() {
                 1 => {
                     // the crack tip: open the crossed edge as far as the opposite vertex
@@ -366,16 +379,25 @@ impl<T: Real> SurfaceMapping<T> {
                 }
                 _ => triangles.push(*tri),
             }
+            if triangles.len() > before + 1 {
+                subs.extend_from_slice(&triangles[before..]);
+            }
         }
-        // 4. caps: the new boundary edges form loops; each loop gets a fan around its centre
+        // 4. caps: the new boundary edges form loops; each loop gets a fan around its centre.
+        // A boundary edge has a new vertex and no reverse among the split's triangles (an edge
+        // between base vertices is shared with an unsplit neighbour).
         let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
-        for t in &triangles {
+        for t in &subs {
             for k in 0..3 {
                 *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
             }
         }
-        let mut boundary: Vec<(u32, u32)> =
-            directed.keys().filter(|&&(a, b)| !directed.contains_key(&(b, a))).copied().collect();
+        let n0u = n0 as u32;
+        let mut boundary: Vec<(u32, u32)> = directed
+            .keys()
+            .filter(|&&(a, b)| (a >= n0u || b >= n0u) && !directed.contains_key(&(b, a)))
+            .copied()
+            .collect();
         boundary.sort_unstable();
         let mut out_of: HashMap<u32, Vec<u32>> = HashMap::new();
         for &(a, b) in &boundary {

@@ -52,8 +52,19 @@ fn clean_cut_separates_into_two_falling_pieces() {
     };
     let gap_before = gap(&body);
 
+    let e = 1e-4; // the render surface just inside the body
+    let mut surface =
+        SurfaceMapping::new(body.model(), TriMesh::cuboid_subdivided([e; 3], [L - e, D - e, D - e], 20)).unwrap();
+    let surface_volume = surface.mesh().signed_volume();
     let (blade, from, to) = vertical_stroke(0.0512, -0.01);
     let report = body.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    // both pieces' surfaces closed, and together they enclose what the uncut one did (the two
+    // caps cancel exactly)
+    surface.update_after_cut(body.model(), &report).unwrap();
+    surface.mesh().validate().expect("closed, oriented surfaces");
+    let split_volume = surface.mesh().signed_volume();
+    assert!((split_volume / surface_volume - 1.0).abs() < 1e-12, "{split_volume} vs {surface_volume}");
+    assert!(surface.mesh().positions.len() > surface.base_mesh().positions.len());
     println!(
         "cut: {} triangles, {} connections removed, {} rows changed ({} refilled, {} deactivated), {} fragments",
         report.triangles_added,
@@ -120,8 +131,9 @@ fn incision_opens_without_separating() {
 }
 
 /// After a curved, rotating stroke through a torus every active row still has at least 4 nodes
-/// whose moment matrix passes the condition bound, no row exceeds its capacity, and the body
-/// steps without NaN.
+/// whose moment matrix passes the condition bound, no row exceeds its capacity, the body
+/// steps without NaN, and the render surface, split along the stroke after every step, has no
+/// dangling triangle: it stays closed and consistently oriented (every edge used once each way).
 #[test]
 fn curved_rotating_stroke_keeps_rows_well_posed() {
     let shape = Shape::Torus { center: [0.0; 3], major: 0.06, minor: 0.025 };
@@ -131,18 +143,30 @@ fn curved_rotating_stroke_keeps_rows_well_posed() {
     let blade =
         Blade::polyline(vec![DVec3::new(0.0, -0.04, 0.0), DVec3::new(0.0, 0.0, 0.004), DVec3::new(0.0, 0.04, 0.0)])
             .unwrap();
+    let mut surface = SurfaceMapping::new(body.model(), TriMesh::torus([0.0; 3], 0.06, 0.0245, 96, 32)).unwrap();
+    let n0 = surface.mesh().positions.len();
     let mut total = 0;
     let mut prev = Pose::new(DVec3::new(-0.09, 0.0, 0.03), DQuat::IDENTITY);
     for k in 1..=20 {
         let s = k as f64 / 20.0;
         let pose = Pose::new(DVec3::new(-0.09 + 0.12 * s, 0.0, 0.03 - 0.05 * s * s), DQuat::from_rotation_y(1.2 * s));
         let r = body.cut(&blade, &prev, &pose, &CutSettings::default()).unwrap();
+        surface.update_after_cut(body.model(), &r).unwrap();
+        surface.mesh().validate().unwrap_or_else(|e| panic!("step {k}: surface open: {e}"));
         total += r.connections_removed;
         prev = pose;
         body.step(1.0 / 60.0).unwrap();
     }
-    println!("curved stroke: {total} connections removed");
+    println!(
+        "curved stroke: {total} connections removed; surface {n0} -> {} vertices, closed",
+        surface.mesh().positions.len()
+    );
     assert!(total > 0);
+    assert!(surface.mesh().positions.len() > n0, "the stroke split the surface");
+    assert_eq!(surface.splits_skipped(), 0);
+    let mut x = Vec::new();
+    surface.positions_into(body.displacements(), &mut x).unwrap();
+    assert!(x.iter().flatten().all(|v| v.is_finite()));
     let m = body.model();
     for p in (0..m.point_count()).filter(|&p| m.is_point_active(p)) {
         let n = m.point_nodes().len(p);

@@ -107,6 +107,52 @@ impl TriMesh {
         Self { positions, triangles }
     }
 
+    /// A box surface with each face split into `n` x `n` quads (a cut needs vertices to move
+    /// apart), outward oriented, shared edges welded.
+    pub fn cuboid_subdivided(min: [f64; 3], max: [f64; 3], n: u32) -> TriMesh {
+        let n = n.max(1);
+        let mut positions: Vec<[f64; 3]> = Vec::new();
+        let mut index: HashMap<[u64; 3], u32> = HashMap::new();
+        let mut triangles = Vec::new();
+        let (lo, hi) = (DVec3::from(min), DVec3::from(max));
+        let mut vertex = |p: DVec3| -> u32 {
+            let a = p.to_array();
+            *index.entry(a.map(f64::to_bits)).or_insert_with(|| {
+                positions.push(a);
+                (positions.len() - 1) as u32
+            })
+        };
+        // For each axis and side: two in-face axes (u, v) with u x v along the outward normal.
+        for axis in 0..3 {
+            let (ua, va) = ((axis + 1) % 3, (axis + 2) % 3);
+            for side in [0, 1] {
+                let mut grid = vec![0u32; ((n + 1) * (n + 1)) as usize];
+                for j in 0..=n {
+                    for i in 0..=n {
+                        let mut p = if side == 0 { lo } else { hi };
+                        p[ua] = lo[ua] + (hi[ua] - lo[ua]) * i as f64 / n as f64;
+                        p[va] = lo[va] + (hi[va] - lo[va]) * j as f64 / n as f64;
+                        grid[(j * (n + 1) + i) as usize] = vertex(p);
+                    }
+                }
+                for j in 0..n {
+                    for i in 0..n {
+                        let g = |i: u32, j: u32| grid[(j * (n + 1) + i) as usize];
+                        let (a, b, c, d) = (g(i, j), g(i + 1, j), g(i + 1, j + 1), g(i, j + 1));
+                        if side == 1 {
+                            triangles.push([a, b, c]);
+                            triangles.push([a, c, d]);
+                        } else {
+                            triangles.push([a, c, b]);
+                            triangles.push([a, d, c]);
+                        }
+                    }
+                }
+            }
+        }
+        TriMesh::new(positions, triangles)
+    }
+
     /// A UV sphere with `segments` around and `rings` from pole to pole.
     pub fn uv_sphere(center: [f64; 3], radius: f64, segments: u32, rings: u32) -> Self {
         let (segments, rings) = (segments.max(3), rings.max(2));

@@ -60,7 +60,6 @@ use bevy::prelude::*;
 pub use backend::{BackendKind, StepInfo};
 #[cfg(feature = "rapier")]
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
-pub use spawn::subdivided_cuboid;
 
 use crate::cut::{Blade, CutSettings, Pose};
 use crate::gpu::GpuContext;
