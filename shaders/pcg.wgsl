@@ -23,7 +23,7 @@ struct Params {
     gy: f32,
     gz: f32,
     curv_tol: f32,     // the paper's threshold 2: stop when p^T A p <= curv_tol * (first p^T A p)
-    warm: u32,         // 1: X keeps the last step's velocity change (warm start)
+    _pad1: f32,
     _pad2: f32,
 }
 
@@ -136,9 +136,7 @@ fn rhs(@builtin(global_invocation_id) gid: vec3<u32>) {
     } else {
         let g = vec3<f32>(params.gx, params.gy, params.gz);
         vput(B, i, params.dt * (vget(F, i) + vget(EXT, i) + m * g - params.alpha_m * m * vget(V, i)));
-        if (params.warm == 0u) {
-            vput(X, i, vec3<f32>(0.0));
-        }
+        vput(X, i, vec3<f32>(0.0));
         vput(DINV, i, vec3<f32>(1.0) / (params.cm * m + params.ck * vget(KD, i)));
     }
 }

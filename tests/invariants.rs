@@ -133,3 +133,37 @@ fn f32_tracks_f64() {
     println!("max |u| {umax:.3e}, max |u64 - u32| {diff:.3e}");
     assert!(diff <= 1e-3 * umax);
 }
+
+/// Invariant: with `exact_momentum`, a free body's momentum change over a step is exactly the
+/// impulse of gravity (less the mass damping's share), however few CG iterations it is given:
+/// after 30 steps capped at 2 iterations the momentum matches the exact recursion
+/// `p' = (p + dt M g) / (1 + dt alpha)` to 1e-9 relative (f64 round-off over 30 steps). Without
+/// it, the same capped solve falls short (asserted, so the test shows what the option fixes).
+#[test]
+fn exact_momentum_makes_a_capped_solve_fall_at_the_right_rate() {
+    let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
+    let mat = Material::soft_tissue();
+    let run = |exact: bool| {
+        let m = EfgModel::<f64>::build(&shape, mat, &BuildSettings::new(0.01)).unwrap();
+        let total = m.total_mass();
+        let s = SolverSettings::default().max_iterations(2).exact_momentum(exact);
+        let mut b = EfgBody::new(m, s).unwrap();
+        b.set_gravity([0.0, -9.81, 0.0]).unwrap();
+        // a squeezed start, so that the elastic forces are far from zero (they sum to zero)
+        let u: Vec<[f64; 3]> = b.model().node_positions().iter().map(|p| [-0.2 * p[0], 0.1 * p[1], 0.0]).collect();
+        b.set_displacements(&u).unwrap();
+        let dt = 1.0 / 60.0;
+        let mut p = 0.0;
+        for _ in 0..30 {
+            b.step(dt).unwrap();
+            p = (p + dt * total * -9.81) / (1.0 + dt * mat.mass_damping);
+        }
+        (b.momentum()[1], p)
+    };
+    let (got, want) = run(true);
+    println!("exact momentum: {got:.9e} against {want:.9e}");
+    assert!((got / want - 1.0).abs() < 1e-9, "{got} vs {want}");
+    let (short, _) = run(false);
+    println!("without: {short:.6e} ({:.1}% of the exact)", 100.0 * short / want);
+    assert!((short / want - 1.0).abs() > 1e-3, "the capped solve alone was already exact: {short}");
+}

@@ -60,8 +60,7 @@ struct Params {
     gy: f32,
     gz: f32,
     curv_tol: f32,
-    warm: u32,
-    _pad: f32,
+    _pad: [f32; 2],
 }
 
 /// One 3-vector per node or vertex (displacements, velocities, positions, normals), f32.
@@ -465,7 +464,6 @@ impl GpuSolver {
             gy: gravity[1] as f32,
             gz: gravity[2] as f32,
             curv_tol: self.settings.curvature_tolerance as f32,
-            warm: self.settings.warm_start as u32,
             ..Params::default()
         };
         let passes = self.passes.as_ref().expect("built in new");
@@ -614,13 +612,11 @@ impl GpuSolver {
         }))
     }
 
-    /// Puts back u and v as they were before the step that failed, and zeroes the warm start.
+    /// Puts back u and v as they were before the step that failed.
     fn restore(&self, ctx: &GpuContext) {
         let vec_bytes = self.n as u64 * 12;
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("restore") });
         enc.copy_buffer_to_buffer(&self.backup, 0, &self.state, 0, 2 * vec_bytes);
-        // and no warm start from the failed solve
-        enc.clear_buffer(&self.state, X as u64 * vec_bytes, Some(vec_bytes));
         ctx.queue.submit([enc.finish()]);
     }
 

@@ -547,6 +547,19 @@ impl<T: Real> EfgModel<T> {
         }
     }
 
+    /// Marks every row dirty, so that the next batched upload moves everything: a full upload
+    /// through the same path (benchmarks compare the two; a new device needs it).
+    pub fn mark_all_dirty(&mut self) {
+        for p in 0..self.point_nodes.rows() {
+            self.point_nodes.mark_dirty(p);
+            self.phi.mark_dirty(p);
+            self.grad.mark_dirty(p);
+        }
+        for n in 0..self.node_slots.rows() {
+            self.node_slots.mark_dirty(n);
+        }
+    }
+
     /// Clears the dirty marks of every padded row (after an upload).
     pub fn clear_dirty(&mut self) {
         self.point_nodes.clear_dirty();

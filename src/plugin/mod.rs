@@ -133,7 +133,7 @@ impl Default for EfgSettings {
             backend: Backend::Auto,
             precision: Precision::F32,
             allow_software_gpu: false,
-            solver: SolverSettings::default().max_iterations(20).warm_start(true),
+            solver: SolverSettings::default().max_iterations(20).exact_momentum(true),
             gravity: Vec3::new(0.0, -9.81, 0.0),
             max_dt: 1.0 / 30.0,
             paused: false,

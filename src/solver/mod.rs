@@ -53,12 +53,13 @@ pub struct SolverSettings {
     pub elastic_model: ElasticModel,
     /// Worker threads; 0 means one per core.
     pub threads: usize,
-    /// Start each CG solve from the last step's velocity change instead of zero: a capped CG
-    /// then carries what it left unsolved into the next step instead of dropping it. Needed where
-    /// contact projections reset the state every step (from zero, a body resting on a table lost
-    /// 43% of gravity's impulse per step at 20 iterations); off by default in the core, on in the
-    /// Bevy plugin.
-    pub warm_start: bool,
+    /// After each (possibly capped) CG solve, shift every connected piece that has no fixed node
+    /// by the uniform velocity change that makes its momentum change exact: on a free piece the
+    /// rows of K sum to zero, so the exact solution satisfies `(1 + dt alpha) sum m dv = sum b`,
+    /// and a capped CG does not. Without it, a body whose contact nodes are projected every
+    /// step (resting on a table) lost 43% of gravity's impulse per step at 20 iterations. CPU
+    /// only: the GPU backend ignores it. Off by default in the core; on in the Bevy plugin.
+    pub exact_momentum: bool,
 }
 
 impl Default for SolverSettings {
@@ -69,7 +70,7 @@ impl Default for SolverSettings {
             curvature_tolerance: 0.0,
             elastic_model: ElasticModel::Linear,
             threads: 0,
-            warm_start: false,
+            exact_momentum: false,
         }
     }
 }
@@ -96,11 +97,11 @@ impl SolverSettings {
         self
     }
 
-    /// Warm-starts each CG solve from the last step's velocity change (see
-    /// [`SolverSettings::warm_start`]).
+    /// Makes each free piece's momentum change exact after a capped solve (see
+    /// [`SolverSettings::exact_momentum`]).
     #[must_use]
-    pub fn warm_start(mut self, on: bool) -> Self {
-        self.warm_start = on;
+    pub fn exact_momentum(mut self, on: bool) -> Self {
+        self.exact_momentum = on;
         self
     }
 
@@ -178,6 +179,8 @@ pub struct EfgBody<T: Real> {
     kdiag: Vec<Vec3<T>>,
     slots: Vec<Vec3<T>>,
     work: Work<T>,
+    /// Connected piece of each node, for [`SolverSettings::exact_momentum`] (empty: stale).
+    piece_of: Vec<u32>,
 }
 
 #[derive(Default)]
@@ -386,6 +389,7 @@ impl<T: Real> EfgBody<T> {
             slots: vec![[T::ZERO; 3]; np * cap],
             work: Work { b: z(), x: z(), r: z(), z: z(), p: z(), ap: z(), tmp: z(), dinv: z() },
             model,
+            piece_of: Vec::new(),
         })
     }
 
@@ -520,6 +524,9 @@ impl<T: Real> EfgBody<T> {
     /// refused before anything changes.
     pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
         let report = self.model.cut(blade, from, to, settings)?;
+        if report.triangles_added > 0 {
+            self.piece_of.clear(); // relabelled at the next step that needs it
+        }
         for &n in &report.touched_nodes {
             self.kdiag[n as usize] = kernels::node_diagonal(&self.model, n as usize);
         }
@@ -618,12 +625,7 @@ impl<T: Real> EfgBody<T> {
         }
         let t0 = Instant::now();
         let pool = self.pool.clone();
-        let r = pool.install(|| self.step_inner(dt, t0));
-        if r.is_err() {
-            // a failed solve must not seed the next one
-            self.work.x.iter_mut().for_each(|x| *x = [T::ZERO; 3]);
-        }
-        r
+        pool.install(|| self.step_inner(dt, t0))
     }
 
     fn step_inner(&mut self, dt_f: f64, t0: Instant) -> Result<StepStats> {
@@ -656,7 +658,6 @@ impl<T: Real> EfgBody<T> {
         {
             let model = &self.model;
             let (u, v, ext, g) = (&self.u, &self.v, &self.external, self.gravity);
-            let warm = self.settings.warm_start;
             let inv_dt = T::ONE / dt;
             self.work.b.par_iter_mut().zip(self.work.x.par_iter_mut()).with_min_len(NODE_GRAIN).enumerate().for_each(
                 |(i, (b, x))| {
@@ -668,12 +669,9 @@ impl<T: Real> EfgBody<T> {
                             b[a] = T::ZERO;
                         }
                     } else {
-                        // with a warm start x keeps the last step's velocity change
                         for a in 0..3 {
                             b[a] = dt * (b[a] + ext[i][a] + m * g[a] - alpha_m * m * v[i][a]);
-                            if !warm {
-                                x[a] = T::ZERO;
-                            }
+                            x[a] = T::ZERO;
                         }
                     }
                 },
@@ -688,6 +686,9 @@ impl<T: Real> EfgBody<T> {
             return Err(EfgError::Diverged);
         }
         let residual_sum = self.residual_sum();
+        if self.settings.exact_momentum {
+            self.correct_momentum(cm);
+        }
         {
             let model = &self.model;
             let dv = &self.work.x;
@@ -712,6 +713,61 @@ impl<T: Real> EfgBody<T> {
             update_ms: ms(t2, t3),
             total_ms: ms(t0, t3),
         })
+    }
+
+    /// Per connected piece without fixed nodes: adds the uniform velocity change that makes
+    /// `cm sum m dv = sum b` (see [`SolverSettings::exact_momentum`]).
+    fn correct_momentum(&mut self, cm: T) {
+        if self.piece_of.len() != self.model.node_count() {
+            self.relabel_pieces();
+        }
+        let pieces = self.piece_of.iter().filter(|&&p| p != u32::MAX).map(|&p| p as usize + 1).max().unwrap_or(0);
+        let mut acc = vec![([0.0f64; 3], [0.0f64; 3], 0.0f64, false); pieces];
+        for i in 0..self.model.node_count() {
+            let p = self.piece_of[i];
+            if p == u32::MAX {
+                continue;
+            }
+            let a = &mut acc[p as usize];
+            if self.model.fixed[i] {
+                a.3 = true;
+                continue;
+            }
+            let m = self.model.mass[i].to_f64();
+            for k in 0..3 {
+                a.0[k] += self.work.b[i][k].to_f64();
+                a.1[k] += m * self.work.x[i][k].to_f64();
+            }
+            a.2 += m;
+        }
+        let cm = cm.to_f64();
+        let shift: Vec<Option<[T; 3]>> = acc
+            .iter()
+            .map(|a| {
+                (!a.3 && a.2 > 0.0).then(|| std::array::from_fn(|k| T::from_f64((a.0[k] - cm * a.1[k]) / (cm * a.2))))
+            })
+            .collect();
+        let (piece_of, fixed) = (&self.piece_of, &self.model.fixed);
+        self.work.x.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, x)| {
+            if let Some(Some(c)) = shift.get(piece_of[i] as usize)
+                && !fixed[i]
+            {
+                for k in 0..3 {
+                    x[k] += c[k];
+                }
+            }
+        });
+    }
+
+    /// Labels each node with its connected piece (dropped nodes: none).
+    fn relabel_pieces(&mut self) {
+        let frags = self.model.fragments();
+        self.piece_of = vec![u32::MAX; self.model.node_count()];
+        for (k, f) in frags.iter().enumerate() {
+            for &n in f.nodes.iter() {
+                self.piece_of[n as usize] = k as u32;
+            }
+        }
     }
 
     fn residual_sum(&self) -> [f64; 3] {
@@ -764,8 +820,6 @@ impl<T: Real> EfgBody<T> {
             let residual_sum = self.residual_sum();
             self.u.copy_from_slice(&self.work.x);
             self.v.iter_mut().for_each(|v| *v = [T::ZERO; 3]);
-            // x held displacements: no warm start for the next dynamic step
-            self.work.x.iter_mut().for_each(|x| *x = [T::ZERO; 3]);
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
             Ok(StepStats {
                 iterations: cg.iterations,

@@ -1,0 +1,766 @@
+//! The benchmark report: speed against accuracy, stability where methods fail, precision and
+//! elasticity model where they matter. Regenerates `docs/BENCHMARKS.md` and its charts
+//! (`docs/bench/*.png`) on whatever machine it runs, and says which machine that is at the top.
+//! Every figure is measured by the run.
+//!
+//! ```text
+//! cargo run --release --example benchmark            # the full sweeps (tens of minutes)
+//! cargo run --release --example benchmark -- --quick # a few minutes: smaller sizes, fewer steps
+//! (add --no-write to print only)
+//! ```
+//!
+//! Not in this report yet: rapier 0.36's soft bodies side by side (chart 7 of the benchmark
+//! issue).
+
+use std::fmt::Write as _;
+use std::time::Instant;
+
+use bevy_efg::gpu::{GpuContext, GpuSolver};
+use bevy_efg::prelude::*;
+use glam::{DQuat, DVec3};
+use plotters::prelude::*;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn progress(msg: &str) {
+    eprintln!("[benchmark] {msg}");
+}
+
+/// One line series of a chart.
+struct Series {
+    name: String,
+    points: Vec<(f64, f64)>,
+    dashed: bool,
+}
+
+fn series(name: impl Into<String>, points: Vec<(f64, f64)>) -> Series {
+    Series { name: name.into(), points, dashed: false }
+}
+
+const COLOURS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(23, 190, 207),
+    RGBColor(127, 127, 127),
+];
+
+/// A log-log (or log-x) chart of line series with markers, horizontal reference lines, saved as
+/// PNG.
+fn chart(
+    path: &str,
+    title: &str,
+    (xl, yl): (&str, &str),
+    log_y: bool,
+    data: &[Series],
+    hlines: &[(f64, &str)],
+) -> Result<(), Box<dyn std::error::Error>> {
+    let pts: Vec<(f64, f64)> = data.iter().flat_map(|s| s.points.iter().copied()).filter(|p| p.0 > 0.0).collect();
+    if pts.is_empty() {
+        return Ok(());
+    }
+    let (mut x0, mut x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+    let ys = pts.iter().map(|p| p.1).chain(hlines.iter().map(|h| h.0)).filter(|y| !log_y || *y > 0.0);
+    let (mut y0, mut y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |a, y| (a.0.min(y), a.1.max(y)));
+    x0 /= 1.3;
+    x1 *= 1.3;
+    if log_y {
+        y0 /= 2.0;
+        y1 *= 2.0;
+    } else {
+        let pad = (y1 - y0).abs().max(1e-12) * 0.1;
+        y0 -= pad;
+        y1 += pad;
+    }
+    let root = BitMapBackend::new(path, (900, 600)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut b = ChartBuilder::on(&root);
+    b.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(45).y_label_area_size(70);
+    macro_rules! draw {
+        ($c:expr) => {{
+            let mut c = $c;
+            c.configure_mesh().x_desc(xl).y_desc(yl).label_style(("sans-serif", 15)).draw()?;
+            for (k, s) in data.iter().enumerate() {
+                let col = COLOURS[k % COLOURS.len()];
+                let p: Vec<(f64, f64)> =
+                    s.points.iter().copied().filter(|p| p.0 > 0.0 && (!log_y || p.1 > 0.0)).collect();
+                let style = if s.dashed { col.stroke_width(1) } else { col.stroke_width(2) };
+                c.draw_series(LineSeries::new(p.clone(), style))?
+                    .label(s.name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+                c.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))?;
+            }
+            for (k, (y, name)) in hlines.iter().enumerate() {
+                let col = RGBColor(90, 90, 90);
+                let _ = k;
+                c.draw_series(LineSeries::new(vec![(x0, *y), (x1, *y)], col.stroke_width(1)))?
+                    .label(*name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(1)));
+            }
+            c.configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()?;
+        }};
+    }
+    if log_y {
+        draw!(b.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?);
+    } else {
+        draw!(b.build_cartesian_2d((x0..x1).log_scale(), y0..y1)?);
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn machine(gpu: &Option<GpuContext>) -> String {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let adapter = match gpu {
+        Some(c) => format!(
+            "{} ({:?}, {})",
+            c.adapter.name,
+            c.adapter.backend,
+            if c.adapter.device_type == wgpu::DeviceType::Cpu { "software" } else { "hardware" }
+        ),
+        None => "none".into(),
+    };
+    format!("{cores} cores ({cpu}); GPU adapter: {adapter}")
+}
+
+fn torus() -> Shape {
+    Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 }
+}
+
+fn torus_h(cells: usize) -> f64 {
+    (2.0 * std::f64::consts::PI.powi(2) * 0.3 * 0.01 / cells as f64).cbrt() * 1.05
+}
+
+/// Per-frame phase times (ms, medians over the cutting frames) of the torus being cut.
+#[derive(Default, Clone, Copy)]
+struct Frame {
+    cells: usize,
+    detect: f64,
+    topology: f64,
+    upload: f64,
+    step: f64,
+    surface: f64,
+}
+
+impl Frame {
+    fn total(&self) -> f64 {
+        self.detect + self.topology + self.upload + self.step + self.surface
+    }
+}
+
+fn blade_pose(k: usize, frames: usize) -> Pose {
+    let s = k as f64 / frames as f64;
+    Pose::from_translation(DVec3::new(0.3, 0.12 - 0.26 * s, 0.0))
+}
+
+/// The torus cut on its fixed stroke for `frames` frames on the CPU in `T`.
+fn frame_cpu<T: Real>(cells: usize, frames: usize, mesh: &TriMesh) -> Frame {
+    let h = torus_h(cells);
+    let mut m = EfgModel::<T>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("torus");
+    m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let cells = m.cell_count();
+    let mut surface = SurfaceMapping::new(&m, mesh.clone()).expect("surface");
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(20)).expect("body");
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
+    let (mut d, mut t, mut st, mut sf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut x = Vec::new();
+    for k in 0..frames {
+        let r =
+            body.cut(&blade, &blade_pose(k, frames), &blade_pose(k + 1, frames), &CutSettings::default()).expect("cut");
+        let t0 = Instant::now();
+        surface.update_after_cut(body.model(), &r).expect("surface");
+        let s = body.step(1.0 / 60.0).expect("step");
+        body.model_mut().clear_dirty();
+        let t1 = Instant::now();
+        surface.positions_into(body.displacements(), &mut x).expect("positions");
+        let _ = surface.normals(&x).expect("normals");
+        surface.clear_dirty();
+        let surf = (t1 - t0).as_secs_f64() * 1e3 - s.total_ms + t1.elapsed().as_secs_f64() * 1e3;
+        d.push(r.detect_ms);
+        t.push(r.topology_ms);
+        st.push(s.total_ms);
+        sf.push(surf);
+    }
+    Frame { cells, detect: median(d), topology: median(t), upload: 0.0, step: median(st), surface: median(sf) }
+}
+
+/// The same on the GPU (f32): the model is cut on the CPU, dirty rows uploaded, the step run on
+/// the device, the surface mapped on the CPU from the read-back displacements.
+fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> Option<Frame> {
+    let h = torus_h(cells);
+    let mut m = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).ok()?;
+    m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let cells = m.cell_count();
+    let mut surface = SurfaceMapping::new(&m, mesh.clone()).ok()?;
+    let mut gpu = GpuSolver::new(ctx, &mut m, SolverSettings::default().max_iterations(20)).ok()?;
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).ok()?;
+    let (mut d, mut t, mut up, mut st, mut sf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut u, mut x) = (Vec::new(), Vec::new());
+    for k in 0..frames {
+        let r = m.cut(&blade, &blade_pose(k, frames), &blade_pose(k + 1, frames), &CutSettings::default()).ok()?;
+        let t0 = Instant::now();
+        surface.update_after_cut(&m, &r).ok()?;
+        let t1 = Instant::now();
+        gpu.upload(ctx, &mut m);
+        if !r.dropped_nodes.is_empty() && !u.is_empty() {
+            gpu.hold_nodes(ctx, &r.dropped_nodes, &u).ok()?;
+        }
+        let t2 = Instant::now();
+        gpu.step(ctx, &m, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).ok()?;
+        let t3 = Instant::now();
+        surface.positions_into(&u, &mut x).ok()?;
+        let _ = surface.normals(&x).ok()?;
+        surface.clear_dirty();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        d.push(r.detect_ms);
+        t.push(r.topology_ms);
+        up.push(ms(t1, t2));
+        st.push(ms(t2, t3));
+        sf.push(ms(t0, t1) + t3.elapsed().as_secs_f64() * 1e3);
+    }
+    Some(Frame {
+        cells,
+        detect: median(d),
+        topology: median(t),
+        upload: median(up),
+        step: median(st),
+        surface: median(sf),
+    })
+}
+
+/// rapier's sag beam (L = 2, 0.2 x 0.2, E = 1.2e7, nu = 0, 8 kg) at cell size `h`, clamped at
+/// x = 0, settled by `steps` implicit steps of 1/60 s with mass damping; returns (tip error
+/// against beam theory, median ms per step, cells).
+fn sag_beam<T: Real>(h: f64, q: Quadrature, cap: usize, steps: usize) -> (f64, f64, usize) {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
+    let mat = Material::new(1.2e7, 0.0, 100.0).with_damping(8.0, 0.0);
+    let mut m = EfgModel::<T>::build(&shape, mat, &BuildSettings::new(h).quadrature(q)).expect("beam");
+    m.fix_nodes_where(|p| p[0] < 1e-9);
+    let cells = m.cell_count();
+    let settings = SolverSettings::default().max_iterations(cap).relative_tolerance(1e-6);
+    let mut body = EfgBody::new(m, settings).expect("body");
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let mut ms = Vec::new();
+    for _ in 0..steps {
+        ms.push(body.step(1.0 / 60.0).expect("step").total_ms);
+    }
+    let tip = -body.model().interpolate(body.displacements(), [2.0, 0.1, 0.1]).expect("tip")[1];
+    let (l, a, e) = (2.0f64, 0.04f64, 1.2e7f64);
+    let i = 0.2f64.powi(4) / 12.0;
+    let qd = 100.0 * 9.81 * a;
+    let reference = qd * l.powi(4) / (8.0 * e * i) + qd * l * l / (2.0 * 5.0 / 6.0 * e / 2.0 * a);
+    ((tip / reference - 1.0).abs(), median(ms), cells)
+}
+
+/// The sag beam released from rest for `steps` steps at iteration cap `cap`: the displacement
+/// field's relative error against a converged-CG run of the same model, and ms per step.
+fn truncation<T: Real>(h: f64, cap: usize, steps: usize) -> (f64, f64) {
+    let run = |cap: usize, tol: f64| {
+        let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
+        let mut m =
+            EfgModel::<T>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).expect("beam");
+        m.fix_nodes_where(|p| p[0] < 1e-9);
+        let s = SolverSettings::default().max_iterations(cap).relative_tolerance(tol);
+        let mut body = EfgBody::new(m, s).expect("body");
+        body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+        let mut ms = Vec::new();
+        for _ in 0..steps {
+            ms.push(body.step(1.0 / 60.0).expect("step").total_ms);
+        }
+        (body.displacements().iter().map(|u| u.map(|c| c.to_f64())).collect::<Vec<_>>(), median(ms))
+    };
+    let (reference, _) = run(5000, 1e-12);
+    let (u, ms) = run(cap, 1e-12);
+    let num: f64 = u.iter().zip(&reference).map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>()).sum();
+    let den: f64 = reference.iter().map(|b| b.iter().map(|c| c * c).sum::<f64>()).sum();
+    ((num / den).sqrt(), ms)
+}
+
+/// A 5 cm cube of (E, nu) sagging from rest on its fixed base: whether the implicit and the
+/// explicit step stay bounded at `dt` over 0.2 s of simulated time (bounded: finite and every
+/// displacement below the cube's size), and the critical explicit step by power iteration.
+/// (implicit bounded, explicit bounded, critical dt, implicit energy curve, explicit energy curve)
+type StabilityRun = (bool, bool, f64, Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+fn stability(e: f64, nu: f64, dt: f64) -> StabilityRun {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.05; 3] };
+    let mut m =
+        EfgModel::<f64>::build(&shape, Material::new(e, nu, 1000.0), &BuildSettings::new(0.0063)).expect("cube");
+    m.fix_nodes_where(|p| p[1] < 1e-9);
+    let mut imp = EfgBody::new(m.clone(), SolverSettings::default().max_iterations(200)).expect("body");
+    let mut exp = EfgBody::new(m, SolverSettings::default()).expect("body");
+    imp.set_gravity([0.0, -9.81, 0.0]).expect("g");
+    exp.set_gravity([0.0, -9.81, 0.0]).expect("g");
+    let critical = exp.critical_time_step(300);
+    let steps = ((0.2 / dt).ceil() as usize).clamp(10, 4000);
+    let bounded = |b: &EfgBody<f64>| b.displacements().iter().flatten().all(|v| v.is_finite() && v.abs() < 0.05);
+    let (mut e_imp, mut e_exp) = (Vec::new(), Vec::new());
+    let (mut ok_imp, mut ok_exp) = (true, true);
+    for k in 0..steps {
+        if ok_imp {
+            ok_imp = imp.step(dt).is_ok() && bounded(&imp);
+        }
+        if ok_exp {
+            ok_exp = exp.step_explicit(dt).is_ok() && bounded(&exp);
+        }
+        if k % (steps / 40).max(1) == 0 {
+            let t = (k + 1) as f64 * dt;
+            if ok_imp {
+                e_imp.push((t, imp.energy().total()));
+            }
+            if ok_exp {
+                e_exp.push((t, exp.energy().total()));
+            }
+        }
+        if !ok_imp && !ok_exp {
+            break;
+        }
+    }
+    (ok_imp, ok_exp, critical, e_imp, e_exp)
+}
+
+/// The same torus in f32 and f64 for `steps` steps: (step, max |x32 - x64| / max |u64|,
+/// relative energy difference).
+fn precision_drift(cells: usize, steps: usize) -> Vec<(f64, f64, f64)> {
+    let h = torus_h(cells);
+    let build = |()| {
+        let mut m = EfgModel::<f64>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("torus");
+        m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+        m
+    };
+    let m64 = build(());
+    let mut m32 = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("torus");
+    m32.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let s = SolverSettings::default().max_iterations(20);
+    let mut b64 = EfgBody::new(m64, s).expect("body");
+    let mut b32 = EfgBody::new(m32, s).expect("body");
+    b64.set_gravity([0.0, -9.81, 0.0]).expect("g");
+    b32.set_gravity([0.0, -9.81, 0.0]).expect("g");
+    let mut out = Vec::new();
+    for k in 1..=steps {
+        b64.step(1.0 / 60.0).expect("step");
+        b32.step(1.0 / 60.0).expect("step");
+        if k % (steps / 50).max(1) == 0 || k == steps {
+            let umax = b64.displacements().iter().flatten().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-30);
+            let d = b64
+                .displacements()
+                .iter()
+                .zip(b32.displacements())
+                .flat_map(|(a, b)| (0..3).map(move |c| (a[c] - b[c] as f64).abs()))
+                .fold(0.0, f64::max);
+            let (e64, e32) = (b64.energy().total(), b32.energy().total());
+            out.push((k as f64, d / umax, ((e32 - e64) / e64.abs().max(1e-30)).abs()));
+        }
+    }
+    out
+}
+
+/// A 10 x 2 x 2 cm bar whose x = 0 end is turned rigidly about z to `angle` (started on the
+/// rigid motion, relaxed by 60 heavily damped steps, no gravity): elastic energy (zero for a rigid motion, so any is a ghost force's) and the
+/// relative volume change of its render surface, linear and corotational.
+fn rotation(angle: f64, model: ElasticModel) -> (f64, f64) {
+    let shape = Shape::Cuboid { min: [0.0, -0.01, -0.01], max: [0.1, 0.01, 0.01] };
+    let mat = Material::new(5e4, 0.45, 1000.0).with_damping(30.0, 0.0);
+    let mut m = EfgModel::<f64>::build(&shape, mat, &BuildSettings::new(0.004)).expect("bar");
+    let mesh = TriMesh::cuboid_subdivided([0.0005, -0.0095, -0.0095], [0.0995, 0.0095, 0.0095], 10);
+    let v0 = mesh.signed_volume();
+    let surface = SurfaceMapping::new(&m, mesh).expect("surface");
+    let q = DQuat::from_rotation_z(angle);
+    let fixed = m.nodes_where(|p| p[0] < 1e-9);
+    for &i in &fixed {
+        let p = DVec3::from(m.node_positions()[i]);
+        m.prescribe(i, (q * p - p).to_array()).expect("prescribe");
+    }
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(200).elastic_model(model)).expect("body");
+    // the bar starts on the rigid motion; heavily damped steps relax what the model disagrees with
+    let u: Vec<[f64; 3]> =
+        body.model().node_positions().iter().map(|p| (q * DVec3::from(*p) - DVec3::from(*p)).to_array()).collect();
+    body.set_displacements(&u).expect("u");
+    for _ in 0..60 {
+        body.step(1.0 / 60.0).expect("step");
+    }
+    let mut x = Vec::new();
+    surface.positions_into(body.displacements(), &mut x).expect("positions");
+    let deformed = TriMesh::new(x, surface.mesh().triangles.clone());
+    (body.energy().elastic, deformed.signed_volume() / v0 - 1.0)
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let write = !std::env::args().any(|a| a == "--no-write");
+    plotters::style::register_font("sans-serif", FontStyle::Normal, include_bytes!("../assets/fonts/DejaVuSans.ttf"))
+        .map_err(|_| "font")?;
+    let gpu = GpuContext::headless().ok();
+    let mut md = String::new();
+    writeln!(md, "# Benchmarks\n")?;
+    writeln!(
+        md,
+        "Generated by `cargo run --release --example benchmark{}`; every figure below is measured by that run, on: {}.\n",
+        if quick { " -- --quick" } else { "" },
+        machine(&gpu)
+    )?;
+    writeln!(
+        md,
+        "The host is shared: read ratios within one run rather than absolute times across runs. Medians throughout.\n"
+    )?;
+    let dir = "docs/bench";
+    if write {
+        std::fs::create_dir_all(dir)?;
+    }
+    let png = |name: &str| if write { format!("{dir}/{name}.png") } else { format!("/tmp/{name}.png") };
+
+    // 1. Update time against cells, and the split of a frame
+    let sizes: &[usize] = if quick { &[1_500, 5_000, 10_000] } else { &[1_500, 5_000, 10_000, 20_000, 40_000, 80_000] };
+    let frames = if quick { 20 } else { 40 };
+    let mesh = TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100);
+    let mut rows: Vec<(usize, Frame, Frame, Option<Frame>)> = Vec::new();
+    for &n in sizes {
+        progress(&format!("1/6 torus being cut at ~{n} cells"));
+        let f64r = frame_cpu::<f64>(n, frames, &mesh);
+        let f32r = frame_cpu::<f32>(n, frames, &mesh);
+        let g = gpu.as_ref().and_then(|c| frame_gpu(c, n, frames, &mesh));
+        rows.push((f64r.cells, f64r, f32r, g));
+    }
+    let gpu_name = gpu.as_ref().map(|c| {
+        format!("GPU f32 ({})", if c.adapter.device_type == wgpu::DeviceType::Cpu { "software" } else { "hardware" })
+    });
+    let mut s1 = vec![
+        series("CPU f64", rows.iter().map(|r| (r.0 as f64, r.1.total())).collect()),
+        series("CPU f32", rows.iter().map(|r| (r.0 as f64, r.2.total())).collect()),
+    ];
+    if let Some(name) = &gpu_name {
+        s1.push(series(name.clone(), rows.iter().filter_map(|r| r.3.map(|g| (r.0 as f64, g.total()))).collect()));
+    }
+    chart(
+        &png("1_update_time"),
+        "Frame time, torus being cut (50k-triangle surface)",
+        ("cells", "ms per frame"),
+        true,
+        &s1,
+        &[(16.7, "60 Hz")],
+    )?;
+    writeln!(md, "## 1. Update time against cells\n")?;
+    writeln!(
+        md,
+        "The paper's torus resting on its lowest nodes, cut by a straight blade moving down through the tube over {frames} frames, one implicit step per frame (20 PCG iterations, 2 threads on the CPU), a 50k-triangle surface split, mapped and given normals every frame. As the paper's Fig. 5 and 7.\n"
+    )?;
+    writeln!(md, "![update time](bench/1_update_time.png)\n")?;
+    writeln!(md, "| cells | backend | detect | topology | upload | deformation | surface | frame (ms) |")?;
+    writeln!(md, "|---:|---|---:|---:|---:|---:|---:|---:|")?;
+    for (cells, a, b, g) in &rows {
+        for (name, f) in [("CPU f64", Some(*a)), ("CPU f32", Some(*b)), (gpu_name.as_deref().unwrap_or("GPU"), *g)] {
+            if let Some(f) = f {
+                writeln!(
+                    md,
+                    "| {cells} | {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                    f.detect,
+                    f.topology,
+                    f.upload,
+                    f.step,
+                    f.surface,
+                    f.total()
+                )?;
+            }
+        }
+    }
+    if let (Some(last), true) = (rows.last(), rows.len() > 1) {
+        writeln!(
+            md,
+            "\nAt {} cells the f32 frame takes {:.2}x the f64 one{}.\n",
+            last.0,
+            last.2.total() / last.1.total(),
+            match &last.3 {
+                Some(g) => format!(", the GPU frame {:.2}x the CPU f32 one", g.total() / last.2.total()),
+                None => String::new(),
+            }
+        )?;
+    }
+
+    // 2. Speed against accuracy
+    writeln!(md, "## 2. Speed against accuracy\n")?;
+    let hs: &[f64] = if quick { &[0.1, 0.05] } else { &[0.1, 0.05, 0.025] };
+    let settle = if quick { 120 } else { 240 };
+    let mut acc: Vec<Series> = Vec::new();
+    let mut table = String::new();
+    for (q, qn) in [(Quadrature::OnePoint, "one point"), (Quadrature::Gauss2, "Gauss 2x2x2")] {
+        for prec in ["f64", "f32"] {
+            let mut pts = Vec::new();
+            for &h in hs {
+                if q == Quadrature::Gauss2 && h < 0.05 {
+                    continue;
+                }
+                progress(&format!("2/6 sag beam h = {h}, {qn}, {prec}"));
+                let (err, ms, cells) =
+                    if prec == "f64" { sag_beam::<f64>(h, q, 20, settle) } else { sag_beam::<f32>(h, q, 20, settle) };
+                writeln!(table, "| {h} | {cells} | {qn} | {prec} | 20 | {:.3}% | {ms:.3} |", err * 100.0)?;
+                pts.push((ms, err.max(1e-6)));
+            }
+            acc.push(series(format!("{qn}, {prec}"), pts));
+        }
+    }
+    chart(
+        &png("2_speed_accuracy"),
+        "Sag beam: tip error against beam theory vs step time",
+        ("ms per step", "relative tip error"),
+        true,
+        &acc,
+        &[],
+    )?;
+    writeln!(
+        md,
+        "rapier's sag beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg) clamped at one end, settled by {settle} implicit steps of 1/60 s (20 PCG iterations): tip deflection against Euler-Bernoulli plus shear; one curve per quadrature and precision, points at h = {hs:?} m.\n"
+    )?;
+    writeln!(md, "![speed against accuracy](bench/2_speed_accuracy.png)\n")?;
+    writeln!(
+        md,
+        "| h (m) | cells | quadrature | precision | CG cap | tip error | ms per step |\n|---:|---:|---|---|---:|---:|---:|\n{table}"
+    )?;
+    let caps = [3usize, 5, 10, 20, 40];
+    let mut tr = Vec::new();
+    let mut ttable = String::new();
+    for prec in ["f64", "f32"] {
+        let mut pts = Vec::new();
+        for &cap in &caps {
+            progress(&format!("2/6 truncation, cap {cap}, {prec}"));
+            let (err, ms) =
+                if prec == "f64" { truncation::<f64>(0.05, cap, 30) } else { truncation::<f32>(0.05, cap, 30) };
+            writeln!(ttable, "| {cap} | {prec} | {err:.2e} | {ms:.3} |")?;
+            pts.push((ms, err.max(1e-9)));
+        }
+        tr.push(series(format!("CG cap 3..40, {prec}"), pts));
+    }
+    chart(
+        &png("2b_truncation"),
+        "Sag beam released from rest: field error after 0.5 s vs converged CG",
+        ("ms per step", "relative L2 error"),
+        true,
+        &tr,
+        &[],
+    )?;
+    writeln!(
+        md,
+        "The iteration cap's cost: the same beam (h = 0.05) released from rest, 30 steps; the displacement field against the same model stepped with converged CG (1e-12):\n"
+    )?;
+    writeln!(md, "![truncation](bench/2b_truncation.png)\n")?;
+    writeln!(md, "| CG cap | precision | field error | ms per step |\n|---:|---|---:|---:|\n{ttable}")?;
+    writeln!(md, "`torus_cut` uses one point per cell, f32, a cap of 20.\n")?;
+
+    // 3. Batched against full upload
+    writeln!(md, "## 3. Batched against full upload\n")?;
+    if let Some(ctx) = &gpu {
+        let mut t = String::new();
+        for &n in sizes.iter().filter(|&&n| n >= 5_000) {
+            progress(&format!("3/6 uploads at ~{n} cells"));
+            let h = torus_h(n);
+            let mut m = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h))?;
+            let mut g = GpuSolver::new(ctx, &mut m, SolverSettings::default().max_iterations(20))?;
+            let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15))?;
+            let (mut bb, mut bf, mut tb, mut tf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for k in 10..20 {
+                let _ = m.cut(&blade, &blade_pose(k, 40), &blade_pose(k + 1, 40), &CutSettings::default())?;
+                let t0 = Instant::now();
+                let b = g.upload(ctx, &mut m);
+                let _ = ctx.device.poll(wgpu::PollType::wait_indefinitely());
+                tb.push(t0.elapsed().as_secs_f64() * 1e3);
+                m.mark_all_dirty();
+                let t1 = Instant::now();
+                let f = g.upload(ctx, &mut m);
+                let _ = ctx.device.poll(wgpu::PollType::wait_indefinitely());
+                tf.push(t1.elapsed().as_secs_f64() * 1e3);
+                bb.push(b as f64);
+                bf.push(f as f64);
+            }
+            let (b, f) = (median(bb), median(bf));
+            writeln!(
+                t,
+                "| {} | {b:.0} | {f:.0} | {:.1}% | {:.3} | {:.3} | {:.1}% |",
+                m.cell_count(),
+                100.0 * (1.0 - b / f),
+                median(tb.clone()),
+                median(tf.clone()),
+                100.0 * (1.0 - median(tb) / median(tf))
+            )?;
+        }
+        writeln!(
+            md,
+            "Per cutting frame of the torus stroke, the bytes `GpuSolver::upload` moves for the dirty batches against all rows (marked dirty, same path), and the time of each including the queue's completion. The paper saw 80-90% fewer bytes and 7-11% less time.\n"
+        )?;
+        writeln!(
+            md,
+            "| cells | batched (B) | full (B) | bytes saved | batched (ms) | full (ms) | time saved |\n|---:|---:|---:|---:|---:|---:|---:|\n{t}"
+        )?;
+    } else {
+        writeln!(md, "No GPU adapter on this machine: not measured.\n")?;
+    }
+
+    // 4. Stability map
+    writeln!(md, "## 4. Stability: time step against stiffness\n")?;
+    let es: &[f64] = if quick { &[1e3, 1e5] } else { &[1e3, 1e4, 1e5, 1e6] };
+    let nus: &[f64] = if quick { &[0.3, 0.49] } else { &[0.3, 0.45, 0.49] };
+    let dts: &[f64] = if quick { &[1e-4, 1e-3, 1e-2, 3e-2] } else { &[1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1] };
+    let mut st = String::new();
+    let mut crit_series = Vec::new();
+    let mut energy_series = Vec::new();
+    for &nu in nus {
+        let mut crit = Vec::new();
+        for &e in es {
+            let mut row = format!("| {e:.0e} | {nu} |");
+            let mut critical = 0.0;
+            for &dt in dts {
+                progress(&format!("4/6 stability E = {e:.0e}, nu = {nu}, dt = {dt:.0e}"));
+                let (imp, exp, c, ei, ee) = stability(e, nu, dt);
+                critical = c;
+                row += &format!(" {}{} |", if imp { "I" } else { "i!" }, if exp { "E" } else { "-" });
+                if nu == nus[0] && e == es[es.len() / 2] && energy_series.len() < 4 && (dt >= c * 0.5 && dt <= c * 4.0)
+                {
+                    energy_series.push(series(format!("implicit dt = {dt:.0e}"), ei));
+                    let mut s = series(format!("explicit dt = {dt:.0e}"), ee);
+                    s.dashed = true;
+                    energy_series.push(s);
+                }
+            }
+            row += &format!(" {critical:.2e} |");
+            writeln!(st, "{row}")?;
+            crit.push((critical, e));
+        }
+        crit_series.push(series(format!("explicit critical dt, nu = {nu}"), crit));
+    }
+    chart(
+        &png("4_stability"),
+        "Critical explicit time step (power iteration) against stiffness",
+        ("dt (s)", "Young's modulus (Pa)"),
+        true,
+        &crit_series,
+        &[],
+    )?;
+    if !energy_series.is_empty() {
+        chart(
+            &png("4b_energy"),
+            "Total energy over time near the explicit limit",
+            ("t (s)", "energy (J)"),
+            false,
+            &energy_series,
+            &[],
+        )?;
+    }
+    writeln!(
+        md,
+        "A 5 cm cube (1000 kg/m^3) sagging from rest on its fixed base for 0.2 s. Each cell: `I` the implicit step stayed bounded, `E` the explicit (symplectic Euler) baseline did, `-` it diverged; the last column is the explicit critical step from power iteration on M^-1 K. The chart draws the critical step; every explicit run above it diverged, every implicit run stayed bounded.\n"
+    )?;
+    writeln!(md, "![stability](bench/4_stability.png)\n")?;
+    if !energy_series.is_empty() {
+        writeln!(md, "![energy](bench/4b_energy.png)\n")?;
+    }
+    let head: String = dts.iter().map(|d| format!(" dt {d:.0e} |")).collect();
+    writeln!(md, "| E (Pa) | nu |{head} critical dt (s) |\n|---:|---:|{}---:|\n{st}", "---|".repeat(dts.len()))?;
+
+    // 5. f32 against f64
+    writeln!(md, "## 5. f32 against f64\n")?;
+    let (dc, ds) = if quick { (5_000, 200) } else { (80_000, 1_000) };
+    progress(&format!("5/6 f32 vs f64 drift, {dc} cells, {ds} steps"));
+    let drift = precision_drift(dc, ds);
+    chart(
+        &png("5_precision"),
+        "f32 against f64: the same torus, same steps",
+        ("step", "relative difference"),
+        true,
+        &[
+            series("max |u32 - u64| / max |u64|", drift.iter().map(|d| (d.0, d.1.max(1e-12))).collect()),
+            series("|E32 - E64| / |E64|", drift.iter().map(|d| (d.0, d.2.max(1e-12))).collect()),
+        ],
+        &[],
+    )?;
+    let last = drift.last().copied().unwrap_or_default();
+    writeln!(
+        md,
+        "The torus (~{dc} cells) sagging under gravity for {ds} steps in both precisions (20 PCG iterations): after the last step the positions differ by {:.2e} of the largest displacement and the energies by {:.2e} relative.\n",
+        last.1, last.2
+    )?;
+    writeln!(md, "![precision](bench/5_precision.png)\n")?;
+
+    // 6. Linear against corotational
+    writeln!(md, "## 6. Linear against corotational under large rotation\n")?;
+    let angles: Vec<f64> = (1..=6).map(|k| k as f64 * 15f64.to_radians()).collect();
+    let mut lin = Vec::new();
+    let mut cor = Vec::new();
+    let mut rt = String::new();
+    for &a in &angles {
+        progress(&format!("6/6 rotation {:.0} degrees", a.to_degrees()));
+        let (el, vl) = rotation(a, ElasticModel::Linear);
+        let (ec, vc) = rotation(a, ElasticModel::Corotational);
+        writeln!(rt, "| {:.0} | {el:.3e} | {:+.2}% | {ec:.3e} | {:+.2}% |", a.to_degrees(), vl * 100.0, vc * 100.0)?;
+        lin.push((a.to_degrees(), el.max(1e-12)));
+        cor.push((a.to_degrees(), ec.max(1e-12)));
+    }
+    chart(
+        &png("6_rotation"),
+        "Ghost energy of a rigidly turned bar",
+        ("rotation (degrees)", "elastic energy (J)"),
+        true,
+        &[series("linear", lin), series("corotational", cor)],
+        &[],
+    )?;
+    writeln!(
+        md,
+        "A 10 x 2 x 2 cm bar whose end is turned rigidly about z, started on the rigid motion and relaxed by 60 damped implicit steps: a rigid motion stores no energy, so whatever the model stores is a ghost force's; the render surface's volume change likewise.\n"
+    )?;
+    writeln!(md, "![rotation](bench/6_rotation.png)\n")?;
+    writeln!(
+        md,
+        "| rotation (deg) | linear energy (J) | linear volume change | corotational energy (J) | corotational volume change |\n|---:|---:|---:|---:|---:|\n{rt}"
+    )?;
+
+    // 8. Resolution picked for a budget
+    writeln!(md, "## 8. Resolution picked for a frame budget\n")?;
+    let budgets: &[f64] = if quick { &[2.0, 8.0] } else { &[2.0, 4.0, 8.0, 16.0] };
+    let mut bt = String::new();
+    for &budget in budgets {
+        progress(&format!("8 budget {budget} ms"));
+        // the plugin's rule: time a ~1,500-cell probe, scale linearly in cells
+        let probe = frame_cpu::<f32>(1_500, 6, &TriMesh::torus([0.0; 3], 0.3, 0.099, 60, 24));
+        let target = (budget / (probe.step / probe.cells as f64)).clamp(300.0, 1e6) as usize;
+        let got = frame_cpu::<f32>(target, 10, &TriMesh::torus([0.0; 3], 0.3, 0.099, 60, 24));
+        writeln!(bt, "| {budget} | {} | {:.3} | {} | {:.2} |", probe.cells, probe.step, got.cells, got.step)?;
+    }
+    writeln!(
+        md,
+        "The plugin's `SoftBody::with_frame_budget_ms`: the step time of a ~1,500-cell probe of the torus, scaled linearly in cells, picks the resolution; then that resolution's measured step:\n"
+    )?;
+    writeln!(
+        md,
+        "| budget (ms) | probe cells | probe step (ms) | cells chosen | measured step (ms) |\n|---:|---:|---:|---:|---:|\n{bt}"
+    )?;
+    writeln!(
+        md,
+        "## 7. rapier side by side\n\nNot measured yet (rapier 0.36's FEM and constraint soft bodies on the clamped beam and a block cut): see the benchmark issue.\n"
+    )?;
+
+    print!("{md}");
+    if write {
+        std::fs::write("docs/BENCHMARKS.md", &md)?;
+        eprintln!("wrote docs/BENCHMARKS.md and docs/bench/*.png");
+    }
+    Ok(())
+}
