@@ -37,10 +37,12 @@ struct Series {
     name: String,
     points: Vec<(f64, f64)>,
     dashed: bool,
+    /// Markers only, no line.
+    scatter: bool,
 }
 
 fn series(name: impl Into<String>, points: Vec<(f64, f64)>) -> Series {
-    Series { name: name.into(), points, dashed: false }
+    Series { name: name.into(), points, dashed: false, scatter: false }
 }
 
 const COLOURS: [RGBColor; 8] = [
@@ -94,10 +96,16 @@ fn chart(
                 let p: Vec<(f64, f64)> =
                     s.points.iter().copied().filter(|p| p.0 > 0.0 && (!log_y || p.1 > 0.0)).collect();
                 let style = if s.dashed { col.stroke_width(1) } else { col.stroke_width(2) };
-                c.draw_series(LineSeries::new(p.clone(), style))?
-                    .label(s.name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
-                c.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))?;
+                if s.scatter {
+                    c.draw_series(p.iter().map(|&q| Cross::new(q, 6, col.stroke_width(2))))?
+                        .label(s.name.as_str())
+                        .legend(move |(x, y)| Cross::new((x + 9, y), 5, col.stroke_width(2)));
+                } else {
+                    c.draw_series(LineSeries::new(p.clone(), style))?
+                        .label(s.name.as_str())
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+                    c.draw_series(p.iter().map(|&q| Circle::new(q, 4, col.filled())))?;
+                }
             }
             for (k, (y, name)) in hlines.iter().enumerate() {
                 let col = RGBColor(90, 90, 90);
@@ -251,21 +259,23 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
 }
 
 /// rapier's sag beam (L = 2, 0.2 x 0.2, E = 1.2e7, nu = 0, 8 kg) at cell size `h`, clamped at
-/// x = 0, settled by `steps` implicit steps of 1/60 s with mass damping; returns (tip error
-/// against beam theory, median ms per step, cells).
+/// x = 0: the tip error of its static solution against beam theory (the discretisation's
+/// accuracy), and the median time of `steps` dynamic steps of 1/60 s at iteration cap `cap` (its
+/// cost); returns (error, ms per step, cells).
 fn sag_beam<T: Real>(h: f64, q: Quadrature, cap: usize, steps: usize) -> (f64, f64, usize) {
     let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
-    let mat = Material::new(1.2e7, 0.0, 100.0).with_damping(8.0, 0.0);
-    let mut m = EfgModel::<T>::build(&shape, mat, &BuildSettings::new(h).quadrature(q)).expect("beam");
+    let mut m = EfgModel::<T>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h).quadrature(q))
+        .expect("beam");
     m.fix_nodes_where(|p| p[0] < 1e-9);
     let cells = m.cell_count();
-    let settings = SolverSettings::default().max_iterations(cap).relative_tolerance(1e-6);
-    let mut body = EfgBody::new(m, settings).expect("body");
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(cap)).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
     let mut ms = Vec::new();
     for _ in 0..steps {
         ms.push(body.step(1.0 / 60.0).expect("step").total_ms);
     }
+    let tol = if T::NAME == "f64" { 1e-10 } else { 1e-6 };
+    let _ = body.solve_static(50_000, tol);
     let tip = -body.model().interpolate(body.displacements(), [2.0, 0.1, 0.1]).expect("tip")[1];
     let (l, a, e) = (2.0f64, 0.04f64, 1.2e7f64);
     let i = 0.2f64.powi(4) / 12.0;
@@ -501,7 +511,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // 2. Speed against accuracy
     writeln!(md, "## 2. Speed against accuracy\n")?;
     let hs: &[f64] = if quick { &[0.1, 0.05] } else { &[0.1, 0.05, 0.025] };
-    let settle = if quick { 120 } else { 240 };
+    let settle = if quick { 10 } else { 30 };
     let mut acc: Vec<Series> = Vec::new();
     let mut table = String::new();
     for (q, qn) in [(Quadrature::OnePoint, "one point"), (Quadrature::Gauss2, "Gauss 2x2x2")] {
@@ -530,7 +540,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     writeln!(
         md,
-        "rapier's sag beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg) clamped at one end, settled by {settle} implicit steps of 1/60 s (20 PCG iterations): tip deflection against Euler-Bernoulli plus shear; one curve per quadrature and precision, points at h = {hs:?} m.\n"
+        "rapier's sag beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg) clamped at one end: the tip deflection of the discrete static solution against Euler-Bernoulli plus shear (accuracy), against the median time of {settle} dynamic steps of 1/60 s at 20 PCG iterations (cost); one curve per quadrature and precision, points at h = {hs:?} m.\n"
     )?;
     writeln!(md, "![speed against accuracy](bench/2_speed_accuracy.png)\n")?;
     writeln!(
@@ -561,7 +571,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     writeln!(
         md,
-        "The iteration cap's cost: the same beam (h = 0.05) released from rest, 30 steps; the displacement field against the same model stepped with converged CG (1e-12):\n"
+        "The iteration cap's cost: the same beam (h = 0.05) released from rest, 30 steps; the displacement field against the same model stepped with converged CG (1e-12). A capped solve lags the converged one in phase as the beam swings, so the error at one instant is not monotone in the cap:\n"
     )?;
     writeln!(md, "![truncation](bench/2b_truncation.png)\n")?;
     writeln!(md, "| CG cap | precision | field error | ms per step |\n|---:|---|---:|---:|\n{ttable}")?;
@@ -623,6 +633,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut st = String::new();
     let mut crit_series = Vec::new();
     let mut energy_series = Vec::new();
+    let (mut exp_ok, mut exp_bad, mut imp_bad) = (Vec::new(), Vec::new(), Vec::new());
     for &nu in nus {
         let mut crit = Vec::new();
         for &e in es {
@@ -632,6 +643,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 progress(&format!("4/6 stability E = {e:.0e}, nu = {nu}, dt = {dt:.0e}"));
                 let (imp, exp, c, ei, ee) = stability(e, nu, dt);
                 critical = c;
+                if nu == nus[0] {
+                    if exp {
+                        exp_ok.push((dt, e))
+                    } else {
+                        exp_bad.push((dt, e))
+                    }
+                    if !imp {
+                        imp_bad.push((dt, e));
+                    }
+                }
                 row += &format!(" {}{} |", if imp { "I" } else { "i!" }, if exp { "E" } else { "-" });
                 if nu == nus[0] && e == es[es.len() / 2] && energy_series.len() < 4 && (dt >= c * 0.5 && dt <= c * 4.0)
                 {

@@ -47,7 +47,8 @@ fn compare(ctx: &GpuContext, gpu: &GpuStiffness, model: &EfgModel<f32>) -> f64 {
 
 /// K p on the GPU equals the CPU f32 product on bodies whose point and node counts are not
 /// multiples of the workgroup size: a regular box (symmetric rows, fast path), a jittered sphere
-/// (general rows), and a torus after a cut (refilled rows). Tolerance 1e-5 of the largest entry:
+/// (general rows), a sphere with a stiffer core (per-point stiffness), and a torus after a cut
+/// (refilled rows). Tolerance 1e-5 of the largest entry:
 /// both run the same f32 formulas in the same order (the gather sums slots in adjacency order on
 /// both), so they differ only where the shader compiler fuses multiply-adds: about 20 roundings
 /// of 6e-8 per slot force.
@@ -73,6 +74,18 @@ fn stiffness_product_matches_cpu() {
             )
             .unwrap(),
         ),
+        ("sphere with a 10x stiffer core", {
+            let mut m = EfgModel::build(
+                &Shape::Sphere { center: [0.0; 3], radius: 0.05 },
+                Material::soft_tissue(),
+                &BuildSettings::new(0.009),
+            )
+            .unwrap();
+            let n =
+                m.scale_stiffness_where(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < 0.02f64.powi(2), 10.0).unwrap();
+            assert!(n > 0);
+            m
+        }),
     ];
     for (name, mut model) in cases {
         assert!(model.point_count() % 64 != 0 && model.node_count() % 64 != 0, "{name}: pick an awkward size");

@@ -167,3 +167,37 @@ fn exact_momentum_makes_a_capped_solve_fall_at_the_right_rate() {
     println!("without: {short:.6e} ({:.1}% of the exact)", 100.0 * short / want);
     assert!((short / want - 1.0).abs() > 1e-3, "the capped solve alone was already exact: {short}");
 }
+
+/// Invariant: stiffness regions. Scaling every point's stiffness by 2 scales K by exactly 2, so
+/// the static sag under the same load halves (to 1e-9: the static solve's tolerance); a stiff
+/// region (a 10x core, a tumour) sags less than the uniform body and more than the 10x one.
+#[test]
+fn stiffness_regions_scale_k() {
+    let shape = Shape::Cuboid { min: [0.0, -0.01, -0.01], max: [0.1, 0.01, 0.01] };
+    let sag = |scale: &dyn Fn(&mut EfgModel<f64>)| {
+        let mut m =
+            EfgModel::<f64>::build(&shape, Material::new(1e5, 0.3, 1000.0), &BuildSettings::new(0.005)).unwrap();
+        m.fix_nodes_where(|p| p[0] < 1e-9);
+        scale(&mut m);
+        let mut b = EfgBody::new(m, SolverSettings::default()).unwrap();
+        b.set_gravity([0.0, -9.81, 0.0]).unwrap();
+        b.solve_static(20_000, 1e-12).unwrap();
+        -b.model().interpolate(b.displacements(), [0.1, 0.0, 0.0]).unwrap()[1]
+    };
+    let base = sag(&|_| {});
+    let double = sag(&|m| {
+        assert_eq!(m.scale_stiffness_where(|_| true, 2.0).unwrap(), m.point_count());
+    });
+    let ten = sag(&|m| {
+        m.scale_stiffness_where(|_| true, 10.0).unwrap();
+    });
+    let core = sag(&|m| {
+        m.scale_stiffness_where(|p| p[0] < 0.05, 10.0).unwrap();
+    });
+    println!("tip sag: uniform {base:.4e}, 2x {double:.4e}, stiff root half {core:.4e}, 10x {ten:.4e}");
+    assert!((double * 2.0 / base - 1.0).abs() < 1e-9, "{double} vs {base}");
+    assert!(core < base && core > ten);
+    let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.005)).unwrap();
+    assert!(m.scale_stiffness_where(|_| true, f64::NAN).is_err());
+    assert!(m.scale_stiffness_where(|_| true, 0.0).is_err());
+}

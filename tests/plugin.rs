@@ -483,3 +483,27 @@ fn frame_budget_picks_a_finer_body_for_a_larger_budget() {
     println!("1 ms -> {a} cells, 4 ms -> {b} cells (ratio {:.2})", b as f64 / a as f64);
     assert!(a >= 300 && b >= a, "{a} and {b} cells");
 }
+
+/// Invariant: a region with its own Young's modulus makes the body stiffer there: a beam fixed
+/// at one end whose whole volume is a 10x region sags less after 60 steps than the uniform one.
+#[test]
+fn a_stiffer_region_sags_less() {
+    let tip = |region: bool| {
+        let mut app = app(Backend::Cpu);
+        let mut body = SoftBody::from_shape(Shape::Cuboid { min: [0.0, -0.01, -0.01], max: [0.1, 0.01, 0.01] })
+            .with_material(Material::new(2e4, 0.3, 1000.0).with_damping(10.0, 0.0))
+            .with_cell_size(0.005)
+            .fixed_in_box(Vec3::splat(-1.0), Vec3::new(0.001, 1.0, 1.0));
+        if region {
+            body = body.with_region(Region::Box { min: Vec3::splat(-1.0), max: Vec3::splat(1.0) }, 2e5);
+        }
+        let e = app.world_mut().spawn(body).id();
+        for _ in 0..61 {
+            app.update();
+        }
+        state(&mut app, e).surface_positions().iter().map(|p| p[1]).fold(f32::INFINITY, f32::min)
+    };
+    let (soft, stiff) = (tip(false), tip(true));
+    println!("lowest point: uniform {soft:.4} m, 10x region {stiff:.4} m");
+    assert!(stiff > soft + 0.001, "{stiff} vs {soft}");
+}

@@ -429,14 +429,14 @@ pub(crate) fn read_back(
 
 impl EfgModel<f32> {
     /// Point `p`'s constants as the GPU reads them, in 32-bit words:
-    /// `[x, y, z, volume, k]` as f32 bits, then `symmetric (0/1), row length, 0` as integers.
+    /// `[x, y, z, volume x stiffness scale, k]` as f32 bits, then `symmetric (0/1), row length, 0` as integers.
     fn gpu_point_info(&self, p: usize) -> [u32; 8] {
         let x = self.point_pos[p];
         [
             x[0].to_bits(),
             x[1].to_bits(),
             x[2].to_bits(),
-            self.point_volume[p].to_bits(),
+            (self.point_volume[p] * self.point_scale[p]).to_bits(),
             self.point_stab[p].to_bits(),
             u32::from(self.point_symmetric[p]),
             self.point_nodes.len(p) as u32,

@@ -207,6 +207,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         vertex_node,
         mass: Vec::new(),
         point_pos,
+        point_scale: vec![1.0; point_vol.len()],
         point_volume: point_vol,
         point_cell,
         point_stab: Vec::new(),
@@ -357,7 +358,9 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
 pub(crate) fn stabilisation<T: Real>(model: &EfgModel<T>, p: usize) -> f64 {
     let len = model.point_nodes.len(p).max(1) as f64;
     let h = model.grid.cell_size;
-    model.settings.hourglass_alpha() * model.material.youngs_modulus * model.point_volume[p].to_f64() / (h * h) * 8.0
+    let scale = model.point_scale.get(p).map_or(1.0, |s| s.to_f64());
+    model.settings.hourglass_alpha() * model.material.youngs_modulus * scale * model.point_volume[p].to_f64() / (h * h)
+        * 8.0
         / len
 }
 
@@ -426,6 +429,7 @@ fn convert<T: Real>(m: EfgModel<f64>) -> Result<EfgModel<T>> {
         mass: m.mass.iter().map(|v| T::from_f64(*v)).collect(),
         point_pos: m.point_pos.iter().map(|p| cast3(*p)).collect(),
         point_volume: m.point_volume.iter().map(|v| T::from_f64(*v)).collect(),
+        point_scale: m.point_scale.iter().map(|v| T::from_f64(*v)).collect(),
         point_cell: m.point_cell,
         point_stab: m.point_stab.iter().map(|v| T::from_f64(*v)).collect(),
         point_symmetric: m.point_symmetric,

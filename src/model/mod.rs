@@ -260,6 +260,8 @@ pub struct EfgModel<T: Real> {
     pub(crate) mass: Vec<T>,
     pub(crate) point_pos: Vec<Vec3<T>>,
     pub(crate) point_volume: Vec<T>,
+    /// Per point: its stiffness relative to the body's material (a stiffer region), 1 by default.
+    pub(crate) point_scale: Vec<T>,
     pub(crate) point_cell: Vec<u32>,
     pub(crate) point_stab: Vec<T>,
     /// Whether the point's row is the 8 corners of the cube of edge `h` around it (see
@@ -545,6 +547,32 @@ impl<T: Real> EfgModel<T> {
                 + self.point_nodes.rows() * POINT_CONSTANT_BYTES
                 + self.node_slots.full_upload_bytes(),
         }
+    }
+
+    /// Makes the material of the points where `pred(position)` holds `factor` times as stiff
+    /// (Young's modulus; the Poisson ratio and the density stay the body's): a stiffer tumour in
+    /// an organ. Call it before building a solver on the model (the preconditioner is computed
+    /// then). Returns how many points changed; a factor that is not finite and positive is refused.
+    pub fn scale_stiffness_where(&mut self, pred: impl Fn([f64; 3]) -> bool, factor: f64) -> Result<usize> {
+        if !(factor.is_finite() && factor > 0.0) {
+            return Err(EfgError::InvalidSetting(format!("stiffness factor {factor}")));
+        }
+        let mut n = 0;
+        for p in 0..self.point_count() {
+            if pred(crate::math::cast3(self.point_pos[p])) {
+                self.point_scale[p] = T::from_f64(self.point_scale[p].to_f64() * factor);
+                self.point_stab[p] = T::from_f64(build::stabilisation(self, p));
+                self.point_nodes.mark_dirty(p);
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// Point `p`'s stiffness relative to the body's material (see
+    /// [`EfgModel::scale_stiffness_where`]).
+    pub fn point_stiffness_scale(&self, p: usize) -> f64 {
+        self.point_scale[p].to_f64()
     }
 
     /// Marks every row dirty, so that the next batched upload moves everything: a full upload

@@ -55,6 +55,7 @@ use std::sync::Arc;
 use bevy::app::{PluginGroupBuilder, PostUpdate};
 use bevy::ecs::intern::Interned;
 use bevy::ecs::schedule::ScheduleLabel;
+use bevy::math::DVec3;
 use bevy::prelude::*;
 
 pub use backend::{BackendKind, StepInfo};
@@ -319,6 +320,36 @@ pub enum FixedRegion {
     },
 }
 
+/// A region of a body, world frame at spawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Region {
+    /// A box.
+    Box {
+        /// Lower corner.
+        min: Vec3,
+        /// Upper corner.
+        max: Vec3,
+    },
+    /// A ball.
+    Sphere {
+        /// Centre.
+        center: Vec3,
+        /// Radius.
+        radius: f32,
+    },
+}
+
+impl Region {
+    /// Whether `p` is inside.
+    pub fn contains(&self, p: [f64; 3]) -> bool {
+        let p = DVec3::from(p);
+        match *self {
+            Region::Box { min, max } => p.cmpge(min.as_dvec3()).all() && p.cmple(max.as_dvec3()).all(),
+            Region::Sphere { center, radius } => p.distance(center.as_dvec3()) <= radius as f64,
+        }
+    }
+}
+
 /// What a body is made from.
 #[derive(Debug, Clone)]
 pub enum BodySource {
@@ -344,6 +375,9 @@ pub struct SoftBody {
     pub quadrature: Quadrature,
     /// Regions held fixed.
     pub fixed: Vec<FixedRegion>,
+    /// Regions with their own Young's modulus (Pa; the Poisson ratio and density stay the
+    /// body's): a stiffer tumour inside an organ.
+    pub regions: Vec<(Region, f64)>,
     /// Friction coefficient against colliders (combined with the collider's by averaging).
     pub friction: f32,
     /// Triangles of the generated surface per full turn (primitive sources).
@@ -358,6 +392,7 @@ impl SoftBody {
             resolution: Resolution::Cells(5_000),
             quadrature: Quadrature::OnePoint,
             fixed: Vec::new(),
+            regions: Vec::new(),
             friction: 0.5,
             surface_segments: 64,
         }
@@ -406,6 +441,13 @@ impl SoftBody {
     /// Holds the nodes inside a box (world, at spawn).
     pub fn fixed_in_box(mut self, min: Vec3, max: Vec3) -> Self {
         self.fixed.push(FixedRegion::Box { min, max });
+        self
+    }
+
+    /// A region with its own Young's modulus (Pa), e.g. a tumour ten times stiffer than the
+    /// organ around it.
+    pub fn with_region(mut self, region: Region, youngs_modulus: f64) -> Self {
+        self.regions.push((region, youngs_modulus));
         self
     }
 

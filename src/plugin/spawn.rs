@@ -260,6 +260,10 @@ fn cpu<T: Real>(
 
 fn build_model<T: Real>(shape: &Shape, body: &SoftBody, h: f64) -> Result<EfgModel<T>> {
     let mut model = EfgModel::<T>::build(shape, body.material, &BuildSettings::new(h).quadrature(body.quadrature))?;
+    for (region, e) in &body.regions {
+        let factor = e / body.material.youngs_modulus;
+        model.scale_stiffness_where(|p| region.contains(p), factor)?;
+    }
     for region in &body.fixed {
         match *region {
             FixedRegion::Below(y) => model.fix_nodes_where(|p| p[1] < y as f64),

@@ -143,7 +143,7 @@ fn point_kernel<T: Real, const N: usize>(
         Some(r) => mat_mul(r, &sig),
         None => sig,
     };
-    let v = model.point_volume[p];
+    let v = model.point_volume[p] * model.point_scale[p];
     let mut t = zero33();
     for a in 0..3 {
         for b in 0..3 {
@@ -232,7 +232,7 @@ pub(crate) fn elastic_energy<T: Real>(model: &EfgModel<T>, rot: Option<&[Mat3<T>
                     ee += e[a][b].to_f64().powi(2);
                 }
             }
-            let mut w = model.point_volume[p].to_f64() * (mu * ee + 0.5 * lambda * tr * tr);
+            let mut w = (model.point_volume[p] * model.point_scale[p]).to_f64() * (mu * ee + 0.5 * lambda * tr * tr);
             let k = model.point_stab[p].to_f64();
             if k > 0.0 {
                 let xc = model.point_pos[p];
@@ -260,7 +260,7 @@ fn slot_diagonal<T: Real>(model: &EfgModel<T>, p: usize, i: usize) -> [f64; 3] {
     let nodes = model.point_nodes.row(p);
     let phi = model.phi.row(p);
     let g = model.grad.row(p)[i].map(|x| x.to_f64());
-    let v = model.point_volume[p].to_f64();
+    let v = (model.point_volume[p] * model.point_scale[p]).to_f64();
     let k = model.point_stab[p].to_f64();
     let xc = model.point_pos[p];
     let gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
