@@ -206,10 +206,12 @@ fn frame_cpu<T: Real>(cells: usize, frames: usize, mesh: &TriMesh) -> Frame {
         let _ = surface.normals(&x).expect("normals");
         surface.clear_dirty();
         let surf = (t1 - t0).as_secs_f64() * 1e3 - s.total_ms + t1.elapsed().as_secs_f64() * 1e3;
-        d.push(r.detect_ms);
-        t.push(r.topology_ms);
+        if r.points_changed > 0 {
+            d.push(r.detect_ms);
+            t.push(r.topology_ms);
+            sf.push(surf);
+        }
         st.push(s.total_ms);
-        sf.push(surf);
     }
     Frame { cells, detect: median(d), topology: median(t), upload: 0.0, step: median(st), surface: median(sf) }
 }
@@ -242,11 +244,13 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
         let _ = surface.normals(&x).ok()?;
         surface.clear_dirty();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        d.push(r.detect_ms);
-        t.push(r.topology_ms);
-        up.push(ms(t1, t2));
+        if r.points_changed > 0 {
+            d.push(r.detect_ms);
+            t.push(r.topology_ms);
+            up.push(ms(t1, t2));
+            sf.push(ms(t0, t1) + t3.elapsed().as_secs_f64() * 1e3);
+        }
         st.push(ms(t2, t3));
-        sf.push(ms(t0, t1) + t3.elapsed().as_secs_f64() * 1e3);
     }
     Some(Frame {
         cells,
@@ -474,7 +478,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     writeln!(md, "## 1. Update time against cells\n")?;
     writeln!(
         md,
-        "The paper's torus resting on its lowest nodes, cut by a straight blade moving down through the tube over {frames} frames, one implicit step per frame (20 PCG iterations, 2 threads on the CPU), a 50k-triangle surface split, mapped and given normals every frame. As the paper's Fig. 5 and 7.\n"
+        "The paper's torus resting on its lowest nodes, cut by a straight blade moving down through the tube over {frames} frames, one implicit step per frame (20 PCG iterations, 2 threads on the CPU), a 50k-triangle surface split, mapped and given normals every frame. As the paper's Fig. 5 and 7. Cut detection, topology, upload and surface are medians over the frames in which the cut changed rows (the split and re-mapping happen only then), the deformation step over all frames; the frame is their sum.\n"
     )?;
     writeln!(md, "![update time](bench/1_update_time.png)\n")?;
     writeln!(md, "| cells | backend | detect | topology | upload | deformation | surface | frame (ms) |")?;
@@ -634,6 +638,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut crit_series = Vec::new();
     let mut energy_series = Vec::new();
     let (mut exp_ok, mut exp_bad, mut imp_bad) = (Vec::new(), Vec::new(), Vec::new());
+    // runs, implicit bounded, explicit runs above / diverged, below / bounded
+    let mut tally = (0usize, 0usize, 0usize, 0usize, 0usize, 0usize);
     for &nu in nus {
         let mut crit = Vec::new();
         for &e in es {
@@ -642,6 +648,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             for &dt in dts {
                 progress(&format!("4/6 stability E = {e:.0e}, nu = {nu}, dt = {dt:.0e}"));
                 let (imp, exp, c, ei, ee) = stability(e, nu, dt);
+                tally.0 += 1;
+                tally.1 += usize::from(imp);
+                if dt > c {
+                    tally.2 += 1;
+                    tally.3 += usize::from(!exp);
+                } else {
+                    tally.4 += 1;
+                    tally.5 += usize::from(exp);
+                }
                 critical = c;
                 if nu == nus[0] {
                     if exp {
@@ -668,9 +683,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         crit_series.push(series(format!("explicit critical dt, nu = {nu}"), crit));
     }
+    let mut marks = vec![
+        Series { name: format!("explicit bounded, nu = {}", nus[0]), points: exp_ok, dashed: false, scatter: true },
+        Series { name: format!("explicit diverged, nu = {}", nus[0]), points: exp_bad, dashed: false, scatter: true },
+    ];
+    if !imp_bad.is_empty() {
+        marks.push(Series { name: "implicit diverged".into(), points: imp_bad, dashed: false, scatter: true });
+    }
+    crit_series.extend(marks);
     chart(
         &png("4_stability"),
-        "Critical explicit time step (power iteration) against stiffness",
+        "Stability map: explicit runs against the critical step (implicit: bounded everywhere)",
         ("dt (s)", "Young's modulus (Pa)"),
         true,
         &crit_series,
@@ -688,7 +711,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     writeln!(
         md,
-        "A 5 cm cube (1000 kg/m^3) sagging from rest on its fixed base for 0.2 s. Each cell: `I` the implicit step stayed bounded, `E` the explicit (symplectic Euler) baseline did, `-` it diverged; the last column is the explicit critical step from power iteration on M^-1 K. The chart draws the critical step; every explicit run above it diverged, every implicit run stayed bounded.\n"
+        "A 5 cm cube (1000 kg/m^3) sagging from rest on its fixed base for 0.2 s. Each cell: `I` the implicit step stayed bounded, `E` the explicit (symplectic Euler) baseline did, `-` it diverged; the last column is the explicit critical step from power iteration on M^-1 K. The chart draws the critical step and the explicit runs (nu = the first value).\n"
+    )?;
+    writeln!(
+        md,
+        "Of {} runs, the implicit step stayed bounded in {}; of the {} explicit runs above the critical step {} diverged, and of the {} at or below it {} stayed bounded.\n",
+        tally.0, tally.1, tally.2, tally.3, tally.4, tally.5
     )?;
     writeln!(md, "![stability](bench/4_stability.png)\n")?;
     if !energy_series.is_empty() {

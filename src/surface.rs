@@ -127,6 +127,14 @@ impl<T: Real> SurfaceMapping<T> {
         &self.vertex_nodes
     }
 
+    /// Vertex `v`'s nodes and weights (in f64), into `nodes` and `weights` (cleared first).
+    pub fn vertex_row_into(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
+        nodes.clear();
+        weights.clear();
+        nodes.extend_from_slice(self.vertex_nodes.row(v));
+        weights.extend(self.weights.row(v).iter().map(|w| w.to_f64()));
+    }
+
     /// Vertex -> weights rows, aligned with [`SurfaceMapping::vertex_nodes`].
     pub fn weights(&self) -> &PaddedRows<T> {
         &self.weights
@@ -184,30 +192,7 @@ impl<T: Real> SurfaceMapping<T> {
         if tris.is_empty() {
             return Ok(0);
         }
-        let h = model.grid().cell_size;
-        let origin = DVec3::from(model.grid().origin);
-        let reach = 3.0 * model.support_radius();
-        let mut affected: Vec<u32> = Vec::new();
-        for t in tris {
-            // Clamped to the grid: vertices outside it were never hashed.
-            let dims =
-                DVec3::new(model.grid().dims[0] as f64, model.grid().dims[1] as f64, model.grid().dims[2] as f64);
-            let lo =
-                ((t[0].min(t[1]).min(t[2]) - DVec3::splat(reach) - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
-            let hi =
-                ((t[0].max(t[1]).max(t[2]) + DVec3::splat(reach) - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
-            for k in lo.z as i64..=hi.z as i64 {
-                for j in lo.y as i64..=hi.y as i64 {
-                    for i in lo.x as i64..=hi.x as i64 {
-                        if let Some(vs) = self.cells.get(&[i, j, k]) {
-                            affected.extend_from_slice(vs);
-                        }
-                    }
-                }
-            }
-        }
-        affected.sort_unstable();
-        affected.dedup();
+        let affected = self.vertices_near(model, tris, 3.0 * model.support_radius());
         // Only vertices that can no longer see one of their nodes through the new triangles are
         // re-mapped (a cut only ever removes visibility).
         let affected: Vec<u32> = affected
@@ -243,6 +228,32 @@ impl<T: Real> SurfaceMapping<T> {
         Ok(changed)
     }
 
+    /// The vertices hashed in the cells within `margin` of any of `tris` (ascending, once each).
+    /// Clamped to the grid: vertices outside it were never hashed.
+    fn vertices_near(&self, model: &EfgModel<T>, tris: &[[DVec3; 3]], margin: f64) -> Vec<u32> {
+        let g = model.grid();
+        let (h, origin) = (g.cell_size, DVec3::from(g.origin));
+        let dims = DVec3::new(g.dims[0] as f64, g.dims[1] as f64, g.dims[2] as f64);
+        let mut out: Vec<u32> = Vec::new();
+        for t in tris {
+            let cell = |p: DVec3| ((p - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
+            let lo = cell(t[0].min(t[1]).min(t[2]) - DVec3::splat(margin));
+            let hi = cell(t[0].max(t[1]).max(t[2]) + DVec3::splat(margin));
+            for k in lo.z as i64..=hi.z as i64 {
+                for j in lo.y as i64..=hi.y as i64 {
+                    for i in lo.x as i64..=hi.x as i64 {
+                        if let Some(vs) = self.cells.get(&[i, j, k]) {
+                            out.extend_from_slice(vs);
+                        }
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
     /// (re)mapped.
     fn split(&mut self, model: &EfgModel<T>) -> Result<usize> {
@@ -254,25 +265,7 @@ impl<T: Real> SurfaceMapping<T> {
         let n0 = self.base.positions.len();
         let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
         // 1. base edges near the cut, and where each crosses it (odd crossings only)
-        let h = g.cell_size;
-        let origin = DVec3::from(g.origin);
-        let mut near: Vec<u32> = Vec::new();
-        for t in cut.triangles() {
-            let lo = ((t[0].min(t[1]).min(t[2]) - origin) / h).floor() - DVec3::ONE;
-            let hi = ((t[0].max(t[1]).max(t[2]) - origin) / h).floor() + DVec3::ONE;
-            let (lo, hi) = (lo.max(DVec3::splat(-2.0)), hi.min(DVec3::from(g.dims.map(|d| d as f64 + 1.0))));
-            for k in lo.z as i64..=hi.z as i64 {
-                for j in lo.y as i64..=hi.y as i64 {
-                    for i in lo.x as i64..=hi.x as i64 {
-                        if let Some(vs) = self.cells.get(&[i, j, k]) {
-                            near.extend_from_slice(vs);
-                        }
-                    }
-                }
-            }
-        }
-        near.sort_unstable();
-        near.dedup();
+        let near = self.vertices_near(model, cut.triangles(), g.cell_size);
         let mut edges: Vec<(u32, u32)> = Vec::new();
         for &v in &near {
             for &t in &self.base_vertex_tris[v as usize] {

@@ -134,10 +134,7 @@ impl<T: Real> Simulation for CpuSim<T> {
         Ok(self.surface.normals(&xt)?.into_iter().map(cast3::<T, f32>).collect())
     }
     fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
-        nodes.clear();
-        weights.clear();
-        nodes.extend_from_slice(self.surface.vertex_nodes().row(v));
-        weights.extend(self.surface.weights().row(v).iter().map(|w| w.to_f64()));
+        self.surface.vertex_row_into(v, nodes, weights);
     }
     fn vertex_count(&self) -> usize {
         self.surface.mesh().positions.len()
@@ -287,10 +284,7 @@ impl Simulation for GpuSim {
         self.surface.normals(x)
     }
     fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
-        nodes.clear();
-        weights.clear();
-        nodes.extend_from_slice(self.surface.vertex_nodes().row(v));
-        weights.extend(self.surface.weights().row(v).iter().map(|&w| w as f64));
+        self.surface.vertex_row_into(v, nodes, weights);
     }
     fn vertex_count(&self) -> usize {
         self.surface.mesh().positions.len()
