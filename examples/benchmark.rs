@@ -421,6 +421,67 @@ fn rotation(angle: f64, model: ElasticModel) -> (f64, f64) {
     (body.energy().elastic, deformed.signed_volume() / v0 - 1.0)
 }
 
+/// rapier 0.36's own soft body on the same clamped beam (its `fem_bench` set-up: a 9 x 3 x 3
+/// particle cuboid, corotational cells, E = 1.2e7, nu = 0, 8 kg, pinned at x = 0), `steps` steps
+/// at rapier's default 1/60 s: (median ms per step, mean tip deflection, particles).
+fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, steps: usize) -> (f64, f64, usize) {
+    use rapier3d_036::prelude::*;
+    let (length, thickness) = (2.0, 0.2);
+    let mut world = PhysicsWorld::new();
+    world.integration_parameters.num_solver_iterations = substeps;
+    let half = Vector::new(length * 0.5, thickness * 0.5, thickness * 0.5);
+    let builder = SoftBodyBuilder::cuboid(Vector::new(length * 0.5, 0.0, 0.0), half, 9, 3, 3)
+        .cell_model(SoftBodyCellModel::Corotational)
+        .material(SoftBodyMaterial {
+            young_modulus: 1.2e7,
+            poisson_ratio: 0.0,
+            elastic_damping_ratio: 1.0,
+            ..Default::default()
+        })
+        .solver(solver)
+        .mass(8.0)
+        .no_surface_collider()
+        .can_sleep(false);
+    let pinned: Vec<u32> =
+        builder.particle_positions().iter().enumerate().filter(|(_, p)| p.x < 1.0e-4).map(|(i, _)| i as u32).collect();
+    let tip: Vec<usize> = builder
+        .particle_positions()
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.x > length - 1.0e-4)
+        .map(|(i, _)| i)
+        .collect();
+    let n = builder.particle_positions().len();
+    let handle = world.insert_soft_body(builder.pinned_particles(pinned));
+    let mut ms = Vec::new();
+    for _ in 0..steps {
+        let t = Instant::now();
+        world.step();
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let sb = &world.soft_bodies[handle];
+    let deflection = tip.iter().map(|&i| sb.particle_position(i).y as f64).sum::<f64>() / tip.len() as f64;
+    (median(ms[steps / 10..].to_vec()), -deflection, n)
+}
+
+/// Ours on the same beam, stepped the same way (f32, one point per cell, 20 PCG iterations,
+/// mass damping 4/s): (median ms per step, tip deflection at the beam's centre line, cells).
+fn our_beam(h: f64, steps: usize) -> (f64, f64, usize) {
+    let shape = Shape::Cuboid { min: [0.0, -0.1, -0.1], max: [2.0, 0.1, 0.1] };
+    let mat = Material::new(1.2e7, 0.0, 100.0).with_damping(4.0, 0.0);
+    let mut m = EfgModel::<f32>::build(&shape, mat, &BuildSettings::new(h)).expect("beam");
+    m.fix_nodes_where(|p| p[0] < 1e-9);
+    let cells = m.cell_count();
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(20)).expect("body");
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let mut ms = Vec::new();
+    for _ in 0..steps {
+        ms.push(body.step(1.0 / 60.0).expect("step").total_ms);
+    }
+    let tip = -body.model().interpolate(body.displacements(), [2.0, 0.0, 0.0]).expect("tip")[1];
+    (median(ms[steps / 10..].to_vec()), tip, cells)
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let quick = std::env::args().any(|a| a == "--quick");
     let write = !std::env::args().any(|a| a == "--no-write");
@@ -801,9 +862,68 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         md,
         "| budget (ms) | probe cells | probe step (ms) | cells chosen | measured step (ms) |\n|---:|---:|---:|---:|---:|\n{bt}"
     )?;
+    // 7. rapier side by side
+    writeln!(md, "## 7. rapier 0.36 side by side\n")?;
+    let steps = if quick { 300 } else { 1500 };
+    let (l, a, e) = (2.0f64, 0.04f64, 1.2e7f64);
+    let i2 = 0.2f64.powi(4) / 12.0;
+    let qd = 100.0 * 9.81 * a;
+    let eb = qd * l.powi(4) / (8.0 * e * i2);
+    let reference = eb + qd * l * l / (2.0 * 5.0 / 6.0 * e / 2.0 * a);
+    let mut rt = String::new();
+    let mut side = Vec::new();
+    for (solver, name) in [
+        (rapier3d_036::prelude::SoftBodySolver::Constraints, "rapier constraints"),
+        (rapier3d_036::prelude::SoftBodySolver::Fem, "rapier FEM"),
+    ] {
+        for substeps in [1usize, 4] {
+            progress(&format!("7 {name}, {substeps} solver iterations"));
+            let (ms, tip, n) = rapier_beam(solver, substeps, steps);
+            let err = tip / reference - 1.0;
+            writeln!(
+                rt,
+                "| {name} ({substeps} solver iterations) | {n} particles | {ms:.3} | {tip:.5} | {:+.1}% |",
+                100.0 * err
+            )?;
+            side.push((format!("{name} x{substeps}"), ms, err.abs()));
+        }
+    }
+    for h in [0.1, 0.05] {
+        progress(&format!("7 ours, h = {h}"));
+        let (ms, tip, cells) = our_beam(h, steps);
+        let err = tip / reference - 1.0;
+        writeln!(
+            rt,
+            "| bevy_efg, implicit EFG, f32, 20 PCG iterations | {cells} cells (h = {h} m) | {ms:.3} | {tip:.5} | {:+.1}% |",
+            100.0 * err
+        )?;
+        side.push((format!("bevy_efg h = {h}"), ms, err.abs()));
+    }
+    let pts: Vec<Series> = side
+        .iter()
+        .map(|(n, ms, err)| Series {
+            name: n.clone(),
+            points: vec![(*ms, err.max(1e-5))],
+            dashed: false,
+            scatter: true,
+        })
+        .collect();
+    chart(
+        &png("7_rapier"),
+        "Clamped beam after settling: deflection error vs step time",
+        ("ms per step", "relative tip error"),
+        true,
+        &pts,
+        &[],
+    )?;
     writeln!(
         md,
-        "## 7. rapier side by side\n\nNot measured yet (rapier 0.36's FEM and constraint soft bodies on the clamped beam and a block cut): see the benchmark issue.\n"
+        "rapier's own soft-body bench beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg, clamped) in rapier3d 0.36's soft bodies (its FEM solver and its constraint solver, set up as in its `fem_bench` example: 9 x 3 x 3 particles, corotational cells, elastic damping ratio 1) and in ours (mass damping 4/s), in the same run: {steps} steps of 1/60 s each, then the tip deflection against Euler-Bernoulli plus shear ({reference:.5} m; Euler-Bernoulli alone {eb:.5} m). A cut through a block, side by side, is not measured yet.\n"
+    )?;
+    writeln!(md, "![rapier](bench/7_rapier.png)\n")?;
+    writeln!(
+        md,
+        "| engine | resolution | ms per step | tip deflection (m) | error |\n|---|---:|---:|---:|---:|\n{rt}"
     )?;
 
     print!("{md}");
