@@ -3,8 +3,8 @@
 //! render surface follows. Runs the implicit step on the GPU when wgpu finds a hardware adapter
 //! (and says which), on the CPU otherwise: a software adapter (Mesa's lavapipe) is slower than
 //! the CPU path, so it is used only with `--gpu`; `--cpu` forces the CPU. Prints per-phase timings every half
-//! second and a summary, then exits. (The windowed Bevy version of this scene comes with the
-//! plugin.)
+//! second and a summary, then exits. (A windowed Bevy version of this scene, with the panel, is
+//! still to come: see the plugin issue.)
 //!
 //! ```text
 //! cargo run --release --example torus_cut                  # ~20k cells, GPU if any
