@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use crate::cut::{Blade, CutReport, CutSettings, Fragment, Pose};
+use crate::cut::{Blade, CutReport, CutSettings, Pose};
 use crate::error::Result;
 use crate::gpu::{GpuContext, GpuSolver};
 use crate::math::{Real, Vec3, cast3};
@@ -48,7 +48,6 @@ pub(crate) trait Simulation: Send {
     fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport>;
     /// Bytes a batched and a full upload of the changed rows (model and surface) move.
     fn upload_bytes(&self) -> UploadBytes;
-    fn fragments(&mut self) -> Vec<Fragment>;
     /// Surface vertex positions (surface numbering), world frame.
     fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()>;
     fn vertex_normals(&self, x: &[[f32; 3]]) -> Result<Vec<[f32; 3]>>;
@@ -118,9 +117,6 @@ impl<T: Real> Simulation for CpuSim<T> {
     fn upload_bytes(&self) -> UploadBytes {
         let (a, b) = (self.body.model().upload_bytes(), self.surface.upload_bytes());
         UploadBytes { batched: a.batched + b.batched, full: a.full + b.full }
-    }
-    fn fragments(&mut self) -> Vec<Fragment> {
-        self.body.model_mut().fragments()
     }
     fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()> {
         let mut x = Vec::new();
@@ -203,7 +199,8 @@ pub(crate) struct GpuSim {
     u: Vec<Vec3<f32>>,
     dust: Vec<u32>,
     constraints_dirty: bool,
-    pending_upload: u64,
+    /// u and v as `node_state` last read them back, for `correct` (no second readback).
+    state_cache: Option<(crate::gpu::NodalField, crate::gpu::NodalField)>,
 }
 
 impl GpuSim {
@@ -223,7 +220,7 @@ impl GpuSim {
             u,
             dust: Vec::new(),
             constraints_dirty: false,
-            pending_upload: 0,
+            state_cache: None,
         })
     }
 }
@@ -239,8 +236,8 @@ impl Simulation for GpuSim {
         self.model.total_mass()
     }
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo> {
-        let up = self.solver.upload(&self.ctx, &mut self.model) + self.pending_upload;
-        self.pending_upload = 0;
+        let up = self.solver.upload(&self.ctx, &mut self.model);
+        self.state_cache = None;
         if self.constraints_dirty {
             self.solver.sync_constraints(&self.ctx, &self.model);
             self.constraints_dirty = false;
@@ -274,9 +271,6 @@ impl Simulation for GpuSim {
         let (a, b) = (self.model.upload_bytes(), self.surface.upload_bytes());
         UploadBytes { batched: a.batched + b.batched, full: a.full + b.full }
     }
-    fn fragments(&mut self) -> Vec<Fragment> {
-        self.model.fragments()
-    }
     fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()> {
         self.surface.positions_into(&self.u, out)
     }
@@ -297,7 +291,7 @@ impl Simulation for GpuSim {
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let (u, v) = self.solver.read_state(&self.ctx)?;
-        self.u = u;
+        self.u = u.clone();
         let x = self
             .model
             .node_positions()
@@ -305,10 +299,15 @@ impl Simulation for GpuSim {
             .zip(&self.u)
             .map(|(x, u)| std::array::from_fn(|a| (x[a] + u[a]) as f64))
             .collect();
-        Ok((x, v.iter().map(|v| cast3::<f32, f64>(*v)).collect()))
+        let v64 = v.iter().map(|v| cast3::<f32, f64>(*v)).collect();
+        self.state_cache = Some((u, v));
+        Ok((x, v64))
     }
     fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()> {
-        let (u, v) = self.solver.read_state(&self.ctx)?;
+        let (u, v) = match self.state_cache.take() {
+            Some(state) => state,
+            None => self.solver.read_state(&self.ctx)?,
+        };
         let u: Vec<Vec3<f32>> = u.iter().zip(du).map(|(u, d)| std::array::from_fn(|a| u[a] + d[a] as f32)).collect();
         let v: Vec<Vec3<f32>> = v.iter().zip(dv).map(|(v, d)| std::array::from_fn(|a| v[a] + d[a] as f32)).collect();
         self.solver.set_state(&self.ctx, &u, &v)?;
@@ -340,6 +339,7 @@ impl Simulation for GpuSim {
     }
     fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
         // The solver's settings are baked into its passes: build a new one and carry the state.
+        self.state_cache = None;
         let (u, v) = self.solver.read_state(&self.ctx)?;
         let mut solver = GpuSolver::new(&self.ctx, &mut self.model, s)?;
         solver.set_state(&self.ctx, &u, &v)?;

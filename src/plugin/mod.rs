@@ -533,6 +533,8 @@ pub struct EfgBodyState {
     /// Surface vertex positions one step earlier.
     previous: Vec<[f32; 3]>,
     pieces: Vec<systems::Piece>,
+    /// The connected pieces the last cut reported, for the writeback's repartition.
+    fragments: Vec<crate::cut::Fragment>,
     /// The mesh's triangles (Bevy numbering; the surface's once generated).
     all_indices: Vec<u32>,
     /// Surface vertices before any cut.

@@ -102,6 +102,7 @@ pub(crate) fn spawn_bodies(
                         previous: positions.clone(),
                         positions,
                         pieces: Vec::new(),
+                        fragments: Vec::new(),
                         all_indices,
                         base_vertices,
                         generated: false,

@@ -142,6 +142,7 @@ pub(crate) fn cut_bodies(
                         // the surface is split anew with every cut triangle: its mesh follows
                         b.topology_changed = true;
                         b.stats.pieces = r.fragments.len();
+                        b.fragments = r.fragments.clone();
                         cuts.write(BodyCut {
                             body,
                             tool,
@@ -275,7 +276,11 @@ fn repartition(
     separated: &mut MessageWriter<FragmentSeparated>,
 ) {
     const NONE: u32 = u32::MAX;
-    let fragments = b.sim.get().fragments();
+    // the pieces the last cut reported (the cut already labelled them)
+    let fragments = b.fragments.clone(); // node lists are shared (`Arc`), so this is cheap
+    if fragments.is_empty() {
+        return;
+    }
     let mut node_piece = vec![NONE; b.sim.get().node_count()];
     for (k, f) in fragments.iter().enumerate() {
         for &n in f.nodes.iter() {
