@@ -1,172 +1,107 @@
-//! The paper's test case, headless: a soft torus resting on its lowest nodes deforms under
-//! gravity while a blade on a predetermined trajectory cuts down through its tube; a 50k-triangle
-//! render surface follows. Runs the implicit step on the GPU when wgpu finds a hardware adapter
-//! (and says which), on the CPU otherwise: a software adapter (Mesa's lavapipe) is slower than
-//! the CPU path, so it is used only with `--gpu`; `--cpu` forces the CPU. Prints per-phase timings every half
-//! second and a summary, then exits. (A windowed Bevy version of this scene, with the panel, is
-//! still to come: see the plugin issue.)
+//! The paper's test case in a Bevy scene: a soft torus resting on its lowest nodes sags under
+//! gravity while a blade on a predetermined trajectory cuts down through its tube (frames
+//! 30-120); the cut opens, the render surface splits along the cut and is capped.
+//!
+//! With a display it opens a window with the panel (material and solver live, timings, CG
+//! iterations, bytes uploaded, debug views; right mouse button orbits, wheel zooms, space
+//! pauses). Without one, or with `--headless`, Bevy renders the same scene into an image for
+//! `--frames` frames (default 180, one fixed step each), prints the timings and writes frames 60,
+//! 90 and 150 as PNG into `--out` (default `target/frames`), and exits with an error if one of
+//! them is blank.
 //!
 //! ```text
-//! cargo run --release --example torus_cut                  # ~20k cells, GPU if any
-//! cargo run --release --example torus_cut -- --cpu --cells 5000
-//! cargo run --release --example torus_cut -- --gpu          # even on a software adapter
+//! cargo run --release --example torus_cut                       # window, or headless without a display
+//! cargo run --release --example torus_cut -- --headless --cells 8000
+//! cargo run --release --example torus_cut -- --gpu             # GPU even on a software adapter
+//! cargo run --release --example torus_cut -- --cpu
 //! ```
+//!
+//! The backend is chosen as the plugin's `Backend::Auto` does: the GPU (Bevy's own render
+//! device) when it is a hardware adapter, the CPU otherwise; the log says which. The same scene
+//! without Bevy, for timing the core alone, is `examples/torus_cut_core.rs`.
 
-use std::time::Instant;
+#[path = "common/mod.rs"]
+mod common;
 
-use bevy_efg::gpu::{GpuContext, GpuSolver};
+use bevy::math::DVec3;
+use bevy::prelude::*;
+use bevy_efg::plugin::*;
+use bevy_efg::Material;
 use bevy_efg::prelude::*;
-use glam::DVec3;
+use common::*;
 
-fn arg<T: std::str::FromStr>(name: &str) -> Option<T> {
-    let a: Vec<String> = std::env::args().collect();
-    a.iter().position(|x| x == name).and_then(|i| a.get(i + 1)).and_then(|v| v.parse().ok())
+/// The blade's pose at fixed step `k`: 0.3 m along z, moving down through the tube at x = 0.3 m
+/// during steps 30-120 (the trajectory of `torus_cut_core`).
+fn blade_height(k: u32) -> f32 {
+    let s = (k.clamp(30, 120) - 30) as f32 / 90.0;
+    0.12 - 0.26 * s
 }
 
-fn main() {
-    if let Err(e) = run() {
-        eprintln!("error: {e}");
-        std::process::exit(1);
-    }
+#[derive(Component)]
+struct ScriptedBlade {
+    step: u32,
 }
 
-fn run() -> Result<(), EfgError> {
-    let cells: usize = arg("--cells").unwrap_or(20_000);
-    let frames: usize = arg("--frames").unwrap_or(180);
-    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
-    // boundary cells add ~15% at 20k: aim a little coarser than volume / cells
-    let h = (shape.validate()? / cells as f64).cbrt() * 1.05;
-    let t = Instant::now();
-    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h))?;
-    model.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
-    let mut surface = SurfaceMapping::new(&model, TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100))?;
-    println!(
-        "torus: {} cells, {} nodes, h = {:.1} mm, surface {} triangles; built in {:.0} ms",
-        model.cell_count(),
-        model.node_count(),
-        h * 1e3,
-        surface.mesh().triangles.len(),
-        t.elapsed().as_secs_f64() * 1e3
-    );
-    let settings = SolverSettings::default().max_iterations(20).elastic_model(ElasticModel::Corotational);
-    let mut cpu = EfgBody::new(model.clone(), settings)?;
-    cpu.set_gravity([0.0, -9.81, 0.0])?;
-    let mut gpu = None;
-    if !std::env::args().any(|a| a == "--cpu") {
-        match GpuContext::headless() {
-            Ok(ctx) if ctx.adapter.device_type == wgpu::DeviceType::Cpu && !std::env::args().any(|a| a == "--gpu") => {
-                println!(
-                    "backend: CPU (the only adapter, {}, is a software one; --gpu uses it anyway)",
-                    ctx.adapter.name
-                );
-            }
-            Ok(ctx) => {
-                println!(
-                    "backend: GPU, {} ({:?}, {:?})",
-                    ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type
-                );
-                let solver = GpuSolver::new(&ctx, &mut model, settings)?;
-                gpu = Some((ctx, solver));
-            }
-            Err(e) => println!("backend: CPU ({e})"),
-        }
-    } else {
-        println!("backend: CPU (--cpu)");
+fn main() -> AppExit {
+    let args = ExampleArgs::parse(180);
+    let mut settings = args.settings();
+    settings.solver = SolverSettings::default()
+        .max_iterations(20)
+        .elastic_model(ElasticModel::Corotational)
+        .exact_momentum(true);
+    // the cut keeps it moving; a torus that fell asleep before the blade arrives would not cut
+    settings.sleep.enabled = false;
+    let cells = args.cells.unwrap_or(8_000);
+    let mut app = example_app("bevy_efg: torus cut", "torus_cut", &args, vec![60, 90, 150]);
+    app.add_plugins(EfgPlugins::default().with_settings(settings))
+        .add_systems(
+            Startup,
+            move |mut commands: Commands,
+                  mut meshes: ResMut<Assets<Mesh>>,
+                  mut materials: ResMut<Assets<StandardMaterial>>| {
+                setup(&mut commands, &mut meshes, &mut materials, cells)
+            },
+        )
+        .add_systems(FixedUpdate, move_blade.before(EfgSystems::Tools))
+        .run()
+}
+
+fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Assets<StandardMaterial>, cells: usize) {
+    let orbit = Orbit { target: Vec3::new(0.12, -0.02, 0.0), radius: 0.8, yaw: 1.05, pitch: 0.6 };
+    spawn_stage(commands, meshes, materials, orbit, -0.1);
+    let mut torus = SoftBody::from_shape(Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 })
+        .with_material(Material::soft_tissue())
+        .with_cells(cells)
+        .fixed_below(-0.088);
+    torus.surface_segments = 160;
+    commands.spawn((torus, tissue(materials, Color::srgb(0.86, 0.47, 0.45)), Transform::IDENTITY));
+
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("a valid blade");
+    commands
+        .spawn((
+            CuttingTool::new(blade),
+            ScriptedBlade { step: 0 },
+            Transform::from_xyz(0.3, blade_height(0), 0.0),
+            Visibility::default(),
+        ))
+        .with_children(|c| {
+            // the blade's body above its cutting edge (the edge is the entity's z axis)
+            c.spawn((
+                Mesh3d(meshes.add(Cuboid::new(0.004, 0.06, 0.3))),
+                MeshMaterial3d(materials.add(StandardMaterial {
+                    base_color: Color::srgb(0.8, 0.82, 0.86),
+                    metallic: 0.9,
+                    perceptual_roughness: 0.25,
+                    ..default()
+                })),
+                Transform::from_xyz(0.0, 0.03, 0.0),
+            ));
+        });
+}
+
+fn move_blade(mut blades: Query<(&mut ScriptedBlade, &mut Transform)>) {
+    for (mut b, mut t) in &mut blades {
+        b.step += 1;
+        t.translation.y = blade_height(b.step);
     }
-    // The blade: 0.3 m along z, moving down through the tube at x = 0.3 m during frames 30-120.
-    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15))?;
-    let pose = |k: usize| {
-        let s = (k.clamp(30, 120) - 30) as f64 / 90.0;
-        Pose::from_translation(DVec3::new(0.3, 0.12 - 0.26 * s, 0.0))
-    };
-    let dt = 1.0 / 60.0;
-    let (mut u, mut x) = (Vec::new(), Vec::new());
-    let mut totals = [0.0f64; 4]; // cut, step, surface, frame
-    let mut worst = 0.0f64;
-    let mut bytes = (0usize, 0usize);
-    let mut pieces = 1;
-    let mut dust: Vec<u32> = Vec::new();
-    for frame in 1..=frames {
-        let t0 = Instant::now();
-        let (detect_topology, upload) = if (31..=120).contains(&frame) {
-            let r = match &mut gpu {
-                Some(_) => model.cut(&blade, &pose(frame - 1), &pose(frame), &CutSettings::default())?,
-                None => cpu.cut(&blade, &pose(frame - 1), &pose(frame), &CutSettings::default())?,
-            };
-            surface.update_after_cut(if gpu.is_some() { &model } else { cpu.model() }, &r)?;
-            pieces = r.fragments.len();
-            dust.extend_from_slice(&r.dropped_nodes);
-            let up = r.upload;
-            let s = surface.upload_bytes();
-            (r.detect_ms + r.topology_ms, (up.batched + s.batched, up.full + s.full))
-        } else {
-            (0.0, (0, 0))
-        };
-        let t1 = Instant::now();
-        let (iterations, step_ms) = match &mut gpu {
-            Some((ctx, solver)) => {
-                solver.upload(ctx, &mut model);
-                if !dust.is_empty() {
-                    // Nodes a cut left as dust are held where they are, as the CPU body does.
-                    solver.hold_nodes(ctx, &dust, &u)?;
-                    dust.clear();
-                }
-                let s = solver.step(ctx, &model, dt, [0.0, -9.81, 0.0], &mut u)?;
-                (s.iterations, s.total_ms)
-            }
-            None => {
-                let s = cpu.step(dt)?;
-                u.clear();
-                u.extend_from_slice(cpu.displacements());
-                cpu.model_mut().clear_dirty();
-                (s.iterations, s.total_ms)
-            }
-        };
-        let t2 = Instant::now();
-        surface.positions_into(&u, &mut x)?;
-        let _normals = surface.normals(&x)?;
-        surface.clear_dirty();
-        let t3 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        let frame_ms = ms(t0, t3);
-        totals[0] += detect_topology;
-        totals[1] += step_ms;
-        totals[2] += ms(t2, t3);
-        totals[3] += frame_ms;
-        worst = worst.max(frame_ms);
-        bytes.0 += upload.0;
-        bytes.1 += upload.1;
-        if frame % 30 == 0 {
-            let sag = x.iter().map(|p| p[1] as f64).fold(f64::INFINITY, f64::min);
-            println!(
-                "t = {:.1} s: cut {:.2} ms, step {:.2} ms ({iterations} it), surface {:.2} ms, frame {:.2} ms; {pieces} piece(s); lowest vertex y = {:.4} m",
-                frame as f64 * dt,
-                detect_topology,
-                step_ms,
-                ms(t2, t3),
-                frame_ms,
-                sag
-            );
-            let _ = t1;
-        }
-    }
-    let n = frames as f64;
-    println!(
-        "mean per frame: cut {:.2} ms, step {:.2} ms, surface {:.2} ms, total {:.2} ms ({:.0} fps); worst frame {:.2} ms",
-        totals[0] / n,
-        totals[1] / n,
-        totals[2] / n,
-        totals[3] / n,
-        1e3 * n / totals[3],
-        worst
-    );
-    if bytes.1 > 0 {
-        println!(
-            "uploads during the cut: {} B batched against {} B full ({:.1}% saved)",
-            bytes.0,
-            bytes.1,
-            100.0 * (1.0 - bytes.0 as f64 / bytes.1 as f64)
-        );
-    }
-    Ok(())
 }

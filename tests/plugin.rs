@@ -11,6 +11,7 @@ use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 use bevy::transform::TransformPlugin;
 use bevy_efg::plugin::*;
+use bevy_efg::Material;
 use bevy_efg::prelude::*;
 use bevy_rapier3d::prelude::*;
 
@@ -506,4 +507,48 @@ fn a_stiffer_region_sags_less() {
     let (soft, stiff) = (tip(false), tip(true));
     println!("lowest point: uniform {soft:.4} m, 10x region {stiff:.4} m");
     assert!(stiff > soft + 0.001, "{stiff} vs {soft}");
+}
+
+/// Invariant: a tool cuts a body where the body is now, not where it was at rest. A soft
+/// ellipsoid held at its base sags under gravity (its top drops by more than a cell); a blade
+/// then moves down through it at x = 6 cm, in the world. The stroke must separate the end: the
+/// blade's path is mapped into the rest shape frame by frame, and consecutive frames' strips
+/// join although the body keeps moving (without the carried edge, the strips crack apart and
+/// the end stays attached; with a rest-frame cut, the frames where the blade is above the sagged
+/// top but below the rest top are never cut and the end stays attached too).
+#[test]
+fn a_sagging_body_is_cut_where_it_is_now() {
+    let mut app = app(Backend::Cpu);
+    let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(1.0).mesh().ico(16).unwrap());
+    let body = app
+        .world_mut()
+        .spawn((
+            SoftBody::from_mesh(mesh).with_material(Material::soft_tissue()).with_cells(3_000).fixed_below(0.004),
+            Transform::from_xyz(0.0, 0.07, 0.0).with_scale(Vec3::new(0.16, 0.07, 0.11)),
+        ))
+        .id();
+    let blade = Blade::straight([0.0, 0.0, -0.15].into(), [0.0, 0.0, 0.15].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.06, 0.22, 0.0))).id();
+    let mut cuts = Inbox::<BodyCut>::new();
+    let mut top_before_cut = 0.0;
+    for k in 1..=160u32 {
+        let s = ((k.clamp(60, 150) - 60) as f32) / 90.0;
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.22 - 0.235 * s;
+        app.update();
+        cuts.poll(&app);
+        if k == 60 {
+            top_before_cut = state(&mut app, body).bounds().1.y;
+        }
+    }
+    let s = state(&mut app, body);
+    let h = s.cell_size() as f32;
+    println!(
+        "top at rest 0.140 m, sagged to {top_before_cut:.4} m before the cut (h = {:.1} mm); {} cut messages, {} pieces",
+        h * 1e3,
+        cuts.got.len(),
+        s.stats().pieces
+    );
+    assert!(0.14 - top_before_cut > h, "the body should sag by more than a cell: top {top_before_cut}");
+    assert!(!cuts.got.is_empty());
+    assert_eq!(s.stats().pieces, 2, "the end should come off");
 }

@@ -167,18 +167,55 @@ pub fn sweep(blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> V
         let a = from.lerp(to, k as f64 / steps as f64);
         let b = from.lerp(to, (k + 1) as f64 / steps as f64);
         for w in blade.points.windows(2) {
-            let (p0, p1, q0, q1) = (a.apply(w[0]), a.apply(w[1]), b.apply(w[0]), b.apply(w[1]));
-            for tri in [[p0, p1, q1], [p0, q1, q0]] {
-                let area = (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
-                let scale = (tri[1] - tri[0]).length_squared().max((tri[2] - tri[0]).length_squared());
-                if area > 1e-12 * scale && scale > 0.0 {
-                    out.push(tri);
-                }
-            }
+            push_quad(&mut out, a.apply(w[0]), a.apply(w[1]), b.apply(w[0]), b.apply(w[1]));
         }
     }
     out
 }
+
+/// The blade's points with its segments split to at most `max_edge`, and the number of sweep
+/// sub-steps so that no point travels more than `max_edge` (nor turns more than
+/// `max_angle_step`) in one.
+fn refine(points: &[DVec3], from: &Pose, to: &Pose, settings: &CutSettings, max_edge: f64) -> (Vec<DVec3>, usize) {
+    let angle = from.rotation.angle_between(to.rotation);
+    let travel = points.iter().map(|p| from.apply(*p).distance(to.apply(*p))).fold(0.0, f64::max);
+    let steps = ((angle / settings.max_angle_step).ceil() as usize).max((travel / max_edge).ceil() as usize).clamp(1, 256);
+    let mut out = Vec::new();
+    for w in points.windows(2) {
+        let m = ((w[0].distance(w[1]) / max_edge).ceil() as usize).clamp(1, 1024);
+        out.extend((0..m).map(|k| w[0].lerp(w[1], k as f64 / m as f64)));
+    }
+    out.extend(points.last().copied());
+    (out, steps)
+}
+
+/// Two triangles of the quad `a0 a1 b1 b0`, leaving out degenerate ones.
+fn push_quad(out: &mut Vec<[DVec3; 3]>, a0: DVec3, a1: DVec3, b0: DVec3, b1: DVec3) {
+    for tri in [[a0, a1, b1], [a0, b1, b0]] {
+        let area = (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
+        let scale = (tri[1] - tri[0]).length_squared().max((tri[2] - tri[0]).length_squared());
+        if area > 1e-12 * scale && scale > 0.0 {
+            out.push(tri);
+        }
+    }
+}
+
+/// Where a blade's trailing edge lies in a body's rest shape after a cut of the deformed body
+/// ([`EfgModel::cut_deformed`]): the next sweep starts from it, so consecutive sweeps join
+/// without cracks although the body moved between them. Keep one per tool and body; a fresh
+/// (default) one starts a new stroke.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RestEdge {
+    points: Vec<DVec3>,
+}
+
+impl RestEdge {
+    /// Forgets the edge: the next sweep starts a new stroke.
+    pub fn clear(&mut self) {
+        self.points.clear();
+    }
+}
+
 
 /// Segment `a`-`b` against triangle `t`: crosses strictly inside the segment (a node lying on the
 /// cut stays visible from both sides), edges of the triangle included.
@@ -214,10 +251,110 @@ pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f6
 }
 
 impl<T: Real> EfgModel<T> {
-    /// Cuts the body with `blade` moving from pose `from` to pose `to` (see the module docs).
-    /// A pose with NaN, or a blade jump larger than `max_jump` body diagonals, is refused and cuts
-    /// nothing.
+    /// Cuts the body with `blade` moving from pose `from` to pose `to` (see the module docs), the
+    /// poses given in the rest shape's frame (for a body at rest, the world). A pose with NaN, or
+    /// a blade jump larger than `max_jump` body diagonals, is refused and cuts nothing.
     pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
+        self.cut_mapped(blade, from, to, settings, None)
+    }
+
+    /// Cuts the body where it is now, deformed by the nodal displacements `u`: the blade sweeps
+    /// the world, and each swept triangle (refined to the cell size) is mapped into the rest
+    /// shape by [`EfgModel::rest_position`], so the tissue is cut where the blade meets it. A sagging
+    /// organ cut with [`EfgModel::cut`] would be cut where it was at rest instead.
+    ///
+    /// `edge` carries the blade's trailing edge (in the rest shape) from one call to the next, so
+    /// that the strokes of consecutive frames join although the body moved in between: keep one
+    /// [`RestEdge`] per tool and body, and clear it when the stroke ends.
+    pub fn cut_deformed(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        u: &[Vec3<T>],
+        edge: &mut RestEdge,
+    ) -> Result<CutReport> {
+        if u.len() != self.node_count() {
+            return Err(EfgError::InvalidSetting(format!(
+                "{} displacements for {} nodes",
+                u.len(),
+                self.node_count()
+            )));
+        }
+        self.cut_mapped(blade, from, to, settings, Some((u, edge)))
+    }
+
+    /// The sweep of a blade through the deformed body, mapped into the rest shape: a grid of
+    /// blade points (refined to the cell size) by sub-steps, each mapped by
+    /// [`EfgModel::rest_position`]; the first row is the previous sweep's last one when `edge`
+    /// holds it.
+    fn sweep_deformed(
+        &self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        u: &[Vec3<T>],
+        edge: &mut RestEdge,
+    ) -> Vec<[DVec3; 3]> {
+        let (points, steps) = refine(&blade.points, from, to, settings, self.grid.cell_size);
+        let map = |pose: &Pose| -> Vec<DVec3> { points.iter().map(|p| self.rest_position(u, pose.apply(*p))).collect() };
+        let mut prev = if edge.points.len() == points.len() && edge.points.iter().all(|p| p.is_finite()) {
+            std::mem::take(&mut edge.points)
+        } else {
+            map(from)
+        };
+        let mut out = Vec::new();
+        for k in 0..steps {
+            let next = map(&from.lerp(to, (k + 1) as f64 / steps as f64));
+            for j in 0..points.len().saturating_sub(1) {
+                push_quad(&mut out, prev[j], prev[j + 1], next[j], next[j + 1]);
+            }
+            prev = next;
+        }
+        edge.points = prev;
+        out
+    }
+
+    /// The rest position `X` whose deformed position `X + u(X)` is `x`: a fixed-point iteration
+    /// on `X = x - u(X)`, with `u(X)` the displacements of the nodes within two cells of `X`
+    /// averaged with weights `(1 - d/r)^2` (defined outside the body too, and across cuts). Far
+    /// from every node it is `x` itself.
+    pub fn rest_position(&self, u: &[Vec3<T>], x: DVec3) -> DVec3 {
+        let r = 2.0 * self.grid.cell_size;
+        let disp = |p: DVec3| {
+            let (mut sum, mut w) = (DVec3::ZERO, 0.0);
+            for n in self.nodes_within(p.to_array(), r) {
+                let d = DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])).distance(p);
+                let wk = (1.0 - d / r).max(0.0).powi(2);
+                if let Some(un) = u.get(n as usize) {
+                    sum += DVec3::from(cast3::<T, f64>(*un)) * wk;
+                    w += wk;
+                }
+            }
+            if w > 0.0 { sum / w } else { DVec3::ZERO }
+        };
+        let mut p = x;
+        for _ in 0..6 {
+            let next = x - disp(p);
+            let moved = next.distance(p);
+            p = next;
+            if moved < 1e-6 * r {
+                break;
+            }
+        }
+        p
+    }
+
+    fn cut_mapped(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        deformed: Option<(&[Vec3<T>], &mut RestEdge)>,
+    ) -> Result<CutReport> {
         let t0 = Instant::now();
         if !from.is_finite() || !to.is_finite() {
             return Err(EfgError::NonFiniteInput(format!("blade pose {from:?} -> {to:?}")));
@@ -235,7 +372,11 @@ impl<T: Real> EfgModel<T> {
         let reach = self.max_point_support.max(base);
         // Keep only the swept triangles that come near the body.
         let margin = DVec3::splat(reach);
-        let new: Vec<[DVec3; 3]> = sweep(blade, from, to, settings)
+        let swept = match deformed {
+            None => sweep(blade, from, to, settings),
+            Some((u, edge)) => self.sweep_deformed(blade, from, to, settings, u, edge),
+        };
+        let new: Vec<[DVec3; 3]> = swept
             .into_iter()
             .filter(|t| {
                 let (tl, th) = tri_bounds(t);

@@ -161,6 +161,11 @@ pub struct GpuSolver {
 }
 
 impl GpuSolver {
+    /// The settings its passes were built with.
+    pub fn settings(&self) -> &SolverSettings {
+        &self.settings
+    }
+
     /// Uploads `model` (rows, masses, fixed nodes, stiffness diagonal) and a zero state.
     pub fn new(ctx: &GpuContext, model: &mut EfgModel<f32>, settings: SolverSettings) -> Result<Self> {
         let stiffness = GpuStiffness::new(ctx, model)?;

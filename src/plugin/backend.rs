@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use crate::cut::{Blade, CutReport, CutSettings, Pose};
+use crate::cut::{Blade, CutReport, CutSettings, Pose, RestEdge};
 use crate::error::Result;
 use crate::gpu::{GpuContext, GpuSolver};
 use crate::math::{Real, Vec3, cast3};
@@ -44,8 +44,10 @@ pub(crate) trait Simulation: Send {
     fn node_count(&self) -> usize;
     fn total_mass(&self) -> f64;
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo>;
-    /// Cuts the body and re-maps the surface vertices the cut touched.
-    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport>;
+    /// Cuts the body where it is now (world poses, deformed shape) and re-maps the surface
+    /// vertices the cut touched.
+    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings, edge: &mut RestEdge)
+    -> Result<CutReport>;
     /// Bytes a batched and a full upload of the changed rows (model and surface) move.
     fn upload_bytes(&self) -> UploadBytes;
     /// Surface vertex positions (surface numbering), world frame.
@@ -69,6 +71,19 @@ pub(crate) trait Simulation: Send {
     fn displacement(&self, i: usize) -> [f64; 3];
     fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32>;
     fn set_solver(&mut self, s: SolverSettings) -> Result<()>;
+    /// Makes the body `factor` times as stiff (a live Young's modulus).
+    fn scale_stiffness(&mut self, factor: f64) -> Result<()>;
+    /// Node positions now (rest + displacement), f32, without a GPU readback (the GPU body's
+    /// displacements as its last step read them back).
+    fn node_positions(&self, out: &mut Vec<[f32; 3]>);
+    /// Integration points at rest.
+    fn point_positions(&self) -> Vec<[f32; 3]>;
+    /// The cut surface's triangles, rest frame.
+    fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]>;
+}
+
+fn cut_triangles_of<T: Real>(m: &EfgModel<T>) -> Vec<[[f32; 3]; 3]> {
+    m.cut_surface().triangles().iter().map(|t| t.map(|p| p.as_vec3().to_array())).collect()
 }
 
 /// A CPU body in `T` precision.
@@ -109,8 +124,15 @@ impl<T: Real> Simulation for CpuSim<T> {
             uploaded_bytes: 0,
         })
     }
-    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
-        let r = self.body.cut(blade, from, to, settings)?;
+    fn cut(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        edge: &mut RestEdge,
+    ) -> Result<CutReport> {
+        let r = self.body.cut_deformed(blade, from, to, settings, edge)?;
         self.surface.update_after_cut(self.body.model(), &r)?;
         Ok(r)
     }
@@ -188,6 +210,25 @@ impl<T: Real> Simulation for CpuSim<T> {
     fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
         self.body.set_settings(s)
     }
+    fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
+        self.body.scale_stiffness(factor)
+    }
+    fn node_positions(&self, out: &mut Vec<[f32; 3]>) {
+        out.clear();
+        let m = self.body.model();
+        out.extend(
+            m.node_positions()
+                .iter()
+                .zip(self.body.displacements())
+                .map(|(x, u)| std::array::from_fn(|a| (x[a] + u[a]).to_f64() as f32)),
+        );
+    }
+    fn point_positions(&self) -> Vec<[f32; 3]> {
+        self.body.model().point_positions().iter().map(|p| cast3::<T, f32>(*p)).collect()
+    }
+    fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]> {
+        cut_triangles_of(self.body.model())
+    }
 }
 
 /// A GPU body: the model stays on the CPU (cuts rewrite its rows), the state on the device.
@@ -256,8 +297,15 @@ impl Simulation for GpuSim {
             uploaded_bytes: up,
         })
     }
-    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
-        let r = self.model.cut(blade, from, to, settings)?;
+    fn cut(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        edge: &mut RestEdge,
+    ) -> Result<CutReport> {
+        let r = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
         self.surface.update_after_cut(&self.model, &r)?;
         for &n in &r.dropped_nodes {
             // held still on the device before the next step, as the CPU body does at once
@@ -347,5 +395,24 @@ impl Simulation for GpuSim {
         self.dust.clear();
         self.solver = solver;
         Ok(())
+    }
+    fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
+        // the stiffness scale lives in the point rows (a batched upload) and the preconditioner
+        // in the solver: a new solver picks up both
+        self.model.scale_stiffness_where(|_| true, factor)?;
+        let s = *self.solver.settings();
+        self.set_solver(s)
+    }
+    fn node_positions(&self, out: &mut Vec<[f32; 3]>) {
+        out.clear();
+        out.extend(
+            self.model.node_positions().iter().zip(&self.u).map(|(x, u)| std::array::from_fn(|a| x[a] + u[a])),
+        );
+    }
+    fn point_positions(&self) -> Vec<[f32; 3]> {
+        self.model.point_positions().to_vec()
+    }
+    fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]> {
+        cut_triangles_of(&self.model)
     }
 }

@@ -4,6 +4,8 @@
 //! use bevy::prelude::*;
 //! use bevy_efg::plugin::*;
 //! use bevy_efg::prelude::*;
+//! // Bevy's prelude has a `Material` trait too: name ours explicitly
+//! use bevy_efg::Material;
 //!
 //! App::new()
 //!     .add_plugins((MinimalPlugins, AssetPlugin::default(), bevy::mesh::MeshPlugin))
@@ -47,6 +49,10 @@
 mod backend;
 #[cfg(feature = "rapier")]
 mod contact;
+#[cfg(feature = "render")]
+mod render;
+#[cfg(feature = "ui")]
+mod ui;
 mod spawn;
 mod systems;
 
@@ -61,6 +67,10 @@ use bevy::prelude::*;
 pub use backend::{BackendKind, StepInfo};
 #[cfg(feature = "rapier")]
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
+#[cfg(feature = "render")]
+pub use render::{CaptureCamera, CaptureTarget, CapturedFrames, FrameCapture, FrameStats};
+#[cfg(feature = "ui")]
+pub use ui::{EfgDebugView, EfgUiPlugin};
 
 use crate::cut::{Blade, CutSettings, Pose};
 use crate::gpu::GpuContext;
@@ -173,9 +183,11 @@ pub struct EfgGpu {
     pub note: String,
 }
 
-/// Everything the crate adds to an app: the core (spawn, step, writeback, tools), cutting and,
-/// with feature `rapier`, contact. Disable a part with Bevy's usual
-/// `EfgPlugins::default().build().disable::<EfgCutPlugin>()`.
+/// Everything the crate adds to an app: the core (spawn, step, writeback, tools), cutting, with
+/// feature `rapier` contact, with feature `ui` the panel ([`EfgUiPlugin`]). Disable a part with
+/// Bevy's usual `EfgPlugins::default().build().disable::<EfgCutPlugin>()`; the GPU backend is
+/// turned off with [`Backend::Cpu`]. Add it after Bevy's `DefaultPlugins`: where Bevy renders,
+/// the GPU backend then steps on the renderer's own device.
 pub struct EfgPlugins {
     schedule: Interned<dyn ScheduleLabel>,
     settings: EfgSettings,
@@ -232,6 +244,8 @@ impl PluginGroup for EfgPlugins {
             .add(EfgCutPlugin);
         #[cfg(feature = "rapier")]
         let g = g.add(EfgContactPlugin);
+        #[cfg(feature = "ui")]
+        let g = g.add(EfgUiPlugin);
         g
     }
 }
@@ -247,16 +261,15 @@ pub struct EfgCorePlugin {
 impl Plugin for EfgCorePlugin {
     fn build(&self, app: &mut App) {
         let s = self.schedule;
+        #[cfg(feature = "render")]
+        let renders = app.is_plugin_added::<bevy::render::RenderPlugin>();
+        #[cfg(not(feature = "render"))]
+        let renders = false;
         let gpu = match self.settings.backend {
             Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into() },
-            Backend::Auto | Backend::Gpu => match GpuContext::headless() {
-                Ok(ctx) => {
-                    let note =
-                        format!("{} ({:?}, {:?})", ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type);
-                    EfgGpu { context: Some(Arc::new(ctx)), note }
-                }
-                Err(e) => EfgGpu { context: None, note: e.to_string() },
-            },
+            // the renderer's device arrives in `finish`
+            Backend::Auto | Backend::Gpu if renders => EfgGpu { context: None, note: "waiting for the renderer".into() },
+            Backend::Auto | Backend::Gpu => headless_gpu(),
         };
         app.insert_resource(self.settings.clone())
             .insert_resource(gpu)
@@ -274,6 +287,33 @@ impl Plugin for EfgCorePlugin {
             .add_systems(s, (systems::apply_settings, systems::grasp).chain().in_set(EfgSystems::Tools))
             .add_systems(s, systems::step_bodies.in_set(EfgSystems::Step))
             .add_systems(PostUpdate, systems::writeback.in_set(EfgSystems::Writeback));
+        #[cfg(feature = "render")]
+        app.add_systems(PostUpdate, render::prepare_drawables.after(EfgSystems::Writeback));
+    }
+
+    fn finish(&self, app: &mut App) {
+        // Bevy's RenderPlugin (added before us) has its device by now.
+        let waiting = app.world().get_resource::<EfgGpu>().is_some_and(|g| g.note == "waiting for the renderer");
+        if !waiting {
+            return;
+        }
+        #[cfg(feature = "render")]
+        let adopted = render::adopt_render_device(app);
+        #[cfg(not(feature = "render"))]
+        let adopted = None;
+        let gpu = adopted.unwrap_or_else(headless_gpu);
+        app.insert_resource(gpu);
+    }
+}
+
+/// The crate's own headless device, or why there is none.
+fn headless_gpu() -> EfgGpu {
+    match GpuContext::headless() {
+        Ok(ctx) => {
+            let note = format!("{} ({:?}, {:?})", ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type);
+            EfgGpu { context: Some(Arc::new(ctx)), note }
+        }
+        Err(e) => EfgGpu { context: None, note: e.to_string() },
     }
 }
 
@@ -361,7 +401,9 @@ pub enum BodySource {
 }
 
 /// A cuttable soft body: add it to an entity (with a [`Transform`]) and it is built at the next
-/// step. Its mesh goes into the entity's [`Mesh3d`] (replaced by the body's own copy).
+/// step. Its mesh goes into the entity's [`Mesh3d`] (replaced by the body's own copy). A source
+/// mesh's UVs and vertex colours are kept, through cuts too (a vertex a cut adds copies the
+/// attributes of the uncut vertex it came from).
 #[derive(Component, Debug, Clone)]
 #[require(Transform)]
 pub struct SoftBody {
@@ -543,6 +585,8 @@ pub struct EfgBodyState {
     generated: bool,
     /// UVs per uncut surface vertex, from the source mesh.
     uv: Option<Vec<[f32; 2]>>,
+    /// Vertex colours per uncut surface vertex, from the source mesh.
+    colors: Option<Vec<[f32; 4]>>,
     topology_changed: bool,
     moved: bool,
     still_steps: u32,
@@ -551,6 +595,8 @@ pub struct EfgBodyState {
     cell_size: f64,
     /// Per node: how far outside the rest surface it lies (contact), computed on first contact.
     node_offset: Vec<f32>,
+    /// Young's modulus relative to the material the body was spawned with.
+    stiffness_scale: f64,
     stats: BodyStats,
 }
 
@@ -568,6 +614,12 @@ impl EfgBodyState {
     /// Surface vertex positions (the body's surface numbering), world frame.
     pub fn surface_positions(&self) -> &[[f32; 3]] {
         &self.positions
+    }
+
+    /// Surface vertex positions at rest (the same numbering as
+    /// [`EfgBodyState::surface_positions`]), world frame at spawn: displacement = now - rest.
+    pub fn rest_surface_positions(&mut self) -> &[[f64; 3]] {
+        &self.sim.get().rest_mesh().positions
     }
 
     /// The handle of the body's own mesh.
@@ -588,6 +640,42 @@ impl EfgBodyState {
     /// Wakes a sleeping body.
     pub fn wake(&mut self) {
         self.wake = true;
+    }
+
+    /// Young's modulus relative to the material the body was spawned with (1 until changed).
+    pub fn stiffness_scale(&self) -> f64 {
+        self.stiffness_scale
+    }
+
+    /// Changes the body's Young's modulus to `scale` times the spawned material's, live (the
+    /// state is kept; the GPU body rebuilds its solver). A scale that is not finite and positive
+    /// is refused and changes nothing.
+    pub fn set_stiffness_scale(&mut self, scale: f64) -> crate::Result<()> {
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(crate::EfgError::InvalidSetting(format!("stiffness scale {scale}")));
+        }
+        let factor = scale / self.stiffness_scale;
+        if factor != 1.0 {
+            self.sim.get().scale_stiffness(factor)?;
+            self.stiffness_scale = scale;
+            self.wake = true;
+        }
+        Ok(())
+    }
+
+    /// Node positions now, world frame (the GPU body's as of its last step; no extra readback).
+    pub fn node_positions(&mut self, out: &mut Vec<[f32; 3]>) {
+        self.sim.get().node_positions(out);
+    }
+
+    /// Integration points, rest shape, world frame.
+    pub fn point_positions(&mut self) -> Vec<[f32; 3]> {
+        self.sim.get().point_positions()
+    }
+
+    /// The triangles cuts left inside the body, rest shape, world frame.
+    pub fn cut_triangles(&mut self) -> Vec<[[f32; 3]; 3]> {
+        self.sim.get().cut_triangles()
     }
 
     /// World axis-aligned bounds of the surface.
@@ -614,12 +702,15 @@ pub struct CuttingTool {
     /// Sweep limits and fragment size.
     pub settings: CutSettings,
     last: Option<Pose>,
+    /// Per body: the blade's trailing edge in its rest shape, so that the frames of one stroke
+    /// join (cleared when the tool is disabled or jumps).
+    edges: std::collections::HashMap<Entity, crate::cut::RestEdge>,
 }
 
 impl CuttingTool {
     /// An enabled tool with the default cut settings.
     pub fn new(blade: Blade) -> Self {
-        Self { blade, enabled: true, settings: CutSettings::default(), last: None }
+        Self { blade, enabled: true, settings: CutSettings::default(), last: None, edges: Default::default() }
     }
 }
 

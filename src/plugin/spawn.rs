@@ -58,6 +58,16 @@ pub(crate) fn spawn_bodies(
                     }
                     _ => None,
                 };
+                let colors = match built.mesh.try_attribute(Mesh::ATTRIBUTE_COLOR) {
+                    Ok(VertexAttributeValues::Float32x4(t)) => {
+                        let mut c = vec![[1.0f32; 4]; built.sim.vertex_count()];
+                        for (i, &v) in built.vertex_map.iter().enumerate() {
+                            c[v as usize] = t[i];
+                        }
+                        Some(c)
+                    }
+                    _ => None,
+                };
                 let base_vertices = built.sim.vertex_count();
                 let handle = meshes.add(built.mesh);
                 let sim = built.sim;
@@ -107,6 +117,7 @@ pub(crate) fn spawn_bodies(
                         base_vertices,
                         generated: false,
                         uv,
+                        colors,
                         topology_changed: false,
                         moved: true,
                         still_steps: 0,
@@ -114,6 +125,7 @@ pub(crate) fn spawn_bodies(
                         friction: body.friction,
                         cell_size: built.cell_size,
                         node_offset: Vec::new(),
+                        stiffness_scale: 1.0,
                         stats,
                     },
                 ));

@@ -106,9 +106,13 @@ pub(crate) fn cut_bodies(
         let pose = pose_of(&world_transform(l, t, child));
         let last = ct.last.replace(pose);
         if !ct.enabled {
+            ct.edges.clear(); // a new stroke when it is enabled again
             continue;
         }
-        let Some(from) = last else { continue };
+        let Some(from) = last else {
+            ct.edges.clear();
+            continue;
+        };
         // the sweep's bounds
         let mut lo = DVec3::splat(f64::INFINITY);
         let mut hi = DVec3::splat(f64::NEG_INFINITY);
@@ -121,16 +125,20 @@ pub(crate) fn cut_bodies(
         if !lo.is_finite() || !hi.is_finite() {
             warn!("EFG tool {tool}: non-finite pose; not cutting");
             ct.last = None;
+            ct.edges.clear();
             continue;
         }
         for (body, mut b) in &mut bodies {
             let (blo, bhi) = b.bounds();
             let m = b.cell_size;
             if (0..3).any(|k| lo[k] > bhi[k] as f64 + m || hi[k] < blo[k] as f64 - m) {
+                ct.edges.remove(&body);
                 continue;
             }
             let t0 = Instant::now();
-            match b.sim.get().cut(&ct.blade, &from, &pose, &ct.settings) {
+            let ct = &mut *ct;
+            let edge = ct.edges.entry(body).or_default();
+            match b.sim.get().cut(&ct.blade, &from, &pose, &ct.settings, edge) {
                 Ok(r) => {
                     let ms = t0.elapsed().as_secs_f64() * 1e3;
                     b.stats.cut_ms += ms;
@@ -152,6 +160,7 @@ pub(crate) fn cut_bodies(
                     }
                 }
                 Err(err) => {
+                    edge.clear();
                     warn!("EFG tool {tool} on body {body}: cut refused: {err}");
                     // start afresh from the current pose next step
                 }
@@ -398,6 +407,11 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
         let uvs: Vec<[f32; 2]> =
             (0..nv).map(|v| uv.get(sim.vertex_origin(v) as usize).copied().unwrap_or([0.0; 2])).collect();
         m.insert_attribute(Mesh::ATTRIBUTE_UV_0, uvs);
+    }
+    if let Some(c) = &b.colors {
+        let cs: Vec<[f32; 4]> =
+            (0..nv).map(|v| c.get(sim.vertex_origin(v) as usize).copied().unwrap_or([1.0; 4])).collect();
+        m.insert_attribute(Mesh::ATTRIBUTE_COLOR, cs);
     }
     let all: Vec<u32> = sim.rest_mesh().triangles.iter().flatten().copied().collect();
     m.insert_indices(Indices::U32(all.clone()));

@@ -518,12 +518,41 @@ impl<T: Real> EfgBody<T> {
         f
     }
 
+    /// Makes the whole body `factor` times as stiff (Young's modulus; Poisson ratio and density
+    /// stay), e.g. from a live material slider: the points' stiffness scale and the
+    /// preconditioner's diagonal are updated; the state is kept. A factor that is not finite and
+    /// positive is refused and changes nothing.
+    pub fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
+        self.model.scale_stiffness_where(|_| true, factor)?;
+        let model = &self.model;
+        self.kdiag = self.pool.install(|| kernels::stiffness_diagonal(model));
+        Ok(())
+    }
+
     /// Cuts the body (see [`crate::cut`]): the model's rows are rewritten in place, the
     /// preconditioner is refreshed for the nodes the cut touched, and nodes cut off as dust are
     /// held still where they are (reported in [`CutReport::nodes_dropped`]). Invalid poses are
     /// refused before anything changes.
     pub fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> Result<CutReport> {
         let report = self.model.cut(blade, from, to, settings)?;
+        self.after_cut(report)
+    }
+
+    /// [`EfgBody::cut`] where the body is now: the blade's poses are in the world and the body
+    /// is cut where its deformed shape meets the blade (see [`EfgModel::cut_deformed`]).
+    pub fn cut_deformed(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        edge: &mut crate::cut::RestEdge,
+    ) -> Result<CutReport> {
+        let report = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
+        self.after_cut(report)
+    }
+
+    fn after_cut(&mut self, report: CutReport) -> Result<CutReport> {
         if report.triangles_added > 0 {
             self.piece_of.clear(); // relabelled at the next step that needs it
         }

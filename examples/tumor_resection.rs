@@ -1,0 +1,262 @@
+//! Removing a tumour: an organ (an ellipsoid from a Bevy mesh, soft tissue) lies on a rapier
+//! table; a tumour ten times stiffer than the tissue around it sits in one end (the dark patch).
+//! A scalpel cuts the end off, forceps grasp it by the tumour and lift it away.
+//!
+//! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
+//! table, `W`/`S` raise and lower it; hold the left button to cut (scalpel) or to grasp
+//! (forceps); `P` plays the scripted resection; right button orbits, wheel zooms, space pauses.
+//! Headless (no display or `--headless`) the scripted resection runs for `--frames` frames
+//! (default 320) and frames 60, 150 and 300 are written as PNG into `--out`.
+//!
+//! ```text
+//! cargo run --release --example tumor_resection
+//! cargo run --release --example tumor_resection -- --headless
+//! ```
+
+#[path = "common/mod.rs"]
+mod common;
+
+use bevy::math::DVec3;
+use bevy::prelude::*;
+use bevy::window::PrimaryWindow;
+use bevy_efg::plugin::*;
+use bevy_efg::Material;
+use bevy_efg::prelude::*;
+use bevy_rapier3d::prelude::*;
+use common::*;
+
+/// The organ: centre and semi-axes (m).
+const ORGAN_CENTER: Vec3 = Vec3::new(0.0, 0.07, 0.0);
+const ORGAN_AXES: Vec3 = Vec3::new(0.16, 0.07, 0.11);
+/// The tumour (world, at spawn).
+const TUMOR_CENTER: Vec3 = Vec3::new(0.105, 0.095, 0.0);
+const TUMOR_RADIUS: f32 = 0.028;
+
+#[derive(Component)]
+struct Scalpel;
+
+#[derive(Component)]
+struct Forceps;
+
+/// Which tool the mouse drives, and whether the script runs.
+#[derive(Resource)]
+struct Control {
+    active: usize,
+    script: bool,
+    step: u32,
+}
+
+fn main() -> AppExit {
+    let args = ExampleArgs::parse(320);
+    let mut settings = args.settings();
+    settings.sleep.enabled = false;
+    let cells = args.cells.unwrap_or(6_000);
+    let mut app = example_app("bevy_efg: tumour resection", "tumor_resection", &args, vec![60, 150, 300]);
+    app.add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
+        .add_plugins(EfgPlugins::default().with_settings(settings))
+        .insert_resource(Control { active: 0, script: args.headless, step: 0 })
+        .add_systems(
+            Startup,
+            move |mut commands: Commands,
+                  mut meshes: ResMut<Assets<Mesh>>,
+                  mut materials: ResMut<Assets<StandardMaterial>>| {
+                setup(&mut commands, &mut meshes, &mut materials, cells)
+            },
+        )
+        .add_systems(FixedUpdate, script.before(EfgSystems::Tools))
+        .add_systems(Update, (drive_tools, report_events));
+    app.run()
+}
+
+fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Assets<StandardMaterial>, cells: usize) {
+    let orbit = Orbit { target: Vec3::new(0.02, 0.06, 0.0), radius: 0.75, yaw: 0.5, pitch: 0.55 };
+    spawn_stage(commands, meshes, materials, orbit, -0.45);
+
+    // the table: a fixed rapier collider the organ rests on (top at y = 0)
+    commands.spawn((
+        RigidBody::Fixed,
+        Collider::cuboid(0.35, 0.05, 0.25),
+        Transform::from_xyz(0.0, -0.05, 0.0),
+        Mesh3d(meshes.add(Cuboid::new(0.7, 0.1, 0.5))),
+        tissue(materials, Color::srgb(0.72, 0.74, 0.76)),
+    ));
+
+    // the organ from a Bevy mesh: a unit icosphere (6,252 vertices), scaled into an ellipsoid at spawn; the
+    // tumour shows as darker vertex colour
+    let mut mesh = Sphere::new(1.0).mesh().ico(24).expect("icosphere");
+    let colors: Vec<[f32; 4]> = match mesh.attribute(Mesh::ATTRIBUTE_POSITION) {
+        Some(bevy::mesh::VertexAttributeValues::Float32x3(p)) => p
+            .iter()
+            .map(|&p| {
+                let w = ORGAN_CENTER + Vec3::from(p) * ORGAN_AXES;
+                if w.distance(TUMOR_CENTER) < TUMOR_RADIUS * 1.35 {
+                    [0.42, 0.1, 0.16, 1.0]
+                } else {
+                    [0.86, 0.47, 0.45, 1.0]
+                }
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    mesh.insert_attribute(Mesh::ATTRIBUTE_COLOR, colors);
+    let tissue_material = Material::soft_tissue();
+    let organ = SoftBody::from_mesh(meshes.add(mesh))
+        .with_material(tissue_material)
+        .with_cells(cells)
+        .with_region(Region::Sphere { center: TUMOR_CENTER, radius: TUMOR_RADIUS }, tissue_material.youngs_modulus * 10.0)
+        .with_friction(0.6);
+    commands.spawn((
+        organ,
+        MeshMaterial3d(materials.add(StandardMaterial { perceptual_roughness: 0.5, ..default() })),
+        Transform::from_translation(ORGAN_CENTER).with_scale(ORGAN_AXES),
+    ));
+
+    // the scalpel: its cutting edge is the entity's z axis, 0.3 m long
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("a valid blade");
+    let mut scalpel = CuttingTool::new(blade);
+    scalpel.enabled = false;
+    commands
+        .spawn((scalpel, Scalpel, Transform::from_xyz(0.06, 0.22, 0.0), Visibility::default()))
+        .with_children(|c| {
+            c.spawn((
+                Mesh3d(meshes.add(Cuboid::new(0.003, 0.05, 0.3))),
+                MeshMaterial3d(materials.add(StandardMaterial {
+                    base_color: Color::srgb(0.82, 0.84, 0.88),
+                    metallic: 0.9,
+                    perceptual_roughness: 0.25,
+                    ..default()
+                })),
+                Transform::from_xyz(0.0, 0.025, 0.0),
+            ));
+        });
+
+    // the forceps: nodes within 2 cm follow them while closed
+    commands
+        .spawn((Grasper::new(0.02), Forceps, Transform::from_xyz(0.2, 0.25, 0.1), Visibility::default()))
+        .with_children(|c| {
+            let jaw = meshes.add(Cuboid::new(0.006, 0.08, 0.012));
+            let steel = materials.add(StandardMaterial {
+                base_color: Color::srgb(0.6, 0.62, 0.66),
+                metallic: 0.8,
+                perceptual_roughness: 0.3,
+                ..default()
+            });
+            for s in [-1.0f32, 1.0] {
+                c.spawn((
+                    Mesh3d(jaw.clone()),
+                    MeshMaterial3d(steel.clone()),
+                    Transform::from_xyz(0.012 * s, 0.045, 0.0).with_rotation(Quat::from_rotation_z(-0.15 * s)),
+                ));
+            }
+        });
+}
+
+/// The scripted resection, one fixed step at a time: settle, cut the end off at x = 6 cm,
+/// retract, grasp the tumour, lift it away.
+fn script(
+    mut control: ResMut<Control>,
+    mut scalpel: Query<(&mut CuttingTool, &mut Transform), (With<Scalpel>, Without<Forceps>)>,
+    mut forceps: Query<(&mut Grasper, &mut Transform), (With<Forceps>, Without<Scalpel>)>,
+) {
+    if !control.script {
+        return;
+    }
+    control.step += 1;
+    let k = control.step as f32;
+    let ramp = |a: f32, b: f32| ((k - a) / (b - a)).clamp(0.0, 1.0);
+    if let Ok((mut tool, mut t)) = scalpel.single_mut() {
+        tool.enabled = (60.0..=150.0).contains(&k);
+        let down = ramp(60.0, 150.0);
+        let up = ramp(155.0, 180.0);
+        t.translation = Vec3::new(0.06, 0.22 - 0.235 * down + 0.235 * up, 0.0);
+    }
+    if let Ok((mut g, mut t)) = forceps.single_mut() {
+        let approach = ramp(150.0, 185.0);
+        let top = TUMOR_CENTER + Vec3::Y * 0.02;
+        let start = Vec3::new(0.2, 0.25, 0.1);
+        let mut p = start.lerp(top, approach);
+        g.closed = k >= 190.0;
+        let lift = ramp(195.0, 280.0);
+        p += Vec3::new(0.12, 0.16, 0.0) * lift;
+        t.translation = p;
+    }
+}
+
+/// Mouse and keyboard drive the active tool (when the script does not).
+fn drive_tools(
+    keys: Res<ButtonInput<KeyCode>>,
+    buttons: Res<ButtonInput<MouseButton>>,
+    time: Res<Time>,
+    mut control: ResMut<Control>,
+    windows: Query<&Window, With<PrimaryWindow>>,
+    cameras: Query<(&Camera, &GlobalTransform)>,
+    mut scalpel: Query<(&mut CuttingTool, &mut Transform), (With<Scalpel>, Without<Forceps>)>,
+    mut forceps: Query<(&mut Grasper, &mut Transform), (With<Forceps>, Without<Scalpel>)>,
+) {
+    if keys.just_pressed(KeyCode::KeyP) {
+        control.script = true;
+        control.step = 0;
+    }
+    if keys.just_pressed(KeyCode::Digit1) {
+        control.active = 0;
+    }
+    if keys.just_pressed(KeyCode::Digit2) {
+        control.active = 1;
+    }
+    if control.script {
+        return;
+    }
+    let (Ok(window), Ok((camera, cam_t))) = (windows.single(), cameras.single()) else { return };
+    let dy = (keys.pressed(KeyCode::KeyW) as i32 - keys.pressed(KeyCode::KeyS) as i32) as f32 * 0.15 * time.delta_secs();
+    let held = buttons.pressed(MouseButton::Left);
+    let moved = |t: &mut Transform| {
+        t.translation.y = (t.translation.y + dy).clamp(-0.02, 0.4);
+        let Some(cursor) = window.cursor_position() else { return };
+        let Ok(ray) = camera.viewport_to_world(cam_t, cursor) else { return };
+        let plane = InfinitePlane3d::new(Vec3::Y);
+        if let Some(d) = ray.intersect_plane(Vec3::new(0.0, t.translation.y, 0.0), plane) {
+            let p = ray.get_point(d);
+            t.translation.x = p.x.clamp(-0.35, 0.35);
+            t.translation.z = p.z.clamp(-0.25, 0.25);
+        }
+    };
+    if control.active == 0 {
+        if let Ok((mut tool, mut t)) = scalpel.single_mut() {
+            moved(&mut t);
+            tool.enabled = held;
+        }
+    } else if let Ok((mut g, mut t)) = forceps.single_mut() {
+        moved(&mut t);
+        g.closed = held;
+    }
+}
+
+fn report_events(
+    mut ready: MessageReader<BodyReady>,
+    mut failed: MessageReader<BodySpawnFailed>,
+    mut cuts: MessageReader<BodyCut>,
+    mut separated: MessageReader<FragmentSeparated>,
+    forceps: Query<&Grasper, With<Forceps>>,
+    mut holding: Local<usize>,
+) {
+    for r in ready.read() {
+        println!("organ ready: {} cells (h = {:.1} mm) on {:?}", r.cells, r.cell_size * 1e3, r.backend);
+    }
+    for f in failed.read() {
+        eprintln!("organ refused: {}", f.error);
+    }
+    for c in cuts.read() {
+        if c.pieces > 1 {
+            println!("cut: {} triangles added, {} pieces", c.triangles_added, c.pieces);
+        }
+    }
+    for s in separated.read() {
+        println!("a piece came off: {:.1} g, {} nodes", s.mass * 1e3, s.nodes);
+    }
+    if let Ok(g) = forceps.single()
+        && g.held_nodes() != *holding
+    {
+        *holding = g.held_nodes();
+        println!("forceps hold {} nodes", *holding);
+    }
+}

@@ -1,0 +1,253 @@
+//! What the plugin does when Bevy renders (feature `render`): the GPU backend adopts Bevy's own
+//! `RenderDevice`, bodies and their fragments draw with the body's material and are never
+//! frustum-culled on a stale bounding box, and [`FrameCapture`] renders a scene headless to PNG
+//! frames (what our examples and a user's CI use to look at a scene without a display).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bevy::app::AppExit;
+use bevy::camera::RenderTarget;
+use bevy::camera::visibility::NoFrustumCulling;
+use bevy::diagnostic::FrameCount;
+use bevy::image::Image;
+use bevy::prelude::*;
+use bevy::render::render_resource::TextureFormat;
+use bevy::render::renderer::{RenderAdapterInfo, RenderDevice, RenderQueue};
+use bevy::render::view::screenshot::{Screenshot, ScreenshotCaptured};
+
+use super::{Backend, EfgBodyState, EfgFragment, EfgGpu, EfgSettings};
+use crate::gpu::GpuContext;
+
+/// Called from the core plugin's `finish`, after Bevy's `RenderPlugin` finished: the GPU backend
+/// runs on the renderer's device and queue (one device for both, so the kernels share the
+/// renderer's memory and no second device is opened). Without a `RenderDevice` (no adapter, or
+/// no `RenderPlugin`) the crate's own headless device is opened instead.
+pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
+    let backend = app.world().get_resource::<EfgSettings>().map(|s| s.backend)?;
+    if backend == Backend::Cpu {
+        return None;
+    }
+    let w = app.world();
+    let (Some(device), Some(queue), Some(info)) = (
+        w.get_resource::<RenderDevice>(),
+        w.get_resource::<RenderQueue>(),
+        w.get_resource::<RenderAdapterInfo>(),
+    ) else {
+        return None;
+    };
+    let info: wgpu::AdapterInfo = (*info.0).clone();
+    let queue: wgpu::Queue = (**queue.0).clone();
+    match GpuContext::from_device(device.wgpu_device().clone(), queue, info) {
+        Ok(ctx) => {
+            let note = format!(
+                "{} ({:?}, {:?}), Bevy's RenderDevice",
+                ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type
+            );
+            info!("EFG: the GPU backend shares the renderer's device: {note}");
+            Some(EfgGpu { context: Some(Arc::new(ctx)), note })
+        }
+        Err(e) => {
+            warn!("EFG: Bevy's RenderDevice cannot run the solver ({e}); trying a device of our own");
+            None
+        }
+    }
+}
+
+/// Bodies and fragments deform every frame, so the bounding box Bevy computed when their mesh was
+/// added goes stale: they are drawn without frustum culling. A fragment draws with its body's
+/// [`StandardMaterial`] (a scene with another material type copies it in its own system on
+/// [`super::FragmentSeparated`]).
+pub(crate) fn prepare_drawables(
+    mut commands: Commands,
+    bodies: Query<Entity, (Added<EfgBodyState>, Without<NoFrustumCulling>)>,
+    fragments: Query<(Entity, &EfgFragment, Has<MeshMaterial3d<StandardMaterial>>), Added<EfgFragment>>,
+    materials: Query<&MeshMaterial3d<StandardMaterial>>,
+) {
+    for e in &bodies {
+        commands.entity(e).insert(NoFrustumCulling);
+    }
+    for (e, f, has_material) in &fragments {
+        let mut ec = commands.entity(e);
+        ec.insert(NoFrustumCulling);
+        if !has_material && let Ok(m) = materials.get(f.body) {
+            ec.insert(m.clone());
+        }
+    }
+}
+
+/// Headless rendering to PNG: the camera marked [`CaptureCamera`] renders into an image of `size`
+/// instead of a window, and at each frame in `frames` that image is saved as
+/// `dir/{prefix}_{frame}.png` and measured ([`CapturedFrames`]). With `exit_when_done` the app
+/// exits once the last frame is saved. Use it with Bevy's plugins minus the window system, e.g.
+/// `DefaultPlugins.set(WindowPlugin { primary_window: None, .. }).disable::<WinitPlugin>()` and a
+/// `ScheduleRunnerPlugin`; pipelines compile during the first frames (or at once with
+/// `RenderPlugin::synchronous_pipeline_compilation`), so capture after a few.
+#[derive(Resource, Debug, Clone)]
+pub struct FrameCapture {
+    /// Image size (pixels).
+    pub size: UVec2,
+    /// Frames (Bevy's `FrameCount`) to save.
+    pub frames: Vec<u32>,
+    /// Where the PNGs go (created if missing).
+    pub dir: PathBuf,
+    /// File name prefix.
+    pub prefix: String,
+    /// Exit the app after the last frame was saved.
+    pub exit_when_done: bool,
+}
+
+impl Plugin for FrameCapture {
+    fn build(&self, app: &mut App) {
+        app.insert_resource(self.clone())
+            .init_resource::<CapturedFrames>()
+            .add_systems(PostStartup, setup_capture_target)
+            .add_systems(Update, (retarget_capture_cameras, request_captures, exit_when_captured).chain());
+    }
+}
+
+/// Marks the camera [`FrameCapture`] renders from.
+#[derive(Component, Debug, Clone, Copy, Default)]
+pub struct CaptureCamera;
+
+/// The image the capture camera renders into.
+#[derive(Resource, Debug, Clone)]
+pub struct CaptureTarget(pub Handle<Image>);
+
+/// What one saved frame looked like: enough to tell a rendered scene from a blank image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameStats {
+    /// The frame.
+    pub frame: u32,
+    /// Where it was written (`None` if writing failed).
+    pub path: Option<PathBuf>,
+    /// Mean luminance, 0-255.
+    pub mean: f64,
+    /// Standard deviation of the luminance, 0-255 (a uniform image has 0).
+    pub stddev: f64,
+    /// Fraction of pixels that differ from the top-left pixel (the background) by more than 8
+    /// levels in some channel.
+    pub covered: f64,
+}
+
+impl FrameStats {
+    /// Whether the frame shows something: luminance varies and at least 1% of the pixels differ
+    /// from the background.
+    pub fn is_blank(&self) -> bool {
+        !(self.stddev > 2.0 && self.covered > 0.01)
+    }
+}
+
+/// The frames saved so far (a resource).
+#[derive(Resource, Debug, Clone, Default)]
+pub struct CapturedFrames {
+    /// In the order they arrived.
+    pub frames: Vec<FrameStats>,
+    requested: Vec<u32>,
+}
+
+fn setup_capture_target(mut commands: Commands, capture: Res<FrameCapture>, mut images: ResMut<Assets<Image>>) {
+    let img = Image::new_target_texture(
+        capture.size.x.max(1),
+        capture.size.y.max(1),
+        TextureFormat::Rgba8UnormSrgb,
+        None,
+    );
+    commands.insert_resource(CaptureTarget(images.add(img)));
+    if let Err(e) = std::fs::create_dir_all(&capture.dir) {
+        error!("EFG capture: cannot create {}: {e}", capture.dir.display());
+    }
+}
+
+fn retarget_capture_cameras(
+    mut commands: Commands,
+    target: Option<Res<CaptureTarget>>,
+    cameras: Query<(Entity, Option<&RenderTarget>), With<CaptureCamera>>,
+) {
+    let Some(target) = target else { return };
+    for (e, current) in &cameras {
+        let wanted = RenderTarget::Image(target.0.clone().into());
+        let already = matches!(current, Some(RenderTarget::Image(i)) if i.handle == target.0);
+        if !already {
+            commands.entity(e).insert(wanted);
+        }
+    }
+}
+
+fn request_captures(
+    mut commands: Commands,
+    frame: Res<FrameCount>,
+    capture: Res<FrameCapture>,
+    target: Option<Res<CaptureTarget>>,
+    mut captured: ResMut<CapturedFrames>,
+) {
+    let Some(target) = target else { return };
+    let f = frame.0;
+    if !capture.frames.contains(&f) || captured.requested.contains(&f) {
+        return;
+    }
+    captured.requested.push(f);
+    let path = capture.dir.join(format!("{}_{f:04}.png", capture.prefix));
+    commands.spawn(Screenshot::image(target.0.clone())).observe(
+        move |shot: On<ScreenshotCaptured>, mut captured: ResMut<CapturedFrames>| {
+            let stats = measure_and_save(&shot.image, f, &path);
+            info!(
+                "EFG capture: frame {f}: mean {:.1}, stddev {:.1}, {:.1}% covered{}",
+                stats.mean,
+                stats.stddev,
+                stats.covered * 100.0,
+                stats.path.as_ref().map(|p| format!(" -> {}", p.display())).unwrap_or_default()
+            );
+            captured.frames.push(stats);
+        },
+    );
+}
+
+fn measure_and_save(image: &Image, frame: u32, path: &std::path::Path) -> FrameStats {
+    let mut stats = FrameStats { frame, path: None, mean: 0.0, stddev: 0.0, covered: 0.0 };
+    let rgb = match image.clone().try_into_dynamic() {
+        Ok(d) => d.to_rgb8(),
+        Err(e) => {
+            error!("EFG capture: frame {frame}: {e}");
+            return stats;
+        }
+    };
+    let px: Vec<[u8; 3]> = rgb.pixels().map(|p| p.0).collect();
+    if px.is_empty() {
+        return stats;
+    }
+    let lum = |p: &[u8; 3]| 0.2126 * p[0] as f64 + 0.7152 * p[1] as f64 + 0.0722 * p[2] as f64;
+    let n = px.len() as f64;
+    let mean = px.iter().map(lum).sum::<f64>() / n;
+    let var = px.iter().map(|p| (lum(p) - mean).powi(2)).sum::<f64>() / n;
+    let bg = px[0];
+    let covered = px.iter().filter(|p| (0..3).any(|c| (p[c] as i32 - bg[c] as i32).abs() > 8)).count() as f64 / n;
+    stats.mean = mean;
+    stats.stddev = var.sqrt();
+    stats.covered = covered;
+    match rgb.save(path) {
+        Ok(()) => stats.path = Some(path.to_path_buf()),
+        Err(e) => error!("EFG capture: cannot write {}: {e}", path.display()),
+    }
+    stats
+}
+
+fn exit_when_captured(
+    capture: Res<FrameCapture>,
+    captured: Res<CapturedFrames>,
+    frame: Res<FrameCount>,
+    mut exit: MessageWriter<AppExit>,
+) {
+    if !capture.exit_when_done {
+        return;
+    }
+    let last = capture.frames.iter().copied().max().unwrap_or(0);
+    let all = captured.frames.len() >= capture.frames.len();
+    // screenshots arrive a few frames after they are asked for; give up 120 frames later
+    if (all && frame.0 > last) || frame.0 > last + 120 {
+        if !all {
+            error!("EFG capture: only {} of {} frames arrived", captured.frames.len(), capture.frames.len());
+        }
+        exit.write(AppExit::Success);
+    }
+}

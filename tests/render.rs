@@ -1,0 +1,151 @@
+//! The plugin where Bevy renders (feature `render`), headless: Bevy's `RenderPlugin` on whatever
+//! adapter there is (Mesa's lavapipe in CI), no window, frames captured from an image target.
+//! Without an adapter these tests say so and pass, unless `EFG_REQUIRE_GPU=1`.
+#![cfg(all(feature = "render", feature = "rapier"))]
+
+use std::time::Duration;
+
+use bevy::app::PluginsState;
+use bevy::mesh::MeshPlugin;
+use bevy::prelude::*;
+use bevy::render::RenderPlugin;
+use bevy::time::TimeUpdateStrategy;
+use bevy::transform::TransformPlugin;
+use bevy::window::ExitCondition;
+use bevy::winit::WinitPlugin;
+use bevy_efg::plugin::*;
+use bevy_efg::prelude::*;
+
+const STEP: Duration = Duration::from_micros(16_667);
+
+/// Whether there is an adapter to render with (panics under `EFG_REQUIRE_GPU=1` if not).
+fn adapter() -> bool {
+    bevy_efg::gpu::GpuContext::for_tests().is_some()
+}
+
+/// A headless rendering app: Bevy's plugins without windows, pipelines compiled synchronously,
+/// exactly one fixed step of 1/60 s per update; `capture` frames saved under `dir`.
+fn render_app(settings: EfgSettings, capture: Vec<u32>, dir: &str) -> App {
+    let mut app = App::new();
+    app.add_plugins(
+        DefaultPlugins
+            .set(WindowPlugin { primary_window: None, exit_condition: ExitCondition::DontExit, ..default() })
+            .set(RenderPlugin { synchronous_pipeline_compilation: true, ..default() })
+            .disable::<WinitPlugin>()
+            .disable::<bevy::log::LogPlugin>(),
+    )
+    // the panel would draw into the frames; these tests look at the scene alone
+    .add_plugins(EfgPlugins::default().with_settings(settings).build().disable::<EfgUiPlugin>())
+    .add_plugins(FrameCapture {
+        size: UVec2::new(320, 240),
+        frames: capture,
+        dir: std::env::temp_dir().join(dir),
+        prefix: "frame".into(),
+        exit_when_done: false,
+    })
+    .insert_resource(TimeUpdateStrategy::ManualDuration(STEP))
+    .insert_resource(Time::<Fixed>::from_duration(STEP));
+    // what `App::run` does before the first update
+    while app.plugins_state() == PluginsState::Adding {
+        bevy::tasks::tick_global_task_pools_on_main_thread();
+    }
+    app.finish();
+    app.cleanup();
+    app.update(); // startup; the first frame has no elapsed time
+    app
+}
+
+fn beam() -> SoftBody {
+    SoftBody::from_shape(Shape::Cuboid { min: [0.0, -0.02, -0.02], max: [0.2, 0.02, 0.02] })
+        .with_cell_size(0.01)
+        .fixed_in_box(Vec3::splat(-1.0), Vec3::new(0.001, 1.0, 1.0))
+}
+
+/// Invariant: with Bevy rendering, the GPU backend runs on the renderer's own device (the
+/// resource says so) and the beam it steps for 30 steps agrees with the CPU backend in an app
+/// without a renderer to 1% of the sag: both run the same f32 algorithm; the difference is the
+/// order of floating-point sums on the device (1.5e-5 m measured on lavapipe in the
+/// crate-device test of `tests/plugin.rs`).
+#[test]
+fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
+    if !adapter() {
+        return;
+    }
+    let mut settings = EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, ..default() };
+    settings.sleep.enabled = false;
+    let mut app = render_app(settings.clone(), vec![], "efg_render_gpu");
+    let note = app.world().resource::<EfgGpu>().note.clone();
+    println!("GPU: {note}");
+    assert!(note.contains("RenderDevice"), "the solver should share Bevy's device: {note}");
+    let body = app.world_mut().spawn(beam()).id();
+    for _ in 0..31 {
+        app.update();
+    }
+    let s = app.world().get::<EfgBodyState>(body).expect("built");
+    assert_eq!(s.backend(), BackendKind::Gpu);
+    let xg = s.surface_positions().to_vec();
+
+    let mut cpu = App::new();
+    cpu.add_plugins((MinimalPlugins, AssetPlugin::default(), MeshPlugin, TransformPlugin))
+        .add_plugins(EfgPlugins::default().with_settings(EfgSettings { backend: Backend::Cpu, ..settings }))
+        .insert_resource(TimeUpdateStrategy::ManualDuration(STEP))
+        .insert_resource(Time::<Fixed>::from_duration(STEP));
+    cpu.update();
+    let body = cpu.world_mut().spawn(beam()).id();
+    for _ in 0..31 {
+        cpu.update();
+    }
+    let xc = cpu.world().get::<EfgBodyState>(body).expect("built").surface_positions().to_vec();
+    assert_eq!(xg.len(), xc.len());
+    let diff = xg.iter().zip(&xc).map(|(a, b)| Vec3::from(*a).distance(Vec3::from(*b))).fold(0.0f32, f32::max);
+    let sag = xc.iter().map(|p| -p[1] - 0.02).fold(0.0f32, f32::max);
+    println!("GPU (Bevy's device) vs CPU after 30 steps: max difference {diff:.2e} m, tip sag {sag:.2e} m");
+    assert!(sag > 1e-4, "the beam should sag: {sag}");
+    assert!(diff < 0.01 * sag, "difference {diff} m");
+}
+
+fn scene(app: &mut App, with_body: bool) {
+    let w = app.world_mut();
+    w.spawn((Camera3d::default(), Transform::from_xyz(0.1, 0.15, 0.35).looking_at(Vec3::new(0.1, 0.0, 0.0), Vec3::Y), CaptureCamera));
+    w.spawn((DirectionalLight::default(), Transform::from_xyz(0.3, 1.0, 0.5).looking_at(Vec3::ZERO, Vec3::Y)));
+    if with_body {
+        let m = w.resource_mut::<Assets<StandardMaterial>>().add(StandardMaterial::from(Color::srgb(0.9, 0.4, 0.4)));
+        w.spawn((beam(), MeshMaterial3d(m)));
+    }
+}
+
+/// Invariant: a body rendered headless shows in the captured frame: the frame's luminance varies
+/// and more than 2% of its pixels differ from the background; the same scene without the body
+/// is blank by the same measure (so the measure can fail). The 2% is far below the ~10% of the
+/// frame the beam covers from this camera and far above what noise in an empty frame gives (0).
+#[test]
+fn a_body_rendered_headless_is_not_blank() {
+    if !adapter() {
+        return;
+    }
+    let settings = EfgSettings { backend: Backend::Cpu, ..default() };
+    let mut frames = Vec::new();
+    for with_body in [true, false] {
+        let mut app = render_app(settings.clone(), vec![12], if with_body { "efg_render_body" } else { "efg_render_empty" });
+        scene(&mut app, with_body);
+        for _ in 0..40 {
+            app.update();
+            if !app.world().resource::<CapturedFrames>().frames.is_empty() {
+                break;
+            }
+        }
+        let got = app.world().resource::<CapturedFrames>().frames.clone();
+        assert_eq!(got.len(), 1, "the frame should have been captured (with body: {with_body})");
+        println!(
+            "with body: {with_body}: mean {:.1}, stddev {:.1}, {:.2}% covered -> {:?}",
+            got[0].mean,
+            got[0].stddev,
+            got[0].covered * 100.0,
+            got[0].path
+        );
+        frames.push(got[0].clone());
+    }
+    assert!(!frames[0].is_blank() && frames[0].covered > 0.02, "{:?}", frames[0]);
+    assert!(frames[1].is_blank(), "{:?}", frames[1]);
+    assert!(frames[0].path.as_ref().is_some_and(|p| p.exists()));
+}
