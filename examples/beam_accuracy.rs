@@ -22,8 +22,8 @@
 mod common;
 
 use bevy::prelude::*;
-use bevy_efg::plugin::*;
 use bevy_efg::Material;
+use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use common::*;
 
@@ -110,7 +110,7 @@ fn measure_tip(mut bodies: Query<&mut EfgBodyState>, mut tip: ResMut<Tip>, frame
     tip.deflection = tip.rest_y - y;
     let reference = deflection(L);
     tip.error = tip.deflection / reference - 1.0;
-    if frame.0 % 30 == 0 {
+    if frame.0.is_multiple_of(30) {
         println!(
             "t = {:.1} s: tip deflection {:.5} m, beam theory {:.5} m, error {:+.2}% ({} cells)",
             frame.0 as f64 / 60.0,
@@ -143,10 +143,13 @@ fn draw_reference(mut gizmos: Gizmos) {
 #[cfg(feature = "ui")]
 fn tip_window(mut contexts: bevy_egui::EguiContexts, tip: Res<Tip>) -> Result {
     use bevy_egui::egui;
-    egui::Window::new("beam vs theory").anchor(egui::Align2::RIGHT_TOP, [-10.0, 10.0]).show(contexts.ctx_mut()?, |ui| {
-        ui.label(format!("tip deflection {:.5} m", tip.deflection));
-        ui.label(format!("beam theory    {:.5} m", deflection(L)));
-        ui.label(format!("error {:+.2}%", tip.error * 100.0));
-    });
+    egui::Window::new("beam vs theory").anchor(egui::Align2::RIGHT_TOP, [-10.0, 10.0]).show(
+        contexts.ctx_mut()?,
+        |ui| {
+            ui.label(format!("tip deflection {:.5} m", tip.deflection));
+            ui.label(format!("beam theory    {:.5} m", deflection(L)));
+            ui.label(format!("error {:+.2}%", tip.error * 100.0));
+        },
+    );
     Ok(())
 }

@@ -25,8 +25,8 @@ mod common;
 
 use bevy::math::DVec3;
 use bevy::prelude::*;
-use bevy_efg::plugin::*;
 use bevy_efg::Material;
+use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use common::*;
 
@@ -45,10 +45,8 @@ struct ScriptedBlade {
 fn main() -> AppExit {
     let args = ExampleArgs::parse(180);
     let mut settings = args.settings();
-    settings.solver = SolverSettings::default()
-        .max_iterations(20)
-        .elastic_model(ElasticModel::Corotational)
-        .exact_momentum(true);
+    settings.solver =
+        SolverSettings::default().max_iterations(20).elastic_model(ElasticModel::Corotational).exact_momentum(true);
     // the cut keeps it moving; a torus that fell asleep before the blade arrives would not cut
     settings.sleep.enabled = false;
     let cells = args.cells.unwrap_or(8_000);

@@ -19,8 +19,8 @@ mod common;
 use bevy::math::DVec3;
 use bevy::prelude::*;
 use bevy::window::PrimaryWindow;
-use bevy_efg::plugin::*;
 use bevy_efg::Material;
+use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use bevy_rapier3d::prelude::*;
 use common::*;
@@ -38,23 +38,31 @@ struct Scalpel;
 #[derive(Component)]
 struct Forceps;
 
+type ScalpelQ<'a> = (&'a mut CuttingTool, &'a mut Transform);
+type ForcepsQ<'a> = (&'a mut Grasper, &'a mut Transform);
+
 /// Which tool the mouse drives, and whether the script runs.
 #[derive(Resource)]
 struct Control {
     active: usize,
     script: bool,
     step: u32,
+    /// Where the forceps close: just under the tissue's surface above the tumour, found when the
+    /// approach starts (the organ has sagged by then).
+    grasp_at: Option<Vec3>,
 }
 
 fn main() -> AppExit {
     let args = ExampleArgs::parse(320);
     let mut settings = args.settings();
     settings.sleep.enabled = false;
+    // the lifted piece turns: corotational elasticity keeps it from ballooning
+    settings.solver = settings.solver.elastic_model(ElasticModel::Corotational);
     let cells = args.cells.unwrap_or(6_000);
     let mut app = example_app("bevy_efg: tumour resection", "tumor_resection", &args, vec![60, 150, 300]);
     app.add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .add_plugins(EfgPlugins::default().with_settings(settings))
-        .insert_resource(Control { active: 0, script: args.headless, step: 0 })
+        .insert_resource(Control { active: 0, script: args.headless, step: 0, grasp_at: None })
         .add_systems(
             Startup,
             move |mut commands: Commands,
@@ -103,7 +111,10 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     let organ = SoftBody::from_mesh(meshes.add(mesh))
         .with_material(tissue_material)
         .with_cells(cells)
-        .with_region(Region::Sphere { center: TUMOR_CENTER, radius: TUMOR_RADIUS }, tissue_material.youngs_modulus * 10.0)
+        .with_region(
+            Region::Sphere { center: TUMOR_CENTER, radius: TUMOR_RADIUS },
+            tissue_material.youngs_modulus * 10.0,
+        )
         .with_friction(0.6);
     commands.spawn((
         organ,
@@ -115,9 +126,8 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("a valid blade");
     let mut scalpel = CuttingTool::new(blade);
     scalpel.enabled = false;
-    commands
-        .spawn((scalpel, Scalpel, Transform::from_xyz(0.06, 0.22, 0.0), Visibility::default()))
-        .with_children(|c| {
+    commands.spawn((scalpel, Scalpel, Transform::from_xyz(0.07, 0.22, 0.0), Visibility::default())).with_children(
+        |c| {
             c.spawn((
                 Mesh3d(meshes.add(Cuboid::new(0.003, 0.05, 0.3))),
                 MeshMaterial3d(materials.add(StandardMaterial {
@@ -128,7 +138,8 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
                 })),
                 Transform::from_xyz(0.0, 0.025, 0.0),
             ));
-        });
+        },
+    );
 
     // the forceps: nodes within 2 cm follow them while closed
     commands
@@ -151,15 +162,28 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
         });
 }
 
-/// The scripted resection, one fixed step at a time: settle, cut the end off at x = 6 cm,
+/// The scripted resection, one fixed step at a time: settle, cut the end off at x = 7 cm,
 /// retract, grasp the tumour, lift it away.
 fn script(
     mut control: ResMut<Control>,
-    mut scalpel: Query<(&mut CuttingTool, &mut Transform), (With<Scalpel>, Without<Forceps>)>,
-    mut forceps: Query<(&mut Grasper, &mut Transform), (With<Forceps>, Without<Scalpel>)>,
+    mut scalpel: Query<ScalpelQ, (With<Scalpel>, Without<Forceps>)>,
+    mut forceps: Query<ForcepsQ, (With<Forceps>, Without<Scalpel>)>,
+    organ: Query<&EfgBodyState>,
 ) {
     if !control.script {
         return;
+    }
+    if control.step == 150 || control.grasp_at.is_none() {
+        // the highest surface point within 1.5 cm (horizontally) of the tumour's axis, now
+        let top = organ
+            .iter()
+            .flat_map(|b| b.surface_positions().iter().map(|p| Vec3::from(*p)))
+            .filter(|p| Vec2::new(p.x - TUMOR_CENTER.x, p.z - TUMOR_CENTER.z).length() < 0.015)
+            .map(|p| p.y)
+            .fold(f32::NEG_INFINITY, f32::max);
+        if top.is_finite() {
+            control.grasp_at = Some(Vec3::new(TUMOR_CENTER.x, top - 0.006, TUMOR_CENTER.z));
+        }
     }
     control.step += 1;
     let k = control.step as f32;
@@ -168,16 +192,16 @@ fn script(
         tool.enabled = (60.0..=150.0).contains(&k);
         let down = ramp(60.0, 150.0);
         let up = ramp(155.0, 180.0);
-        t.translation = Vec3::new(0.06, 0.22 - 0.235 * down + 0.235 * up, 0.0);
+        t.translation = Vec3::new(0.07, 0.22 - 0.235 * down + 0.235 * up, 0.0);
     }
     if let Ok((mut g, mut t)) = forceps.single_mut() {
         let approach = ramp(150.0, 185.0);
-        let top = TUMOR_CENTER + Vec3::Y * 0.02;
+        let top = control.grasp_at.unwrap_or(TUMOR_CENTER + Vec3::Y * 0.02);
         let start = Vec3::new(0.2, 0.25, 0.1);
         let mut p = start.lerp(top, approach);
         g.closed = k >= 190.0;
         let lift = ramp(195.0, 280.0);
-        p += Vec3::new(0.12, 0.16, 0.0) * lift;
+        p += Vec3::new(0.08, 0.1, 0.0) * lift;
         t.translation = p;
     }
 }
@@ -190,8 +214,8 @@ fn drive_tools(
     mut control: ResMut<Control>,
     windows: Query<&Window, With<PrimaryWindow>>,
     cameras: Query<(&Camera, &GlobalTransform)>,
-    mut scalpel: Query<(&mut CuttingTool, &mut Transform), (With<Scalpel>, Without<Forceps>)>,
-    mut forceps: Query<(&mut Grasper, &mut Transform), (With<Forceps>, Without<Scalpel>)>,
+    mut scalpel: Query<ScalpelQ, (With<Scalpel>, Without<Forceps>)>,
+    mut forceps: Query<ForcepsQ, (With<Forceps>, Without<Scalpel>)>,
 ) {
     if keys.just_pressed(KeyCode::KeyP) {
         control.script = true;
@@ -207,7 +231,8 @@ fn drive_tools(
         return;
     }
     let (Ok(window), Ok((camera, cam_t))) = (windows.single(), cameras.single()) else { return };
-    let dy = (keys.pressed(KeyCode::KeyW) as i32 - keys.pressed(KeyCode::KeyS) as i32) as f32 * 0.15 * time.delta_secs();
+    let dy =
+        (keys.pressed(KeyCode::KeyW) as i32 - keys.pressed(KeyCode::KeyS) as i32) as f32 * 0.15 * time.delta_secs();
     let held = buttons.pressed(MouseButton::Left);
     let moved = |t: &mut Transform| {
         t.translation.y = (t.translation.y + dy).clamp(-0.02, 0.4);

@@ -10,8 +10,8 @@ use bevy::mesh::{Indices, MeshPlugin, VertexAttributeValues};
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 use bevy::transform::TransformPlugin;
-use bevy_efg::plugin::*;
 use bevy_efg::Material;
+use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use bevy_rapier3d::prelude::*;
 

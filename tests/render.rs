@@ -106,7 +106,11 @@ fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
 
 fn scene(app: &mut App, with_body: bool) {
     let w = app.world_mut();
-    w.spawn((Camera3d::default(), Transform::from_xyz(0.1, 0.15, 0.35).looking_at(Vec3::new(0.1, 0.0, 0.0), Vec3::Y), CaptureCamera));
+    w.spawn((
+        Camera3d::default(),
+        Transform::from_xyz(0.1, 0.15, 0.35).looking_at(Vec3::new(0.1, 0.0, 0.0), Vec3::Y),
+        CaptureCamera,
+    ));
     w.spawn((DirectionalLight::default(), Transform::from_xyz(0.3, 1.0, 0.5).looking_at(Vec3::ZERO, Vec3::Y)));
     if with_body {
         let m = w.resource_mut::<Assets<StandardMaterial>>().add(StandardMaterial::from(Color::srgb(0.9, 0.4, 0.4)));
@@ -126,7 +130,8 @@ fn a_body_rendered_headless_is_not_blank() {
     let settings = EfgSettings { backend: Backend::Cpu, ..default() };
     let mut frames = Vec::new();
     for with_body in [true, false] {
-        let mut app = render_app(settings.clone(), vec![12], if with_body { "efg_render_body" } else { "efg_render_empty" });
+        let mut app =
+            render_app(settings.clone(), vec![12], if with_body { "efg_render_body" } else { "efg_render_empty" });
         scene(&mut app, with_body);
         for _ in 0..40 {
             app.update();

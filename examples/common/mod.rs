@@ -230,7 +230,7 @@ fn report(
     }
     let wb: f64 = bodies.iter().map(|b| b.stats().writeback_ms).sum();
     summary.writeback_ms += wb;
-    if frame.0 % 30 == 0 && frame.0 > 0 {
+    if frame.0.is_multiple_of(30) && frame.0 > 0 {
         let pieces: usize = bodies.iter().map(|b| b.stats().pieces).sum();
         println!(
             "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms, {} B up; {} bodies, {} piece(s)",
@@ -288,7 +288,8 @@ fn finish_headless(
             gpu.note
         );
     }
-    let blank: Vec<u32> = captured.frames.iter().filter(|f| f.is_blank() || f.path.is_none()).map(|f| f.frame).collect();
+    let blank: Vec<u32> =
+        captured.frames.iter().filter(|f| f.is_blank() || f.path.is_none()).map(|f| f.frame).collect();
     for f in &captured.frames {
         println!(
             "frame {} -> {}: luminance mean {:.1}, stddev {:.1}, {:.1}% of pixels differ from the background",

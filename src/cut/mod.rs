@@ -179,7 +179,8 @@ pub fn sweep(blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings) -> V
 fn refine(points: &[DVec3], from: &Pose, to: &Pose, settings: &CutSettings, max_edge: f64) -> (Vec<DVec3>, usize) {
     let angle = from.rotation.angle_between(to.rotation);
     let travel = points.iter().map(|p| from.apply(*p).distance(to.apply(*p))).fold(0.0, f64::max);
-    let steps = ((angle / settings.max_angle_step).ceil() as usize).max((travel / max_edge).ceil() as usize).clamp(1, 256);
+    let steps =
+        ((angle / settings.max_angle_step).ceil() as usize).max((travel / max_edge).ceil() as usize).clamp(1, 256);
     let mut out = Vec::new();
     for w in points.windows(2) {
         let m = ((w[0].distance(w[1]) / max_edge).ceil() as usize).clamp(1, 1024);
@@ -215,7 +216,6 @@ impl RestEdge {
         self.points.clear();
     }
 }
-
 
 /// Segment `a`-`b` against triangle `t`: crosses strictly inside the segment (a node lying on the
 /// cut stays visible from both sides), edges of the triangle included.
@@ -276,11 +276,7 @@ impl<T: Real> EfgModel<T> {
         edge: &mut RestEdge,
     ) -> Result<CutReport> {
         if u.len() != self.node_count() {
-            return Err(EfgError::InvalidSetting(format!(
-                "{} displacements for {} nodes",
-                u.len(),
-                self.node_count()
-            )));
+            return Err(EfgError::InvalidSetting(format!("{} displacements for {} nodes", u.len(), self.node_count())));
         }
         self.cut_mapped(blade, from, to, settings, Some((u, edge)))
     }
@@ -299,7 +295,8 @@ impl<T: Real> EfgModel<T> {
         edge: &mut RestEdge,
     ) -> Vec<[DVec3; 3]> {
         let (points, steps) = refine(&blade.points, from, to, settings, self.grid.cell_size);
-        let map = |pose: &Pose| -> Vec<DVec3> { points.iter().map(|p| self.rest_position(u, pose.apply(*p))).collect() };
+        let map =
+            |pose: &Pose| -> Vec<DVec3> { points.iter().map(|p| self.rest_position(u, pose.apply(*p))).collect() };
         let mut prev = if edge.points.len() == points.len() && edge.points.iter().all(|p| p.is_finite()) {
             std::mem::take(&mut edge.points)
         } else {

@@ -46,8 +46,14 @@ pub(crate) trait Simulation: Send {
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo>;
     /// Cuts the body where it is now (world poses, deformed shape) and re-maps the surface
     /// vertices the cut touched.
-    fn cut(&mut self, blade: &Blade, from: &Pose, to: &Pose, settings: &CutSettings, edge: &mut RestEdge)
-    -> Result<CutReport>;
+    fn cut(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        edge: &mut RestEdge,
+    ) -> Result<CutReport>;
     /// Bytes a batched and a full upload of the changed rows (model and surface) move.
     fn upload_bytes(&self) -> UploadBytes;
     /// Surface vertex positions (surface numbering), world frame.
@@ -405,9 +411,7 @@ impl Simulation for GpuSim {
     }
     fn node_positions(&self, out: &mut Vec<[f32; 3]>) {
         out.clear();
-        out.extend(
-            self.model.node_positions().iter().zip(&self.u).map(|(x, u)| std::array::from_fn(|a| x[a] + u[a])),
-        );
+        out.extend(self.model.node_positions().iter().zip(&self.u).map(|(x, u)| std::array::from_fn(|a| x[a] + u[a])));
     }
     fn point_positions(&self) -> Vec<[f32; 3]> {
         self.model.point_positions().to_vec()

@@ -72,6 +72,7 @@ fn contact(
     mut impulses: Query<&mut ExternalImpulse>,
     mut forces: Query<&mut ContactForce>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
+    mut frame: ResMut<EfgFrameStats>,
 ) {
     let dt = time.delta_secs().min(settings.max_dt) as f64;
     if settings.paused || dt <= 0.0 {
@@ -195,6 +196,7 @@ fn contact(
         b.moved = true;
         b.stats.contact_ms = t0.elapsed().as_secs_f64() * 1e3;
     }
+    frame.contact_ms = bodies.iter().map(|(_, b)| b.stats.contact_ms).sum();
     // the reaction: on the colliders (the force report) and on dynamic rigid bodies (impulse)
     for (i, (entity, _, t, _, rb, _, mp)) in list.iter().enumerate() {
         let (j, torque_j, count) = momentum[i];

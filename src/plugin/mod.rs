@@ -51,10 +51,10 @@ mod backend;
 mod contact;
 #[cfg(feature = "render")]
 mod render;
-#[cfg(feature = "ui")]
-mod ui;
 mod spawn;
 mod systems;
+#[cfg(feature = "ui")]
+mod ui;
 
 use std::sync::Arc;
 
@@ -268,7 +268,9 @@ impl Plugin for EfgCorePlugin {
         let gpu = match self.settings.backend {
             Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into() },
             // the renderer's device arrives in `finish`
-            Backend::Auto | Backend::Gpu if renders => EfgGpu { context: None, note: "waiting for the renderer".into() },
+            Backend::Auto | Backend::Gpu if renders => {
+                EfgGpu { context: None, note: "waiting for the renderer".into() }
+            }
             Backend::Auto | Backend::Gpu => headless_gpu(),
         };
         app.insert_resource(self.settings.clone())
@@ -298,10 +300,9 @@ impl Plugin for EfgCorePlugin {
             return;
         }
         #[cfg(feature = "render")]
-        let adopted = render::adopt_render_device(app);
+        let gpu = render::adopt_render_device(app).unwrap_or_else(headless_gpu);
         #[cfg(not(feature = "render"))]
-        let adopted = None;
-        let gpu = adopted.unwrap_or_else(headless_gpu);
+        let gpu = headless_gpu();
         app.insert_resource(gpu);
     }
 }
@@ -525,7 +526,8 @@ pub struct BodyStats {
     pub contact_ms: f64,
     /// Writeback in the last frame (ms).
     pub writeback_ms: f64,
-    /// Bytes a batched upload of the last cut moved, and what a full upload would have.
+    /// Bytes a batched upload of the last cut that changed rows moved, and what a full upload
+    /// would have.
     pub upload_batched: usize,
     /// See `upload_batched`.
     pub upload_full: usize,

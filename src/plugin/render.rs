@@ -29,11 +29,9 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
         return None;
     }
     let w = app.world();
-    let (Some(device), Some(queue), Some(info)) = (
-        w.get_resource::<RenderDevice>(),
-        w.get_resource::<RenderQueue>(),
-        w.get_resource::<RenderAdapterInfo>(),
-    ) else {
+    let (Some(device), Some(queue), Some(info)) =
+        (w.get_resource::<RenderDevice>(), w.get_resource::<RenderQueue>(), w.get_resource::<RenderAdapterInfo>())
+    else {
         return None;
     };
     let info: wgpu::AdapterInfo = (*info.0).clone();
@@ -58,10 +56,12 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
 /// added goes stale: they are drawn without frustum culling. A fragment draws with its body's
 /// [`StandardMaterial`] (a scene with another material type copies it in its own system on
 /// [`super::FragmentSeparated`]).
+type NewFragments<'a> = (Entity, &'a EfgFragment, Has<MeshMaterial3d<StandardMaterial>>);
+
 pub(crate) fn prepare_drawables(
     mut commands: Commands,
     bodies: Query<Entity, (Added<EfgBodyState>, Without<NoFrustumCulling>)>,
-    fragments: Query<(Entity, &EfgFragment, Has<MeshMaterial3d<StandardMaterial>>), Added<EfgFragment>>,
+    fragments: Query<NewFragments, Added<EfgFragment>>,
     materials: Query<&MeshMaterial3d<StandardMaterial>>,
 ) {
     for e in &bodies {
@@ -147,12 +147,8 @@ pub struct CapturedFrames {
 }
 
 fn setup_capture_target(mut commands: Commands, capture: Res<FrameCapture>, mut images: ResMut<Assets<Image>>) {
-    let img = Image::new_target_texture(
-        capture.size.x.max(1),
-        capture.size.y.max(1),
-        TextureFormat::Rgba8UnormSrgb,
-        None,
-    );
+    let img =
+        Image::new_target_texture(capture.size.x.max(1), capture.size.y.max(1), TextureFormat::Rgba8UnormSrgb, None);
     commands.insert_resource(CaptureTarget(images.add(img)));
     if let Err(e) = std::fs::create_dir_all(&capture.dir) {
         error!("EFG capture: cannot create {}: {e}", capture.dir.display());

@@ -144,8 +144,11 @@ pub(crate) fn cut_bodies(
                     b.stats.cut_ms += ms;
                     if r.triangles_added > 0 {
                         let up = b.sim.get().upload_bytes();
-                        b.stats.upload_batched = up.batched;
-                        b.stats.upload_full = up.full;
+                        if up.batched > 0 {
+                            // the last cut that changed rows (a sweep past the tissue changes none)
+                            b.stats.upload_batched = up.batched;
+                            b.stats.upload_full = up.full;
+                        }
                         b.wake = true;
                         // the surface is split anew with every cut triangle: its mesh follows
                         b.topology_changed = true;

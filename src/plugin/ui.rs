@@ -108,130 +108,126 @@ fn panel(
     }
     let ctx = contexts.ctx_mut()?;
     egui::Window::new("bevy_efg").default_pos([10.0, 10.0]).default_width(340.0).vscroll(true).show(ctx, |ui| {
-        {
-            ui.heading("bevy_efg");
-            ui.label(format!("GPU: {}", gpu.note));
-            ui.separator();
+        ui.heading("bevy_efg");
+        ui.label(format!("GPU: {}", gpu.note));
+        ui.separator();
 
-            egui::CollapsingHeader::new("Bodies").default_open(true).show(ui, |ui| {
-                for (e, body, mut state) in &mut bodies {
-                    let st = *state.stats();
+        egui::CollapsingHeader::new("Bodies").default_open(true).show(ui, |ui| {
+            for (e, body, mut state) in &mut bodies {
+                let st = *state.stats();
+                ui.label(format!(
+                    "{e}: {:?}, {} cells, {} nodes, {} vertices, {} piece(s){}",
+                    st.backend.unwrap_or(super::BackendKind::CpuF32),
+                    st.cells,
+                    st.nodes,
+                    st.vertices,
+                    st.pieces,
+                    if st.sleeping { ", asleep" } else { "" }
+                ));
+                let e0 = body.material.youngs_modulus;
+                let mut kpa = e0 * state.stiffness_scale() / 1e3;
+                let changed = ui
+                    .add(
+                        egui::Slider::new(&mut kpa, e0 * 1e-5..=e0 * 0.1)
+                            .logarithmic(true)
+                            .text("Young's modulus (kPa)"),
+                    )
+                    .changed();
+                if changed && let Err(err) = state.set_stiffness_scale(kpa * 1e3 / e0) {
+                    error!("EFG body {e}: {err}");
+                }
+                ui.label(format!(
+                    "Poisson ratio {:.3}, density {:.0} kg/m^3 (fixed at spawn)",
+                    body.material.poisson_ratio, body.material.density
+                ));
+                ui.label(format!(
+                    "last step: {} CG iterations, residual {:.1e}, {:.2} ms",
+                    st.step.iterations, st.step.relative_residual, st.step.ms
+                ));
+                if st.upload_full > 0 {
                     ui.label(format!(
-                        "{e}: {:?}, {} cells, {} nodes, {} vertices, {} piece(s){}",
-                        st.backend.unwrap_or(super::BackendKind::CpuF32),
-                        st.cells,
-                        st.nodes,
-                        st.vertices,
-                        st.pieces,
-                        if st.sleeping { ", asleep" } else { "" }
-                    ));
-                    let e0 = body.material.youngs_modulus;
-                    let mut kpa = e0 * state.stiffness_scale() / 1e3;
-                    let changed = ui
-                        .add(
-                            egui::Slider::new(&mut kpa, e0 * 1e-5..=e0 * 0.1)
-                                .logarithmic(true)
-                                .text("Young's modulus (kPa)"),
-                        )
-                        .changed();
-                    if changed && let Err(err) = state.set_stiffness_scale(kpa * 1e3 / e0) {
-                        error!("EFG body {e}: {err}");
-                    }
-                    ui.label(format!(
-                        "Poisson ratio {:.3}, density {:.0} kg/m^3 (fixed at spawn)",
-                        body.material.poisson_ratio, body.material.density
-                    ));
-                    ui.label(format!(
-                        "last step: {} CG iterations, residual {:.1e}, {:.2} ms",
-                        st.step.iterations, st.step.relative_residual, st.step.ms
-                    ));
-                    if st.upload_full > 0 {
-                        ui.label(format!(
-                            "last cut uploaded {} B batched ({} B full, {:.1}% saved)",
-                            st.upload_batched,
-                            st.upload_full,
-                            100.0 * (1.0 - st.upload_batched as f64 / st.upload_full as f64)
-                        ));
-                    }
-                    ui.separator();
-                }
-            });
-
-            ui.collapsing("Solver", |ui| {
-                let mut s = settings.solver;
-                ui.add(egui::Slider::new(&mut s.max_iterations, 1..=200).text("max CG iterations"));
-                ui.add(
-                    egui::Slider::new(&mut s.relative_tolerance, 1e-8..=1e-1).logarithmic(true).text("tolerance"),
-                );
-                let mut corot = s.elastic_model == ElasticModel::Corotational;
-                ui.checkbox(&mut corot, "corotational (large rotations)");
-                s.elastic_model = if corot { ElasticModel::Corotational } else { ElasticModel::Linear };
-                ui.checkbox(&mut s.exact_momentum, "exact momentum per piece (CPU)");
-                if s != settings.solver {
-                    settings.solver = s;
-                }
-                let mut paused = settings.paused;
-                if ui.checkbox(&mut paused, "paused").changed() {
-                    settings.paused = paused;
-                }
-                let mut g = settings.gravity.y;
-                if ui.add(egui::Slider::new(&mut g, -20.0..=0.0).text("gravity y (m/s^2)")).changed() {
-                    settings.gravity.y = g;
-                }
-                let mut sleep = settings.sleep.enabled;
-                if ui.checkbox(&mut sleep, "bodies at rest sleep").changed() {
-                    settings.sleep.enabled = sleep;
-                }
-                ui.label("New bodies:");
-                let (mut backend, mut precision) = (settings.backend, settings.precision);
-                egui::ComboBox::from_label("backend").selected_text(format!("{backend:?}")).show_ui(ui, |ui| {
-                    for b in [Backend::Auto, Backend::Cpu, Backend::Gpu] {
-                        ui.selectable_value(&mut backend, b, format!("{b:?}"));
-                    }
-                });
-                egui::ComboBox::from_label("CPU precision").selected_text(format!("{precision:?}")).show_ui(ui, |ui| {
-                    for p in [Precision::F32, Precision::F64] {
-                        ui.selectable_value(&mut precision, p, format!("{p:?}"));
-                    }
-                });
-                if backend != settings.backend || precision != settings.precision {
-                    settings.backend = backend;
-                    settings.precision = precision;
-                }
-            });
-
-            egui::CollapsingHeader::new("Timings").default_open(true).show(ui, |ui| {
-                if let Some(last) = history.samples.back() {
-                    ui.label(format!(
-                        "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms; {} B uploaded",
-                        last.step_ms, last.cut_ms, last.contact_ms, last.writeback_ms, last.uploaded as u64
+                        "last cut uploaded {} B batched ({} B full, {:.1}% saved)",
+                        st.upload_batched,
+                        st.upload_full,
+                        100.0 * (1.0 - st.upload_batched as f64 / st.upload_full as f64)
                     ));
                 }
-                Plot::new("efg_ms").height(140.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
-                    p.line(Line::new("step ms", series(&history, |s| s.step_ms)));
-                    p.line(Line::new("cut ms", series(&history, |s| s.cut_ms)));
-                    p.line(Line::new("contact ms", series(&history, |s| s.contact_ms)));
-                    p.line(Line::new("writeback ms", series(&history, |s| s.writeback_ms)));
-                });
-                Plot::new("efg_it").height(100.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
-                    p.line(Line::new("CG iterations", series(&history, |s| s.iterations)));
-                });
-                Plot::new("efg_bytes").height(80.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
-                    p.line(Line::new("bytes uploaded", series(&history, |s| s.uploaded)));
-                });
-            });
+                ui.separator();
+            }
+        });
 
-            ui.collapsing("Debug views", |ui| {
-                let mut v = view.clone();
-                ui.checkbox(&mut v.nodes, "nodes");
-                ui.checkbox(&mut v.cells, "integration points (rest)");
-                ui.checkbox(&mut v.cut_surface, "cut surface (rest)");
-                ui.checkbox(&mut v.tools, "tools");
-                if v != *view {
-                    *view = v;
+        ui.collapsing("Solver", |ui| {
+            let mut s = settings.solver;
+            ui.add(egui::Slider::new(&mut s.max_iterations, 1..=200).text("max CG iterations"));
+            ui.add(egui::Slider::new(&mut s.relative_tolerance, 1e-8..=1e-1).logarithmic(true).text("tolerance"));
+            let mut corot = s.elastic_model == ElasticModel::Corotational;
+            ui.checkbox(&mut corot, "corotational (large rotations)");
+            s.elastic_model = if corot { ElasticModel::Corotational } else { ElasticModel::Linear };
+            ui.checkbox(&mut s.exact_momentum, "exact momentum per piece (CPU)");
+            if s != settings.solver {
+                settings.solver = s;
+            }
+            let mut paused = settings.paused;
+            if ui.checkbox(&mut paused, "paused").changed() {
+                settings.paused = paused;
+            }
+            let mut g = settings.gravity.y;
+            if ui.add(egui::Slider::new(&mut g, -20.0..=0.0).text("gravity y (m/s^2)")).changed() {
+                settings.gravity.y = g;
+            }
+            let mut sleep = settings.sleep.enabled;
+            if ui.checkbox(&mut sleep, "bodies at rest sleep").changed() {
+                settings.sleep.enabled = sleep;
+            }
+            ui.label("New bodies:");
+            let (mut backend, mut precision) = (settings.backend, settings.precision);
+            egui::ComboBox::from_label("backend").selected_text(format!("{backend:?}")).show_ui(ui, |ui| {
+                for b in [Backend::Auto, Backend::Cpu, Backend::Gpu] {
+                    ui.selectable_value(&mut backend, b, format!("{b:?}"));
                 }
             });
-        }
+            egui::ComboBox::from_label("CPU precision").selected_text(format!("{precision:?}")).show_ui(ui, |ui| {
+                for p in [Precision::F32, Precision::F64] {
+                    ui.selectable_value(&mut precision, p, format!("{p:?}"));
+                }
+            });
+            if backend != settings.backend || precision != settings.precision {
+                settings.backend = backend;
+                settings.precision = precision;
+            }
+        });
+
+        egui::CollapsingHeader::new("Timings").default_open(true).show(ui, |ui| {
+            if let Some(last) = history.samples.back() {
+                ui.label(format!(
+                    "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms; {} B uploaded",
+                    last.step_ms, last.cut_ms, last.contact_ms, last.writeback_ms, last.uploaded as u64
+                ));
+            }
+            Plot::new("efg_ms").height(140.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
+                p.line(Line::new("step ms", series(&history, |s| s.step_ms)));
+                p.line(Line::new("cut ms", series(&history, |s| s.cut_ms)));
+                p.line(Line::new("contact ms", series(&history, |s| s.contact_ms)));
+                p.line(Line::new("writeback ms", series(&history, |s| s.writeback_ms)));
+            });
+            Plot::new("efg_it").height(100.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
+                p.line(Line::new("CG iterations", series(&history, |s| s.iterations)));
+            });
+            Plot::new("efg_bytes").height(80.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
+                p.line(Line::new("bytes uploaded", series(&history, |s| s.uploaded)));
+            });
+        });
+
+        ui.collapsing("Debug views", |ui| {
+            let mut v = view.clone();
+            ui.checkbox(&mut v.nodes, "nodes");
+            ui.checkbox(&mut v.cells, "integration points (rest)");
+            ui.checkbox(&mut v.cut_surface, "cut surface (rest)");
+            ui.checkbox(&mut v.tools, "tools");
+            if v != *view {
+                *view = v;
+            }
+        });
     });
     Ok(())
 }
