@@ -1,6 +1,6 @@
 //! The paper's test case in a Bevy scene: a soft torus resting on its lowest nodes sags under
-//! gravity while a blade on a predetermined trajectory cuts down through its tube (frames
-//! 30-120); the cut opens, the render surface splits along the cut and is capped.
+//! gravity while a blade on a predetermined trajectory cuts down across its tube (frames
+//! 30-120), severing it; the render surface splits along the cut and is capped.
 //!
 //! With a display it opens a window with the panel (material and solver live, timings, CG
 //! iterations, bytes uploaded, debug views; right mouse button orbits, wheel zooms, space
@@ -30,8 +30,9 @@ use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use common::*;
 
-/// The blade's pose at fixed step `k`: 0.3 m along z, moving down through the tube at x = 0.3 m
-/// during steps 30-120 (the trajectory of `torus_cut_core`).
+/// The blade's height at fixed step `k`: 0.3 m long, across the tube at x = 0.3 m, moving down
+/// through it during steps 30-120 (the timing of `torus_cut_core`, whose blade runs along the
+/// tube instead).
 fn blade_height(k: u32) -> f32 {
     let s = (k.clamp(30, 120) - 30) as f32 / 90.0;
     0.12 - 0.26 * s
@@ -65,7 +66,7 @@ fn main() -> AppExit {
 }
 
 fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Assets<StandardMaterial>, cells: usize) {
-    let orbit = Orbit { target: Vec3::new(0.12, -0.02, 0.0), radius: 0.8, yaw: 1.05, pitch: 0.6 };
+    let orbit = Orbit { target: Vec3::new(0.25, -0.02, 0.0), radius: 0.6, yaw: 0.75, pitch: 0.45 };
     spawn_stage(commands, meshes, materials, orbit, -0.1);
     let mut torus = SoftBody::from_shape(Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 })
         .with_material(Material::soft_tissue())
@@ -74,7 +75,8 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     torus.surface_segments = 160;
     commands.spawn((torus, tissue(materials, Color::srgb(0.86, 0.47, 0.45)), Transform::IDENTITY));
 
-    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("a valid blade");
+    // across the tube at z = 0 (x from 0.15 to 0.45 m): the stroke severs it
+    let blade = Blade::straight(DVec3::new(-0.15, 0.0, 0.0), DVec3::new(0.15, 0.0, 0.0)).expect("a valid blade");
     commands
         .spawn((
             CuttingTool::new(blade),
@@ -83,16 +85,16 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
             Visibility::default(),
         ))
         .with_children(|c| {
-            // the blade's body above its cutting edge (the edge is the entity's z axis)
+            // the blade's body above its cutting edge (the edge is the entity's x axis)
             c.spawn((
-                Mesh3d(meshes.add(Cuboid::new(0.004, 0.06, 0.3))),
+                Mesh3d(meshes.add(Cuboid::new(0.3, 0.25, 0.004))),
                 MeshMaterial3d(materials.add(StandardMaterial {
                     base_color: Color::srgb(0.8, 0.82, 0.86),
                     metallic: 0.9,
                     perceptual_roughness: 0.25,
                     ..default()
                 })),
-                Transform::from_xyz(0.0, 0.03, 0.0),
+                Transform::from_xyz(0.0, 0.125, 0.0),
             ));
         });
 }
