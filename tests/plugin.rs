@@ -552,3 +552,55 @@ fn a_sagging_body_is_cut_where_it_is_now() {
     assert!(!cuts.got.is_empty());
     assert_eq!(s.stats().pieces, 2, "the end should come off");
 }
+
+/// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size
+/// `h` (the functional `Resolution::AccuracyTarget` measures).
+fn beam_compliance(h: f64) -> f64 {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
+    let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).unwrap();
+    m.fix_nodes_where(|p| p[0] < 1e-6);
+    let mut b = EfgBody::new(m, SolverSettings::default()).unwrap();
+    b.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    assert!(b.solve_static(20_000, 1e-10).unwrap().converged);
+    b.model().masses().iter().zip(b.displacements()).map(|(m, u)| -9.81 * m * u[1]).sum()
+}
+
+/// Invariant: an accuracy target picks a resolution from the body's own convergence: a tighter
+/// target (0.5%) gives more cells, and the resolution picked for 2% really is within 2% (plus 0.5% for
+/// the extrapolated reference, from two finer solves at h = 25 and 17.7 mm, whose own error
+/// under the same h^2 model is below 0.1%). On rapier's clamped beam.
+#[test]
+fn accuracy_target_picks_a_resolution_that_meets_it() {
+    let mut app = app(Backend::Cpu);
+    let mut cells = Vec::new();
+    let mut sizes = Vec::new();
+    for target in [0.02, 0.005] {
+        let e = app
+            .world_mut()
+            .spawn(
+                SoftBody::from_shape(Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] })
+                    .with_material(Material::new(1.2e7, 0.0, 100.0))
+                    .fixed_in_box(Vec3::splat(-1.0), Vec3::new(1e-6, 1.0, 1.0))
+                    .with_accuracy_target(target),
+            )
+            .id();
+        app.update();
+        let s = state(&mut app, e);
+        cells.push(s.stats().cells);
+        sizes.push(s.cell_size());
+    }
+    let (a, b) = (beam_compliance(0.025), beam_compliance(0.025 / 2f64.sqrt()));
+    let reference = b - (a - b) / (0.025f64.powi(2) - 0.0125f64 * 0.025) * 0.0125 * 0.025;
+    let got = beam_compliance(sizes[0]);
+    let err = (got / reference - 1.0).abs();
+    println!(
+        "targets 2% / 0.5%: h = {:.1} / {:.1} mm, {} / {} cells; realised error at 2%: {:.2}% (reference {reference:.5e} J)",
+        sizes[0] * 1e3,
+        sizes[1] * 1e3,
+        cells[0],
+        cells[1],
+        err * 100.0
+    );
+    assert!(cells[1] > cells[0], "a tighter target should be finer: {cells:?}");
+    assert!(err < 0.025, "realised error {err}");
+}

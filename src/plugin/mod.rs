@@ -345,6 +345,15 @@ pub enum Resolution {
     /// The finest resolution whose step fits this many milliseconds, from a step timed on a
     /// coarse probe of the same body on the same backend (the step's cost is linear in cells).
     FrameBudgetMs(f64),
+    /// A resolution whose discretisation error is estimated to stay below this relative error
+    /// (e.g. 0.01), the coarsest by that estimate: measured on the body's static sag under gravity. Two coarse probes (about
+    /// 800 and 3,200 cells) are solved statically in f64; their compliance (the work of gravity,
+    /// `sum m g . u`) taken as `W* + C h^2` (the rate `tests/cantilever.rs` measures) gives `C`,
+    /// the limit `W*`, and the cell size where `|C| h^2 / |W*|` meets the target. The estimate
+    /// errs on the fine side: on rapier's clamped beam a 2% target picks 9,300 cells whose
+    /// realised error is 0.42% (`tests/plugin.rs`). The body must be held by fixed nodes (a free
+    /// body has no static sag).
+    AccuracyTarget(f64),
 }
 
 /// Nodes held fixed, world frame at spawn.
@@ -472,6 +481,13 @@ impl SoftBody {
     /// The finest resolution whose step fits `ms` (see [`Resolution::FrameBudgetMs`]).
     pub fn with_frame_budget_ms(mut self, ms: f64) -> Self {
         self.resolution = Resolution::FrameBudgetMs(ms);
+        self
+    }
+
+    /// A resolution whose static-sag error is estimated to stay below `relative_error` (see
+    /// [`Resolution::AccuracyTarget`]).
+    pub fn with_accuracy_target(mut self, relative_error: f64) -> Self {
+        self.resolution = Resolution::AccuracyTarget(relative_error);
         self
     }
 
