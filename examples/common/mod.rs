@@ -228,12 +228,12 @@ fn report(
         summary.iterations += stats.iterations;
         summary.uploaded += stats.uploaded_bytes;
     }
-    let wb: f64 = bodies.iter().map(|b| b.stats().writeback_ms).sum();
+    let wb: f64 = bodies.iter().map(|b| b.stats().writeback_ms + b.stats().surface_ms).sum();
     summary.writeback_ms += wb;
     if frame.0.is_multiple_of(30) && frame.0 > 0 {
         let pieces: usize = bodies.iter().map(|b| b.stats().pieces).sum();
         println!(
-            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms, {} B up; {} bodies, {} piece(s)",
+            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms, {} B up; {} bodies, {} piece(s)",
             frame.0,
             stats.step_ms,
             stats.iterations,
@@ -265,7 +265,7 @@ fn finish_headless(
     let s = &*summary;
     let n = s.steps.max(1) as f64;
     println!(
-        "{} frames, {} steps: mean step {:.2} ms (worst {:.2}), cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms per frame, {:.1} CG iterations; {} B uploaded",
+        "{} frames, {} steps: mean step {:.2} ms (worst {:.2}), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms per frame, {:.1} CG iterations; {} B uploaded",
         s.frames,
         s.steps,
         s.step_ms / n,

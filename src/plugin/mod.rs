@@ -540,7 +540,10 @@ pub struct BodyStats {
     pub cut_ms: f64,
     /// Contact in the last step (ms).
     pub contact_ms: f64,
-    /// Writeback in the last frame (ms).
+    /// Surface vertex positions from the nodes after the last step (ms; on the GPU backend from
+    /// the displacements the step read back).
+    pub surface_ms: f64,
+    /// Writeback in the last frame: normals and the mesh's attributes (ms).
     pub writeback_ms: f64,
     /// Bytes a batched upload of the last cut that changed rows moved, and what a full upload
     /// would have.

@@ -210,9 +210,11 @@ pub(crate) fn step_bodies(
             }
         }
         std::mem::swap(&mut b.previous, &mut b.positions);
+        let t_surface = Instant::now();
         if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
             error!("EFG body {e}: {err}");
         }
+        b.stats.surface_ms = t_surface.elapsed().as_secs_f64() * 1e3;
         b.moved = true;
         // sleep: the surface moved less than `speed * dt` everywhere for `steps` steps
         let limit = settings.sleep.speed as f64 * dt;

@@ -79,7 +79,7 @@ fn record_history(frame: Res<EfgFrameStats>, bodies: Query<&EfgBodyState>, mut h
         step_ms: frame.step_ms,
         cut_ms: frame.cut_ms,
         contact_ms: frame.contact_ms,
-        writeback_ms: bodies.iter().map(|b| b.stats().writeback_ms).sum(),
+        writeback_ms: bodies.iter().map(|b| b.stats().writeback_ms + b.stats().surface_ms).sum(),
         iterations: frame.iterations as f64,
         uploaded: frame.uploaded_bytes as f64,
     };
@@ -200,7 +200,7 @@ fn panel(
         egui::CollapsingHeader::new("Timings").default_open(true).show(ui, |ui| {
             if let Some(last) = history.samples.back() {
                 ui.label(format!(
-                    "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, writeback {:.2} ms; {} B uploaded",
+                    "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms; {} B uploaded",
                     last.step_ms, last.cut_ms, last.contact_ms, last.writeback_ms, last.uploaded as u64
                 ));
             }
@@ -208,7 +208,7 @@ fn panel(
                 p.line(Line::new("step ms", series(&history, |s| s.step_ms)));
                 p.line(Line::new("cut ms", series(&history, |s| s.cut_ms)));
                 p.line(Line::new("contact ms", series(&history, |s| s.contact_ms)));
-                p.line(Line::new("writeback ms", series(&history, |s| s.writeback_ms)));
+                p.line(Line::new("surface + writeback ms", series(&history, |s| s.writeback_ms)));
             });
             Plot::new("efg_it").height(100.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
                 p.line(Line::new("CG iterations", series(&history, |s| s.iterations)));
