@@ -17,6 +17,7 @@ use std::time::Instant;
 
 use bevy_efg::gpu::{GpuContext, GpuSolver};
 use bevy_efg::prelude::*;
+use bevy_efg::{cell_size_for_accuracy, static_compliance};
 use glam::{DQuat, DVec3};
 use plotters::prelude::*;
 
@@ -843,7 +844,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
 
     // 8. Resolution picked for a budget
-    writeln!(md, "## 8. Resolution picked for a frame budget\n")?;
+    writeln!(md, "## 8. Resolution picked for a frame budget or an accuracy target\n")?;
     let budgets: &[f64] = if quick { &[2.0, 8.0] } else { &[2.0, 4.0, 8.0, 16.0] };
     let mut bt = String::new();
     for &budget in budgets {
@@ -861,6 +862,49 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     writeln!(
         md,
         "| budget (ms) | probe cells | probe step (ms) | cells chosen | measured step (ms) |\n|---:|---:|---:|---:|---:|\n{bt}"
+    )?;
+    // 8b. Resolution picked for an accuracy target
+    writeln!(md, "### Resolution picked for an accuracy target\n")?;
+    let beam_model = |h: f64| -> Result<EfgModel<f64>, EfgError> {
+        let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
+        let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h))?;
+        m.fix_nodes_where(|p| p[0] < 1e-9);
+        Ok(m)
+    };
+    let g = [0.0, -9.81, 0.0];
+    // the reference: Richardson extrapolation (h^2) of two fine static solves
+    let (ha, hb) = (0.025f64, 0.025 / 2f64.sqrt());
+    progress("8b reference");
+    let (wa, wb) = (static_compliance(beam_model(ha)?, g)?, static_compliance(beam_model(hb)?, g)?);
+    let w_ref = wb - (wa - wb) / (ha * ha - hb * hb) * hb * hb;
+    let targets: &[f64] = if quick { &[0.05, 0.02] } else { &[0.1, 0.05, 0.02, 0.01] };
+    let mut at = String::new();
+    for &target in targets {
+        progress(&format!("8b accuracy target {target}"));
+        let t = Instant::now();
+        let est = cell_size_for_accuracy(beam_model, 0.08, g, target)?;
+        let pick_ms = t.elapsed().as_secs_f64() * 1e3;
+        let model = beam_model(est.cell_size)?;
+        let cells = model.cell_count();
+        let realised = (static_compliance(model, g)? / w_ref - 1.0).abs();
+        writeln!(
+            at,
+            "| {:.1}% | {:.1} | {cells} | {:.2}% | {:.2}% | {pick_ms:.0} |",
+            target * 100.0,
+            est.cell_size * 1e3,
+            est.predicted_error(est.cell_size) * 100.0,
+            realised * 100.0
+        )?;
+    }
+    writeln!(
+        md,
+        "The plugin's `SoftBody::with_accuracy_target` (`cell_size_for_accuracy`) on rapier's clamped beam: two static probes (~800 and ~3,200 cells) fit `W(h) = W* + C h^2` to the compliance of the sag, the target gives `h`; then that resolution's realised compliance error against a Richardson reference from h = {:.1} and {:.1} mm ({w_ref:.5e} J):\n",
+        ha * 1e3,
+        hb * 1e3
+    )?;
+    writeln!(
+        md,
+        "| target | h chosen (mm) | cells | predicted error | realised error | time to pick (ms) |\n|---:|---:|---:|---:|---:|---:|\n{at}"
     )?;
     // 7. rapier side by side
     writeln!(md, "## 7. rapier 0.36 side by side\n")?;

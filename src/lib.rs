@@ -52,7 +52,10 @@ pub use error::{EfgError, Result};
 pub use math::Real;
 pub use model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
 pub use rows::PaddedRows;
-pub use solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
+pub use solver::{
+    AccuracyEstimate, EfgBody, ElasticModel, Energy, SolverSettings, StepStats, cell_size_for_accuracy,
+    static_compliance,
+};
 
 /// The types most users need.
 pub mod prelude {

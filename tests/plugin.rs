@@ -559,10 +559,7 @@ fn beam_compliance(h: f64) -> f64 {
     let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
     let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).unwrap();
     m.fix_nodes_where(|p| p[0] < 1e-6);
-    let mut b = EfgBody::new(m, SolverSettings::default()).unwrap();
-    b.set_gravity([0.0, -9.81, 0.0]).unwrap();
-    assert!(b.solve_static(20_000, 1e-10).unwrap().converged);
-    b.model().masses().iter().zip(b.displacements()).map(|(m, u)| -9.81 * m * u[1]).sum()
+    bevy_efg::static_compliance(m, [0.0, -9.81, 0.0]).unwrap()
 }
 
 /// Invariant: an accuracy target picks a resolution from the body's own convergence: a tighter

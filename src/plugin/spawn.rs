@@ -375,68 +375,27 @@ fn budget_cell_size(
     Ok((volume / target).cbrt() * 1.05)
 }
 
-/// The work of gravity on the body's static sag, `sum m g . u`, at cell size `h` (f64), and the
-/// cells it took.
-fn static_compliance(shape: &Shape, body: &SoftBody, settings: &EfgSettings, h: f64) -> Result<(f64, usize)> {
-    let model = build_model::<f64>(shape, body, h)?;
-    if !(0..model.node_count()).any(|i| model.is_fixed(i)) {
-        return Err(EfgError::InvalidSetting(
-            "an accuracy target is measured on the body's static sag: hold it with fixed nodes (fixed_below, \
-             fixed_in_box) or give a cell size"
-                .into(),
-        ));
-    }
-    let cells = model.cell_count();
-    let g = settings.gravity.as_dvec3();
-    if g.length_squared() == 0.0 {
-        return Err(EfgError::InvalidSetting("an accuracy target needs gravity (it is measured on the sag)".into()));
-    }
-    let mut b = EfgBody::new(model, SolverSettings::default())?;
-    b.set_gravity(g.to_array())?;
-    let s = b.solve_static(20_000, 1e-10)?;
-    if !s.converged {
-        warn!("EFG: accuracy probe at h = {h:.4} m did not converge (residual {:.1e})", s.relative_residual);
-    }
-    let w = b
-        .model()
-        .masses()
-        .iter()
-        .zip(b.displacements())
-        .map(|(m, u)| m * (g.x * u[0] + g.y * u[1] + g.z * u[2]))
-        .sum::<f64>();
-    Ok((w, cells))
-}
-
-/// The cell size whose estimated static-sag compliance error is `target` (see
-/// [`Resolution::AccuracyTarget`]).
+/// The cell size an accuracy target asks for (see [`Resolution::AccuracyTarget`]).
 fn accuracy_cell_size(shape: &Shape, body: &SoftBody, settings: &EfgSettings, volume: f64, target: f64) -> Result<f64> {
     let t0 = Instant::now();
-    // two probes; the compliance error is taken as C h^2 (the rate `tests/cantilever.rs`
-    // measures; fitting the rate from a third probe was tried and is unreliable this coarse,
-    // where the grid's alignment with the boundary changes from one probe to the next)
-    let h1 = (volume / 800.0).cbrt();
-    let h2 = (volume / 3200.0).cbrt();
-    let (w1, c1) = static_compliance(shape, body, settings, h1)?;
-    let (w2, c2) = static_compliance(shape, body, settings, h2)?;
-    if !(w1.is_finite() && w2.is_finite()) || w2 == 0.0 {
-        return Err(EfgError::InvalidSetting(format!("accuracy probes gave no sag ({w1}, {w2})")));
-    }
-    let q = 2.0;
-    let c = (w1 - w2) / (h1 * h1 - h2 * h2);
-    let limit = w2 - c * h2 * h2;
-    let h_min = (volume / 1e6).cbrt();
-    let h = if c == 0.0 { h1 } else { (target * limit.abs() / c.abs()).sqrt().clamp(h_min, h1) };
+    let g = settings.gravity.as_dvec3().to_array();
+    let est = crate::solver::cell_size_for_accuracy(|h| build_model::<f64>(shape, body, h), volume, g, target)?;
     info!(
-        "EFG: accuracy target {:.2}%: probes {c1} / {c2} cells (compliance {w1:.4e} / {w2:.4e} J, limit {limit:.4e} J, \
-         rate h^{q:.2}, error {:.2}% / {:.2}%) -> h = {:.1} mm, about {:.0} cells; {:.0} ms",
+        "EFG: accuracy target {:.2}%: probes {} / {} cells (compliance {:.4e} / {:.4e} J, limit {:.4e} J, error {:.2}% / \
+         {:.2}%) -> h = {:.1} mm, about {:.0} cells; {:.0} ms",
         target * 100.0,
-        100.0 * (w1 - limit).abs() / limit.abs(),
-        100.0 * (w2 - limit).abs() / limit.abs(),
-        h * 1e3,
-        volume / h.powi(3),
+        est.probe_cells[0],
+        est.probe_cells[1],
+        est.probe_compliance[0],
+        est.probe_compliance[1],
+        est.limit,
+        100.0 * est.predicted_error(est.probe_cell_size[0]),
+        100.0 * est.predicted_error(est.probe_cell_size[1]),
+        est.cell_size * 1e3,
+        volume / est.cell_size.powi(3),
         t0.elapsed().as_secs_f64() * 1e3
     );
-    Ok(h)
+    Ok(est.cell_size)
 }
 
 fn is_translation(m: &DMat4) -> bool {

@@ -11,6 +11,7 @@
 //! guaranteed monotone).
 
 pub(crate) mod kernels;
+mod resolution;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -22,6 +23,7 @@ use crate::error::{EfgError, Result};
 use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
 use crate::model::EfgModel;
 use kernels::NODE_GRAIN;
+pub use resolution::{AccuracyEstimate, cell_size_for_accuracy, static_compliance};
 
 /// Entries per partial sum of a dot product: fixed, so the sum is the same on any thread count.
 const DOT_CHUNK: usize = 2048;
