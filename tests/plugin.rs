@@ -601,3 +601,34 @@ fn accuracy_target_picks_a_resolution_that_meets_it() {
     assert!(cells[1] > cells[0], "a tighter target should be finer: {cells:?}");
     assert!(err < 0.025, "realised error {err}");
 }
+
+/// Invariant: forceps holding a whole free body still carry its weight: with the body hanging at
+/// rest from the held nodes, the internal forces sum to zero over the body, so the force on the
+/// forceps (the held nodes' weight plus the tissue's pull on them) is the body's weight, M g
+/// downwards. Tolerance 3%: after 3 s of damped hanging the residual motion's inertia is below
+/// that (printed).
+#[test]
+fn forceps_carry_the_weight_of_what_they_hold() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.03, -0.03, -0.03], max: [0.03, 0.03, 0.03] })
+                .with_material(Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.01),
+        )
+        .id();
+    let forceps = app.world_mut().spawn((Grasper::new(0.012), Transform::from_xyz(0.0, 0.03, 0.0))).id();
+    app.update();
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for _ in 0..180 {
+        app.update();
+    }
+    let weight = state(&mut app, body).total_mass() as f32 * G;
+    let g = app.world().get::<Grasper>(forceps).unwrap();
+    let f = g.force.expect("the CPU backend reports the force");
+    println!("forceps hold {} nodes; force {f:?} N, weight {weight:.4} N", g.held_nodes());
+    assert!(g.held_nodes() > 0);
+    assert!((f.y + weight).abs() < 0.03 * weight, "force {f:?} vs weight {weight}");
+    assert!(f.x.abs() < 0.03 * weight && f.z.abs() < 0.03 * weight);
+}

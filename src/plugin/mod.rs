@@ -744,13 +744,17 @@ pub struct Grasper {
     pub radius: f32,
     /// Closed (holding) or open.
     pub closed: bool,
+    /// The force the held tissue puts on the forceps in the last step (N, world frame): the
+    /// held nodes' weight and the tissue's pull on them, what a haptic device renders. Zero
+    /// while open; `None` while holding a body whose backend cannot tell (the GPU backend).
+    pub force: Option<Vec3>,
     held: Vec<(Entity, Vec<(u32, Vec3)>)>,
 }
 
 impl Grasper {
     /// Open forceps grasping within `radius`.
     pub fn new(radius: f32) -> Self {
-        Self { radius, closed: false, held: Vec::new() }
+        Self { radius, closed: false, force: Some(Vec3::ZERO), held: Vec::new() }
     }
 
     /// How many nodes it holds.

@@ -36,12 +36,25 @@ pub(crate) fn apply_settings(settings: Res<EfgSettings>, mut bodies: Query<(Enti
     }
 }
 
-/// Closes and opens graspers; held nodes follow their grasper.
+/// Closes and opens graspers; held nodes follow their grasper; the force on each grasper.
 pub(crate) fn grasp(
+    settings: Res<EfgSettings>,
     mut graspers: Query<(&mut Grasper, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
 ) {
+    let gravity = settings.gravity.as_dvec3().to_array();
     for (mut g, l, t, child) in &mut graspers {
+        // the force from the state the last step left (before the nodes move again)
+        let mut force = Some(DVec3::ZERO);
+        for (e, nodes) in &g.held {
+            let Ok((_, mut b)) = bodies.get_mut(*e) else { continue };
+            let ids: Vec<u32> = nodes.iter().map(|(n, _)| *n).collect();
+            force = match (force, b.sim.get().held_force(&ids, gravity)) {
+                (Some(f), Some(h)) => Some(f + DVec3::from(h)),
+                _ => None,
+            };
+        }
+        g.force = force.map(|f| f.as_vec3());
         let pose = pose_of(&world_transform(l, t, child));
         if !pose.translation.is_finite() || !pose.rotation.is_finite() {
             continue;
