@@ -102,6 +102,7 @@ fn panel(
     gpu: Res<EfgGpu>,
     history: Res<History>,
     mut bodies: Query<(Entity, &SoftBody, &mut EfgBodyState)>,
+    graspers: Query<(Entity, &Grasper)>,
 ) -> Result {
     if !view.panel {
         return Ok(());
@@ -155,6 +156,22 @@ fn panel(
                 ui.separator();
             }
         });
+
+        if !graspers.is_empty() {
+            ui.collapsing("Forceps", |ui| {
+                for (e, g) in &graspers {
+                    let force = match g.force {
+                        Some(f) => format!("{:.3} N ({:.3}, {:.3}, {:.3})", f.length(), f.x, f.y, f.z),
+                        None => "not reported by this backend".into(),
+                    };
+                    ui.label(format!(
+                        "{e}: {}, {} nodes held, force on them {force}",
+                        if g.closed { "closed" } else { "open" },
+                        g.held_nodes()
+                    ));
+                }
+            });
+        }
 
         ui.collapsing("Solver", |ui| {
             let mut s = settings.solver;
