@@ -303,3 +303,39 @@ fn very_long_blade_is_harmless() {
     assert_eq!((short_removed, &short_rows), (long_removed, &long_rows));
     assert!(took.as_secs_f64() < 1.0);
 }
+
+/// Invariant: cutting a deformed body follows it. A bar displaced rigidly by `t` (every node by
+/// the same vector) and cut by a stroke at world positions shifted by `t` is cut exactly as the
+/// bar at rest by the unshifted stroke: the same nodes lose the same points (the mapping into the
+/// rest shape of a uniform displacement is exact: the fixed-point iteration is done in one step)
+/// and it separates into the same two pieces. Without the mapping (`cut` with the shifted
+/// stroke) the bar is cut 13 mm from there, into other pieces (the control).
+#[test]
+fn cut_deformed_follows_a_displaced_body() {
+    let t = DVec3::new(0.013, 0.007, -0.004);
+    let (blade, from, to) = vertical_stroke(0.0512, -0.01);
+    let shift = |p: &Pose| Pose::new(p.translation + t, p.rotation);
+    let mut rest = bar(0.005);
+    let r0 = rest.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    let mut moved = bar(0.005);
+    let u = vec![t.to_array(); moved.node_count()];
+    let mut edge = bevy_efg::cut::RestEdge::default();
+    let r1 = moved.cut_deformed(&blade, &shift(&from), &shift(&to), &CutSettings::default(), &u, &mut edge).unwrap();
+    let mut unmapped = bar(0.005);
+    let r2 = unmapped.cut(&blade, &shift(&from), &shift(&to), &CutSettings::default()).unwrap();
+    println!(
+        "rest cut: {} connections removed, {} pieces; displaced, mapped: {}, {}; displaced, unmapped: {}, {}",
+        r0.connections_removed,
+        r0.fragments.len(),
+        r1.connections_removed,
+        r1.fragments.len(),
+        r2.connections_removed,
+        r2.fragments.len()
+    );
+    assert_eq!(r0.fragments.len(), 2);
+    assert_eq!(r1.fragments.len(), 2);
+    assert_eq!(r1.connections_removed, r0.connections_removed);
+    let nodes = |r: &CutReport| r.fragments.iter().map(|f| f.nodes.to_vec()).collect::<Vec<_>>();
+    assert_eq!(nodes(&r1), nodes(&r0));
+    assert_ne!(nodes(&r2), nodes(&r0), "the control: a stroke 13 mm off the rest cut plane");
+}

@@ -316,21 +316,28 @@ impl<T: Real> EfgModel<T> {
 
     /// The rest position `X` whose deformed position `X + u(X)` is `x`: a fixed-point iteration
     /// on `X = x - u(X)`, with `u(X)` the displacements of the nodes within two cells of `X`
-    /// averaged with weights `(1 - d/r)^2` (defined outside the body too, and across cuts). Far
-    /// from every node it is `x` itself.
+    /// averaged with weights `(1 - d/r)^2` (defined outside the body too, and across cuts; the
+    /// radius doubles up to twice if no node is that near). Farther from every node it is `x`.
     pub fn rest_position(&self, u: &[Vec3<T>], x: DVec3) -> DVec3 {
-        let r = 2.0 * self.grid.cell_size;
+        let h = self.grid.cell_size;
+        let r = 2.0 * h;
         let disp = |p: DVec3| {
-            let (mut sum, mut w) = (DVec3::ZERO, 0.0);
-            for n in self.nodes_within(p.to_array(), r) {
-                let d = DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])).distance(p);
-                let wk = (1.0 - d / r).max(0.0).powi(2);
-                if let Some(un) = u.get(n as usize) {
-                    sum += DVec3::from(cast3::<T, f64>(*un)) * wk;
-                    w += wk;
+            // two cells, or wider until some node is found (a blade reaching past the body)
+            for reach in [r, 2.0 * r, 4.0 * r] {
+                let (mut sum, mut w) = (DVec3::ZERO, 0.0);
+                for n in self.nodes_within(p.to_array(), reach) {
+                    let d = DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])).distance(p);
+                    let wk = (1.0 - d / reach).max(0.0).powi(2);
+                    if let Some(un) = u.get(n as usize) {
+                        sum += DVec3::from(cast3::<T, f64>(*un)) * wk;
+                        w += wk;
+                    }
+                }
+                if w > 0.0 {
+                    return sum / w;
                 }
             }
-            if w > 0.0 { sum / w } else { DVec3::ZERO }
+            DVec3::ZERO
         };
         let mut p = x;
         for _ in 0..6 {
