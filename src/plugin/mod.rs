@@ -269,6 +269,7 @@ impl Plugin for EfgCorePlugin {
             Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into() },
             // the renderer's device arrives in `finish`
             Backend::Auto | Backend::Gpu if renders => {
+                app.insert_resource(AwaitRenderDevice);
                 EfgGpu { context: None, note: "waiting for the renderer".into() }
             }
             Backend::Auto | Backend::Gpu => headless_gpu(),
@@ -295,8 +296,7 @@ impl Plugin for EfgCorePlugin {
 
     fn finish(&self, app: &mut App) {
         // Bevy's RenderPlugin (added before us) has its device by now.
-        let waiting = app.world().get_resource::<EfgGpu>().is_some_and(|g| g.note == "waiting for the renderer");
-        if !waiting {
+        if app.world_mut().remove_resource::<AwaitRenderDevice>().is_none() {
             return;
         }
         #[cfg(feature = "render")]
@@ -306,6 +306,10 @@ impl Plugin for EfgCorePlugin {
         app.insert_resource(gpu);
     }
 }
+
+/// Present between `build` and `finish` when the GPU context is to come from Bevy's renderer.
+#[derive(Resource)]
+struct AwaitRenderDevice;
 
 /// The crate's own headless device, or why there is none.
 fn headless_gpu() -> EfgGpu {
