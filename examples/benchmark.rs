@@ -263,15 +263,20 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
     })
 }
 
+/// rapier's sag beam (L = 2, 0.2 x 0.2, E = 1.2e7, nu = 0, 8 kg) at cell size `h`, clamped at x = 0.
+fn beam_model<T: Real>(h: f64, q: Quadrature) -> Result<EfgModel<T>, EfgError> {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
+    let mut m = EfgModel::<T>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h).quadrature(q))?;
+    m.fix_nodes_where(|p| p[0] < 1e-9);
+    Ok(m)
+}
+
 /// rapier's sag beam (L = 2, 0.2 x 0.2, E = 1.2e7, nu = 0, 8 kg) at cell size `h`, clamped at
 /// x = 0: the tip error of its static solution against beam theory (the discretisation's
 /// accuracy), and the median time of `steps` dynamic steps of 1/60 s at iteration cap `cap` (its
 /// cost); returns (error, ms per step, cells).
 fn sag_beam<T: Real>(h: f64, q: Quadrature, cap: usize, steps: usize) -> (f64, f64, usize) {
-    let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
-    let mut m = EfgModel::<T>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h).quadrature(q))
-        .expect("beam");
-    m.fix_nodes_where(|p| p[0] < 1e-9);
+    let m = beam_model::<T>(h, q).expect("beam");
     let cells = m.cell_count();
     let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(cap)).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
@@ -293,10 +298,7 @@ fn sag_beam<T: Real>(h: f64, q: Quadrature, cap: usize, steps: usize) -> (f64, f
 /// field's relative error against a converged-CG run of the same model, and ms per step.
 fn truncation<T: Real>(h: f64, cap: usize, steps: usize) -> (f64, f64) {
     let run = |cap: usize, tol: f64| {
-        let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
-        let mut m =
-            EfgModel::<T>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).expect("beam");
-        m.fix_nodes_where(|p| p[0] < 1e-9);
+        let m = beam_model::<T>(h, Quadrature::OnePoint).expect("beam");
         let s = SolverSettings::default().max_iterations(cap).relative_tolerance(tol);
         let mut body = EfgBody::new(m, s).expect("body");
         body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
@@ -865,12 +867,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     // 8b. Resolution picked for an accuracy target
     writeln!(md, "### Resolution picked for an accuracy target\n")?;
-    let beam_model = |h: f64| -> Result<EfgModel<f64>, EfgError> {
-        let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
-        let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h))?;
-        m.fix_nodes_where(|p| p[0] < 1e-9);
-        Ok(m)
-    };
+    let beam_model = |h: f64| beam_model::<f64>(h, Quadrature::OnePoint);
     let g = [0.0, -9.81, 0.0];
     // the reference: Richardson extrapolation (h^2) of two fine static solves
     let (ha, hb) = (0.025f64, 0.025 / 2f64.sqrt());

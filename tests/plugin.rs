@@ -3,6 +3,8 @@
 //! contact with a dynamic ball, backends, bad input, sleeping, grasping, frame budgets.
 #![cfg(all(feature = "plugin", feature = "rapier"))]
 
+mod common;
+
 use std::time::Duration;
 
 use bevy::ecs::message::{Message, MessageCursor, Messages};
@@ -556,10 +558,7 @@ fn a_sagging_body_is_cut_where_it_is_now() {
 /// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size
 /// `h` (the functional `Resolution::AccuracyTarget` measures).
 fn beam_compliance(h: f64) -> f64 {
-    let shape = Shape::Cuboid { min: [0.0; 3], max: [2.0, 0.2, 0.2] };
-    let mut m = EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).unwrap();
-    m.fix_nodes_where(|p| p[0] < 1e-6);
-    bevy_efg::static_compliance(m, [0.0, -9.81, 0.0]).unwrap()
+    bevy_efg::static_compliance(common::sag_beam_model(h, Quadrature::OnePoint), [0.0, -9.81, 0.0]).unwrap()
 }
 
 /// Invariant: an accuracy target picks a resolution from the body's own convergence: a tighter

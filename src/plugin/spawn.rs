@@ -48,26 +48,9 @@ pub(crate) fn spawn_bodies(
         match build(body, &transform, source_mesh, &settings, &gpu) {
             Ok(built) => {
                 let all_indices = super::systems::indices_of(&built.mesh);
-                let uv = match built.mesh.try_attribute(Mesh::ATTRIBUTE_UV_0) {
-                    Ok(VertexAttributeValues::Float32x2(t)) => {
-                        let mut uv = vec![[0.0f32; 2]; built.sim.vertex_count()];
-                        for (i, &v) in built.vertex_map.iter().enumerate() {
-                            uv[v as usize] = t[i];
-                        }
-                        Some(uv)
-                    }
-                    _ => None,
-                };
-                let colors = match built.mesh.try_attribute(Mesh::ATTRIBUTE_COLOR) {
-                    Ok(VertexAttributeValues::Float32x4(t)) => {
-                        let mut c = vec![[1.0f32; 4]; built.sim.vertex_count()];
-                        for (i, &v) in built.vertex_map.iter().enumerate() {
-                            c[v as usize] = t[i];
-                        }
-                        Some(c)
-                    }
-                    _ => None,
-                };
+                let nv = built.sim.vertex_count();
+                let uv = per_surface_vertex(&built.mesh, Mesh::ATTRIBUTE_UV_0, &built.vertex_map, nv, [0.0; 2]);
+                let colors = per_surface_vertex(&built.mesh, Mesh::ATTRIBUTE_COLOR, &built.vertex_map, nv, [1.0; 4]);
                 let base_vertices = built.sim.vertex_count();
                 let handle = meshes.add(built.mesh);
                 let sim = built.sim;
@@ -146,6 +129,27 @@ pub(crate) struct Built {
     pub cells: usize,
     pub cell_size: f64,
     pub backend_note: String,
+}
+
+/// A float attribute of the source mesh re-indexed by surface vertex (`vertex_map`: Bevy vertex
+/// -> surface vertex), `fill` where no Bevy vertex maps; `None` if the mesh lacks it.
+fn per_surface_vertex<const N: usize>(
+    mesh: &Mesh,
+    attribute: bevy::mesh::MeshVertexAttribute,
+    vertex_map: &[u32],
+    vertices: usize,
+    fill: [f32; N],
+) -> Option<Vec<[f32; N]>> {
+    let values: &[[f32; N]] = match (N, mesh.try_attribute(attribute).ok()?) {
+        (2, VertexAttributeValues::Float32x2(t)) => bytemuck::cast_slice(t),
+        (4, VertexAttributeValues::Float32x4(t)) => bytemuck::cast_slice(t),
+        _ => return None,
+    };
+    let mut out = vec![fill; vertices];
+    for (i, &v) in vertex_map.iter().enumerate() {
+        out[v as usize] = *values.get(i)?;
+    }
+    Some(out)
 }
 
 /// Builds one body (no ECS access: testable and reusable).

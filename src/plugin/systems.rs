@@ -6,6 +6,7 @@ use bevy::math::DVec3;
 use bevy::mesh::Indices;
 use bevy::prelude::*;
 
+use super::backend::Simulation;
 use super::*;
 use crate::cut::Pose;
 
@@ -421,15 +422,15 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     let mut m = Mesh::new(bevy::mesh::PrimitiveTopology::TriangleList, bevy::asset::RenderAssetUsages::default());
     m.insert_attribute(Mesh::ATTRIBUTE_POSITION, b.positions.clone());
     m.insert_attribute(Mesh::ATTRIBUTE_NORMAL, vec![[0.0f32, 1.0, 0.0]; nv]);
+    // each vertex copies the attributes of the uncut vertex it came from
+    fn by_origin<const N: usize>(sim: &dyn Simulation, base: &[[f32; N]], fill: [f32; N]) -> Vec<[f32; N]> {
+        (0..sim.vertex_count()).map(|v| base.get(sim.vertex_origin(v) as usize).copied().unwrap_or(fill)).collect()
+    }
     if let Some(uv) = &b.uv {
-        let uvs: Vec<[f32; 2]> =
-            (0..nv).map(|v| uv.get(sim.vertex_origin(v) as usize).copied().unwrap_or([0.0; 2])).collect();
-        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, uvs);
+        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, by_origin(&**sim, uv, [0.0; 2]));
     }
     if let Some(c) = &b.colors {
-        let cs: Vec<[f32; 4]> =
-            (0..nv).map(|v| c.get(sim.vertex_origin(v) as usize).copied().unwrap_or([1.0; 4])).collect();
-        m.insert_attribute(Mesh::ATTRIBUTE_COLOR, cs);
+        m.insert_attribute(Mesh::ATTRIBUTE_COLOR, by_origin(&**sim, c, [1.0; 4]));
     }
     let all: Vec<u32> = sim.rest_mesh().triangles.iter().flatten().copied().collect();
     m.insert_indices(Indices::U32(all.clone()));
