@@ -20,7 +20,6 @@ use rayon::prelude::*;
 use crate::cut::CutReport;
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
-use crate::model::mls::shape_functions;
 use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes};
 use crate::rows::PaddedRows;
 
@@ -543,46 +542,9 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
 }
 
 /// The nodes visible from vertex `x` within its support (widened up to 3x until the moment
-/// matrix is well posed), and their MLS values.
+/// matrix is well posed), at most a row's capacity, and their MLS values.
 fn map_vertex<T: Real>(model: &EfgModel<T>, v: usize, x: [f64; 3]) -> Result<(Vec<u32>, Vec<T>)> {
-    let xv = DVec3::from(x);
-    let base = model.support_radius();
-    for widen in [1.0, 1.5, 2.0, 3.0] {
-        let d = base * widen;
-        let mut nodes: Vec<(f64, u32)> = model
-            .nodes_within(x, d)
-            .into_iter()
-            .filter(|&n| !model.is_dropped(n as usize))
-            .map(|n| (DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])), n))
-            .filter(|(xn, _)| !model.cut_surface().blocks(xv, *xn, model.grid()))
-            .map(|(xn, n)| (xn.distance(xv), n))
-            .collect();
-        // Keep the nearest nodes if there are more than a row holds.
-        nodes.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        nodes.truncate(VERTEX_CAPACITY);
-        let mut ids: Vec<u32> = nodes.iter().map(|(_, n)| *n).collect();
-        ids.sort_unstable();
-        if ids.len() < 4 {
-            continue;
-        }
-        let pos: Vec<Vec3<T>> = ids.iter().map(|&n| model.node_positions()[n as usize]).collect();
-        let mut phi = vec![T::ZERO; ids.len()];
-        let mut grad = vec![[T::ZERO; 3]; ids.len()];
-        let far = nodes.iter().map(|(r, _)| *r).fold(0.0, f64::max);
-        let support = d.max(1.05 * far);
-        if shape_functions(
-            cast3(x),
-            &pos,
-            T::from_f64(support),
-            model.settings().weight,
-            model.settings().max_condition,
-            &mut phi,
-            &mut grad,
-        )
-        .is_ok()
-        {
-            return Ok((ids, phi));
-        }
-    }
-    Err(EfgError::SingularMoment { point: v, reason: "surface vertex: too few visible nodes within 3 supports".into() })
+    model.visible_shape(x, VERTEX_CAPACITY).map(|(nodes, phi, _)| (nodes, phi)).ok_or_else(|| {
+        EfgError::SingularMoment { point: v, reason: "surface vertex: too few visible nodes within 3 supports".into() }
+    })
 }

@@ -339,3 +339,40 @@ fn cut_deformed_follows_a_displaced_body() {
     assert_eq!(nodes(&r1), nodes(&r0));
     assert_ne!(nodes(&r2), nodes(&r0), "the control: a stroke 13 mm off the rest cut plane");
 }
+
+/// After a cut, a field read or a force applied at a point beside the cut sees only its own side
+/// (the visibility criterion the integration points use): on a bar cut clean through at
+/// x = 0.0512, the shape functions 1 mm left of the cut take no node of the right piece (before
+/// the cut they took some), still sum to 1 (partition of unity, to 1e-12), and reproduce a
+/// linear field exactly (MLS with a linear basis, to 1e-12 relative); a point force applied there
+/// puts nothing on the right piece's nodes and all of itself on the left piece's.
+#[test]
+fn shape_functions_beside_a_cut_see_only_their_side() {
+    let (blade, from, to) = vertical_stroke(0.0512, -0.01);
+    let mut m = bar(0.005);
+    let x = [0.0502, 0.5 * D, 0.5 * D];
+    let right = |m: &EfgModel<f64>, n: u32| m.node_positions()[n as usize][0] > 0.0512;
+    let before = m.shape_at(x).unwrap();
+    assert!(before.iter().any(|&(n, _, _)| right(&m, n)), "the uncut support reaches across x = 0.0512");
+    let r = m.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    assert_eq!(r.fragments.len(), 2);
+    let after = m.shape_at(x).unwrap();
+    assert!(after.len() >= 4);
+    assert!(after.iter().all(|&(n, _, _)| !right(&m, n)), "a node across the cut: {after:?}");
+    let sum: f64 = after.iter().map(|&(_, p, _)| p).sum();
+    assert!((sum - 1.0).abs() < 1e-12, "partition of unity: {sum}");
+    let field: Vec<[f64; 3]> = m.node_positions().iter().map(|p| [2.0 * p[0] - p[1], p[2], 1.0 + p[0]]).collect();
+    let v = m.interpolate(&field, x).unwrap();
+    let exact = [2.0 * x[0] - x[1], x[2], 1.0 + x[0]];
+    for k in 0..3 {
+        assert!((v[k] - exact[k]).abs() < 1e-12 * (1.0 + exact[k].abs()), "linear field {v:?} against {exact:?}");
+    }
+    let mut f = vec![[0.0; 3]; m.node_count()];
+    m.distribute_point_force(x, [0.0, -1.0, 0.0], &mut f).unwrap();
+    let (mut left_sum, mut right_sum) = (0.0, 0.0);
+    for (n, fi) in f.iter().enumerate() {
+        if right(&m, n as u32) { right_sum += fi[1].abs() } else { left_sum += fi[1] }
+    }
+    assert_eq!(right_sum, 0.0);
+    assert!((left_sum + 1.0).abs() < 1e-12, "the force on the left piece: {left_sum}");
+}

@@ -12,6 +12,8 @@ pub mod shape;
 pub use mls::WeightFunction;
 pub use shape::{Shape, TriMesh};
 
+use glam::DVec3;
+
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::rows::PaddedRows;
@@ -306,6 +308,9 @@ pub struct UploadBytes {
     pub full: usize,
 }
 
+/// MLS shape functions at a point: the nodes (ascending), their values and gradients.
+pub(crate) type Shape3<T> = (Vec<u32>, Vec<T>, Vec<Vec3<T>>);
+
 impl<T: Real> EfgModel<T> {
     /// Builds a body: validates the material, settings and shape, voxelises the shape on a
     /// background grid, places nodes at the corners of the cells inside, integration points in
@@ -484,24 +489,61 @@ impl<T: Real> EfgModel<T> {
         Ok(())
     }
 
-    /// MLS shape functions at an arbitrary point `x`: `(node, phi, grad phi)` for every node whose
-    /// support covers `x`. Fails where fewer than 4 non-coplanar nodes do.
+    /// MLS shape functions at an arbitrary point `x` of the rest shape: `(node, phi, grad phi)`
+    /// for the nodes whose support covers `x` and that `x` sees, i.e. that are not dropped and not
+    /// behind the cut surface, so that a point beside a cut takes nothing from the piece across
+    /// it (the visibility criterion the integration points and the surface use). Where fewer
+    /// than 4 well-placed visible nodes are that near, the support is widened (up to 3x). Fails
+    /// where even that is not well posed (far outside the body).
     pub fn shape_at(&self, x: [f64; 3]) -> Result<Vec<(u32, T, Vec3<T>)>> {
-        let nodes = self.support_nodes(x);
-        let pos: Vec<Vec3<T>> = nodes.iter().map(|&n| self.node_rest[n as usize]).collect();
-        let mut phi = vec![T::ZERO; nodes.len()];
-        let mut grad = vec![[T::ZERO; 3]; nodes.len()];
-        mls::shape_functions(
-            cast3(x),
-            &pos,
-            T::from_f64(self.support),
-            self.settings.weight,
-            self.settings.max_condition,
-            &mut phi,
-            &mut grad,
-        )
-        .map_err(|e| EfgError::SingularMoment { point: usize::MAX, reason: e.to_string() })?;
+        let (nodes, phi, grad) = self.visible_shape(x, usize::MAX).ok_or_else(|| EfgError::SingularMoment {
+            point: usize::MAX,
+            reason: format!("no well-posed support at {x:?}"),
+        })?;
         Ok(nodes.into_iter().zip(phi).zip(grad).map(|((n, p), g)| (n, p, g)).collect())
+    }
+
+    /// The MLS shape of `x` on its visible nodes (see [`EfgModel::shape_at`]), at most
+    /// `max_nodes` of them (the nearest): `(nodes ascending, phi, grad phi)`, or `None` when no
+    /// support up to 3x the base one is well posed.
+    pub(crate) fn visible_shape(&self, x: [f64; 3], max_nodes: usize) -> Option<Shape3<T>> {
+        let xv = DVec3::from(x);
+        for widen in [1.0, 1.5, 2.0, 3.0] {
+            let d = self.support * widen;
+            let mut near: Vec<(f64, u32)> = self
+                .nodes_within(x, d)
+                .into_iter()
+                .filter(|&n| !self.node_dropped[n as usize])
+                .map(|n| (DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), n))
+                .filter(|(xn, _)| !self.cut.blocks(xv, *xn, &self.grid))
+                .map(|(xn, n)| (xn.distance(xv), n))
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            near.truncate(max_nodes);
+            if near.len() < 4 {
+                continue;
+            }
+            let far = near.iter().map(|(r, _)| *r).fold(0.0, f64::max);
+            let mut nodes: Vec<u32> = near.into_iter().map(|(_, n)| n).collect();
+            nodes.sort_unstable();
+            let pos: Vec<Vec3<T>> = nodes.iter().map(|&n| self.node_rest[n as usize]).collect();
+            let mut phi = vec![T::ZERO; nodes.len()];
+            let mut grad = vec![[T::ZERO; 3]; nodes.len()];
+            if mls::shape_functions(
+                cast3(x),
+                &pos,
+                T::from_f64(d.max(1.05 * far)),
+                self.settings.weight,
+                self.settings.max_condition,
+                &mut phi,
+                &mut grad,
+            )
+            .is_ok()
+            {
+                return Some((nodes, phi, grad));
+            }
+        }
+        None
     }
 
     /// Interpolates a nodal field `u` at `x` (`sum_I phi_I(x) u_I`).
