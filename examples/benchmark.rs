@@ -8,9 +8,6 @@
 //! cargo run --release --example benchmark -- --quick # a few minutes: smaller sizes, fewer steps
 //! (add --no-write to print only)
 //! ```
-//!
-//! Not in this report yet: rapier 0.36's soft bodies side by side (chart 7 of the benchmark
-//! issue).
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -424,16 +421,18 @@ fn rotation(angle: f64, model: ElasticModel) -> (f64, f64) {
     (body.energy().elastic, deformed.signed_volume() / v0 - 1.0)
 }
 
-/// rapier 0.36's own soft body on the same clamped beam (its `fem_bench` set-up: a 9 x 3 x 3
-/// particle cuboid, corotational cells, E = 1.2e7, nu = 0, 8 kg, pinned at x = 0), `steps` steps
-/// at rapier's default 1/60 s: (median ms per step, mean tip deflection, particles).
-fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, steps: usize) -> (f64, f64, usize) {
+/// rapier 0.36's own soft body on rapier's clamped beam (its `fem_bench` set-up: an `n` particle
+/// cuboid, corotational cells, E = 1.2e7, nu = 0, elastic damping ratio 1, 8 kg, pinned at
+/// x = 0) in a world with `substeps` solver iterations: (world, handle, particle positions).
+fn rapier_beam_world(
+    solver: rapier3d_036::prelude::SoftBodySolver,
+    substeps: usize,
+    n: [usize; 3],
+) -> (rapier3d_036::prelude::PhysicsWorld, rapier3d_036::prelude::SoftBodyHandle, Vec<[f64; 3]>) {
     use rapier3d_036::prelude::*;
-    let (length, thickness) = (2.0, 0.2);
     let mut world = PhysicsWorld::new();
     world.integration_parameters.num_solver_iterations = substeps;
-    let half = Vector::new(length * 0.5, thickness * 0.5, thickness * 0.5);
-    let builder = SoftBodyBuilder::cuboid(Vector::new(length * 0.5, 0.0, 0.0), half, 9, 3, 3)
+    let builder = SoftBodyBuilder::cuboid(Vector::new(1.0, 0.0, 0.0), Vector::new(1.0, 0.1, 0.1), n[0], n[1], n[2])
         .cell_model(SoftBodyCellModel::Corotational)
         .material(SoftBodyMaterial {
             young_modulus: 1.2e7,
@@ -445,17 +444,18 @@ fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, s
         .mass(8.0)
         .no_surface_collider()
         .can_sleep(false);
-    let pinned: Vec<u32> =
-        builder.particle_positions().iter().enumerate().filter(|(_, p)| p.x < 1.0e-4).map(|(i, _)| i as u32).collect();
-    let tip: Vec<usize> = builder
-        .particle_positions()
-        .iter()
-        .enumerate()
-        .filter(|(_, p)| p.x > length - 1.0e-4)
-        .map(|(i, _)| i)
-        .collect();
-    let n = builder.particle_positions().len();
+    let positions: Vec<[f64; 3]> =
+        builder.particle_positions().iter().map(|p| [p.x as f64, p.y as f64, p.z as f64]).collect();
+    let pinned: Vec<u32> = positions.iter().enumerate().filter(|(_, p)| p[0] < 1.0e-4).map(|(i, _)| i as u32).collect();
     let handle = world.insert_soft_body(builder.pinned_particles(pinned));
+    (world, handle, positions)
+}
+
+/// rapier's bench beam (9 x 3 x 3 particles) in rapier 0.36, `steps` steps at rapier's default
+/// 1/60 s: (median ms per step, mean tip deflection, particles).
+fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, steps: usize) -> (f64, f64, usize) {
+    let (mut world, handle, positions) = rapier_beam_world(solver, substeps, [9, 3, 3]);
+    let tip: Vec<usize> = (0..positions.len()).filter(|&i| positions[i][0] > 2.0 - 1.0e-4).collect();
     let mut ms = Vec::new();
     for _ in 0..steps {
         let t = Instant::now();
@@ -464,25 +464,164 @@ fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, s
     }
     let sb = &world.soft_bodies[handle];
     let deflection = tip.iter().map(|&i| sb.particle_position(i).y as f64).sum::<f64>() / tip.len() as f64;
-    (median(ms[steps / 10..].to_vec()), -deflection, n)
+    (median(ms[steps / 10..].to_vec()), -deflection, positions.len())
 }
 
-/// Ours on the same beam, stepped the same way (f32, one point per cell, 20 PCG iterations,
-/// mass damping 4/s): (median ms per step, tip deflection at the beam's centre line, cells).
-fn our_beam(h: f64, steps: usize) -> (f64, f64, usize) {
+/// Ours on rapier's beam, clamped at x = 0 (f32, one point per cell, 20 PCG iterations, mass
+/// damping 4/s, gravity).
+fn our_beam_body(h: f64) -> EfgBody<f32> {
     let shape = Shape::Cuboid { min: [0.0, -0.1, -0.1], max: [2.0, 0.1, 0.1] };
     let mat = Material::new(1.2e7, 0.0, 100.0).with_damping(4.0, 0.0);
     let mut m = EfgModel::<f32>::build(&shape, mat, &BuildSettings::new(h)).expect("beam");
     m.fix_nodes_where(|p| p[0] < 1e-9);
-    let cells = m.cell_count();
     let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(20)).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    body
+}
+
+/// Ours on the same beam, stepped the same way: (median ms per step, tip deflection at the
+/// beam's centre line, cells).
+fn our_beam(h: f64, steps: usize) -> (f64, f64, usize) {
+    let mut body = our_beam_body(h);
     let mut ms = Vec::new();
     for _ in 0..steps {
         ms.push(body.step(1.0 / 60.0).expect("step").total_ms);
     }
     let tip = -body.model().interpolate(body.displacements(), [2.0, 0.0, 0.0]).expect("tip")[1];
-    (median(ms[steps / 10..].to_vec()), tip, cells)
+    (median(ms[steps / 10..].to_vec()), tip, body.model().cell_count())
+}
+
+/// Where the blade cuts rapier's beam (m from the clamp): between the particle layers of both
+/// rapier resolutions and the node planes of both of ours, so that no engine's cut is degenerate.
+const CUT_X: f64 = 1.03;
+/// Where both engines' deflection is read after the cut: a particle layer of rapier's cuboids.
+const READ_X: f64 = 1.0;
+/// Frames the blade takes through the beam.
+const CUT_FRAMES: usize = 10;
+
+/// The blade's height at frame `k` of a stroke through a beam whose centre line at the cut is at
+/// `yc`: from 0.25 m above it to 0.25 m below (3 m/s at 60 Hz), the same stroke relative to the
+/// tissue in both engines (rapier's beams sag differently).
+fn blade_y(yc: f64, k: usize) -> f64 {
+    yc + 0.25 - 0.5 * k as f64 / CUT_FRAMES as f64
+}
+
+/// The clamped stub after the cut: a cantilever of length `CUT_X` under its own weight, its
+/// deflection at `x` (Euler-Bernoulli plus Timoshenko shear, 5/6).
+fn stub_deflection(x: f64) -> f64 {
+    let (l, a, e) = (CUT_X, 0.04f64, 1.2e7f64);
+    let (i2, q, kga) = (0.2f64.powi(4) / 12.0, 100.0 * 9.81 * a, 5.0 / 6.0 * e / 2.0 * a);
+    q * x * x * (6.0 * l * l - 4.0 * l * x + x * x) / (24.0 * e * i2) + q * (l * x - x * x / 2.0) / kga
+}
+
+/// One engine's cut through the beam: the beam settles for `settle` steps, the blade crosses it
+/// at `CUT_X` in `CUT_FRAMES` frames (a cut, then a step, each frame), and it settles again.
+struct BeamCut {
+    /// Median ms of the cut alone, per cut frame.
+    cut_ms: f64,
+    /// Median ms of a step during the cut frames.
+    step_ms: f64,
+    /// Median ms of a step after the cut.
+    after_ms: f64,
+    /// Pieces after the cut.
+    pieces: usize,
+    /// Mass left on the clamp (kg).
+    stub_mass: f64,
+    /// Deflection at `READ_X` after settling (m).
+    deflection: f64,
+}
+
+/// rapier 0.36 cutting its beam of `n` particles: each frame the blade's swept quad (two
+/// triangles) is passed to `PhysicsWorld::cut_soft_body` on every body (pieces included).
+fn rapier_cut(solver: rapier3d_036::prelude::SoftBodySolver, n: [usize; 3], settle: usize) -> BeamCut {
+    use rapier3d_036::prelude::*;
+    let (mut world, handle, _) = rapier_beam_world(solver, 4, n);
+    for _ in 0..settle {
+        world.step();
+    }
+    // The beam's centre line at the cut: the particle layer nearest it.
+    let sb = &world.soft_bodies[handle];
+    let gap = |p: &SoftBodyParticle| (p.position().x as f64 - CUT_X).abs();
+    let nearest = sb.particles().iter().map(gap).fold(f64::MAX, f64::min);
+    let layer: Vec<f64> =
+        sb.particles().iter().filter(|p| gap(p) < nearest + 1e-3).map(|p| p.position().y as f64).collect();
+    let yc = layer.iter().sum::<f64>() / layer.len() as f64;
+    let (mut cut_ms, mut step_ms, mut after_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let x = CUT_X as f32;
+    for k in 0..CUT_FRAMES {
+        let (y0, y1) = (blade_y(yc, k) as f32, blade_y(yc, k + 1) as f32);
+        let (a0, b0) = (Vector::new(x, y0, -0.2), Vector::new(x, y0, 0.2));
+        let (a1, b1) = (Vector::new(x, y1, -0.2), Vector::new(x, y1, 0.2));
+        let t = Instant::now();
+        let bodies: Vec<SoftBodyHandle> = world.soft_bodies.iter().map(|(h, _)| h).collect();
+        for h in bodies {
+            for tri in [[a0, b0, a1], [b0, b1, a1]] {
+                let _ = world.cut_soft_body(h, &tri);
+            }
+        }
+        cut_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        world.step();
+        step_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    for _ in 0..settle {
+        let t = Instant::now();
+        world.step();
+        after_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let pieces = world.soft_bodies.len();
+    let (_, stub) =
+        world.soft_bodies.iter().find(|(_, sb)| sb.particles().iter().any(|p| p.is_pinned())).expect("stub");
+    // Rest x from the clamp: rest positions are relative to the rest centre of mass, and the
+    // pinned particles are at x = 0.
+    let clamp = stub.particles().iter().find(|p| p.is_pinned()).map_or(0.0, |p| p.initial_rest_position().x);
+    let rest_x = |p: &SoftBodyParticle| (p.initial_rest_position().x - clamp) as f64;
+    let read: Vec<f64> =
+        stub.particles().iter().filter(|p| (rest_x(p) - READ_X).abs() < 1e-3).map(|p| p.position().y as f64).collect();
+    BeamCut {
+        cut_ms: median(cut_ms),
+        step_ms: median(step_ms),
+        after_ms: median(after_ms),
+        pieces,
+        stub_mass: stub.mass() as f64,
+        deflection: -read.iter().sum::<f64>() / read.len().max(1) as f64,
+    }
+}
+
+/// Ours cutting the same beam at cell size `h` with the same stroke (`EfgBody::cut_deformed`:
+/// the blade meets the beam where it sags).
+fn our_cut(h: f64, settle: usize) -> BeamCut {
+    let mut body = our_beam_body(h);
+    let dt = 1.0 / 60.0;
+    for _ in 0..settle {
+        body.step(dt).expect("step");
+    }
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.2), DVec3::new(0.0, 0.0, 0.2)).expect("blade");
+    let yc = body.model().interpolate(body.displacements(), [CUT_X, 0.0, 0.0]).expect("centre")[1];
+    let pose = |k: usize| Pose::from_translation(DVec3::new(CUT_X, blade_y(yc, k), 0.0));
+    let mut edge = bevy_efg::cut::RestEdge::default();
+    let (mut cut_ms, mut step_ms, mut after_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let mut fragments = Vec::new();
+    for k in 0..CUT_FRAMES {
+        let t = Instant::now();
+        let r = body.cut_deformed(&blade, &pose(k), &pose(k + 1), &CutSettings::default(), &mut edge).expect("cut");
+        cut_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        fragments = r.fragments;
+        step_ms.push(body.step(dt).expect("step").total_ms);
+    }
+    for _ in 0..settle {
+        after_ms.push(body.step(dt).expect("step").total_ms);
+    }
+    let m = body.model();
+    let stub = fragments.iter().find(|f| f.nodes.iter().any(|&n| m.is_fixed(n as usize))).expect("stub");
+    BeamCut {
+        cut_ms: median(cut_ms),
+        step_ms: median(step_ms),
+        after_ms: median(after_ms),
+        pieces: fragments.len(),
+        stub_mass: stub.mass,
+        deflection: -m.interpolate(body.displacements(), [READ_X, 0.0, 0.0]).expect("deflection")[1],
+    }
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -959,12 +1098,76 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     writeln!(
         md,
-        "rapier's own soft-body bench beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg, clamped) in rapier3d 0.36's soft bodies (its FEM solver and its constraint solver, set up as in its `fem_bench` example: 9 x 3 x 3 particles, corotational cells, elastic damping ratio 1) and in ours (mass damping 4/s), in the same run: {steps} steps of 1/60 s each, then the tip deflection against Euler-Bernoulli plus shear ({reference:.5} m; Euler-Bernoulli alone {eb:.5} m). A cut through a block, side by side, is not measured yet.\n"
+        "rapier's own soft-body bench beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg, clamped) in rapier3d 0.36's soft bodies (its FEM solver and its constraint solver, set up as in its `fem_bench` example: 9 x 3 x 3 particles, corotational cells, elastic damping ratio 1) and in ours (mass damping 4/s), in the same run: {steps} steps of 1/60 s each, then the tip deflection against Euler-Bernoulli plus shear ({reference:.5} m; Euler-Bernoulli alone {eb:.5} m).\n"
     )?;
     writeln!(md, "![rapier](bench/7_rapier.png)\n")?;
     writeln!(
         md,
         "| engine | resolution | ms per step | tip deflection (m) | error |\n|---|---:|---:|---:|---:|\n{rt}"
+    )?;
+    // 7b. the same beam cut through
+    let settle = steps;
+    let mut ct = String::new();
+    let mut cut_pts = Vec::new();
+    let (stub_exact, reference) = (8.0 * CUT_X / 2.0, stub_deflection(READ_X));
+    let mut row = |name: &str, size: String, r: BeamCut| -> Result<(), std::fmt::Error> {
+        let err = r.deflection / reference - 1.0;
+        writeln!(
+            ct,
+            "| {name} | {size} | {:.3} | {:.3} | {:.3} | {} | {:.3} ({:+.1}%) | {:.5} | {:+.1}% |",
+            r.cut_ms,
+            r.step_ms,
+            r.after_ms,
+            r.pieces,
+            r.stub_mass,
+            100.0 * (r.stub_mass / stub_exact - 1.0),
+            r.deflection,
+            100.0 * err
+        )?;
+        cut_pts.push((name.to_string(), r.cut_ms + r.step_ms, err.abs()));
+        Ok(())
+    };
+    for (solver, name) in [
+        (rapier3d_036::prelude::SoftBodySolver::Constraints, "rapier constraints"),
+        (rapier3d_036::prelude::SoftBodySolver::Fem, "rapier FEM"),
+    ] {
+        for n in [[9usize, 3, 3], [17, 5, 5]] {
+            progress(&format!("7 {name} cutting the beam, {n:?} particles"));
+            let r = rapier_cut(solver, n, settle);
+            row(&format!("{name} {}x{}x{}", n[0], n[1], n[2]), format!("{} particles", n[0] * n[1] * n[2]), r)?;
+        }
+    }
+    for h in [0.1, 0.05] {
+        progress(&format!("7 ours cutting the beam, h = {h}"));
+        let r = our_cut(h, settle);
+        let cells = our_beam_body(h).model().cell_count();
+        row(&format!("bevy_efg h = {h}"), format!("{cells} cells"), r)?;
+    }
+    let pts: Vec<Series> = cut_pts
+        .iter()
+        .map(|(n, ms, err)| Series {
+            name: n.clone(),
+            points: vec![(*ms, err.max(1e-5))],
+            dashed: false,
+            scatter: true,
+        })
+        .collect();
+    chart(
+        &png("7_rapier_cut"),
+        "Beam cut through at x = 1.03 m: stub deflection error vs cut frame time",
+        ("ms per cut frame (cut + step)", "relative deflection error"),
+        true,
+        &pts,
+        &[],
+    )?;
+    writeln!(
+        md,
+        "\nThe same beam cut through at x = {CUT_X} m, in the same run: {settle} steps to settle, then a straight blade 0.4 m wide crosses it top to bottom in {CUT_FRAMES} frames (from 0.25 m above the beam's sagging centre line to 0.25 m below, 3 m/s; a cut, then a step, each frame), then {settle} steps more. rapier 0.36 cuts with `PhysicsWorld::cut_soft_body`, the frame's swept quad as two triangles, on every body (its solver iterations 4); ours with `EfgBody::cut_deformed` (the body where it is now) and 20 PCG iterations, f32. The stub left on the clamp is a cantilever of {CUT_X} m under its own weight: its mass against the exact {stub_exact:.2} kg, and its deflection at x = {READ_X} m (a particle layer of both rapier cuboids) against Euler-Bernoulli plus shear ({reference:.5} m). Pieces counts every body (rapier) or connected fragment (ours) after the cut.\n"
+    )?;
+    writeln!(md, "![rapier cut](bench/7_rapier_cut.png)\n")?;
+    writeln!(
+        md,
+        "| engine | resolution | cut ms per frame | step ms during the cut | step ms after | pieces | stub mass (kg) | deflection at x = {READ_X} (m) | error |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n{ct}"
     )?;
 
     print!("{md}");
