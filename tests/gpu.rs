@@ -429,3 +429,31 @@ fn curvature_threshold_stops_gpu_like_cpu() {
         assert!((c.iterations as i64 - g.iterations as i64).abs() <= 1);
     }
 }
+
+/// A second solver on a model a first one already uploaded (what rebuilding a body's solver
+/// does: new settings, a new stiffness scale) steps exactly like the first: the same 20 steps of
+/// a sagging block from rest give bit-identical displacements (same buffers, same passes). It
+/// used to upload only the rows still marked dirty, i.e. none: no stiffness, and the block fell
+/// freely (0.5 g t^2 = 54 cm in 20 steps; measured 53.9 cm, against a sag of 1.1 mm).
+#[test]
+fn a_rebuilt_solver_uploads_the_whole_model() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.05, 0.05, 0.05] };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    model.fix_nodes_where(|p| p[1] < 1e-9);
+    let settings = SolverSettings::default().max_iterations(20);
+    let run = |model: &mut EfgModel<f32>| {
+        let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, model, settings).unwrap();
+        let mut u = Vec::new();
+        for _ in 0..20 {
+            gpu.step(&ctx, model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+        }
+        u
+    };
+    let first = run(&mut model);
+    let second = run(&mut model);
+    let sag = |u: &[[f32; 3]]| u.iter().map(|d| -d[1]).fold(0.0f32, f32::max);
+    println!("largest sag: first solver {:.3e} m, second {:.3e} m", sag(&first), sag(&second));
+    assert!(sag(&first) > 0.0 && sag(&first) < 5e-3, "the block sags {} m", sag(&first));
+    assert_eq!(first, second);
+}

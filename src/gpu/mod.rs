@@ -185,8 +185,8 @@ pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::B
 }
 
 impl GpuStiffness {
-    /// Allocates every buffer for `model` (f32), builds the pipelines and uploads the dirty rows
-    /// (all of them, for a fresh model). Fails with [`EfgError::NoGpu`] if a buffer would exceed
+    /// Allocates every buffer for `model` (f32), builds the pipelines and uploads every row (also
+    /// for a model another solver already uploaded, e.g. when a body's solver is rebuilt). Fails with [`EfgError::NoGpu`] if a buffer would exceed
     /// the device's limits: the caller then keeps the CPU path.
     pub fn new(ctx: &GpuContext, model: &mut EfgModel<f32>) -> Result<Self> {
         let d = &ctx.device;
@@ -287,6 +287,9 @@ impl GpuStiffness {
         let rest: Vec<f32> = model.node_positions().iter().flatten().copied().collect();
         ctx.queue.write_buffer(&me.node_rest, 0, bytemuck::cast_slice(&rest));
         me.uploaded_bytes += (rest.len() * 4) as u64;
+        // Fresh buffers need every row, whatever an earlier upload (another solver on this
+        // model) already cleared.
+        model.mark_all_dirty();
         me.upload(ctx, model);
         Ok(me)
     }
