@@ -631,3 +631,64 @@ fn forceps_carry_the_weight_of_what_they_hold() {
     assert!((f.y + weight).abs() < 0.03 * weight, "force {f:?} vs weight {weight}");
     assert!(f.x.abs() < 0.03 * weight && f.z.abs() < 0.03 * weight);
 }
+
+/// The highest surface point of a body within `x0..x1` near the mid-plane z = 0.
+fn top_between(app: &mut App, e: Entity, x0: f32, x1: f32) -> f32 {
+    state(app, e)
+        .surface_positions()
+        .iter()
+        .filter(|p| p[0] > x0 && p[0] < x1 && p[2].abs() < 0.01)
+        .map(|p| p[1])
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// Forceps close on one piece: a bar (E = 300 kPa) clamped at both ends is cut through at
+/// x = 0.03, then forceps 8 mm right of the kerf with a 2 cm grasp radius (reaching 12 mm into
+/// the left piece) lift 2 cm. The right piece's top rises by more than 5 mm (measured 19 mm); the
+/// left piece's top beside the kerf moves less than 1 mm (it is clamped and nothing holds it;
+/// when the forceps took every node in their radius they held 4 of its nodes and lifted it 11 mm).
+#[test]
+fn forceps_close_on_one_piece_not_across_a_kerf() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.1, -0.05, -0.05], max: [0.1, 0.05, 0.05] })
+                .with_material(Material::new(3e5, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.0125)
+                .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.08, 0.2, 0.2))
+                .fixed_in_box(Vec3::new(0.08, -0.2, -0.2), Vec3::new(0.2, 0.2, 0.2)),
+        )
+        .id();
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app
+        .world_mut()
+        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(0.03, 0.1, 0.0)))
+        .id();
+    app.update();
+    let mut cuts = Inbox::<BodyCut>::new();
+    for k in 0..30 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
+        app.update();
+        cuts.poll(&app);
+    }
+    app.world_mut().entity_mut(tool).despawn();
+    for _ in 0..30 {
+        app.update();
+    }
+    assert_eq!(cuts.got.last().map(|c| c.pieces), Some(2), "cut through");
+    let forceps = app.world_mut().spawn((Grasper::new(0.02), Transform::from_xyz(0.038, 0.05, 0.0))).id();
+    app.update();
+    let (left0, right0) = (top_between(&mut app, body, 0.0, 0.025), top_between(&mut app, body, 0.035, 0.06));
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for k in 0..20 {
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = 0.05 + 0.02 * (k as f32 + 1.0) / 20.0;
+        app.update();
+    }
+    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let (left1, right1) = (top_between(&mut app, body, 0.0, 0.025), top_between(&mut app, body, 0.035, 0.06));
+    println!("forceps hold {held} nodes; left top {left0:.4} -> {left1:.4}, right top {right0:.4} -> {right1:.4} m");
+    assert!(held > 0);
+    assert!(right1 - right0 > 0.005, "the held piece rose {} m", right1 - right0);
+    assert!((left1 - left0).abs() < 0.001, "the piece across the kerf moved {} m", left1 - left0);
+}

@@ -740,6 +740,19 @@ impl<T: Real> EfgModel<T> {
             .collect()
     }
 
+    /// The connected piece node `n` is in, as a label: two nodes with the same label are in the
+    /// same piece (as of the last cut; a body never cut is one piece, label 0). `None` for a node
+    /// that is dropped, used by no point, or out of range.
+    pub fn fragment_label(&self, n: usize) -> Option<u32> {
+        if n >= self.node_count() || self.node_dropped[n] || self.node_slots.len(n) == 0 {
+            return None;
+        }
+        if self.fragment_of.len() != self.node_count() {
+            return Some(0);
+        }
+        Some(self.fragment_of[n]).filter(|&l| l != NO_INDEX)
+    }
+
     /// The connected pieces of the body (nodes joined through active points), largest first;
     /// dropped nodes are not in any. Also records each node's piece for the incremental check.
     pub fn fragments(&mut self) -> Vec<Fragment> {

@@ -76,6 +76,8 @@ pub(crate) trait Simulation: Send {
     fn rest_node(&self, i: usize) -> [f64; 3];
     fn displacement(&self, i: usize) -> [f64; 3];
     fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32>;
+    /// The connected piece node `i` is in (a label; see [`EfgModel::fragment_label`]).
+    fn node_piece(&self, i: usize) -> Option<u32>;
     fn set_solver(&mut self, s: SolverSettings) -> Result<()>;
     /// The force the tissue puts on held nodes (a grasp), N: their weight minus the elastic force
     /// the rest of the body pulls them with, at the current state (quasi-static: inertia left
@@ -216,6 +218,9 @@ impl<T: Real> Simulation for CpuSim<T> {
     }
     fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32> {
         self.body.model().nodes_within(x, r)
+    }
+    fn node_piece(&self, i: usize) -> Option<u32> {
+        self.body.model().fragment_label(i)
     }
     fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
         self.body.set_settings(s)
@@ -406,6 +411,9 @@ impl Simulation for GpuSim {
     }
     fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32> {
         self.model.nodes_within(x, r)
+    }
+    fn node_piece(&self, i: usize) -> Option<u32> {
+        self.model.fragment_label(i)
     }
     fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
         // The solver's settings are baked into its passes: build a new one and carry the state.

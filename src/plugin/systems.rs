@@ -66,19 +66,27 @@ pub(crate) fn grasp(
                 let c = pose.translation.to_array();
                 // the nodes' current positions within r (rest within r + the largest displacement)
                 let reach = r + b.cell_size * 4.0;
-                let candidates = b.sim.get().nodes_within(c, reach);
-                let mut held = Vec::new();
-                for n in candidates {
-                    if b.sim.get().is_fixed(n as usize) {
+                let sim = b.sim.get();
+                let mut near: Vec<(f64, u32, DVec3)> = Vec::new();
+                for n in sim.nodes_within(c, reach) {
+                    if sim.is_fixed(n as usize) {
                         continue;
                     }
-                    let x = DVec3::from(b.sim.get().rest_node(n as usize))
-                        + DVec3::from(b.sim.get().displacement(n as usize));
-                    if x.distance(pose.translation) <= r {
-                        let local = pose.rotation.inverse() * (x - pose.translation);
-                        held.push((n, local.as_vec3()));
+                    let x = DVec3::from(sim.rest_node(n as usize)) + DVec3::from(sim.displacement(n as usize));
+                    let d = x.distance(pose.translation);
+                    if d <= r {
+                        near.push((d, n, x));
                     }
                 }
+                // The jaws close on one piece: that of the node nearest their centre (a piece cut
+                // off beside it is not dragged along, nor is the body across a kerf).
+                let piece =
+                    near.iter().min_by(|a, b| a.0.total_cmp(&b.0)).and_then(|&(_, n, _)| sim.node_piece(n as usize));
+                let held: Vec<(u32, Vec3)> = near
+                    .into_iter()
+                    .filter(|&(_, n, _)| piece.is_some() && sim.node_piece(n as usize) == piece)
+                    .map(|(_, n, x)| (n, (pose.rotation.inverse() * (x - pose.translation)).as_vec3()))
+                    .collect();
                 if !held.is_empty() {
                     b.wake = true;
                     g.held.push((e, held));
