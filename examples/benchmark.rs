@@ -63,12 +63,14 @@ fn chart(
     log_y: bool,
     data: &[Series],
     hlines: &[(f64, &str)],
+    vlines: &[(f64, &str)],
 ) -> Result<(), Box<dyn std::error::Error>> {
     let pts: Vec<(f64, f64)> = data.iter().flat_map(|s| s.points.iter().copied()).filter(|p| p.0 > 0.0).collect();
     if pts.is_empty() {
         return Ok(());
     }
-    let (mut x0, mut x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+    let xs = pts.iter().map(|p| p.0).chain(vlines.iter().map(|v| v.0));
+    let (mut x0, mut x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |a, x| (a.0.min(x), a.1.max(x)));
     let ys = pts.iter().map(|p| p.1).chain(hlines.iter().map(|h| h.0)).filter(|y| !log_y || *y > 0.0);
     let (mut y0, mut y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |a, y| (a.0.min(y), a.1.max(y)));
     x0 /= 1.3;
@@ -88,7 +90,13 @@ fn chart(
     macro_rules! draw {
         ($c:expr) => {{
             let mut c = $c;
-            c.configure_mesh().x_desc(xl).y_desc(yl).label_style(("sans-serif", 15)).draw()?;
+            c.configure_mesh()
+                .x_desc(xl)
+                .y_desc(yl)
+                .x_label_formatter(&log_label)
+                .y_label_formatter(&|v: &f64| if log_y { log_label(v) } else { plain_label(*v) })
+                .label_style(("sans-serif", 15))
+                .draw()?;
             for (k, s) in data.iter().enumerate() {
                 let col = COLOURS[k % COLOURS.len()];
                 let p: Vec<(f64, f64)> =
@@ -112,7 +120,14 @@ fn chart(
                     .label(*name)
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(1)));
             }
+            for (k, (x, name)) in vlines.iter().enumerate() {
+                let col = if k == 0 { RGBColor(170, 170, 170) } else { RGBColor(70, 70, 70) };
+                c.draw_series(LineSeries::new(vec![(*x, y0), (*x, y1)], col.stroke_width(2)))?
+                    .label(*name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+            }
             c.configure_series_labels()
+                .position(legend_corner(&pts, (x0, x1), (y0, y1), log_y))
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 14))
@@ -128,6 +143,51 @@ fn chart(
     Ok(())
 }
 
+/// The corner of the plot the legend hides fewest points in (each corner's box: 45% of the
+/// width, 40% of the height, in the axes' scales).
+fn legend_corner(pts: &[(f64, f64)], (x0, x1): (f64, f64), (y0, y1): (f64, f64), log_y: bool) -> SeriesLabelPosition {
+    let fx = |x: f64| (x.ln() - x0.ln()) / (x1.ln() - x0.ln());
+    let fy = |y: f64| if log_y { (y.ln() - y0.ln()) / (y1.ln() - y0.ln()) } else { (y - y0) / (y1 - y0) };
+    let corners = [
+        (SeriesLabelPosition::UpperRight, true, true),
+        (SeriesLabelPosition::UpperLeft, false, true),
+        (SeriesLabelPosition::LowerRight, true, false),
+        (SeriesLabelPosition::LowerLeft, false, false),
+    ];
+    let hidden = |right: bool, upper: bool| {
+        pts.iter()
+            .filter(|p| p.0 > 0.0 && (!log_y || p.1 > 0.0))
+            .filter(|p| {
+                let (x, y) = (fx(p.0), fy(p.1));
+                (if right { x > 0.55 } else { x < 0.45 }) && (if upper { y > 0.6 } else { y < 0.4 })
+            })
+            .count()
+    };
+    corners.into_iter().min_by_key(|&(_, r, u)| hidden(r, u)).map_or(SeriesLabelPosition::UpperRight, |c| c.0)
+}
+
+/// A linear axis's tick label: up to 4 decimals, trailing zeros dropped; exponent form for very
+/// small or large values.
+fn plain_label(v: f64) -> String {
+    if v != 0.0 && (v.abs() < 1e-3 || v.abs() >= 1e5) {
+        return format!("{v:.1e}");
+    }
+    let s = format!("{v:.4}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" { "0".into() } else { s.into() }
+}
+
+/// A log axis's tick label: 1, 2 and 5 times a power of ten only (the others crowd).
+fn log_label(v: &f64) -> String {
+    let mantissa = v / 10f64.powf(v.log10().floor());
+    if [1.0, 2.0, 5.0, 10.0].iter().any(|m| (mantissa - m).abs() < 0.02 * m) { plain_label(*v) } else { String::new() }
+}
+
+/// "software" for a CPU adapter (lavapipe, WARP), else "hardware".
+fn gpu_kind(c: &GpuContext) -> &'static str {
+    if c.adapter.device_type == wgpu::DeviceType::Cpu { "software" } else { "hardware" }
+}
+
 fn machine(gpu: &Option<GpuContext>) -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
@@ -139,12 +199,7 @@ fn machine(gpu: &Option<GpuContext>) -> String {
         })
         .unwrap_or_else(|| "unknown CPU".into());
     let adapter = match gpu {
-        Some(c) => format!(
-            "{} ({:?}, {})",
-            c.adapter.name,
-            c.adapter.backend,
-            if c.adapter.device_type == wgpu::DeviceType::Cpu { "software" } else { "hardware" }
-        ),
+        Some(c) => format!("{} ({:?}, {})", c.adapter.name, c.adapter.backend, gpu_kind(c)),
         None => "none".into(),
     };
     format!("{cores} cores ({cpu}); GPU adapter: {adapter}")
@@ -284,11 +339,51 @@ fn sag_beam<T: Real>(h: f64, q: Quadrature, cap: usize, steps: usize) -> (f64, f
     let tol = if T::NAME == "f64" { 1e-10 } else { 1e-6 };
     let _ = body.solve_static(50_000, tol);
     let tip = -body.model().interpolate(body.displacements(), [2.0, 0.1, 0.1]).expect("tip")[1];
+    ((tip / sag_reference() - 1.0).abs(), median(ms), cells)
+}
+
+/// The tip deflection of rapier's sag beam in Euler-Bernoulli plus Timoshenko shear (m).
+fn sag_reference() -> f64 {
     let (l, a, e) = (2.0f64, 0.04f64, 1.2e7f64);
     let i = 0.2f64.powi(4) / 12.0;
     let qd = 100.0 * 9.81 * a;
-    let reference = qd * l.powi(4) / (8.0 * e * i) + qd * l * l / (2.0 * 5.0 / 6.0 * e / 2.0 * a);
-    ((tip / reference - 1.0).abs(), median(ms), cells)
+    qd * l.powi(4) / (8.0 * e * i) + qd * l * l / (2.0 * 5.0 / 6.0 * e / 2.0 * a)
+}
+
+/// Implicit steps of 1 s [`gpu_sag_beam`] takes towards the static state, and how many of the
+/// first it discards.
+const LONG_STEPS: usize = 30;
+const LONG_BURN_IN: usize = 10;
+
+/// [`sag_beam`] (one point per cell, f32) on the GPU backend: the cost is the median of `steps`
+/// dynamic steps of 1/60 s at `cap` PCG iterations, readback included; the accuracy is that of
+/// the static state the GPU itself reaches by implicit steps of 1 s at 400 iterations (backward
+/// Euler with a long step is a static solve): the mean tip over the steps after
+/// [`LONG_BURN_IN`], whose half-range is returned too (in f32 the state wanders about the static
+/// one, by 0.2% at 5k cells). Returns (error, half-range relative to the reference, ms per
+/// step, cells); `None` if a step fails.
+fn gpu_sag_beam(ctx: &GpuContext, h: f64, cap: usize, steps: usize) -> Option<(f64, f64, f64, usize)> {
+    let mut m = beam_model::<f32>(h, Quadrature::OnePoint).ok()?;
+    let cells = m.cell_count();
+    let g = [0.0, -9.81, 0.0];
+    let mut u = Vec::new();
+    let mut gpu = GpuSolver::new(ctx, &mut m, SolverSettings::default().max_iterations(cap)).ok()?;
+    let mut ms = Vec::new();
+    for _ in 0..steps {
+        ms.push(gpu.step(ctx, &m, 1.0 / 60.0, g, &mut u).ok()?.total_ms);
+    }
+    let mut gpu = GpuSolver::new(ctx, &mut m, SolverSettings::default().max_iterations(400)).ok()?;
+    let mut tips = Vec::new();
+    for k in 0..LONG_STEPS {
+        gpu.step(ctx, &m, 1.0, g, &mut u).ok()?;
+        if k >= LONG_BURN_IN {
+            tips.push(-m.interpolate(&u, [2.0, 0.1, 0.1]).ok()?[1]);
+        }
+    }
+    let mean = tips.iter().sum::<f64>() / tips.len() as f64;
+    let (lo, hi) = tips.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, &t| (a.0.min(t), a.1.max(t)));
+    let reference = sag_reference();
+    Some(((mean / reference - 1.0).abs(), 0.5 * (hi - lo) / reference, median(ms), cells))
 }
 
 /// The sag beam released from rest for `steps` steps at iteration cap `cap`: the displacement
@@ -451,10 +546,15 @@ fn rapier_beam_world(
     (world, handle, positions)
 }
 
-/// rapier's bench beam (9 x 3 x 3 particles) in rapier 0.36, `steps` steps at rapier's default
-/// 1/60 s: (median ms per step, mean tip deflection, particles).
-fn rapier_beam(solver: rapier3d_036::prelude::SoftBodySolver, substeps: usize, steps: usize) -> (f64, f64, usize) {
-    let (mut world, handle, positions) = rapier_beam_world(solver, substeps, [9, 3, 3]);
+/// rapier's bench beam (its bench uses 9 x 3 x 3 particles) in rapier 0.36, `steps` steps at
+/// rapier's default 1/60 s: (median ms per step, mean tip deflection, particles).
+fn rapier_beam(
+    solver: rapier3d_036::prelude::SoftBodySolver,
+    substeps: usize,
+    n: [usize; 3],
+    steps: usize,
+) -> (f64, f64, usize) {
+    let (mut world, handle, positions) = rapier_beam_world(solver, substeps, n);
     let tip: Vec<usize> = (0..positions.len()).filter(|&i| positions[i][0] > 2.0 - 1.0e-4).collect();
     let mut ms = Vec::new();
     for _ in 0..steps {
@@ -677,6 +777,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &s1,
         &[(16.7, "60 Hz")],
+        &[],
     )?;
     writeln!(md, "## 1. Update time against cells\n")?;
     writeln!(
@@ -734,8 +835,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 writeln!(table, "| {h} | {cells} | {qn} | {prec} | 20 | {:.3}% | {ms:.3} |", err * 100.0)?;
                 pts.push((ms, err.max(1e-6)));
             }
-            acc.push(series(format!("{qn}, {prec}"), pts));
+            let torus = if q == Quadrature::OnePoint && prec == "f32" { " (torus_cut's settings)" } else { "" };
+            acc.push(series(format!("{qn}, {prec}, CPU{torus}"), pts));
         }
+    }
+    if let Some(ctx) = &gpu {
+        let mut pts = Vec::new();
+        for &h in hs {
+            progress(&format!("2/6 sag beam h = {h}, one point, f32, GPU"));
+            if let Some((err, spread, ms, cells)) = gpu_sag_beam(ctx, h, 20, settle) {
+                pts.push((ms, err.max(1e-6)));
+                writeln!(
+                    table,
+                    "| {h} | {cells} | one point | f32, GPU | 20 | {:.3}% (+-{:.3}%) | {ms:.3} |",
+                    err * 100.0,
+                    spread * 100.0
+                )?;
+            }
+        }
+        acc.push(series(format!("one point, f32, GPU ({})", gpu_kind(ctx)), pts));
     }
     chart(
         &png("2_speed_accuracy"),
@@ -744,10 +862,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &acc,
         &[],
+        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
     )?;
     writeln!(
         md,
-        "rapier's sag beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg) clamped at one end: the tip deflection of the discrete static solution against Euler-Bernoulli plus shear (accuracy), against the median time of {settle} dynamic steps of 1/60 s at 20 PCG iterations (cost); one curve per quadrature and precision, points at h = {hs:?} m.\n"
+        "rapier's sag beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg) clamped at one end: the tip deflection of the discrete static solution against Euler-Bernoulli plus shear (accuracy), against the median time of {settle} dynamic steps of 1/60 s at 20 PCG iterations (cost); one curve per quadrature, precision and backend (the GPU's accuracy is that of the static state it reaches itself by implicit steps of 1 s at 400 iterations: the mean tip of steps {LONG_BURN_IN}..{LONG_STEPS}, +- half their range, as f32 wanders about it), points at h = {hs:?} m; lines at 1 ms and 16.7 ms (60 Hz).\n"
     )?;
     writeln!(md, "![speed against accuracy](bench/2_speed_accuracy.png)\n")?;
     writeln!(
@@ -775,6 +894,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &tr,
         &[],
+        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
     )?;
     writeln!(
         md,
@@ -901,6 +1021,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &crit_series,
         &[],
+        &[],
     )?;
     if !energy_series.is_empty() {
         chart(
@@ -909,6 +1030,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             ("t (s)", "energy (J)"),
             false,
             &energy_series,
+            &[],
             &[],
         )?;
     }
@@ -943,6 +1065,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             series("|E32 - E64| / |E64|", drift.iter().map(|d| (d.0, d.2.max(1e-12))).collect()),
         ],
         &[],
+        &[],
     )?;
     let last = drift.last().copied().unwrap_or_default();
     writeln!(
@@ -972,6 +1095,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ("rotation (degrees)", "elastic energy (J)"),
         true,
         &[series("linear", lin), series("corotational", cor)],
+        &[],
         &[],
     )?;
     writeln!(
@@ -1056,16 +1180,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (rapier3d_036::prelude::SoftBodySolver::Constraints, "rapier constraints"),
         (rapier3d_036::prelude::SoftBodySolver::Fem, "rapier FEM"),
     ] {
-        for substeps in [1usize, 4] {
-            progress(&format!("7 {name}, {substeps} solver iterations"));
-            let (ms, tip, n) = rapier_beam(solver, substeps, steps);
+        for (substeps, n) in [(1usize, [9usize, 3, 3]), (4, [9, 3, 3]), (4, [17, 5, 5])] {
+            progress(&format!("7 {name}, {substeps} solver iterations, {n:?} particles"));
+            let (ms, tip, count) = rapier_beam(solver, substeps, n, steps);
             let err = tip / reference - 1.0;
             writeln!(
                 rt,
-                "| {name} ({substeps} solver iterations) | {n} particles | {ms:.3} | {tip:.5} | {:+.1}% |",
+                "| {name} ({substeps} solver iterations) | {count} particles ({}x{}x{}) | {ms:.3} | {tip:.5} | {:+.1}% |",
+                n[0],
+                n[1],
+                n[2],
                 100.0 * err
             )?;
-            side.push((format!("{name} x{substeps}"), ms, err.abs()));
+            side.push((format!("{name} x{substeps} {}x{}x{}", n[0], n[1], n[2]), ms, err.abs()));
         }
     }
     for h in [0.1, 0.05] {
@@ -1095,10 +1222,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &pts,
         &[],
+        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
     )?;
     writeln!(
         md,
-        "rapier's own soft-body bench beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg, clamped) in rapier3d 0.36's soft bodies (its FEM solver and its constraint solver, set up as in its `fem_bench` example: 9 x 3 x 3 particles, corotational cells, elastic damping ratio 1) and in ours (mass damping 4/s), in the same run: {steps} steps of 1/60 s each, then the tip deflection against Euler-Bernoulli plus shear ({reference:.5} m; Euler-Bernoulli alone {eb:.5} m).\n"
+        "rapier's own soft-body bench beam (L = 2 m, 0.2 x 0.2 m, E = 1.2e7, nu = 0, 8 kg, clamped) in rapier3d 0.36's soft bodies (its FEM solver and its constraint solver, set up as in its `fem_bench` example: 9 x 3 x 3 particles, corotational cells, elastic damping ratio 1; also at 17 x 5 x 5) and in ours (mass damping 4/s), in the same run: {steps} steps of 1/60 s each, then the tip deflection against Euler-Bernoulli plus shear ({reference:.5} m; Euler-Bernoulli alone {eb:.5} m).\n"
     )?;
     writeln!(md, "![rapier](bench/7_rapier.png)\n")?;
     writeln!(
@@ -1159,6 +1287,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &pts,
         &[],
+        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
     )?;
     writeln!(
         md,
