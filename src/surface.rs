@@ -288,7 +288,7 @@ impl<T: Real> SurfaceMapping<T> {
             edges.iter().zip(hits).filter_map(|(e, t)| t.map(|t| (*e, t))).collect();
         if crossed.is_empty() {
             self.origin.clear();
-            return self.commit_split(model, Vec::new(), Vec::new(), self.base.triangles.clone());
+            return self.commit_split(model, Vec::new(), Vec::new(), &[], self.base.triangles.clone());
         }
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
         // 2. a triangle with all three edges crossed has no consistent sides: its edges stay
@@ -423,6 +423,7 @@ impl<T: Real> SurfaceMapping<T> {
                 loops.push(path); // cannot happen on a split closed mesh (in = out everywhere)
             }
         }
+        let mut centres: Vec<(usize, Vec<u32>)> = Vec::new();
         for lp in loops {
             let centre = lp.iter().map(|e| all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
             let nudge = lp.iter().map(|e| mapped_at(e.0, &at) - all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
@@ -434,21 +435,26 @@ impl<T: Real> SurfaceMapping<T> {
             for &(u, v) in &lp {
                 triangles.push([v, u, c]);
             }
+            centres.push((c as usize, lp.iter().map(|e| e.0).collect()));
         }
         let skipped = self.splits_skipped;
-        self.commit_split(model, extra, at, triangles)?;
+        self.commit_split(model, extra, at, &centres, triangles)?;
         if self.splits_skipped == skipped {
             self.origin = origin;
         }
         Ok(self.mesh.positions.len() - n0)
     }
 
-    /// Installs a split: new vertices (rest positions and where to map them) and triangles.
+    /// Installs a split: new vertices (rest positions and where to map them) and triangles. A cap's
+    /// centre (`centres`: the vertex and its loop) follows the average of its loop's vertices
+    /// rather than the nodes around its own position: on a curved cut that position can lie in
+    /// the piece across the cut, whose nodes would drag the cap after it.
     fn commit_split(
         &mut self,
         model: &EfgModel<T>,
         extra: Vec<[f64; 3]>,
         at: Vec<[f64; 3]>,
+        centres: &[(usize, Vec<u32>)],
         triangles: Vec<[u32; 3]>,
     ) -> Result<usize> {
         let n0 = self.base.positions.len();
@@ -457,11 +463,35 @@ impl<T: Real> SurfaceMapping<T> {
             return Ok(0);
         }
         let old_total = self.mesh.positions.len();
-        let rows: Vec<(Vec<u32>, Vec<T>)> = at
+        let mut rows: Vec<(Vec<u32>, Vec<T>)> = at
             .par_iter()
             .enumerate()
             .map(|(k, x)| map_vertex(model, n0 + k, *x).unwrap_or_else(|_| nearest_visible(model, *x)))
             .collect();
+        for (c, lp) in centres {
+            let mut sum: HashMap<u32, f64> = HashMap::new();
+            for &v in lp {
+                let (nodes, w): (&[u32], &[T]) = if (v as usize) < n0 {
+                    (self.vertex_nodes.row(v as usize), self.weights.row(v as usize))
+                } else {
+                    let r = &rows[v as usize - n0];
+                    (&r.0, &r.1)
+                };
+                for (&n, &wn) in nodes.iter().zip(w) {
+                    *sum.entry(n).or_insert(0.0) += wn.to_f64() / lp.len() as f64;
+                }
+            }
+            // the heaviest nodes a row holds, renormalised (the weights summed to 1)
+            let mut heavy: Vec<(u32, f64)> = sum.into_iter().collect();
+            heavy.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            heavy.truncate(VERTEX_CAPACITY);
+            heavy.sort_by_key(|e| e.0);
+            let total: f64 = heavy.iter().map(|e| e.1).sum();
+            if total.abs() > 1e-12 {
+                rows[*c - n0] =
+                    (heavy.iter().map(|e| e.0).collect(), heavy.iter().map(|e| T::from_f64(e.1 / total)).collect());
+            }
+        }
         for (k, (nodes, w)) in rows.iter().enumerate() {
             if nodes.as_slice() != self.vertex_nodes.row(n0 + k) || w.as_slice() != self.weights.row(n0 + k) {
                 self.vertex_nodes.set_row(n0 + k, nodes)?;

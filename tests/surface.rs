@@ -213,3 +213,63 @@ fn an_incision_keeps_the_surface_closed_and_whole() {
     assert!(s.mesh().positions.len() > s.base_mesh().positions.len(), "the incision split triangles");
     assert_eq!(pieces(s.mesh()).len(), 1);
 }
+
+/// Invariant: after a curved cut that separates a body, no render vertex is mapped to nodes of
+/// two pieces. A vertical blade swept along a semicircle (radius 4 cm, from the slab's front
+/// face round to it again) cuts a half disc out of a 10 x 2 x 10 cm slab; the outer piece's cut
+/// face is concave towards the half disc, so the centre of its cap lies inside the half disc
+/// (it used to be mapped there: pulling the half disc 5 cm away stretched the outer piece's cap
+/// from 4.6 to 7.5 cm). Every vertex's nodes must share one piece, and pulling the pieces apart
+/// no edge may grow by more than 5 mm (measured: none grows).
+#[test]
+fn a_curved_cut_leaves_no_vertex_between_two_pieces() {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.1, 0.02, 0.1] };
+    let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.005)).unwrap();
+    let mut s = SurfaceMapping::new(&m, TriMesh::cuboid_subdivided([0.0; 3], [0.1, 0.02, 0.1], 20)).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, -0.01, 0.0), DVec3::new(0.0, 0.03, 0.0)).unwrap();
+    // off the node lattice (a node exactly on a cut stays visible from both sides)
+    let (c, r) = (DVec3::new(0.0513, 0.0, -0.0041), 0.0407);
+    let pose = |k: usize| {
+        let a = std::f64::consts::PI * k as f64 / 36.0;
+        Pose::from_translation(c + DVec3::new(-r * a.cos(), 0.0, r * a.sin()))
+    };
+    let mut pieces = 0;
+    for k in 0..36 {
+        let rep = m.cut(&blade, &pose(k), &pose(k + 1), &CutSettings::default()).unwrap();
+        s.update_after_cut(&m, &rep).unwrap();
+        pieces = rep.fragments.len();
+    }
+    assert_eq!(pieces, 2, "the half disc came off");
+    assert_eq!(s.splits_skipped(), 0);
+    let mut mixed = 0;
+    for v in 0..s.mesh().positions.len() {
+        let labels: std::collections::BTreeSet<u32> =
+            s.vertex_nodes().row(v).iter().filter_map(|&n| m.fragment_label(n as usize)).collect();
+        if labels.len() > 1 {
+            mixed += 1;
+        }
+    }
+    println!("{} vertices, {mixed} mapped to two pieces", s.mesh().positions.len());
+    assert_eq!(mixed, 0);
+    // pull the half disc 5 cm down: no edge of the rendered surface may then be longer than the
+    // longest uncut one (a sheet across the gap would be ~5 cm)
+    let centre =
+        m.node_positions().iter().position(|p| (DVec3::from(*p) - DVec3::new(0.05, 0.01, 0.01)).length() < 0.004);
+    let disc = centre.and_then(|n| m.fragment_label(n)).expect("a node in the half disc");
+    let u: Vec<[f64; 3]> = (0..m.node_count())
+        .map(|n| if m.fragment_label(n) == Some(disc) { [0.0, -0.05, 0.0] } else { [0.0; 3] })
+        .collect();
+    let mut x = Vec::new();
+    s.positions_into(&u, &mut x).unwrap();
+    let longest = |pos: &[[f64; 3]]| {
+        s.mesh()
+            .triangles
+            .iter()
+            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
+            .map(|(a, b)| DVec3::from(pos[a as usize]).distance(DVec3::from(pos[b as usize])))
+            .fold(0.0, f64::max)
+    };
+    let (rest, pulled) = (longest(&s.mesh().positions), longest(&x));
+    println!("longest edge at rest {rest:.4} m, pulled apart {pulled:.4} m");
+    assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
+}
