@@ -39,6 +39,19 @@ struct Series {
     scatter: bool,
 }
 
+/// One marker per `(name, ms, error)` (errors floored at 1e-5 for the log axis).
+fn scatter(points: &[(String, f64, f64)]) -> Vec<Series> {
+    points
+        .iter()
+        .map(|(n, ms, err)| Series {
+            name: n.clone(),
+            points: vec![(*ms, err.max(1e-5))],
+            dashed: false,
+            scatter: true,
+        })
+        .collect()
+}
+
 fn series(name: impl Into<String>, points: Vec<(f64, f64)>) -> Series {
     Series { name: name.into(), points, dashed: false, scatter: false }
 }
@@ -1206,15 +1219,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         )?;
         side.push((format!("bevy_efg h = {h}"), ms, err.abs()));
     }
-    let pts: Vec<Series> = side
-        .iter()
-        .map(|(n, ms, err)| Series {
-            name: n.clone(),
-            points: vec![(*ms, err.max(1e-5))],
-            dashed: false,
-            scatter: true,
-        })
-        .collect();
+    let pts = scatter(&side);
     chart(
         &png("7_rapier"),
         "Clamped beam after settling: deflection error vs step time",
@@ -1271,15 +1276,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let cells = our_beam_body(h).model().cell_count();
         row(&format!("bevy_efg h = {h}"), format!("{cells} cells"), r)?;
     }
-    let pts: Vec<Series> = cut_pts
-        .iter()
-        .map(|(n, ms, err)| Series {
-            name: n.clone(),
-            points: vec![(*ms, err.max(1e-5))],
-            dashed: false,
-            scatter: true,
-        })
-        .collect();
+    let pts = scatter(&cut_pts);
     chart(
         &png("7_rapier_cut"),
         "Beam cut through at x = 1.03 m: stub deflection error vs cut frame time",

@@ -142,6 +142,22 @@ fn body_from_mesh_rests_on_a_rapier_table() {
 /// closed), and separates the right part as its own entity, which
 /// falls (its vertices' mean height drops by more than 5 cm in the 0.5 s after the cut; free
 /// fall would be 1.2 m, and Rayleigh damping slows it).
+/// A scalpel (a blade along z on a kinematic rapier body) at `x`, moved from y = 0.1 down to
+/// y = -0.1 over 30 frames, `each` called after every frame; returns the tool.
+fn blade_down_at(app: &mut App, x: f32, mut each: impl FnMut(&App)) -> Entity {
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app
+        .world_mut()
+        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(x, 0.1, 0.0)))
+        .id();
+    for k in 0..30 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
+        app.update();
+        each(app);
+    }
+    tool
+}
+
 #[test]
 fn blade_cuts_off_a_fragment_entity_that_falls() {
     let mut app = app(Backend::Cpu);
@@ -153,22 +169,15 @@ fn blade_cuts_off_a_fragment_entity_that_falls() {
                 .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.08, 0.2, 0.2)),
         )
         .id();
-    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-    let tool = app
-        .world_mut()
-        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(0.03, 0.1, 0.0)))
-        .id();
     app.update();
     let mesh = state(&mut app, body).mesh().clone();
     let before = index_count(&app, &mesh);
     let mut cuts = Inbox::<BodyCut>::new();
     let mut seps = Inbox::<FragmentSeparated>::new();
-    for k in 0..30 {
-        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
-        app.update();
-        cuts.poll(&app);
-        seps.poll(&app);
-    }
+    let tool = blade_down_at(&mut app, 0.03, |app| {
+        cuts.poll(app);
+        seps.poll(app);
+    });
     assert!(!cuts.got.is_empty(), "cut messages");
     assert!(cuts.got.iter().all(|c| c.body == body && c.tool == tool));
     assert_eq!(cuts.got.last().unwrap().pieces, 2, "the box is in two pieces");
@@ -660,18 +669,9 @@ fn forceps_close_on_one_piece_not_across_a_kerf() {
                 .fixed_in_box(Vec3::new(0.08, -0.2, -0.2), Vec3::new(0.2, 0.2, 0.2)),
         )
         .id();
-    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-    let tool = app
-        .world_mut()
-        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(0.03, 0.1, 0.0)))
-        .id();
     app.update();
     let mut cuts = Inbox::<BodyCut>::new();
-    for k in 0..30 {
-        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
-        app.update();
-        cuts.poll(&app);
-    }
+    let tool = blade_down_at(&mut app, 0.03, |app| cuts.poll(app));
     app.world_mut().entity_mut(tool).despawn();
     for _ in 0..30 {
         app.update();
