@@ -39,6 +39,9 @@ struct Series {
     scatter: bool,
 }
 
+/// The step budgets drawn on the speed charts: 1 ms, and a 60 Hz frame.
+const BUDGET_LINES: [(f64, &str); 2] = [(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")];
+
 /// One marker per `(name, ms, error)` (errors floored at 1e-5 for the log axis).
 fn scatter(points: &[(String, f64, f64)]) -> Vec<Series> {
     points
@@ -875,7 +878,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &acc,
         &[],
-        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
+        &BUDGET_LINES,
     )?;
     writeln!(
         md,
@@ -907,7 +910,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &tr,
         &[],
-        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
+        &BUDGET_LINES,
     )?;
     writeln!(
         md,
@@ -1227,7 +1230,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &pts,
         &[],
-        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
+        &BUDGET_LINES,
     )?;
     writeln!(
         md,
@@ -1284,7 +1287,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         true,
         &pts,
         &[],
-        &[(1.0, "1 ms"), (16.7, "16.7 ms (60 Hz)")],
+        &BUDGET_LINES,
     )?;
     writeln!(
         md,
