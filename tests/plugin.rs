@@ -317,7 +317,8 @@ fn auto_backend_falls_back_to_the_cpu_and_says_why() {
 /// Invariant: the GPU backend inside a Bevy app agrees with the CPU f32 one: 30 steps of a
 /// sagging beam, surface positions within 1% of the largest displacement. (The kernels agree to
 /// 5e-4 per step, see tests/gpu.rs; 30 steps of PCG capped at 20 iterations in f32 in two
-/// different summation orders drift further apart, so 1% is the stated bound.) Runs on whatever
+/// different summation orders drift further apart, so 1% is the stated bound.) Halfway the
+/// solver settings change, which rebuilds the GPU body's solver. Runs on whatever
 /// adapter wgpu finds; with none it says so and returns, unless EFG_REQUIRE_GPU=1.
 #[test]
 fn gpu_backend_in_an_app_agrees_with_the_cpu() {
@@ -340,7 +341,12 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
                     .fixed_in_box(Vec3::splat(-1.0), Vec3::new(0.001, 1.0, 1.0)),
             )
             .id();
-        for _ in 0..31 {
+        for k in 0..31 {
+            if k == 15 {
+                // the solver settings change (as from the panel): the GPU body's solver is
+                // rebuilt mid-run, carrying its state (it used to come back without stiffness)
+                app.world_mut().resource_mut::<EfgSettings>().set_changed();
+            }
             app.update();
         }
         let s = state(&mut app, body);
