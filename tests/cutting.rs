@@ -376,3 +376,32 @@ fn shape_functions_beside_a_cut_see_only_their_side() {
     assert_eq!(right_sum, 0.0);
     assert!((left_sum + 1.0).abs() < 1e-12, "the force on the left piece: {left_sum}");
 }
+
+/// A cut exactly through a plane of nodes separates too: the bar (h = 5 mm, nodes every 5 mm
+/// from x = 0) cut at x = 0.05, through a node plane, comes apart in two pieces whose masses add
+/// up to the bar's (1e-12 relative) and whose nodes lie each on one side (the nodes on the plane
+/// go with one of them). Before, a node on the cut was visible from both sides and held the
+/// pieces together: one piece.
+#[test]
+fn a_cut_through_a_plane_of_nodes_separates() {
+    let mut m = bar(0.005);
+    let on_plane = m.node_positions().iter().filter(|p| (p[0] - 0.05).abs() < 1e-12).count();
+    assert!(on_plane > 0, "the grid has nodes at x = 0.05");
+    let mass = m.total_mass();
+    let (blade, from, to) = vertical_stroke(0.05, -0.01);
+    let r = m.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+    println!(
+        "{on_plane} nodes on the cut plane; {} pieces, masses {:?}",
+        r.fragments.len(),
+        r.fragments.iter().map(|f| f.mass).collect::<Vec<_>>()
+    );
+    assert_eq!(r.fragments.len(), 2);
+    let total: f64 = r.fragments.iter().map(|f| f.mass).sum();
+    assert!((total - mass).abs() < 1e-12 * mass, "mass {total} vs {mass}");
+    for f in &r.fragments {
+        let xs: Vec<f64> = f.nodes.iter().map(|&n| m.node_positions()[n as usize][0]).collect();
+        let left = xs.iter().all(|&x| x <= 0.05 + 1e-12);
+        let right = xs.iter().all(|&x| x >= 0.05 - 1e-12);
+        assert!(left || right, "a piece on both sides of the cut");
+    }
+}

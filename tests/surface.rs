@@ -227,7 +227,8 @@ fn a_curved_cut_leaves_no_vertex_between_two_pieces() {
     let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.005)).unwrap();
     let mut s = SurfaceMapping::new(&m, TriMesh::cuboid_subdivided([0.0; 3], [0.1, 0.02, 0.1], 20)).unwrap();
     let blade = Blade::straight(DVec3::new(0.0, -0.01, 0.0), DVec3::new(0.0, 0.03, 0.0)).unwrap();
-    // off the node lattice (a node exactly on a cut stays visible from both sides)
+    // off the lattice: a render vertex lying exactly on the cut is not split (the caps of the
+    // two sides then join through it)
     let (c, r) = (DVec3::new(0.0513, 0.0, -0.0041), 0.0407);
     let pose = |k: usize| {
         let a = std::f64::consts::PI * k as f64 / 36.0;

@@ -217,15 +217,29 @@ impl RestEdge {
     }
 }
 
-/// Segment `a`-`b` against triangle `t`: crosses strictly inside the segment (a node lying on the
-/// cut stays visible from both sides), edges of the triangle included.
+/// Whether a cut triangle `t` hides node `b` from viewer `a` (an integration point or a surface
+/// vertex): the segment crosses `t` strictly inside (edges of the triangle included), or one end
+/// lies on `t` and the other is behind it. A node (or viewer) on the cut thus belongs to the side
+/// the triangle's normal faces (consistent along a sweep), so a cut passing exactly through nodes
+/// still separates (were such a node visible from both sides, it would hold the pieces together).
 pub(crate) fn segment_crosses(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> bool {
-    segment_parameter(a, b, t).is_some()
+    match segment_hit(a, b, t) {
+        Some(tt) if tt > 1e-12 && tt < 1.0 - 1e-12 => true,
+        Some(tt) if (tt - 1.0).abs() <= 1e-9 => (a - t[0]).dot((t[1] - t[0]).cross(t[2] - t[0])) < 0.0,
+        Some(tt) if tt.abs() <= 1e-9 => (b - t[0]).dot((t[1] - t[0]).cross(t[2] - t[0])) < 0.0,
+        _ => false,
+    }
 }
 
-/// Where segment `a`-`b` crosses triangle `t` (as in [`segment_crosses`]): the parameter along
-/// the segment.
+/// Where segment `a`-`b` crosses triangle `t` strictly inside the segment, edges of the triangle
+/// included: the parameter along the segment.
 pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
+    segment_hit(a, b, t).filter(|&tt| tt > 1e-12 && tt < 1.0 - 1e-12)
+}
+
+/// The parameter along the line through `a` and `b` where it meets triangle `t` (edges
+/// included), anywhere on the line; `None` if it misses or is parallel.
+fn segment_hit(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
     let d = b - a;
     let e1 = t[1] - t[0];
     let e2 = t[2] - t[0];
@@ -246,8 +260,7 @@ pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f6
     if v < 0.0 || u + v > 1.0 {
         return None;
     }
-    let tt = e2.dot(q) * inv;
-    (tt > 1e-12 && tt < 1.0 - 1e-12).then_some(tt)
+    Some(e2.dot(q) * inv)
 }
 
 impl<T: Real> EfgModel<T> {
