@@ -186,8 +186,9 @@ pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::B
 
 impl GpuStiffness {
     /// Allocates every buffer for `model` (f32), builds the pipelines and uploads every row (also
-    /// for a model another solver already uploaded, e.g. when a body's solver is rebuilt). Fails with [`EfgError::NoGpu`] if a buffer would exceed
-    /// the device's limits: the caller then keeps the CPU path.
+    /// for a model another solver already uploaded, e.g. when a body's solver is rebuilt). Fails
+    /// with [`EfgError::NoGpu`] if a buffer would exceed the device's limits: the caller then
+    /// keeps the CPU path.
     pub fn new(ctx: &GpuContext, model: &mut EfgModel<f32>) -> Result<Self> {
         let d = &ctx.device;
         let limits = d.limits();
