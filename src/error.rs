@@ -47,6 +47,15 @@ pub enum EfgError {
         /// One of them, as vertex indices.
         first: (u32, u32),
     },
+    /// The mesh is too open to repair: its holes cover more of its surface than the limit of
+    /// [`crate::model::OpenMeshPolicy::Repair`] (a single sheet, a bowl).
+    #[error("the mesh is too open to fill: {defects} (limit {:.1}%)", limit * 100.0)]
+    MeshTooOpen {
+        /// What is wrong with it.
+        defects: crate::model::MeshDefects,
+        /// The limit on the holes' area, as a fraction of the surface.
+        limit: f64,
+    },
     /// The mesh encloses no volume.
     #[error("the mesh encloses no volume (signed volume {0})")]
     ZeroVolume(f64),

@@ -4,10 +4,22 @@
 //! implicit solver (matrix-free conjugate gradient), after Magnoux & Ozell's GPU data structure
 //! for cuttable meshless soft bodies.
 //!
-//! This release holds the engine-free core: building a body from a closed mesh or a primitive
-//! ([`model`]), the paper's padded rows with batched-upload accounting ([`rows`]), the CPU step
-//! in f32 or f64 ([`solver`]), cutting ([`cut`]), the render surface mapped onto the nodes
-//! ([`surface`]) and the wgpu backend ([`gpu`]). Nothing in these modules imports Bevy.
+//! The engine-free core builds a body from a mesh or a primitive ([`model`]), keeps the
+//! paper's padded rows with batched-upload accounting ([`rows`]), steps it in f32 or f64 on the
+//! CPU ([`solver`]) or in WGSL on any wgpu device ([`gpu`]), cuts it ([`cut`]) and maps the
+//! render surface onto its nodes ([`surface`]); nothing in these modules imports Bevy. The Bevy
+//! plugin (`plugin`, feature `plugin`) is glue over them.
+//!
+//! | feature | default | what it adds |
+//! |---|---|---|
+//! | (core) | always | [`model`], [`rows`], [`solver`], [`cut`], [`surface`], [`gpu`], [`math`]: no Bevy |
+//! | `plugin` | yes | `plugin`: `EfgPlugins`, `SoftBody` components, system sets, mesh writeback, messages (Bevy with only app, ECS, asset, mesh, log) |
+//! | `rapier` | yes | two-way contact with bevy_rapier3d colliders, rapier-driven tools and forceps |
+//! | `render` | yes | Bevy's renderer: bodies draw, the GPU backend shares Bevy's `RenderDevice`, `FrameCapture` renders headless to PNG |
+//! | `ui` | yes | `EfgUiPlugin`: the egui panel (settings live, timings and CG iterations plotted, debug views) |
+//!
+//! A headless simulation (a server, a CI test) builds far faster with
+//! `default-features = false, features = ["plugin", "rapier"]`.
 //!
 //! ```
 //! use bevy_efg::prelude::*;
@@ -35,6 +47,7 @@
 //! | [`surface`] | [`SurfaceMapping`](surface::SurfaceMapping): render mesh -> node weights in padded rows |
 //! | [`gpu`] | [`GpuSolver`](gpu::GpuSolver), [`GpuStiffness`](gpu::GpuStiffness), [`GpuSurface`](gpu::GpuSurface): WGSL kernels on any `wgpu::Device` |
 //! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
+//! | `plugin` | (feature `plugin`) the Bevy plugin group, components, resources, messages; rapier contact, rendering and the panel behind their features |
 #![warn(missing_docs)]
 
 pub mod cut;
@@ -62,7 +75,9 @@ pub mod prelude {
     pub use crate::cut::{Blade, CutReport, CutSettings, Fragment, Pose};
     pub use crate::error::EfgError;
     pub use crate::math::Real;
-    pub use crate::model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
+    pub use crate::model::{
+        BuildSettings, EfgModel, Material, MeshDefects, OpenMeshPolicy, Quadrature, Shape, TriMesh, WeightFunction,
+    };
     pub use crate::rows::PaddedRows;
     pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
     pub use crate::surface::SurfaceMapping;

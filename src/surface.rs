@@ -47,7 +47,8 @@ pub struct SurfaceMapping<T: Real> {
 const VERTEX_CAPACITY: usize = 24;
 
 impl<T: Real> SurfaceMapping<T> {
-    /// Maps every vertex of `mesh` (validated: closed and oriented) to the nodes of `model`
+    /// Maps every vertex of `mesh` (non-empty, finite; a mesh with holes is mapped as it is) to
+    /// the nodes of `model`
     /// whose support covers it, widening the support (up to 3x) for a vertex that the regular
     /// supports leave with fewer than 4 non-coplanar nodes.
     ///
@@ -55,7 +56,7 @@ impl<T: Real> SurfaceMapping<T> {
     /// follow), so that the vertices a cut touches share few upload batches: read
     /// [`SurfaceMapping::mesh`] for the numbering in use.
     pub fn new(model: &EfgModel<T>, mesh: TriMesh) -> Result<Self> {
-        mesh.validate()?;
+        mesh.check_basic()?;
         let mesh = morton_order(mesh, model);
         let n = mesh.positions.len();
         let batch = model.settings().batch_rows;

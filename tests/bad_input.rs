@@ -36,17 +36,24 @@ fn invalid_materials() {
 }
 
 /// Meshes: empty, open, inconsistently oriented, NaN vertex, index out of range, zero volume.
+/// A box missing one of its 12 triangles has a hole of 1/12 of its surface, more than the
+/// default repair accepts (5%): refused as too open; under `OpenMeshPolicy::Refuse` it and a
+/// box with a flipped triangle are refused as open (by default the flip is repaired).
 #[test]
 fn invalid_meshes() {
     let s = BuildSettings::new(0.02);
+    let strict = s.open_mesh(OpenMeshPolicy::Refuse);
     let mat = Material::soft_tissue();
     assert_eq!(build(&Shape::Mesh(TriMesh::default()), mat, s).err(), Some(EfgError::EmptyMesh));
     let mut open = TriMesh::cuboid([0.0; 3], [0.1; 3]);
     open.triangles.remove(3);
-    assert!(matches!(build(&Shape::Mesh(open), mat, s), Err(EfgError::OpenMesh { .. })));
+    assert!(matches!(build(&Shape::Mesh(open.clone()), mat, s), Err(EfgError::MeshTooOpen { .. })));
+    assert!(matches!(build(&Shape::Mesh(open), mat, strict), Err(EfgError::OpenMesh { .. })));
     let mut flipped = TriMesh::cuboid([0.0; 3], [0.1; 3]);
     flipped.triangles[5].swap(0, 1);
-    assert!(matches!(build(&Shape::Mesh(flipped), mat, s), Err(EfgError::OpenMesh { .. })));
+    assert!(matches!(build(&Shape::Mesh(flipped.clone()), mat, strict), Err(EfgError::OpenMesh { .. })));
+    let repaired = build(&Shape::Mesh(flipped), mat, s).expect("a flipped triangle is repaired");
+    assert_eq!(repaired.mesh_defects().map(|d| d.misoriented_edges), Some(3));
     let mut nan = TriMesh::cuboid([0.0; 3], [0.1; 3]);
     nan.positions[2][1] = f64::NAN;
     assert_eq!(build(&Shape::Mesh(nan), mat, s).err(), Some(EfgError::NonFiniteVertex(2)));

@@ -22,6 +22,7 @@ use crate::model::mls::shape_functions;
 use crate::model::{EfgModel, NO_INDEX, UploadBytes};
 
 /// A rigid pose: rotation then translation.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
     /// Translation (m).
@@ -62,6 +63,7 @@ impl Pose {
 
 /// A cutting edge: a polyline in the tool's frame. Each of its segments sweeps a quad between two
 /// poses.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, PartialEq)]
 pub struct Blade {
     points: Vec<DVec3>,
@@ -138,6 +140,7 @@ pub struct CutReport {
 }
 
 /// Settings of the cut.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CutSettings {
     /// Largest blade displacement accepted between two poses, as a multiple of the body's

@@ -57,7 +57,9 @@ fn validate_settings(s: &BuildSettings) -> Result<()> {
 pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &BuildSettings) -> Result<EfgModel<T>> {
     material.validate()?;
     validate_settings(settings)?;
-    let shape_volume = shape.validate()?;
+    // a mesh is welded and, where the policy allows, repaired
+    let (prepared, shape_volume, mesh_defects) = shape.prepare(settings.open_mesh)?;
+    let shape = &prepared;
     let h = settings.cell_size;
     if !(h.is_finite() && h > 0.0) {
         return Err(EfgError::InvalidCellSize(h));
@@ -83,7 +85,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
     // --- Inside volume per cell and per octant, by s^3 sub-samples on lines along x. ---
     let s = settings.volume_samples;
     let half = s / 2;
-    let tester = InsideTester::new(shape, [lo.y, lo.z], h, [dims[1], dims[2]]);
+    let tester = InsideTester::new(shape, [lo.y, lo.z], h, [dims[1], dims[2]], mesh_defects.is_some());
     // Tiny irrational offsets keep sample lines off mesh edges and vertices of axis-aligned input.
     let (oy, oz) = (h * 1e-7 * (2f64.sqrt() - 1.0), h * 1e-7 * (3f64.sqrt() - 1.0));
     let rows: Vec<Vec<[u16; 8]>> = (0..dims[1] * dims[2])
@@ -221,6 +223,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         lambda: 0.0,
         mu: 0.0,
         shape_volume,
+        mesh_defects,
         active_cells: active.len(),
         cell_of_grid: Vec::new(),
         cell_points: Vec::new(),
@@ -442,6 +445,7 @@ fn convert<T: Real>(m: EfgModel<f64>) -> Result<EfgModel<T>> {
         lambda: T::from_f64(m.lambda),
         mu: T::from_f64(m.mu),
         shape_volume: m.shape_volume,
+        mesh_defects: m.mesh_defects,
         active_cells: m.active_cells,
         cell_of_grid: m.cell_of_grid,
         cell_points: m.cell_points,

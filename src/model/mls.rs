@@ -9,6 +9,7 @@
 use crate::math::{Real, Vec3};
 
 /// The MLS weight function of `r = |x - x_I| / d`.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum WeightFunction {
     /// Cubic spline: `2/3 - 4r^2 + 4r^3` (r <= 1/2), `4/3 - 4r + 4r^2 - 4/3 r^3` (r <= 1).

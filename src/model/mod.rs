@@ -8,9 +8,10 @@ mod build;
 pub(crate) use build::{stabilisation as build_stabilisation, symmetric_row as build_symmetric};
 pub mod mls;
 pub mod shape;
+mod winding;
 
 pub use mls::WeightFunction;
-pub use shape::{Shape, TriMesh};
+pub use shape::{MeshDefects, OpenMeshPolicy, Shape, TriMesh};
 
 use glam::DVec3;
 
@@ -26,6 +27,7 @@ pub const POINT_CONSTANT_BYTES: usize = 32;
 pub const NO_INDEX: u32 = u32::MAX;
 
 /// Linear elastic material with Rayleigh damping.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Material {
     /// Young's modulus (Pa).
@@ -93,6 +95,7 @@ impl Material {
 }
 
 /// Where each background cell is integrated.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Quadrature {
     /// One point at the cell centre, with consistent hourglass stabilisation (see
@@ -149,6 +152,8 @@ pub struct BuildSettings {
     pub seed: u64,
     /// Largest background grid accepted (cells).
     pub max_grid_cells: u64,
+    /// What to do with a mesh that is not closed (default: repair small defects).
+    pub open_mesh: OpenMeshPolicy,
 }
 
 impl BuildSettings {
@@ -170,7 +175,15 @@ impl BuildSettings {
             jitter: 0.0,
             seed: 1,
             max_grid_cells: 50_000_000,
+            open_mesh: OpenMeshPolicy::default(),
         }
+    }
+
+    /// Sets what a build does with a mesh that is not closed.
+    #[must_use]
+    pub fn open_mesh(mut self, policy: OpenMeshPolicy) -> Self {
+        self.open_mesh = policy;
+        self
     }
 
     /// Sets the quadrature.
@@ -279,6 +292,7 @@ pub struct EfgModel<T: Real> {
     pub(crate) lambda: T,
     pub(crate) mu: T,
     pub(crate) shape_volume: f64,
+    pub(crate) mesh_defects: Option<MeshDefects>,
     pub(crate) active_cells: usize,
     /// Grid cell (linear index, x fastest) -> active cell, or [`NO_INDEX`].
     pub(crate) cell_of_grid: Vec<u32>,
@@ -398,6 +412,13 @@ impl<T: Real> EfgModel<T> {
     /// Exact volume of the shape the body was built from.
     pub fn shape_volume(&self) -> f64 {
         self.shape_volume
+    }
+
+    /// What was repaired in the mesh the body was built from: `None` for a closed mesh or a
+    /// primitive; otherwise its holes, seams and flipped triangles ([`OpenMeshPolicy::Repair`]),
+    /// which a caller should report as a warning.
+    pub fn mesh_defects(&self) -> Option<MeshDefects> {
+        self.mesh_defects
     }
 
     /// Sum of the integration weights: the discretised volume.

@@ -6,15 +6,91 @@ use std::f64::consts::PI;
 
 use glam::DVec3;
 
+use super::winding::WindingTree;
 use crate::error::{EfgError, Result};
 
 /// A triangle mesh: positions and counter-clockwise (outward-facing) triangles.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct TriMesh {
     /// Vertex positions.
     pub positions: Vec<[f64; 3]>,
     /// Triangles as vertex indices.
     pub triangles: Vec<[u32; 3]>,
+}
+
+/// What keeps a triangle mesh from being a closed, consistently oriented surface
+/// ([`TriMesh::defects`]).
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MeshDefects {
+    /// Undirected edges in the mesh.
+    pub edges: usize,
+    /// Edges used by one triangle only (the rims of holes and cracks).
+    pub boundary_edges: usize,
+    /// Edges used by three or more triangles.
+    pub non_manifold_edges: usize,
+    /// Edges whose two triangles use them in the same direction (one of them is flipped).
+    pub misoriented_edges: usize,
+    /// Loops of boundary edges (holes).
+    pub holes: usize,
+    /// The holes' area (each loop's vector area) over the surface's area: 0 for a closed mesh,
+    /// the fraction of one triangle for a mesh missing one, 1 for a flat sheet.
+    pub open_area_fraction: f64,
+}
+
+impl MeshDefects {
+    /// Edges that are not shared by exactly two triangles of opposite orientation.
+    pub fn bad_edges(&self) -> usize {
+        self.boundary_edges + self.non_manifold_edges + self.misoriented_edges
+    }
+
+    /// Whether the mesh is closed and consistently oriented.
+    pub fn is_closed(&self) -> bool {
+        self.bad_edges() == 0
+    }
+}
+
+impl std::fmt::Display for MeshDefects {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} of {} edges bad ({} on the rims of {} hole(s), {} non-manifold, {} misoriented); holes {:.3}% of the surface",
+            self.bad_edges(),
+            self.edges,
+            self.boundary_edges,
+            self.holes,
+            self.non_manifold_edges,
+            self.misoriented_edges,
+            self.open_area_fraction * 100.0
+        )
+    }
+}
+
+/// How a build treats a mesh that is not closed and consistently oriented (small holes, seams,
+/// cracks and non-manifold edges are common in meshes from segmentation and from artists).
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OpenMeshPolicy {
+    /// Refuse it with [`EfgError::OpenMesh`].
+    Refuse,
+    /// Orient its triangles consistently where they can be, and decide which cells are inside
+    /// by the generalized winding number (Jacobson et al. 2013) wherever a line's crossings
+    /// are inconsistent; the render surface is mapped as it is. A mesh whose holes exceed
+    /// `max_open_fraction` of its surface (a sheet, a bowl) is refused with
+    /// [`EfgError::MeshTooOpen`]. The model records what it repaired
+    /// ([`crate::model::EfgModel::mesh_defects`]; the plugin logs it as a warning).
+    Repair {
+        /// Largest hole area accepted, as a fraction of the surface's area.
+        max_open_fraction: f64,
+    },
+}
+
+impl Default for OpenMeshPolicy {
+    /// Repair, for holes up to 5% of the surface.
+    fn default() -> Self {
+        OpenMeshPolicy::Repair { max_open_fraction: 0.05 }
+    }
 }
 
 impl TriMesh {
@@ -26,22 +102,9 @@ impl TriMesh {
     /// Checks that the mesh is non-empty, finite, and closed with a consistent orientation (every
     /// directed edge appears once and its reverse once), and returns its enclosed volume.
     pub fn validate(&self) -> Result<f64> {
-        if self.triangles.is_empty() || self.positions.is_empty() {
-            return Err(EfgError::EmptyMesh);
-        }
-        for (i, p) in self.positions.iter().enumerate() {
-            if !p.iter().all(|v| v.is_finite()) {
-                return Err(EfgError::NonFiniteVertex(i));
-            }
-        }
-        let n = self.positions.len();
+        self.check_basic()?;
         let mut edges: HashMap<(u32, u32), i32> = HashMap::with_capacity(self.triangles.len() * 3);
-        for (t, tri) in self.triangles.iter().enumerate() {
-            for &index in tri {
-                if index as usize >= n {
-                    return Err(EfgError::IndexOutOfRange { triangle: t, index, vertex_count: n });
-                }
-            }
+        for tri in &self.triangles {
             for k in 0..3 {
                 let (a, b) = (tri[k], tri[(k + 1) % 3]);
                 // +1 for a->b with a<b, -1 for the reverse: a closed oriented mesh sums to 0 with
@@ -64,6 +127,176 @@ impl TriMesh {
         Ok(vol.abs())
     }
 
+    /// The mesh with coincident vertices welded: vertices with exactly the same position become
+    /// one (exporters write a vertex per triangle, or split vertices at UV and normal seams: the
+    /// surface they describe is still closed), and triangles that collapse to an edge or a point
+    /// are dropped. Returns the welded mesh and, per input vertex, its welded vertex.
+    #[must_use]
+    pub fn welded(&self) -> (TriMesh, Vec<u32>) {
+        let mut index: HashMap<[u64; 3], u32> = HashMap::with_capacity(self.positions.len());
+        let mut positions = Vec::new();
+        let map: Vec<u32> = self
+            .positions
+            .iter()
+            .map(|p| {
+                // + 0.0 turns -0.0 into 0.0, so both weld
+                *index.entry(p.map(|c| (c + 0.0).to_bits())).or_insert_with(|| {
+                    positions.push(*p);
+                    (positions.len() - 1) as u32
+                })
+            })
+            .collect();
+        let triangles = self
+            .triangles
+            .iter()
+            .filter(|t| t.iter().all(|&i| (i as usize) < map.len()))
+            .map(|t| t.map(|i| map[i as usize]))
+            .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
+            .collect();
+        (TriMesh { positions, triangles }, map)
+    }
+
+    /// Checks what [`TriMesh::validate`] needs before closedness (non-empty, finite, indices in
+    /// range).
+    pub(crate) fn check_basic(&self) -> Result<()> {
+        if self.triangles.is_empty() || self.positions.is_empty() {
+            return Err(EfgError::EmptyMesh);
+        }
+        for (i, p) in self.positions.iter().enumerate() {
+            if !p.iter().all(|v| v.is_finite()) {
+                return Err(EfgError::NonFiniteVertex(i));
+            }
+        }
+        let n = self.positions.len();
+        for (t, tri) in self.triangles.iter().enumerate() {
+            for &index in tri {
+                if index as usize >= n {
+                    return Err(EfgError::IndexOutOfRange { triangle: t, index, vertex_count: n });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// What keeps the mesh from being closed and consistently oriented, edge by edge, and how
+    /// much of it is open: the area of its holes (each loop of boundary edges, by its vector
+    /// area) over the surface's area. Errors only for what no repair can fix (empty, non-finite,
+    /// an index out of range).
+    pub fn defects(&self) -> Result<MeshDefects> {
+        self.check_basic()?;
+        // per undirected edge: uses a->b (a < b) and b->a
+        let mut edges: HashMap<(u32, u32), (u32, u32)> = HashMap::with_capacity(self.triangles.len() * 3);
+        for tri in &self.triangles {
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let e = edges.entry((a.min(b), a.max(b))).or_insert((0, 0));
+                if a < b {
+                    e.0 += 1;
+                } else {
+                    e.1 += 1;
+                }
+            }
+        }
+        let mut d = MeshDefects { edges: edges.len(), ..MeshDefects::default() };
+        // boundary edges, directed as their one triangle uses them
+        let mut next: HashMap<u32, Vec<u32>> = HashMap::new();
+        for (&(a, b), &(fwd, back)) in &edges {
+            match fwd + back {
+                1 => {
+                    d.boundary_edges += 1;
+                    let (from, to) = if fwd == 1 { (a, b) } else { (b, a) };
+                    next.entry(from).or_default().push(to);
+                }
+                2 if fwd == 1 => {}
+                2 => d.misoriented_edges += 1,
+                _ => d.non_manifold_edges += 1,
+            }
+        }
+        let p = |v: u32| DVec3::from(self.positions[v as usize]);
+        let surface: f64 =
+            self.triangles.iter().map(|t| 0.5 * (p(t[1]) - p(t[0])).cross(p(t[2]) - p(t[0])).length()).sum();
+        // each loop of boundary edges bounds a hole of its vector area
+        let mut holes = 0.0;
+        for lp in walk_loops(next, edges.len()) {
+            let area: DVec3 = (0..lp.len()).map(|i| p(lp[i]).cross(p(lp[(i + 1) % lp.len()]))).sum();
+            holes += 0.5 * area.length();
+            d.holes += 1;
+        }
+        d.open_area_fraction = if surface > 0.0 { holes / surface } else { 1.0 };
+        Ok(d)
+    }
+
+    /// Flips triangles so that neighbours across every two-triangle edge agree in orientation,
+    /// each connected piece enclosing positive volume. Returns how many triangles were flipped.
+    /// A mesh that is already consistent is left as it is.
+    pub fn orient_consistently(&mut self) -> usize {
+        let nt = self.triangles.len();
+        let mut by_edge: HashMap<(u32, u32), Vec<u32>> = HashMap::with_capacity(nt * 3);
+        for (t, tri) in self.triangles.iter().enumerate() {
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                by_edge.entry((a.min(b), a.max(b))).or_default().push(t as u32);
+            }
+        }
+        let uses = |tri: &[u32; 3], a: u32, b: u32| (0..3).any(|k| tri[k] == a && tri[(k + 1) % 3] == b);
+        let mut flip = vec![false; nt];
+        let mut seen = vec![false; nt];
+        let mut flipped = 0;
+        for seed in 0..nt {
+            if seen[seed] {
+                continue;
+            }
+            seen[seed] = true;
+            let mut component = vec![seed];
+            let mut queue = std::collections::VecDeque::from([seed]);
+            while let Some(t) = queue.pop_front() {
+                let mut tri = self.triangles[t];
+                if flip[t] {
+                    tri.swap(1, 2);
+                }
+                for k in 0..3 {
+                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                    let Some(others) = by_edge.get(&(a.min(b), a.max(b))) else { continue };
+                    if others.len() != 2 {
+                        continue; // a boundary or non-manifold edge says nothing
+                    }
+                    for &o in others {
+                        let o = o as usize;
+                        if o == t || seen[o] {
+                            continue;
+                        }
+                        seen[o] = true;
+                        // a consistent neighbour uses the shared edge the other way
+                        flip[o] = uses(&self.triangles[o], a, b);
+                        component.push(o);
+                        queue.push_back(o);
+                    }
+                }
+            }
+            let p = |v: u32| DVec3::from(self.positions[v as usize]);
+            let volume: f64 = component
+                .iter()
+                .map(|&t| {
+                    let mut tri = self.triangles[t];
+                    if flip[t] {
+                        tri.swap(1, 2);
+                    }
+                    p(tri[0]).dot(p(tri[1]).cross(p(tri[2])))
+                })
+                .sum();
+            if volume < 0.0 {
+                component.iter().for_each(|&t| flip[t] = !flip[t]);
+            }
+        }
+        for (t, f) in flip.iter().enumerate() {
+            if *f {
+                self.triangles[t].swap(1, 2);
+                flipped += 1;
+            }
+        }
+        flipped
+    }
+
     /// Signed enclosed volume (divergence theorem); positive for outward-facing triangles.
     pub fn signed_volume(&self) -> f64 {
         self.triangles
@@ -75,6 +308,34 @@ impl TriMesh {
                 a.dot(b.cross(c)) / 6.0
             })
             .sum()
+    }
+
+    /// Signed volume with every hole closed by a fan around its loop's centroid: what a mesh
+    /// with small holes encloses (the plain [`TriMesh::signed_volume`] of an open mesh depends on
+    /// where the origin is). Equal to it for a closed mesh.
+    pub fn capped_volume(&self) -> f64 {
+        let mut next: HashMap<u32, Vec<u32>> = HashMap::new();
+        let mut uses: HashMap<(u32, u32), i32> = HashMap::new();
+        for t in &self.triangles {
+            for k in 0..3 {
+                *uses.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
+            }
+        }
+        // a directed edge without its reverse is on a hole's rim
+        for (&(a, b), _) in uses.iter().filter(|(e, _)| !uses.contains_key(&(e.1, e.0))) {
+            next.entry(a).or_default().push(b);
+        }
+        let p = |v: u32| DVec3::from(self.positions[v as usize]);
+        let mut v = self.signed_volume();
+        for lp in walk_loops(next, uses.len()) {
+            let c = lp.iter().map(|&i| p(i)).sum::<DVec3>() / lp.len() as f64;
+            for i in 0..lp.len() {
+                // the cap runs against the rim's direction
+                let (a, b) = (p(lp[i]), p(lp[(i + 1) % lp.len()]));
+                v += b.dot(a.cross(c)) / 6.0;
+            }
+        }
+        v
     }
 
     /// Axis-aligned bounds `(min, max)`.
@@ -214,7 +475,30 @@ impl TriMesh {
     }
 }
 
+/// Walks directed boundary edges (`next[a]` holds every `b` of an edge `a -> b`) into loops of
+/// vertices; a chain that does not close (a non-manifold tangle) is returned as it is, its
+/// closing edge implied. `limit` bounds a walk.
+fn walk_loops(mut next: HashMap<u32, Vec<u32>>, limit: usize) -> Vec<Vec<u32>> {
+    let mut starts: Vec<u32> = next.keys().copied().collect();
+    starts.sort_unstable();
+    let mut loops = Vec::new();
+    for s in starts {
+        while let Some(first) = next.get_mut(&s).and_then(|o| o.pop()) {
+            let mut lp = vec![s];
+            let mut cur = first;
+            while cur != s && lp.len() <= limit {
+                lp.push(cur);
+                let Some(n) = next.get_mut(&cur).and_then(|o| o.pop()) else { break };
+                cur = n;
+            }
+            loops.push(lp);
+        }
+    }
+    loops
+}
+
 /// What a body is built from.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Shape {
     /// An axis-aligned box.
@@ -273,6 +557,45 @@ impl Shape {
         }
     }
 
+    /// The shape as a build uses it: a mesh welded and, as `policy` allows, repaired
+    /// ([`OpenMeshPolicy`]); its volume (a repaired mesh's, with its holes, is approximate); and
+    /// the defects that were repaired (`None` for a closed mesh or a primitive).
+    pub fn prepare(&self, policy: OpenMeshPolicy) -> Result<(Shape, f64, Option<MeshDefects>)> {
+        let Shape::Mesh(m) = self else {
+            let v = self.validate()?;
+            return Ok((self.clone(), v, None));
+        };
+        m.check_basic()?;
+        let (mut w, _) = m.welded();
+        let d = w.defects()?;
+        if d.is_closed() {
+            let v = w.validate()?;
+            return Ok((Shape::Mesh(w), v, None));
+        }
+        match policy {
+            OpenMeshPolicy::Refuse => {
+                w.validate()?;
+                Err(EfgError::OpenMesh { bad_edges: d.bad_edges(), first: (0, 0) })
+            }
+            OpenMeshPolicy::Repair { max_open_fraction } => {
+                if !(max_open_fraction.is_finite() && max_open_fraction >= 0.0) {
+                    return Err(EfgError::InvalidSetting(format!(
+                        "the open-mesh limit must be finite and >= 0, got {max_open_fraction}"
+                    )));
+                }
+                if !(d.open_area_fraction <= max_open_fraction) {
+                    return Err(EfgError::MeshTooOpen { defects: d, limit: max_open_fraction });
+                }
+                w.orient_consistently();
+                let v = w.capped_volume();
+                if !(v > 0.0) {
+                    return Err(EfgError::ZeroVolume(v));
+                }
+                Ok((Shape::Mesh(w), v, Some(d)))
+            }
+        }
+    }
+
     /// Axis-aligned bounds.
     pub fn bounds(&self) -> (DVec3, DVec3) {
         match self {
@@ -289,13 +612,13 @@ impl Shape {
     }
 
     /// A surface mesh of the shape (the render surface of later stages), at roughly `segments`
-    /// subdivisions around.
+    /// subdivisions around; a mesh's own surface with coincident vertices welded.
     pub fn surface(&self, segments: u32) -> TriMesh {
         match self {
             Shape::Cuboid { min, max } => TriMesh::cuboid(*min, *max),
             Shape::Sphere { center, radius } => TriMesh::uv_sphere(*center, *radius, segments, segments / 2),
             Shape::Torus { center, major, minor } => TriMesh::torus(*center, *major, *minor, segments, segments / 2),
-            Shape::Mesh(m) => m.clone(),
+            Shape::Mesh(m) => m.welded().0,
         }
     }
 }
@@ -304,6 +627,8 @@ impl Shape {
 /// its triangles' y-z bounds.
 pub(crate) struct InsideTester<'a> {
     shape: &'a Shape,
+    /// For a repaired mesh: winding numbers decide the lines whose crossings are inconsistent.
+    winding: Option<WindingTree>,
     bins: Vec<Vec<u32>>,
     bin_origin: [f64; 2],
     bin_size: f64,
@@ -311,7 +636,15 @@ pub(crate) struct InsideTester<'a> {
 }
 
 impl<'a> InsideTester<'a> {
-    pub(crate) fn new(shape: &'a Shape, bin_origin: [f64; 2], bin_size: f64, bin_dims: [usize; 2]) -> Self {
+    /// `robust`: the mesh was repaired (not closed), so a line whose crossings do not alternate
+    /// in and out is decided by winding numbers.
+    pub(crate) fn new(
+        shape: &'a Shape,
+        bin_origin: [f64; 2],
+        bin_size: f64,
+        bin_dims: [usize; 2],
+        robust: bool,
+    ) -> Self {
         let mut bins = Vec::new();
         if let Shape::Mesh(m) = shape {
             bins = vec![Vec::new(); bin_dims[0] * bin_dims[1]];
@@ -334,11 +667,15 @@ impl<'a> InsideTester<'a> {
                 }
             }
         }
-        Self { shape, bins, bin_origin, bin_size, bin_dims }
+        let winding = match shape {
+            Shape::Mesh(m) if robust => Some(WindingTree::new(m)),
+            _ => None,
+        };
+        Self { shape, winding, bins, bin_origin, bin_size, bin_dims }
     }
 
     /// Fills `out[i] = inside(xs[i], y, z)`; `xs` ascending.
-    pub(crate) fn line(&self, y: f64, z: f64, xs: &[f64], out: &mut [bool], crossings: &mut Vec<f64>) {
+    pub(crate) fn line(&self, y: f64, z: f64, xs: &[f64], out: &mut [bool], crossings: &mut Vec<(f64, i8)>) {
         match self.shape {
             Shape::Cuboid { min, max } => {
                 let yz = y > min[1] && y < max[1] && z > min[2] && z < max[2];
@@ -374,14 +711,31 @@ impl<'a> InsideTester<'a> {
                         let neg = w0 < 0.0 && w1 < 0.0 && w2 < 0.0;
                         if pos || neg {
                             let s = w0 + w1 + w2;
-                            crossings.push((w0 * a[0] + w1 * b[0] + w2 * c[0]) / s);
+                            // the outward normal's x is positive for `pos`: moving along +x
+                            // the line leaves the body there
+                            crossings.push(((w0 * a[0] + w1 * b[0] + w2 * c[0]) / s, if pos { -1 } else { 1 }));
                         }
                     }
                 }
-                crossings.sort_by(|a, b| a.total_cmp(b));
+                crossings.sort_by(|a, b| a.0.total_cmp(&b.0));
+                if let Some(tree) = &self.winding {
+                    // in, out, in, out...: a line that meets a hole, a flipped or a doubled
+                    // triangle breaks the pattern and is decided by winding numbers instead
+                    let mut depth = 0i32;
+                    let consistent = crossings.iter().all(|&(_, s)| {
+                        depth += s as i32;
+                        depth == 0 || depth == 1
+                    }) && depth == 0;
+                    if !consistent {
+                        for (o, &x) in out.iter_mut().zip(xs) {
+                            *o = tree.winding(DVec3::new(x, y, z)) > 0.5;
+                        }
+                        return;
+                    }
+                }
                 let mut next = 0usize;
                 for (o, &x) in out.iter_mut().zip(xs) {
-                    while next < crossings.len() && crossings[next] < x {
+                    while next < crossings.len() && crossings[next].0 < x {
                         next += 1;
                     }
                     *o = next % 2 == 1;

@@ -29,6 +29,7 @@ pub use resolution::{AccuracyEstimate, cell_size_for_accuracy, static_compliance
 const DOT_CHUNK: usize = 2048;
 
 /// Which elasticity model the step uses.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ElasticModel {
     /// Linear elasticity (the paper's model): exact for small displacements, spurious strain
@@ -42,6 +43,7 @@ pub enum ElasticModel {
 }
 
 /// Settings of the step and of its CG solve.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolverSettings {
     /// CG iteration cap.
