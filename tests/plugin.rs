@@ -409,6 +409,43 @@ fn bad_input_at_spawn_is_refused_per_entity() {
     assert!(state(&mut app, good).stats().step.iterations > 0, "the good body steps");
 }
 
+/// Invariant: a mesh as users bring it, with a hole (an icosphere missing the triangles around
+/// one vertex), spawns through the plugin as the closed one does (same cells to within 0.5%:
+/// the hole is under 0.2% of the surface) and steps; with `OpenMeshPolicy::Refuse` the same mesh
+/// is refused with a `BodySpawnFailed` naming the open mesh.
+#[test]
+fn a_mesh_with_a_hole_spawns_and_refuse_refuses_it() {
+    let mut app = app(Backend::Cpu);
+    let sphere = Sphere::new(0.08).mesh().ico(4).unwrap();
+    let mut holed = sphere.clone();
+    let Some(Indices::U32(idx)) = holed.indices().cloned() else { panic!("u32 indices") };
+    // the icosphere's vertex 0 and the triangles around it, gone
+    let kept: Vec<u32> = idx.chunks_exact(3).filter(|t| !t.contains(&0)).flatten().copied().collect();
+    assert!(kept.len() < idx.len());
+    holed.insert_indices(Indices::U32(kept));
+    let (closed, holed) = {
+        let mut meshes = app.world_mut().resource_mut::<Assets<Mesh>>();
+        (meshes.add(sphere), meshes.add(holed))
+    };
+    let a = app.world_mut().spawn(SoftBody::from_mesh(closed).with_cells(1500)).id();
+    let b = app.world_mut().spawn(SoftBody::from_mesh(holed.clone()).with_cells(1500)).id();
+    let c =
+        app.world_mut().spawn(SoftBody::from_mesh(holed).with_cells(1500).with_open_mesh(OpenMeshPolicy::Refuse)).id();
+    let mut failed = Inbox::<BodySpawnFailed>::new();
+    for _ in 0..3 {
+        app.update();
+        failed.poll(&app);
+    }
+    let (ca, cb) = (state(&mut app, a).stats().cells, state(&mut app, b).stats().cells);
+    println!("closed: {ca} cells, with a hole: {cb} cells");
+    assert!((cb as f64 / ca as f64 - 1.0).abs() < 5e-3, "{ca} vs {cb}");
+    assert!(state(&mut app, b).stats().step.iterations > 0, "it steps");
+    assert_eq!(failed.got.len(), 1);
+    assert_eq!(failed.got[0].entity, c);
+    println!("refused: {}", failed.got[0].error);
+    assert!(matches!(failed.got[0].error, EfgError::OpenMesh { .. }), "{}", failed.got[0].error);
+}
+
 /// Invariant: a body at rest falls asleep (its step is no longer run: the stats stop changing)
 /// and a tool sweeping into it wakes it.
 #[test]

@@ -44,7 +44,10 @@ fn render_app(settings: EfgSettings, capture: Vec<u32>, dir: &str) -> App {
         exit_when_done: false,
     })
     .insert_resource(TimeUpdateStrategy::ManualDuration(STEP))
-    .insert_resource(Time::<Fixed>::from_duration(STEP));
+    .insert_resource(Time::<Fixed>::from_duration(STEP))
+    // GL llvmpipe (a machine without a Vulkan driver) cannot build Bevy's ambient-occlusion
+    // pipeline; the scene does not use it
+    .insert_resource(tolerant_render_errors());
     // what `App::run` does before the first update
     while app.plugins_state() == PluginsState::Adding {
         bevy::tasks::tick_global_task_pools_on_main_thread();

@@ -1,6 +1,7 @@
 //! One simulated body behind one interface, whatever runs it: the CPU in f32 or f64, or the GPU.
 //! The plugin's systems see only [`Simulation`]; nothing here imports Bevy.
 
+use bevy::reflect::Reflect;
 use std::sync::Arc;
 
 use crate::cut::{Blade, CutReport, CutSettings, Pose, RestEdge};
@@ -15,7 +16,7 @@ use crate::surface::SurfaceMapping;
 pub(crate) type Nodal64 = Vec<[f64; 3]>;
 
 /// Which engine runs a body.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Reflect)]
 pub enum BackendKind {
     /// The CPU, single precision.
     CpuF32,
@@ -26,7 +27,7 @@ pub enum BackendKind {
 }
 
 /// What one step did, whatever ran it.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Reflect)]
 pub struct StepInfo {
     /// PCG iterations.
     pub iterations: usize,

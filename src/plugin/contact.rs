@@ -23,7 +23,8 @@ use super::*;
 
 /// The force and torque (about the collider's position) that soft bodies applied to this
 /// collider during the last step; zero when nothing touched it.
-#[derive(Component, Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Component, Debug, Clone, Copy, PartialEq, Default, Reflect)]
+#[reflect(Component)]
 pub struct ContactForce {
     /// Force (N), world frame.
     pub force: Vec3,
@@ -35,7 +36,8 @@ pub struct ContactForce {
 
 /// Colliders with this component pass through soft bodies (a cutting tool's blade has it
 /// implicitly).
-#[derive(Component, Debug, Clone, Copy, Default)]
+#[derive(Component, Debug, Clone, Copy, Default, Reflect)]
+#[reflect(Component)]
 pub struct NoSoftContact;
 
 /// Contact between bodies and rapier colliders.
@@ -45,7 +47,9 @@ impl Plugin for EfgContactPlugin {
     fn build(&self, app: &mut App) {
         let s = app.world().get_resource::<EfgSchedule>().map(|s| s.0).unwrap_or_else(|| FixedUpdate.intern());
         // before rapier reads the impulses (rapier resets them after its step)
-        app.configure_sets(s, EfgSystems::Contact.before(PhysicsSet::SyncBackend))
+        app.register_type::<ContactForce>()
+            .register_type::<NoSoftContact>()
+            .configure_sets(s, EfgSystems::Contact.before(PhysicsSet::SyncBackend))
             .add_systems(s, contact.in_set(EfgSystems::Contact));
     }
 }

@@ -68,17 +68,20 @@ pub use backend::{BackendKind, StepInfo};
 #[cfg(feature = "rapier")]
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
 #[cfg(feature = "render")]
-pub use render::{CaptureCamera, CaptureTarget, CapturedFrames, FrameCapture, FrameStats};
+pub use render::{
+    CaptureCamera, CaptureTarget, CapturedFrames, FrameCapture, FrameStats, RenderStopped, measure_and_save,
+    tolerant_render_errors,
+};
 #[cfg(feature = "ui")]
 pub use ui::{EfgDebugView, EfgUiPlugin};
 
 use crate::cut::{Blade, CutSettings, Pose};
 use crate::gpu::GpuContext;
-use crate::model::{Material, Quadrature, Shape};
+use crate::model::{Material, OpenMeshPolicy, Quadrature, Shape};
 use crate::solver::SolverSettings;
 
 /// Where a body runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
 pub enum Backend {
     /// The GPU when wgpu finds a hardware adapter (a software one only with
     /// [`EfgSettings::allow_software_gpu`]), the CPU otherwise; the log says which and why.
@@ -91,7 +94,7 @@ pub enum Backend {
 }
 
 /// Floating-point precision of the CPU path (the GPU path is always f32).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Reflect)]
 pub enum Precision {
     /// Single precision: half the memory traffic, the GPU's precision.
     #[default]
@@ -101,7 +104,7 @@ pub enum Precision {
 }
 
 /// When a body at rest stops costing anything.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Reflect)]
 pub struct SleepSettings {
     /// Whether bodies may sleep at all.
     pub enabled: bool,
@@ -118,7 +121,8 @@ impl Default for SleepSettings {
 }
 
 /// Global simulation settings (a resource; change it at run time and the bodies follow).
-#[derive(Resource, Debug, Clone)]
+#[derive(Resource, Debug, Clone, Reflect)]
+#[reflect(Resource)]
 pub struct EfgSettings {
     /// Where new bodies run.
     pub backend: Backend,
@@ -274,7 +278,13 @@ impl Plugin for EfgCorePlugin {
             }
             Backend::Auto | Backend::Gpu => headless_gpu(),
         };
-        app.insert_resource(self.settings.clone())
+        app.register_type::<EfgSettings>()
+            .register_type::<EfgFrameStats>()
+            .register_type::<SoftBody>()
+            .register_type::<EfgFragment>()
+            .register_type::<Grasper>()
+            .register_type::<BodyStats>()
+            .insert_resource(self.settings.clone())
             .insert_resource(gpu)
             .insert_resource(EfgSchedule(s))
             .init_resource::<EfgFrameStats>()
@@ -328,7 +338,7 @@ pub struct EfgCutPlugin;
 impl Plugin for EfgCutPlugin {
     fn build(&self, app: &mut App) {
         let s = app.world().get_resource::<EfgSchedule>().map(|s| s.0).unwrap_or_else(|| FixedUpdate.intern());
-        app.add_systems(s, systems::cut_bodies.in_set(EfgSystems::Cut));
+        app.register_type::<CuttingTool>().add_systems(s, systems::cut_bodies.in_set(EfgSystems::Cut));
     }
 }
 
@@ -340,7 +350,7 @@ pub(crate) fn world_transform(local: &Transform, global: &GlobalTransform, is_ch
 }
 
 /// How finely a body is resolved.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Reflect)]
 pub enum Resolution {
     /// Background cell size (m).
     CellSize(f64),
@@ -361,7 +371,7 @@ pub enum Resolution {
 }
 
 /// Nodes held fixed, world frame at spawn.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Reflect)]
 pub enum FixedRegion {
     /// Nodes below this height (m).
     Below(f32),
@@ -375,7 +385,7 @@ pub enum FixedRegion {
 }
 
 /// A region of a body, world frame at spawn.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Reflect)]
 pub enum Region {
     /// A box.
     Box {
@@ -405,7 +415,7 @@ impl Region {
 }
 
 /// What a body is made from.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Reflect)]
 pub enum BodySource {
     /// A closed triangle mesh (vertices that share a position are welded); its attributes
     /// (UVs, colours) are kept in the body's own copy of the mesh.
@@ -418,7 +428,8 @@ pub enum BodySource {
 /// step. Its mesh goes into the entity's [`Mesh3d`] (replaced by the body's own copy). A source
 /// mesh's UVs and vertex colours are kept, through cuts too (a vertex a cut adds copies the
 /// attributes of the uncut vertex it came from).
-#[derive(Component, Debug, Clone)]
+#[derive(Component, Debug, Clone, Reflect)]
+#[reflect(Component)]
 #[require(Transform)]
 pub struct SoftBody {
     /// What it is made from.
@@ -438,6 +449,9 @@ pub struct SoftBody {
     pub friction: f32,
     /// Triangles of the generated surface per full turn (primitive sources).
     pub surface_segments: u32,
+    /// What to do with a mesh that is not closed (default: repair small holes, seams and
+    /// flipped triangles, with a warning in the log; refuse a mostly open one).
+    pub open_mesh: OpenMeshPolicy,
 }
 
 impl SoftBody {
@@ -451,7 +465,16 @@ impl SoftBody {
             regions: Vec::new(),
             friction: 0.5,
             surface_segments: 64,
+            open_mesh: OpenMeshPolicy::default(),
         }
+    }
+
+    /// What to do with a mesh that is not closed ([`OpenMeshPolicy::Refuse`] to insist on a
+    /// watertight one).
+    #[must_use]
+    pub fn with_open_mesh(mut self, policy: OpenMeshPolicy) -> Self {
+        self.open_mesh = policy;
+        self
     }
 
     /// A body from a closed mesh.
@@ -465,24 +488,28 @@ impl SoftBody {
     }
 
     /// Its material.
+    #[must_use]
     pub fn with_material(mut self, material: Material) -> Self {
         self.material = material;
         self
     }
 
     /// Background cell size (m).
+    #[must_use]
     pub fn with_cell_size(mut self, h: f64) -> Self {
         self.resolution = Resolution::CellSize(h);
         self
     }
 
     /// About `n` cells.
+    #[must_use]
     pub fn with_cells(mut self, n: usize) -> Self {
         self.resolution = Resolution::Cells(n);
         self
     }
 
     /// The finest resolution whose step fits `ms` (see [`Resolution::FrameBudgetMs`]).
+    #[must_use]
     pub fn with_frame_budget_ms(mut self, ms: f64) -> Self {
         self.resolution = Resolution::FrameBudgetMs(ms);
         self
@@ -490,18 +517,21 @@ impl SoftBody {
 
     /// A resolution whose static-sag error is estimated to stay below `relative_error` (see
     /// [`Resolution::AccuracyTarget`]).
+    #[must_use]
     pub fn with_accuracy_target(mut self, relative_error: f64) -> Self {
         self.resolution = Resolution::AccuracyTarget(relative_error);
         self
     }
 
     /// Holds the nodes below height `y` (world, at spawn).
+    #[must_use]
     pub fn fixed_below(mut self, y: f32) -> Self {
         self.fixed.push(FixedRegion::Below(y));
         self
     }
 
     /// Holds the nodes inside a box (world, at spawn).
+    #[must_use]
     pub fn fixed_in_box(mut self, min: Vec3, max: Vec3) -> Self {
         self.fixed.push(FixedRegion::Box { min, max });
         self
@@ -509,18 +539,21 @@ impl SoftBody {
 
     /// A region with its own Young's modulus (Pa), e.g. a tumour ten times stiffer than the
     /// organ around it.
+    #[must_use]
     pub fn with_region(mut self, region: Region, youngs_modulus: f64) -> Self {
         self.regions.push((region, youngs_modulus));
         self
     }
 
     /// Quadrature.
+    #[must_use]
     pub fn with_quadrature(mut self, q: Quadrature) -> Self {
         self.quadrature = q;
         self
     }
 
     /// Friction against colliders.
+    #[must_use]
     pub fn with_friction(mut self, mu: f32) -> Self {
         self.friction = mu;
         self
@@ -528,7 +561,7 @@ impl SoftBody {
 }
 
 /// Per-body measurements of the last step.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Reflect)]
 pub struct BodyStats {
     /// What runs the body.
     pub backend: Option<BackendKind>,
@@ -563,7 +596,8 @@ pub struct BodyStats {
 }
 
 /// Totals over all bodies for the last step (a resource, e.g. for a panel).
-#[derive(Resource, Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Resource, Debug, Clone, Copy, PartialEq, Default, Reflect)]
+#[reflect(Resource)]
 pub struct EfgFrameStats {
     /// Bodies simulated.
     pub bodies: usize,
@@ -580,7 +614,8 @@ pub struct EfgFrameStats {
 }
 
 /// A piece of a body separated by a cut (the body's entity keeps the largest piece).
-#[derive(Component, Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Component, Debug, Clone, Copy, PartialEq, Eq, Reflect)]
+#[reflect(Component)]
 pub struct EfgFragment {
     /// The body it came from (which simulates it).
     pub body: Entity,
@@ -717,7 +752,8 @@ impl EfgBodyState {
 
 /// A blade: its segments (in the entity's frame) cut every body they sweep through between two
 /// steps. Put it on any entity with a transform (a rapier kinematic body, typically).
-#[derive(Component, Debug, Clone)]
+#[derive(Component, Debug, Clone, Reflect)]
+#[reflect(Component)]
 #[require(Transform)]
 pub struct CuttingTool {
     /// The cutting edge, in the entity's frame.
@@ -726,9 +762,11 @@ pub struct CuttingTool {
     pub enabled: bool,
     /// Sweep limits and fragment size.
     pub settings: CutSettings,
+    #[reflect(ignore)]
     last: Option<Pose>,
     /// Per body: the blade's trailing edge in its rest shape, so that the frames of one stroke
     /// join (cleared when the tool is disabled or jumps).
+    #[reflect(ignore)]
     edges: std::collections::HashMap<Entity, crate::cut::RestEdge>,
 }
 
@@ -741,7 +779,8 @@ impl CuttingTool {
 
 /// Forceps: while `closed`, the body nodes that were within `radius` of the entity when it
 /// closed follow it rigidly; opening releases them.
-#[derive(Component, Debug, Clone, Default)]
+#[derive(Component, Debug, Clone, Default, Reflect)]
+#[reflect(Component)]
 #[require(Transform)]
 pub struct Grasper {
     /// Grasp radius (m).
@@ -752,6 +791,7 @@ pub struct Grasper {
     /// held nodes' weight and the tissue's pull on them, what a haptic device renders. Zero
     /// while open; `None` while holding a body whose backend cannot tell (the GPU backend).
     pub force: Option<Vec3>,
+    #[reflect(ignore)]
     held: Vec<(Entity, Vec<(u32, Vec3)>)>,
 }
 

@@ -12,6 +12,7 @@ use bevy::camera::visibility::NoFrustumCulling;
 use bevy::diagnostic::FrameCount;
 use bevy::image::Image;
 use bevy::prelude::*;
+use bevy::render::error_handler::{RenderErrorHandler, RenderErrorPolicy};
 use bevy::render::render_resource::TextureFormat;
 use bevy::render::renderer::{RenderAdapterInfo, RenderDevice, RenderQueue};
 use bevy::render::view::screenshot::{Screenshot, ScreenshotCaptured};
@@ -52,6 +53,43 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
     }
 }
 
+/// Why the renderer stopped (a resource, inserted by [`tolerant_render_errors`]'s handler): the
+/// app goes on simulating without frames.
+#[derive(Resource, Debug, Clone, PartialEq, Eq)]
+pub struct RenderStopped(pub String);
+
+/// Pipelines Bevy's plugins build at start-up whether a scene uses them or not, and that some
+/// adapters cannot compile: screen-space ambient occlusion's (`textureGatherOffset` on a shadow
+/// sampler) on Mesa's GL llvmpipe, the adapter a Linux machine without a Vulkan driver has.
+const UNUSED_EFFECT_PIPELINES: &[&str] = &["ssao", "textureGatherOffset"];
+
+/// A render error handler for scenes that must run wherever they are started (a user's first
+/// run, a CI machine with a software adapter). Bevy's default quits the app on any render
+/// error. This one ignores the failure to build a pipeline of an effect the scene does not use
+/// (ambient occlusion on GL llvmpipe: nothing ever draws with it; logged once), and on any other
+/// error stops rendering but lets the app run on, logging the error and recording it in
+/// [`RenderStopped`], so a simulation still runs and reports. A camera that does enable
+/// ambient occlusion on such an adapter draws without it.
+///
+/// `app.insert_resource(bevy_efg::plugin::tolerant_render_errors())` after Bevy's plugins.
+pub fn tolerant_render_errors() -> RenderErrorHandler {
+    RenderErrorHandler(|error, main_world, _render_world| {
+        static NOTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+        let text = format!("{} {:?}", error.description, error.source);
+        if UNUSED_EFFECT_PIPELINES.iter().any(|p| text.contains(p)) {
+            if !NOTED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                info!("EFG: this adapter cannot build Bevy's ambient-occlusion pipeline (unused here); ignored");
+            }
+            return RenderErrorPolicy::Ignore;
+        }
+        let first: String = error.description.lines().next().unwrap_or("").chars().take(200).collect();
+        let why = format!("the renderer stopped on a {:?} error ({first})", error.ty);
+        error!("EFG: {why}; the app goes on without frames ({:?})", error.source);
+        main_world.insert_resource(RenderStopped(why));
+        RenderErrorPolicy::StopRendering
+    })
+}
+
 /// Bodies and fragments deform every frame, so the bounding box Bevy computed when their mesh was
 /// added goes stale: they are drawn without frustum culling. A fragment draws with its body's
 /// [`StandardMaterial`] (a scene with another material type copies it in its own system on
@@ -83,7 +121,8 @@ pub(crate) fn prepare_drawables(
 /// `DefaultPlugins.set(WindowPlugin { primary_window: None, .. }).disable::<WinitPlugin>()` and a
 /// `ScheduleRunnerPlugin`; pipelines compile during the first frames (or at once with
 /// `RenderPlugin::synchronous_pipeline_compilation`), so capture after a few.
-#[derive(Resource, Debug, Clone)]
+#[derive(Resource, Debug, Clone, Reflect)]
+#[reflect(Resource)]
 pub struct FrameCapture {
     /// Image size (pixels).
     pub size: UVec2,
@@ -99,7 +138,9 @@ pub struct FrameCapture {
 
 impl Plugin for FrameCapture {
     fn build(&self, app: &mut App) {
-        app.insert_resource(self.clone())
+        app.register_type::<FrameCapture>()
+            .register_type::<CaptureCamera>()
+            .insert_resource(self.clone())
             .init_resource::<CapturedFrames>()
             .add_systems(PostStartup, setup_capture_target)
             .add_systems(Update, (retarget_capture_cameras, request_captures, exit_when_captured).chain());
@@ -107,7 +148,8 @@ impl Plugin for FrameCapture {
 }
 
 /// Marks the camera [`FrameCapture`] renders from.
-#[derive(Component, Debug, Clone, Copy, Default)]
+#[derive(Component, Debug, Clone, Copy, Default, Reflect)]
+#[reflect(Component)]
 pub struct CaptureCamera;
 
 /// The image the capture camera renders into.
@@ -199,7 +241,10 @@ fn request_captures(
     );
 }
 
-fn measure_and_save(image: &Image, frame: u32, path: &std::path::Path) -> FrameStats {
+/// Measures a captured image (luminance mean and spread, coverage against the top-left pixel)
+/// and writes it as PNG to `path`: what [`FrameCapture`] does with each frame, for a caller's own
+/// screenshots (e.g. of a window, through Bevy's `Screenshot::primary_window()`).
+pub fn measure_and_save(image: &Image, frame: u32, path: &std::path::Path) -> FrameStats {
     let mut stats = FrameStats { frame, path: None, mean: 0.0, stddev: 0.0, covered: 0.0 };
     let rgb = match image.clone().try_into_dynamic() {
         Ok(d) => d.to_rgb8(),

@@ -214,7 +214,13 @@ pub(crate) fn build(
         BodySource::Shape(s) if is_translation(&m) && !matches!(s, Shape::Mesh(_)) => translate(s, m.w_axis.truncate()),
         _ => Shape::Mesh(surface.clone()),
     };
-    let volume = shape.validate()?;
+    let (_, volume, defects) = shape.prepare(body.open_mesh)?;
+    if let Some(d) = defects {
+        warn!(
+            "EFG: the mesh is not closed ({d}); built with its inside decided by winding numbers. \
+             Check the surface near its holes, or refuse such meshes with OpenMeshPolicy::Refuse"
+        );
+    }
     let use_gpu = choose_gpu(settings, gpu)?;
     let note = match (&use_gpu, settings.backend) {
         (Some(_), _) => format!(" ({})", gpu.note),
@@ -282,7 +288,11 @@ fn cpu<T: Real>(
 }
 
 fn build_model<T: Real>(shape: &Shape, body: &SoftBody, h: f64) -> Result<EfgModel<T>> {
-    let mut model = EfgModel::<T>::build(shape, body.material, &BuildSettings::new(h).quadrature(body.quadrature))?;
+    let mut model = EfgModel::<T>::build(
+        shape,
+        body.material,
+        &BuildSettings::new(h).quadrature(body.quadrature).open_mesh(body.open_mesh),
+    )?;
     for (region, e) in &body.regions {
         let factor = e / body.material.youngs_modulus;
         model.scale_stiffness_where(|p| region.contains(p), factor)?;
@@ -464,8 +474,9 @@ pub(crate) fn weld_mesh(mesh: &Mesh, m: &DMat4, flip: bool) -> Result<(TriMesh, 
     if flip {
         tris.iter_mut().for_each(|t| t.swap(1, 2));
     }
+    // closed or not: the build decides what an open mesh gets (SoftBody::open_mesh)
     let tri = TriMesh::new(out, tris);
-    tri.validate()?;
+    tri.defects()?;
     Ok((tri, weld))
 }
 

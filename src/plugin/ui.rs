@@ -20,8 +20,9 @@ pub struct EfgUiPlugin;
 
 impl Plugin for EfgUiPlugin {
     fn build(&self, app: &mut App) {
-        app.init_resource::<EfgDebugView>();
-        if !app.is_plugin_added::<bevy::render::RenderPlugin>() {
+        app.register_type::<EfgDebugView>().init_resource::<EfgDebugView>();
+        // no renderer, or one without a device (`WgpuSettings { backends: None }`): no panel
+        if !app.is_plugin_added::<bevy::render::RenderPlugin>() || app.get_sub_app(bevy::render::RenderApp).is_none() {
             debug!("EFG: no renderer, no panel");
             return;
         }
@@ -36,7 +37,8 @@ impl Plugin for EfgUiPlugin {
 }
 
 /// What the panel shows and which debug views are drawn (a resource).
-#[derive(Resource, Debug, Clone, PartialEq)]
+#[derive(Resource, Debug, Clone, PartialEq, Reflect)]
+#[reflect(Resource)]
 pub struct EfgDebugView {
     /// Show the panel.
     pub panel: bool,
