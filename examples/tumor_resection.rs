@@ -3,8 +3,11 @@
 //! A scalpel cuts the end off, forceps grasp it by the tumour and lift it away.
 //!
 //! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
-//! table, `W`/`S` raise and lower it; hold the left button to cut (scalpel) or to grasp
-//! (forceps); `P` plays the scripted resection; right button orbits, wheel zooms, space pauses.
+//! table (where the cursor points at the organ's mid-height), `W`/`S` raise and lower it
+//! straight up and down; hold the left button to cut (scalpel) or to grasp (forceps): point at
+//! the organ's end, hold the button and `S` to cut it off; point at the tumour, lower the forceps
+//! onto the table, hold the button and `W` to lift the piece. `P` plays the scripted resection;
+//! right button orbits, wheel zooms, space pauses, `Esc` quits.
 //! Headless (no display or `--headless`) the scripted resection runs for `--frames` frames
 //! (default 320) and frames 60, 150 and 300 are written as PNG into `--out`.
 //!
@@ -31,6 +34,8 @@ const ORGAN_AXES: Vec3 = Vec3::new(0.16, 0.07, 0.11);
 /// The tumour (world, at spawn).
 const TUMOR_CENTER: Vec3 = Vec3::new(0.105, 0.095, 0.0);
 const TUMOR_RADIUS: f32 = 0.028;
+/// The height at which the cursor's ray places the active tool (m): the organ's mid-height.
+const WORK_HEIGHT: f32 = 0.05;
 
 #[derive(Component)]
 struct Scalpel;
@@ -72,7 +77,8 @@ fn main() -> AppExit {
             },
         )
         .add_systems(FixedUpdate, script.before(EfgSystems::Tools))
-        .add_systems(Update, (drive_tools, report_events));
+        .insert_resource(ScenarioCheck(Err("no cut yet".into())))
+        .add_systems(Update, (drive_tools, report_events, judge));
     app.run()
 }
 
@@ -234,12 +240,15 @@ fn drive_tools(
     let dy =
         (keys.pressed(KeyCode::KeyW) as i32 - keys.pressed(KeyCode::KeyS) as i32) as f32 * 0.15 * time.delta_secs();
     let held = buttons.pressed(MouseButton::Left);
-    let moved = |t: &mut Transform| {
-        t.translation.y = (t.translation.y + dy).clamp(-0.02, 0.4);
+    // The tool goes where the cursor points at the organ's mid-height, whatever its own height:
+    // lowering it with S goes straight down (a vertical cut below the point), it does not slide
+    // along the view ray.
+    let moved = |t: &mut Transform, lowest: f32| {
+        t.translation.y = (t.translation.y + dy).clamp(lowest, 0.4);
         let Some(cursor) = window.cursor_position() else { return };
         let Ok(ray) = camera.viewport_to_world(cam_t, cursor) else { return };
         let plane = InfinitePlane3d::new(Vec3::Y);
-        if let Some(d) = ray.intersect_plane(Vec3::new(0.0, t.translation.y, 0.0), plane) {
+        if let Some(d) = ray.intersect_plane(Vec3::new(0.0, WORK_HEIGHT, 0.0), plane) {
             let p = ray.get_point(d);
             t.translation.x = p.x.clamp(-0.35, 0.35);
             t.translation.z = p.z.clamp(-0.25, 0.25);
@@ -247,11 +256,13 @@ fn drive_tools(
     };
     if control.active == 0 {
         if let Ok((mut tool, mut t)) = scalpel.single_mut() {
-            moved(&mut t);
+            // the blade may go just below the table top, to cut through the bottom
+            moved(&mut t, -0.02);
             tool.enabled = held;
         }
     } else if let Ok((mut g, mut t)) = forceps.single_mut() {
-        moved(&mut t);
+        // the forceps stop on the table top
+        moved(&mut t, 0.005);
         g.closed = held;
     }
 }
@@ -284,4 +295,51 @@ fn report_events(
         *holding = g.held_nodes();
         println!("forceps hold {} nodes", *holding);
     }
+}
+
+/// The scenario's verdict (`--check`): the organ was cut into pieces and the forceps lifted the
+/// tissue they hold by at least 1 cm: the mean height of the surface vertices within the grasp
+/// radius when the forceps closed, against their height then (the tissue's own positions, not
+/// the tool's).
+fn judge(
+    forceps: Query<(&Grasper, &GlobalTransform), With<Forceps>>,
+    organ: Query<&EfgBodyState>,
+    mut check: ResMut<ScenarioCheck>,
+    mut grasped: Local<Option<(Vec<usize>, f32, usize)>>,
+    mut best_rise: Local<f32>,
+    mut most_pieces: Local<usize>,
+) {
+    let Ok(body) = organ.single() else { return };
+    let x = body.surface_positions();
+    *most_pieces = (*most_pieces).max(body.stats().pieces);
+    if let Ok((g, t)) = forceps.single() {
+        let mean_y =
+            |vs: &[usize]| vs.iter().filter_map(|&v| x.get(v)).map(|p| p[1]).sum::<f32>() / vs.len().max(1) as f32;
+        // a cut renumbers the surface: start the measurement again
+        if grasped.as_ref().is_some_and(|gr| gr.2 != x.len()) {
+            *grasped = None;
+        }
+        match (&*grasped, g.held_nodes() > 0) {
+            (None, true) => {
+                let at = t.translation();
+                let vs: Vec<usize> = (0..x.len()).filter(|&v| Vec3::from(x[v]).distance(at) < g.radius * 1.5).collect();
+                if !vs.is_empty() {
+                    let y0 = mean_y(&vs);
+                    *grasped = Some((vs, y0, x.len()));
+                }
+            }
+            (Some((vs, y0, _)), true) => *best_rise = best_rise.max(mean_y(vs) - y0),
+            (Some(_), false) => *grasped = None,
+            (None, false) => {}
+        }
+    }
+    let (pieces, rise) = (*most_pieces, *best_rise);
+    check.0 = if pieces >= 2 && rise >= 0.01 {
+        Ok(format!("cut into {pieces} pieces, the grasped tissue lifted {:.1} cm", rise * 100.0))
+    } else {
+        Err(format!(
+            "{pieces} piece(s) at most, the grasped tissue lifted {:.1} cm (2 pieces and 1 cm wanted)",
+            rise * 100.0
+        ))
+    };
 }

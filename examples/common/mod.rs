@@ -2,6 +2,16 @@
 //! display, or with `--headless`: Bevy renders into an image on whatever adapter it finds, Mesa's
 //! software Vulkan in CI, and a few frames are written as PNG), an orbit camera, light and floor,
 //! timings printed every half second and a summary at the end.
+//!
+//! Where nothing can render (no graphics adapter at all, or the renderer fails on the one
+//! there is: the plugin's `tolerant_render_errors`), the simulation still runs, prints its timings and says in one line why there are
+//! no frames and what to install; `--require-frames` (CI) makes that an error. A frame that was
+//! written and is blank always is.
+//!
+//! Windowed, `Esc` quits; `--seconds S` quits after S seconds; `--screenshot` saves the window
+//! (through Bevy's screenshot API) as `{out}/{prefix}_window.png` when quitting and fails on a
+//! blank one; `--check` fails unless the example's own scenario check passed (the resection:
+//! a cut and a piece lifted).
 
 #![allow(dead_code)]
 
@@ -10,11 +20,14 @@ use std::time::Duration;
 
 use bevy::app::{AppExit, ScheduleRunnerPlugin};
 use bevy::diagnostic::FrameCount;
-use bevy::input::mouse::{AccumulatedMouseMotion, AccumulatedMouseScroll};
+use bevy::input::mouse::AccumulatedMouseScroll;
+use bevy::log::LogPlugin;
 use bevy::prelude::*;
 use bevy::render::RenderPlugin;
+use bevy::render::settings::{RenderCreation, WgpuSettings};
+use bevy::render::view::screenshot::{Screenshot, ScreenshotCaptured};
 use bevy::time::TimeUpdateStrategy;
-use bevy::window::ExitCondition;
+use bevy::window::{ExitCondition, PrimaryWindow};
 use bevy::winit::WinitPlugin;
 use bevy_efg::plugin::*;
 
@@ -35,6 +48,14 @@ pub struct ExampleArgs {
     pub cells: Option<usize>,
     /// Headless image size (`--size 1280x720`).
     pub size: UVec2,
+    /// Windowed: quit after this many seconds.
+    pub seconds: Option<f32>,
+    /// Windowed: save a screenshot of the window when quitting; fail if it is blank.
+    pub screenshot: bool,
+    /// Fail when no frames could be rendered (instead of simulating without them).
+    pub require_frames: bool,
+    /// Fail unless the example's scenario check ([`ScenarioCheck`]) passed at the end.
+    pub check: bool,
 }
 
 fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
@@ -59,6 +80,10 @@ impl ExampleArgs {
                     Some(UVec2::new(w.parse().ok()?, h.parse().ok()?))
                 })
                 .unwrap_or(UVec2::new(1280, 720)),
+            seconds: arg(&a, "--seconds"),
+            screenshot: a.iter().any(|x| x == "--screenshot"),
+            require_frames: a.iter().any(|x| x == "--require-frames"),
+            check: a.iter().any(|x| x == "--check"),
         }
     }
 
@@ -91,6 +116,42 @@ pub struct Orbit {
     pub pitch: f32,
 }
 
+/// An example's own verdict on what happened (a resource it keeps up to date): `Ok` with what
+/// passed, `Err` with what did not. `--check` fails the run on `Err`.
+#[derive(Resource, Debug, Clone)]
+pub struct ScenarioCheck(pub Result<String, String>);
+
+/// What to install to render, for the one line printed when nothing can.
+const INSTALL_HINT: &str = "to render, install a Vulkan driver (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers`; \
+     any GPU driver with Vulkan, Metal or DX12 will do)";
+
+/// Log filter of the examples: Bevy's default, without the driver chatter a software adapter
+/// produces on every start (GL shader translation dumps, loader messages, the "software
+/// rendering is slow" note, render-feature notes). Render errors are not lost: the examples'
+/// own error handler reports the ones that matter (and `RUST_LOG` overrides all of this).
+const LOG_FILTER: &str = "wgpu=off,wgpu_hal=off,wgpu_core=off,naga=off,bevy_render::error_handler=off,\
+     bevy_render=warn,bevy_render::renderer=error,bevy_pbr=warn,bevy_egui=error,bevy_winit=warn,offset_allocator=error";
+
+/// The adapter Bevy will render with, or why there is none (probed before the app is built:
+/// Bevy panics without one).
+pub fn probe_renderer() -> Result<String, String> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+        power_preference: wgpu::PowerPreference::HighPerformance,
+        force_fallback_adapter: false,
+        compatible_surface: None,
+    }))
+    .map_err(|e| {
+        // wgpu lists every backend it did not try; keep what it found wrong
+        let e = e.to_string();
+        let said: Vec<&str> =
+            e.split("; ").flat_map(|p| p.split(", ")).filter(|p| !p.contains("not requested")).collect();
+        format!("no graphics adapter ({})", said.join("; "))
+    })?;
+    let i = adapter.get_info();
+    Ok(format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type))
+}
+
 /// The frames a headless run writes, and what it measured.
 #[derive(Resource, Debug, Default)]
 struct Summary {
@@ -110,12 +171,39 @@ struct Summary {
 /// frame is blank.
 pub fn example_app(title: &str, prefix: &str, args: &ExampleArgs, capture: Vec<u32>) -> App {
     let mut app = App::new();
-    if args.headless {
+    let renderer = probe_renderer();
+    // without a device, Bevy's render plugins each say that they have nothing to do
+    let quiet = if renderer.is_err() {
+        ",bevy_render=error,bevy_render::extract_resource=off,bevy_gizmos_render=error"
+    } else {
+        ""
+    };
+    let log = LogPlugin { filter: format!("{LOG_FILTER}{quiet}"), ..default() };
+    let headless = args.headless || renderer.is_err();
+    match &renderer {
+        Ok(adapter) if headless => println!(
+            "{title}: rendering headless on {adapter}; frames {:?} go to {}",
+            capture.iter().filter(|&&f| f <= args.frames).collect::<Vec<_>>(),
+            args.out.display()
+        ),
+        Ok(adapter) => println!("{title}: a window, rendering on {adapter}"),
+        Err(why) => println!("{title}: {why}: the simulation runs without frames; {INSTALL_HINT}"),
+    }
+    if headless {
         let frames: Vec<u32> = capture.into_iter().filter(|&f| f <= args.frames).collect();
+        let render = match &renderer {
+            Ok(_) => RenderPlugin { synchronous_pipeline_compilation: true, ..default() },
+            // Bevy's plugins stay (meshes, materials, cameras exist), but no device is opened
+            Err(_) => RenderPlugin {
+                render_creation: RenderCreation::from(WgpuSettings { backends: None, ..default() }),
+                ..default()
+            },
+        };
         app.add_plugins(
             DefaultPlugins
                 .set(WindowPlugin { primary_window: None, exit_condition: ExitCondition::DontExit, ..default() })
-                .set(RenderPlugin { synchronous_pipeline_compilation: true, ..default() })
+                .set(render)
+                .set(log)
                 .disable::<WinitPlugin>(),
         )
         .add_plugins(ScheduleRunnerPlugin::run_loop(Duration::ZERO))
@@ -129,17 +217,27 @@ pub fn example_app(title: &str, prefix: &str, args: &ExampleArgs, capture: Vec<u
             exit_when_done: false,
         })
         .add_systems(Last, finish_headless);
+        if let Err(why) = &renderer {
+            app.insert_resource(RenderStopped(why.clone()));
+        }
     } else {
-        app.add_plugins(DefaultPlugins.set(WindowPlugin {
-            primary_window: Some(Window {
-                title: title.to_string(),
-                resolution: (1280u32, 720u32).into(),
-                ..default()
-            }),
-            ..default()
-        }));
+        app.add_plugins(
+            DefaultPlugins
+                .set(WindowPlugin {
+                    primary_window: Some(Window {
+                        title: title.to_string(),
+                        resolution: (1280u32, 720u32).into(),
+                        ..default()
+                    }),
+                    ..default()
+                })
+                .set(log),
+        )
+        .insert_resource(WindowRun { prefix: prefix.to_string(), ..default() })
+        .add_systems(Last, finish_windowed);
     }
-    app.insert_resource(Time::<Fixed>::from_hz(60.0))
+    app.insert_resource(tolerant_render_errors())
+        .insert_resource(Time::<Fixed>::from_hz(60.0))
         .insert_resource(args.clone())
         .insert_resource(ClearColor(Color::srgb(0.09, 0.1, 0.12)))
         .init_resource::<Summary>()
@@ -185,16 +283,26 @@ fn place(o: &Orbit, t: &mut Transform) {
     *t = Transform::from_translation(o.target + dir * o.radius).looking_at(o.target, Vec3::Y);
 }
 
+/// Right button orbits, by the cursor's movement in the window (window events, so it works
+/// wherever the cursor does: remote desktops, touchpads, X servers without raw input), wheel
+/// zooms.
 fn orbit(
     buttons: Res<ButtonInput<MouseButton>>,
-    motion: Res<AccumulatedMouseMotion>,
     scroll: Res<AccumulatedMouseScroll>,
+    windows: Query<&Window, With<PrimaryWindow>>,
+    mut last_cursor: Local<Option<Vec2>>,
     mut cams: Query<(&mut Orbit, &mut Transform)>,
 ) {
+    let cursor = windows.single().ok().and_then(|w| w.cursor_position());
+    let delta = match (cursor, *last_cursor) {
+        (Some(c), Some(l)) => c - l,
+        _ => Vec2::ZERO,
+    };
+    *last_cursor = cursor;
     for (mut o, mut t) in &mut cams {
         if buttons.pressed(MouseButton::Right) {
-            o.yaw -= motion.delta.x * 0.005;
-            o.pitch = (o.pitch + motion.delta.y * 0.005).clamp(-1.4, 1.4);
+            o.yaw -= delta.x * 0.005;
+            o.pitch = (o.pitch + delta.y * 0.005).clamp(-1.4, 1.4);
         }
         if scroll.delta.y != 0.0 {
             o.radius = (o.radius * (1.0 - 0.1 * scroll.delta.y.signum())).clamp(0.1, 10.0);
@@ -247,22 +355,8 @@ fn report(
     }
 }
 
-fn finish_headless(
-    frame: Res<FrameCount>,
-    args: Res<ExampleArgs>,
-    capture: Res<FrameCapture>,
-    captured: Res<CapturedFrames>,
-    summary: Res<Summary>,
-    gpu: Res<EfgGpu>,
-    bodies: Query<&EfgBodyState>,
-    mut exit: MessageWriter<AppExit>,
-) {
-    let all = captured.frames.len() >= capture.frames.len();
-    let over = frame.0 >= args.frames && (all || frame.0 > args.frames + 120);
-    if !over {
-        return;
-    }
-    let s = &*summary;
+/// The timings of the run and the bodies, printed at the end.
+fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
     let n = s.steps.max(1) as f64;
     println!(
         "{} frames, {} steps: mean step {:.2} ms (worst {:.2}), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms per frame, {:.1} CG iterations; {} B uploaded",
@@ -276,7 +370,7 @@ fn finish_headless(
         s.iterations as f64 / n,
         s.uploaded
     );
-    for b in &bodies {
+    for b in bodies {
         let st = b.stats();
         println!(
             "body: {:?}, {} cells, {} nodes, {} vertices, {} piece(s) (GPU: {})",
@@ -288,6 +382,46 @@ fn finish_headless(
             gpu.note
         );
     }
+}
+
+/// `--check`: the scenario's verdict, printed; whether it passed (true without `--check`).
+fn scenario_passed(args: &ExampleArgs, check: Option<&ScenarioCheck>) -> bool {
+    match check.map(|c| &c.0) {
+        Some(Ok(what)) => {
+            println!("check passed: {what}");
+            true
+        }
+        Some(Err(what)) => {
+            println!("check {}: {what}", if args.check { "FAILED" } else { "not met" });
+            !args.check
+        }
+        None if args.check => {
+            println!("check FAILED: this example has no scenario check");
+            false
+        }
+        None => true,
+    }
+}
+
+fn finish_headless(
+    frame: Res<FrameCount>,
+    args: Res<ExampleArgs>,
+    capture: Res<FrameCapture>,
+    captured: Res<CapturedFrames>,
+    summary: Res<Summary>,
+    gpu: Res<EfgGpu>,
+    no_frames: Option<Res<RenderStopped>>,
+    check: Option<Res<ScenarioCheck>>,
+    bodies: Query<&EfgBodyState>,
+    mut exit: MessageWriter<AppExit>,
+) {
+    let all = captured.frames.len() >= capture.frames.len();
+    let over = frame.0 >= args.frames && (all || no_frames.is_some() || frame.0 > args.frames + 120);
+    if !over {
+        return;
+    }
+    print_summary(&summary, &bodies, &gpu);
+    let passed = scenario_passed(&args, check.as_deref());
     let blank: Vec<u32> =
         captured.frames.iter().filter(|f| f.is_blank() || f.path.is_none()).map(|f| f.frame).collect();
     for f in &captured.frames {
@@ -300,6 +434,12 @@ fn finish_headless(
             f.covered * 100.0
         );
     }
+    if let Some(why) = no_frames.filter(|_| captured.frames.is_empty()) {
+        println!("no frames: {}; {INSTALL_HINT}", why.0);
+        let code = if args.require_frames || !passed { AppExit::error() } else { AppExit::Success };
+        exit.write(code);
+        return;
+    }
     if !all || !blank.is_empty() {
         eprintln!(
             "error: {} of {} frames arrived; blank or unwritten: {blank:?}",
@@ -308,6 +448,87 @@ fn finish_headless(
         );
         exit.write(AppExit::error());
     } else {
-        exit.write(AppExit::Success);
+        exit.write(if passed { AppExit::Success } else { AppExit::error() });
     }
+}
+
+/// A windowed run's end: `Esc` or `--seconds` asks to quit; with `--screenshot` the window is
+/// captured first.
+#[derive(Resource, Debug, Default)]
+struct WindowRun {
+    prefix: String,
+    quitting: bool,
+    requested: bool,
+    shot: Option<FrameStats>,
+    waited: u32,
+}
+
+fn finish_windowed(
+    keys: Res<ButtonInput<KeyCode>>,
+    time: Res<Time<Real>>,
+    args: Res<ExampleArgs>,
+    summary: Res<Summary>,
+    gpu: Res<EfgGpu>,
+    frame: Res<FrameCount>,
+    no_frames: Option<Res<RenderStopped>>,
+    check: Option<Res<ScenarioCheck>>,
+    bodies: Query<&EfgBodyState>,
+    mut run: ResMut<WindowRun>,
+    mut commands: Commands,
+    mut exit: MessageWriter<AppExit>,
+) {
+    if keys.just_pressed(KeyCode::Escape) || args.seconds.is_some_and(|s| time.elapsed_secs() >= s) {
+        run.quitting = true;
+    }
+    if !run.quitting {
+        return;
+    }
+    if args.screenshot && run.shot.is_none() && no_frames.is_none() {
+        if !run.requested {
+            run.requested = true;
+            let path = args.out.join(format!("{}_window.png", run.prefix));
+            if let Err(e) = std::fs::create_dir_all(&args.out) {
+                eprintln!("cannot create {}: {e}", args.out.display());
+            }
+            let f = frame.0;
+            commands.spawn(Screenshot::primary_window()).observe(
+                move |shot: On<ScreenshotCaptured>, mut run: ResMut<WindowRun>| {
+                    run.shot = Some(measure_and_save(&shot.image, f, &path));
+                },
+            );
+        }
+        // the screenshot arrives a few frames later; give up after 300
+        run.waited += 1;
+        if run.waited < 300 {
+            return;
+        }
+    }
+    print_summary(&summary, &bodies, &gpu);
+    let mut ok = scenario_passed(&args, check.as_deref());
+    if let Some(why) = &no_frames {
+        println!("no frames: {}; {INSTALL_HINT}", why.0);
+        ok &= !args.require_frames && !args.screenshot;
+    }
+    if args.screenshot && no_frames.is_none() {
+        match &run.shot {
+            Some(f) => {
+                println!(
+                    "window screenshot -> {}: luminance mean {:.1}, stddev {:.1}, {:.1}% of pixels differ from the background",
+                    f.path.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "(not written)".into()),
+                    f.mean,
+                    f.stddev,
+                    f.covered * 100.0
+                );
+                if f.is_blank() || f.path.is_none() {
+                    eprintln!("error: the window screenshot is blank or unwritten");
+                    ok = false;
+                }
+            }
+            None => {
+                eprintln!("error: the window screenshot never arrived");
+                ok = false;
+            }
+        }
+    }
+    exit.write(if ok { AppExit::Success } else { AppExit::error() });
 }
