@@ -403,6 +403,23 @@ impl<T: Real> EfgModel<T> {
                 tl.cmple(hi + margin).all() && th.cmpge(lo - margin).all()
             })
             .collect();
+        self.cut_with_triangles(new, settings, t0)
+    }
+
+    /// Adds rest-frame cut triangles (already swept) to the cut surface and updates visibility,
+    /// refill and fragments: what [`EfgModel::cut`] does after the sweep. Coarser models of the
+    /// same body (a multigrid hierarchy) take the fine model's new triangles through it, so every
+    /// level is cut by the same surface.
+    pub(crate) fn cut_with_triangles(
+        &mut self,
+        new: Vec<[DVec3; 3]>,
+        settings: &CutSettings,
+        t0: Instant,
+    ) -> Result<CutReport> {
+        let g = self.grid;
+        let base = self.support;
+        let reach = self.max_point_support.max(base);
+        let margin = DVec3::splat(reach);
         let first = self.cut.triangles().len();
         let mut report =
             CutReport { triangles_added: new.len(), triangle_range: first..first + new.len(), ..Default::default() };

@@ -5,6 +5,7 @@
 //! [`Material`] and [`BuildSettings`]. Nothing here imports Bevy.
 
 mod build;
+pub(crate) use build::stabilisation;
 pub(crate) use build::{stabilisation as build_stabilisation, symmetric_row as build_symmetric};
 pub mod mls;
 pub mod shape;
@@ -674,6 +675,43 @@ impl<T: Real> EfgModel<T> {
     /// Nodes whose support covers `x`, ascending.
     pub(crate) fn support_nodes(&self, x: [f64; 3]) -> Vec<u32> {
         self.nodes_within(x, self.support)
+    }
+
+    /// The integration point nearest `x` among those of the cell containing `x` and its
+    /// neighbours; `None` if none of them is active.
+    pub(crate) fn nearest_point(&self, x: [f64; 3]) -> Option<usize> {
+        let g = &self.grid;
+        let mut best: Option<(f64, usize)> = None;
+        let c: Vec<i64> = (0..3).map(|k| ((x[k] - g.origin[k]) / g.cell_size).floor() as i64).collect();
+        for dk in -1..=1i64 {
+            for dj in -1..=1i64 {
+                for di in -1..=1i64 {
+                    let (i, j, k) = (c[0] + di, c[1] + dj, c[2] + dk);
+                    if i < 0
+                        || j < 0
+                        || k < 0
+                        || i >= g.dims[0] as i64
+                        || j >= g.dims[1] as i64
+                        || k >= g.dims[2] as i64
+                    {
+                        continue;
+                    }
+                    let cell = self.cell_of_grid[((k as usize) * g.dims[1] + j as usize) * g.dims[0] + i as usize];
+                    if cell == NO_INDEX {
+                        continue;
+                    }
+                    let (a, b) = (self.cell_points[cell as usize], self.cell_points[cell as usize + 1]);
+                    for p in a..b {
+                        let q = crate::math::cast3::<T, f64>(self.point_pos[p as usize]);
+                        let d = (0..3).map(|k| (q[k] - x[k]).powi(2)).sum::<f64>();
+                        if best.is_none_or(|(bd, _)| d < bd) {
+                            best = Some((d, p as usize));
+                        }
+                    }
+                }
+            }
+        }
+        best.map(|(_, p)| p)
     }
 
     /// Nodes (at their actual, possibly jittered, positions) strictly within `radius` of `x`,

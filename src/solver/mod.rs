@@ -11,6 +11,7 @@
 //! guaranteed monotone).
 
 pub(crate) mod kernels;
+mod multigrid;
 mod resolution;
 
 use std::sync::Arc;
@@ -21,7 +22,7 @@ use rayon::prelude::*;
 use crate::cut::{Blade, CutReport, CutSettings, Pose};
 use crate::error::{EfgError, Result};
 use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
-use crate::model::EfgModel;
+use crate::model::{EfgModel, Shape};
 use kernels::NODE_GRAIN;
 pub use resolution::{AccuracyEstimate, cell_size_for_accuracy, static_compliance};
 
@@ -185,6 +186,8 @@ pub struct EfgBody<T: Real> {
     work: Work<T>,
     /// Connected piece of each node, for [`SolverSettings::exact_momentum`] (empty: stale).
     piece_of: Vec<u32>,
+    /// The multigrid preconditioner, when enabled ([`EfgBody::enable_multigrid`]).
+    mg: Option<multigrid::Multigrid<T>>,
 }
 
 #[derive(Default)]
@@ -289,6 +292,7 @@ fn pcg<T: Real>(
     settings: &SolverSettings,
     slots: &mut [Vec3<T>],
     w: &mut Work<T>,
+    mut mg: Option<&mut multigrid::Multigrid<T>>,
 ) -> Result<CgResult> {
     let fixed = &op.model.fixed;
     // r = b - A x (one product saved when x = 0: every step without prescribed motion)
@@ -306,9 +310,12 @@ fn pcg<T: Real>(
     });
     // Callers zero b at fixed nodes, so |b| is already the norm over the free DOFs.
     let b_free = dot(&w.b, &w.b).to_f64().sqrt();
-    w.z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
-        *zi = [w.r[i][0] * w.dinv[i][0], w.r[i][1] * w.dinv[i][1], w.r[i][2] * w.dinv[i][2]];
-    });
+    match mg.as_deref_mut() {
+        Some(m) => m.apply(op, &w.dinv, &w.r, &mut w.z, slots)?,
+        None => w.z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
+            *zi = [w.r[i][0] * w.dinv[i][0], w.r[i][1] * w.dinv[i][1], w.r[i][2] * w.dinv[i][2]];
+        }),
+    }
     w.p.copy_from_slice(&w.z);
     let (mut rho, rr0) = dot_and_norm(&w.r, &w.z);
     let mut rr = rr0.to_f64();
@@ -345,6 +352,9 @@ fn pcg<T: Real>(
                     z[a] = r[a] * w.dinv[i][a];
                 }
             });
+        if let Some(m) = mg.as_deref_mut() {
+            m.apply(op, &w.dinv, &w.r, &mut w.z, slots)?;
+        }
         it += 1;
         let (rho_new, rr_new) = dot_and_norm(&w.r, &w.z);
         rr = rr_new.to_f64();
@@ -394,6 +404,7 @@ impl<T: Real> EfgBody<T> {
             work: Work { b: z(), x: z(), r: z(), z: z(), p: z(), ap: z(), tmp: z(), dinv: z() },
             model,
             piece_of: Vec::new(),
+            mg: None,
         })
     }
 
@@ -556,7 +567,40 @@ impl<T: Real> EfgBody<T> {
         self.after_cut(report)
     }
 
+    /// Preconditions the step's CG with a geometric multigrid V-cycle instead of Jacobi: the
+    /// body is built again from `shape` (the shape its model was built from) at 2h, 4h, ... down
+    /// to a few hundred nodes (see the `multigrid` module docs). Returns the coarse levels'
+    /// node counts. Cuts are applied to every level. The static solve keeps Jacobi.
+    pub fn enable_multigrid(&mut self, shape: &Shape) -> Result<Vec<usize>> {
+        let mg = self.pool.install(|| multigrid::Multigrid::new(&self.model, shape, 400))?;
+        let levels = mg.level_nodes();
+        self.mg = Some(mg);
+        Ok(levels)
+    }
+
+    /// Back to the Jacobi preconditioner.
+    pub fn disable_multigrid(&mut self) {
+        self.mg = None;
+    }
+
+    /// The coarse levels' node counts, finest first, when multigrid is on.
+    pub fn multigrid_levels(&self) -> Option<Vec<usize>> {
+        self.mg.as_ref().map(|m| m.level_nodes())
+    }
+
+    /// Time the multigrid's last set-up or cut update took (ms; building the levels, or applying
+    /// a cut to them and rebuilding their transfers), when multigrid is on.
+    pub fn multigrid_setup_ms(&self) -> Option<f64> {
+        self.mg.as_ref().map(|m| m.setup_ms)
+    }
+
     fn after_cut(&mut self, report: CutReport) -> Result<CutReport> {
+        if let Some(mg) = self.mg.as_mut()
+            && report.triangles_added > 0
+        {
+            let (model, range) = (&self.model, report.triangle_range.clone());
+            self.pool.install(|| mg.after_cut(model, range))?;
+        }
         if report.triangles_added > 0 {
             self.piece_of.clear(); // relabelled at the next step that needs it
         }
@@ -713,7 +757,7 @@ impl<T: Real> EfgBody<T> {
         set_preconditioner(&self.model, &self.kdiag, &mut self.work.dinv, cm, ck);
         let t1 = Instant::now();
         let op = Operator { model: &self.model, rot, cm, ck };
-        let cg = pcg(&op, &self.settings, &mut self.slots, &mut self.work)?;
+        let cg = pcg(&op, &self.settings, &mut self.slots, &mut self.work, self.mg.as_mut())?;
         let t2 = Instant::now();
         if !finite(&self.work.x) {
             return Err(EfgError::Diverged);
@@ -845,7 +889,7 @@ impl<T: Real> EfgBody<T> {
                 SolverSettings { max_iterations, relative_tolerance, curvature_tolerance: 0.0, ..self.settings };
             let t1 = Instant::now();
             let op = Operator { model: &self.model, rot: None, cm: T::ZERO, ck: T::ONE };
-            let cg = pcg(&op, &settings, &mut self.slots, &mut self.work)?;
+            let cg = pcg(&op, &settings, &mut self.slots, &mut self.work, None)?;
             let t2 = Instant::now();
             if !finite(&self.work.x) {
                 return Err(EfgError::Diverged);

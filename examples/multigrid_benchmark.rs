@@ -1,0 +1,108 @@
+//! The implicit step converged to a relative residual of 1e-3: Jacobi-preconditioned CG against
+//! the geometric multigrid V-cycle (CPU, f32, the machine's threads), on the paper's torus of
+//! soft tissue resting on its lowest nodes, dynamic steps of 1/60 s under gravity. Prints, per
+//! size: iterations and ms per step (medians over the measured steps), the multigrid's levels
+//! and set-up time, and the same after a stroke severs the tube.
+//!
+//! ```text
+//! cargo run --release --no-default-features --example multigrid_benchmark            # 1.5k .. 80k cells
+//! cargo run --release --no-default-features --example multigrid_benchmark -- --quick  # 1.5k .. 20k
+//! ```
+
+use std::time::Instant;
+
+use bevy_efg::prelude::*;
+use glam::DVec3;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn torus() -> Shape {
+    Shape::Torus { center: [0.0, 0.0, 0.0], major: 0.3, minor: 0.1 }
+}
+
+fn cell_size_for(cells: usize) -> f64 {
+    let v = 2.0 * std::f64::consts::PI.powi(2) * 0.3 * 0.01;
+    let mut h = (v / cells as f64).cbrt();
+    for _ in 0..2 {
+        let m = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
+        h *= (m.cell_count() as f64 / cells as f64).cbrt();
+    }
+    h
+}
+
+struct Run {
+    cells: usize,
+    iterations: f64,
+    ms: f64,
+    residual: f64,
+    cut_iterations: f64,
+    cut_ms: f64,
+    levels: Option<Vec<usize>>,
+    setup_ms: f64,
+    cut_update_ms: f64,
+}
+
+fn run(h: f64, multigrid: bool, steps: usize) -> Run {
+    let mut model = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
+    model.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let cells = model.cell_count();
+    let settings = SolverSettings::default().max_iterations(2000).relative_tolerance(1e-3);
+    let mut body = EfgBody::new(model, settings).expect("body");
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let t = Instant::now();
+    let levels = if multigrid { Some(body.enable_multigrid(&torus()).expect("multigrid")) } else { None };
+    let setup_ms = t.elapsed().as_secs_f64() * 1e3;
+    let measure = |body: &mut EfgBody<f32>| {
+        let (mut its, mut ms, mut res) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..steps + 2 {
+            let s = body.step(1.0 / 60.0).expect("step");
+            if k >= 2 {
+                its.push(s.iterations as f64);
+                ms.push(s.total_ms);
+                res.push(s.relative_residual);
+            }
+        }
+        (median(its), median(ms), median(res))
+    };
+    let (iterations, ms, residual) = measure(&mut body);
+    // a stroke down across the tube at x = 0.3 severs it
+    let blade = Blade::straight(DVec3::new(0.3, 0.0, -0.15), DVec3::new(0.3, 0.0, 0.15)).expect("blade");
+    let from = Pose::from_translation(DVec3::new(0.0, 0.12, 0.0));
+    let to = Pose::from_translation(DVec3::new(0.0, -0.14, 0.0));
+    body.cut(&blade, &from, &to, &CutSettings::default()).expect("cut");
+    let cut_update_ms = body.multigrid_setup_ms().unwrap_or(0.0);
+    let (cut_iterations, cut_ms, _) = measure(&mut body);
+    Run { cells, iterations, ms, residual, cut_iterations, cut_ms, levels, setup_ms, cut_update_ms }
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let sizes: &[usize] = if quick { &[1500, 5000, 20000] } else { &[1500, 5000, 20000, 80000] };
+    println!(
+        "| cells | preconditioner | iterations | ms / step | residual | after the cut: iterations | ms / step | levels (nodes) | set-up ms | cut update ms |"
+    );
+    println!("|---:|---|---:|---:|---:|---:|---:|---|---:|---:|");
+    for &n in sizes {
+        let h = cell_size_for(n);
+        let steps = if quick { 5 } else { 9 };
+        for mg in [false, true] {
+            let r = run(h, mg, steps);
+            println!(
+                "| {} | {} | {:.0} | {:.1} | {:.1e} | {:.0} | {:.1} | {} | {:.0} | {:.0} |",
+                r.cells,
+                if mg { "multigrid" } else { "Jacobi" },
+                r.iterations,
+                r.ms,
+                r.residual,
+                r.cut_iterations,
+                r.cut_ms,
+                r.levels.map(|l| format!("{l:?}")).unwrap_or_default(),
+                r.setup_ms,
+                r.cut_update_ms
+            );
+        }
+    }
+}
