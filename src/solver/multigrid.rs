@@ -28,6 +28,7 @@ use crate::cut::CutSettings;
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, Shape};
+use crate::rows::PaddedRows;
 
 /// Power iterations for `lambda_max(D^-1 A)`.
 const POWER_ITERATIONS: usize = 12;
@@ -35,13 +36,36 @@ const POWER_ITERATIONS: usize = 12;
 /// Per node: the other level's nodes and weights (a transfer row).
 type Rows<T> = Vec<Vec<(u32, T)>>;
 
+/// Transfer rows packed as the paper's padded rows (one allocation, a row-length array): what a
+/// GPU version uploads, and contiguous for the CPU's gathers.
+struct Packed<T: Real> {
+    nodes: PaddedRows<u32>,
+    weights: PaddedRows<T>,
+}
+
+impl<T: Real> Packed<T> {
+    /// Packs `rows`, the capacity being the longest row.
+    fn new(rows: &Rows<T>) -> Result<Self> {
+        let cap = rows.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        let n = rows.len().max(1);
+        let mut nodes = PaddedRows::new(n, cap, 64, u32::MAX)?;
+        let mut weights = PaddedRows::new(n, cap, 64, T::ZERO)?;
+        for (i, row) in rows.iter().enumerate() {
+            let (a, b): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
+            nodes.set_row(i, &a)?;
+            weights.set_row(i, &b)?;
+        }
+        Ok(Self { nodes, weights })
+    }
+}
+
 /// One coarse level.
 struct Level<T: Real> {
     model: EfgModel<T>,
     /// Per node of the next finer level: this level's nodes and weights.
-    prol: Vec<Vec<(u32, T)>>,
+    prol: Packed<T>,
     /// Per node of this level: the finer nodes and weights (`prol` transposed).
-    restr: Vec<Vec<(u32, T)>>,
+    restr: Packed<T>,
     kdiag: Vec<Vec3<T>>,
     dinv: Vec<Vec3<T>>,
     omega: T,
@@ -66,6 +90,9 @@ pub(crate) struct Multigrid<T: Real> {
     direct: Option<Direct>,
     /// Damped-Jacobi sweeps before and after each coarse correction.
     sweeps: usize,
+    /// Additive at the fine level: `D^-1 r` plus the coarse correction of `r` itself, no fine
+    /// smoothing products (the coarse levels still cycle multiplicatively).
+    additive: bool,
     /// The `(cm, ck)` the smoothers and the factor are set up for.
     set_for: Option<(f64, f64)>,
     fine_omega: T,
@@ -240,7 +267,7 @@ impl<T: Real> Multigrid<T> {
             if !tris.is_empty() {
                 coarse.cut_with_triangles(tris, &CutSettings::default(), Instant::now())?;
             }
-            levels.push(Level::new(coarse));
+            levels.push(Level::new(coarse)?);
         }
         if levels.is_empty() {
             return Err(EfgError::InvalidSetting("the body is too small for a coarse level".into()));
@@ -249,13 +276,14 @@ impl<T: Real> Multigrid<T> {
             levels,
             direct: None,
             sweeps: 1,
+            additive: false,
             set_for: None,
             fine_omega: T::ONE,
             ax: vec![[T::ZERO; 3]; fine.node_count()],
             t: vec![[T::ZERO; 3]; fine.node_count()],
             setup_ms: 0.0,
         };
-        mg.rebuild_transfers(fine);
+        mg.rebuild_transfers(fine)?;
         mg.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(mg)
     }
@@ -266,7 +294,7 @@ impl<T: Real> Multigrid<T> {
     }
 
     /// Transfer rows and coarse fixed nodes from the current models (after a build or a cut).
-    fn rebuild_transfers(&mut self, fine: &EfgModel<T>) {
+    fn rebuild_transfers(&mut self, fine: &EfgModel<T>) -> Result<()> {
         for k in 0..self.levels.len() {
             let (head, tail) = self.levels.split_at_mut(k);
             let finer = head.last().map(|l| &l.model).unwrap_or(fine);
@@ -283,11 +311,12 @@ impl<T: Real> Multigrid<T> {
                 }
             }
             coarse_fixed(&mut level.model, &restr, &all);
-            level.prol = prol;
-            level.restr = restr;
+            level.prol = Packed::new(&prol)?;
+            level.restr = Packed::new(&restr)?;
             level.kdiag = kernels::stiffness_diagonal(&level.model);
         }
         self.set_for = None;
+        Ok(())
     }
 
     /// Applies the fine level's new cut triangles to every level and rebuilds the transfers.
@@ -300,7 +329,7 @@ impl<T: Real> Multigrid<T> {
         for level in &mut self.levels {
             level.model.cut_with_triangles(tris.clone(), &CutSettings::default(), Instant::now())?;
         }
-        self.rebuild_transfers(fine);
+        self.rebuild_transfers(fine)?;
         self.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(())
     }
@@ -357,6 +386,21 @@ impl<T: Real> Multigrid<T> {
         slots: &mut [Vec3<T>],
     ) -> Result<()> {
         self.setup(fine_op, fine_dinv, slots)?;
+        if self.additive {
+            // z = D^-1 r + P B_c P^T r: the fine level costs no product of its own
+            z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
+                for a in 0..3 {
+                    zi[a] = fine_dinv[i][a] * r[i][a];
+                }
+            });
+            {
+                let l0 = &mut self.levels[0];
+                restrict(&l0.restr, r, &mut l0.b);
+            }
+            self.cycle(0, fine_op.cm, fine_op.ck);
+            prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, z);
+            return Ok(());
+        }
         let sweeps = self.sweeps;
         // pre-smooth from zero, residual
         jacobi(fine_op, fine_dinv, self.fine_omega, r, z, &mut self.ax, slots, sweeps, true);
@@ -420,12 +464,13 @@ impl<T: Real> Multigrid<T> {
 }
 
 /// `out[j] = sum_i w_ij t[i]` over the restriction rows.
-fn restrict<T: Real>(restr: &[Vec<(u32, T)>], t: &[Vec3<T>], out: &mut [Vec3<T>]) {
-    out.par_iter_mut().with_min_len(NODE_GRAIN / 4).zip(restr.par_iter()).for_each(|(o, row)| {
+fn restrict<T: Real>(restr: &Packed<T>, t: &[Vec3<T>], out: &mut [Vec3<T>]) {
+    out.par_iter_mut().with_min_len(NODE_GRAIN / 4).enumerate().for_each(|(j, o)| {
         let mut s = [T::ZERO; 3];
-        for &(i, w) in row {
+        for (&i, &w) in restr.nodes.row(j).iter().zip(restr.weights.row(j)) {
+            let ti = t[i as usize];
             for a in 0..3 {
-                s[a] += w * t[i as usize][a];
+                s[a] += w * ti[a];
             }
         }
         *o = s;
@@ -433,27 +478,28 @@ fn restrict<T: Real>(restr: &[Vec<(u32, T)>], t: &[Vec3<T>], out: &mut [Vec3<T>]
 }
 
 /// `z[i] += sum_j w_ij x[j]` over the prolongation rows (fixed finer nodes untouched).
-fn prolong_add<T: Real>(prol: &[Vec<(u32, T)>], x: &[Vec3<T>], fixed: &[bool], z: &mut [Vec3<T>]) {
-    z.par_iter_mut().with_min_len(NODE_GRAIN).zip(prol.par_iter()).enumerate().for_each(|(i, (zi, row))| {
+fn prolong_add<T: Real>(prol: &Packed<T>, x: &[Vec3<T>], fixed: &[bool], z: &mut [Vec3<T>]) {
+    z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
         if fixed[i] {
             return;
         }
-        for &(j, w) in row {
+        for (&j, &w) in prol.nodes.row(i).iter().zip(prol.weights.row(i)) {
+            let xj = x[j as usize];
             for a in 0..3 {
-                zi[a] += w * x[j as usize][a];
+                zi[a] += w * xj[a];
             }
         }
     });
 }
 
 impl<T: Real> Level<T> {
-    fn new(model: EfgModel<T>) -> Self {
+    fn new(model: EfgModel<T>) -> Result<Self> {
         let n = model.node_count();
         let slots = vec![[T::ZERO; 3]; model.point_nodes().rows() * model.point_nodes().capacity()];
         let z = || vec![[T::ZERO; 3]; n];
-        Self {
-            prol: Vec::new(),
-            restr: Vec::new(),
+        Ok(Self {
+            prol: Packed::new(&Vec::new())?,
+            restr: Packed::new(&Vec::new())?,
             kdiag: z(),
             dinv: z(),
             omega: T::ONE,
@@ -463,6 +509,6 @@ impl<T: Real> Level<T> {
             ax: z(),
             t: z(),
             model,
-        }
+        })
     }
 }
