@@ -14,13 +14,12 @@
 use std::fmt::Write as _;
 use std::time::Instant;
 
+#[path = "torus_common/mod.rs"]
+mod torus_common;
+
 use bevy_efg::prelude::*;
 use rayon::prelude::*;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
+use torus_common::{cell_size_for, median, torus};
 
 /// STREAM-like triad `a = b + s c` over 3 x 64 MiB of f64, best of 7 runs, in GB/s.
 fn triad(threads: usize) -> f64 {
@@ -52,22 +51,6 @@ struct Row {
     kp_ms: [[f64; 2]; 2],  // K*p time
     kp_gbs: [[f64; 2]; 2], // effective bandwidth
     bytes_per_cell: [f64; 2],
-}
-
-fn torus() -> Shape {
-    Shape::Torus { center: [0.0, 0.0, 0.0], major: 0.3, minor: 0.1 }
-}
-
-/// The cell size that gives about `cells` cells: start from the volume, then correct twice for
-/// the boundary cells by the measured count.
-fn cell_size_for(cells: usize) -> f64 {
-    let v = 2.0 * std::f64::consts::PI.powi(2) * 0.3 * 0.01;
-    let mut h = (v / cells as f64).cbrt();
-    for _ in 0..2 {
-        let m = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
-        h *= (m.cell_count() as f64 / cells as f64).cbrt();
-    }
-    h
 }
 
 fn measure<T: Real>(h: f64, threads: usize, steps: usize) -> (usize, usize, f64, f64, f64, f64) {

@@ -11,27 +11,12 @@
 
 use std::time::Instant;
 
+#[path = "torus_common/mod.rs"]
+mod torus_common;
+
 use bevy_efg::prelude::*;
 use glam::DVec3;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-fn torus() -> Shape {
-    Shape::Torus { center: [0.0, 0.0, 0.0], major: 0.3, minor: 0.1 }
-}
-
-fn cell_size_for(cells: usize) -> f64 {
-    let v = 2.0 * std::f64::consts::PI.powi(2) * 0.3 * 0.01;
-    let mut h = (v / cells as f64).cbrt();
-    for _ in 0..2 {
-        let m = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
-        h *= (m.cell_count() as f64 / cells as f64).cbrt();
-    }
-    h
-}
+use torus_common::{cell_size_for, median, torus};
 
 struct Run {
     cells: usize,

@@ -130,7 +130,8 @@ const INSTALL_HINT: &str = "to render, install a Vulkan driver (Debian/Ubuntu: `
 /// rendering is slow" note, render-feature notes). Render errors are not lost: the examples'
 /// own error handler reports the ones that matter (and `RUST_LOG` overrides all of this).
 const LOG_FILTER: &str = "wgpu=off,wgpu_hal=off,wgpu_core=off,naga=off,bevy_render::error_handler=off,\
-     bevy_render=warn,bevy_render::renderer=error,bevy_pbr=warn,bevy_egui=error,bevy_winit=warn,offset_allocator=error";
+     bevy_render=warn,bevy_render::renderer=error,bevy_pbr=warn,bevy_egui=error,bevy_winit=warn,winit=error,\
+     offset_allocator=error";
 
 /// The adapter Bevy will render with, or why there is none (probed before the app is built:
 /// Bevy panics without one).
