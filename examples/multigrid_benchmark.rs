@@ -2,11 +2,16 @@
 //! the geometric multigrid V-cycle (CPU, f32, the machine's threads), on the paper's torus of
 //! soft tissue resting on its lowest nodes, dynamic steps of 1/60 s under gravity. Prints, per
 //! size: iterations and ms per step (medians over the measured steps), the multigrid's levels
-//! and set-up time, and the same after a stroke severs the tube.
+//! and set-up time, and the same after a stroke severs the tube. Then rapier's stiff beam
+//! (L = 2 m, 0.2 x 0.2 m, E = 1.2e7 Pa, nu = 0, rho = 100, clamped, f64) at 640 and 5,120 cells
+//! and 60 Hz from rest: the tip after 2 s against the body's own static solution, for Jacobi
+//! capped at 20 iterations (today's plugin default), Jacobi converged and multigrid converged
+//! (relative residual 1e-5).
 //!
 //! ```text
 //! cargo run --release --no-default-features --example multigrid_benchmark            # 1.5k .. 80k cells
 //! cargo run --release --no-default-features --example multigrid_benchmark -- --quick  # 1.5k .. 20k
+//! cargo run --release --no-default-features --example multigrid_benchmark -- --beam   # the beam only
 //! ```
 
 use std::time::Instant;
@@ -63,7 +68,67 @@ fn run(h: f64, multigrid: bool, steps: usize) -> Run {
     Run { cells, iterations, ms, residual, cut_iterations, cut_ms, levels, setup_ms, cut_update_ms }
 }
 
+/// Rapier's bench beam at cell size `h`, clamped at x = 0.
+fn beam(h: f64, settings: SolverSettings) -> EfgBody<f64> {
+    let shape = beam_shape();
+    let mut model =
+        EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).expect("beam");
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let mut body = EfgBody::new(model, settings).expect("body");
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    body
+}
+
+fn beam_shape() -> Shape {
+    Shape::Cuboid { min: [0.0, -0.1, -0.1], max: [2.0, 0.1, 0.1] }
+}
+
+/// Mean vertical displacement of the nodes at the free end.
+fn tip(body: &EfgBody<f64>) -> f64 {
+    let x = body.model().node_positions();
+    let end: Vec<usize> = (0..x.len()).filter(|&i| x[i][0] > 2.0 - 1e-9).collect();
+    end.iter().map(|&i| body.displacements()[i][1]).sum::<f64>() / end.len() as f64
+}
+
+fn stiff_beam() {
+    println!();
+    println!("rapier's stiff beam, 60 Hz from rest, tip after 2 s against the static solution:");
+    println!("| cells | solver | iterations (median) | ms / step | tip error after 2 s |");
+    println!("|---:|---|---:|---:|---:|");
+    for h in [0.05, 0.025] {
+        let mut stat = beam(h, SolverSettings::default());
+        stat.solve_static(20_000, 1e-10).expect("static");
+        let reference = tip(&stat);
+        for (name, settings, mg) in [
+            ("Jacobi, 20 iterations", SolverSettings::default().max_iterations(20).relative_tolerance(0.0), false),
+            ("Jacobi, converged", SolverSettings::default().max_iterations(20_000).relative_tolerance(1e-5), false),
+            ("multigrid, converged", SolverSettings::default().max_iterations(20_000).relative_tolerance(1e-5), true),
+        ] {
+            let mut b = beam(h, settings);
+            if mg {
+                b.enable_multigrid(&beam_shape()).expect("multigrid");
+            }
+            let (mut its, mut ms) = (Vec::new(), Vec::new());
+            for _ in 0..120 {
+                let s = b.step(1.0 / 60.0).expect("step");
+                its.push(s.iterations as f64);
+                ms.push(s.total_ms);
+            }
+            println!(
+                "| {} | {name} | {:.0} | {:.2} | {:+.2}% |",
+                b.model().cell_count(),
+                median(its),
+                median(ms),
+                (tip(&b) / reference - 1.0) * 100.0
+            );
+        }
+    }
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "--beam") {
+        return stiff_beam();
+    }
     let quick = std::env::args().any(|a| a == "--quick");
     let sizes: &[usize] = if quick { &[1500, 5000, 20000] } else { &[1500, 5000, 20000, 80000] };
     println!(
@@ -90,4 +155,5 @@ fn main() {
             );
         }
     }
+    stiff_beam();
 }

@@ -261,3 +261,55 @@ mod other_precisions_and_quadratures {
         }
     }
 }
+
+/// Invariant: with the multigrid preconditioner on (bodies at half the cell size, so that they
+/// have a coarse level), random strokes never make CG break down (`p^T A p > 0`: the V-cycle
+/// stays SPD on every cut body), every step converges to the default 1e-3 within a cap of 2,000,
+/// and the state stays finite; 200 cases. The most iterations any step needed is printed: some
+/// cut bodies need far more than the uncut ones (a weakness of the coarse levels on fragments,
+/// open in the multigrid issue), which is why the cap is not the uncut body's count.
+fn run_multigrid(shape: &Shape, h: f64, strokes: &[Stroke]) -> Result<usize, TestCaseError> {
+    let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &BuildSettings::new(h / 2.0))
+        .expect("valid random body");
+    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(2000)).unwrap();
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    if body.enable_multigrid(shape).is_err() {
+        return Ok(0); // too small for a coarse level
+    }
+    let mut cuts = 0;
+    for s in strokes {
+        let points: Vec<DVec3> = s.blade.iter().map(|p| DVec3::from(*p)).collect();
+        let Ok(blade) = Blade::polyline(points) else { continue };
+        match body.cut(&blade, &pose(s.from.0, s.from.1), &pose(s.to.0, s.to.1), &CutSettings::default()) {
+            Ok(r) => cuts += usize::from(r.connections_removed > 0),
+            Err(EfgError::BladeJump { .. }) => {}
+            Err(e) => return Err(TestCaseError::fail(format!("cut failed: {e}"))),
+        }
+        for _ in 0..2 {
+            let st = body.step(1.0 / 60.0).map_err(|e| TestCaseError::fail(format!("step failed: {e}")))?;
+            prop_assert!(st.converged, "not converged: {st:?}");
+            MG_WORST.fetch_max(st.iterations, Ordering::Relaxed);
+        }
+    }
+    prop_assert!(body.displacements().iter().flatten().all(|v| v.is_finite()), "NaN in the state");
+    Ok(cuts)
+}
+
+static MG_CUTS: AtomicUsize = AtomicUsize::new(0);
+static MG_WORST: AtomicUsize = AtomicUsize::new(0);
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, failure_persistence: None, rng_seed: seed(), ..ProptestConfig::default() })]
+
+    #[test]
+    fn random_cuts_with_multigrid_never_break_cg((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {
+        let c = run_multigrid(&shape, h, &strokes)?;
+        if MG_CUTS.fetch_add(c, Ordering::Relaxed).is_multiple_of(50) {
+            println!(
+                "multigrid random cuts: {} strokes cut so far, at most {} iterations in a step",
+                MG_CUTS.load(Ordering::Relaxed),
+                MG_WORST.load(Ordering::Relaxed)
+            );
+        }
+    }
+}
