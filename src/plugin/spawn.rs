@@ -454,28 +454,15 @@ pub(crate) fn weld_mesh(mesh: &Mesh, m: &DMat4, flip: bool) -> Result<(TriMesh, 
     if positions.iter().flatten().any(|c| !c.is_finite()) {
         return Err(EfgError::NonFiniteInput("mesh vertex positions".into()));
     }
-    // Weld on the f32 bit pattern of the input: seams duplicate positions exactly.
-    let mut welded: HashMap<[u32; 3], u32> = HashMap::new();
-    let mut out = Vec::new();
-    let weld: Vec<u32> = positions
-        .iter()
-        .map(|p| {
-            *welded.entry(p.map(|c| (c + 0.0).to_bits())).or_insert_with(|| {
-                out.push(m.transform_point3(Vec3::from(*p).as_dvec3()).to_array());
-                (out.len() - 1) as u32
-            })
-        })
-        .collect();
-    let mut tris: Vec<[u32; 3]> = indices
-        .chunks_exact(3)
-        .map(|t| [weld[t[0] as usize], weld[t[1] as usize], weld[t[2] as usize]])
-        .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
-        .collect();
+    // Seams duplicate positions exactly: the core's weld (on the transformed positions, which
+    // are equal wherever the input's are) gives the surface and each Bevy vertex's welded vertex.
+    let world = positions.iter().map(|p| m.transform_point3(Vec3::from(*p).as_dvec3()).to_array()).collect();
+    let tris = indices.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect();
+    let (mut tri, weld) = TriMesh::new(world, tris).welded();
     if flip {
-        tris.iter_mut().for_each(|t| t.swap(1, 2));
+        tri.triangles.iter_mut().for_each(|t| t.swap(1, 2));
     }
     // closed or not: the build decides what an open mesh gets (SoftBody::open_mesh)
-    let tri = TriMesh::new(out, tris);
     tri.defects()?;
     Ok((tri, weld))
 }

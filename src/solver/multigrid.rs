@@ -90,9 +90,6 @@ pub(crate) struct Multigrid<T: Real> {
     direct: Option<Direct>,
     /// Damped-Jacobi sweeps before and after each coarse correction.
     sweeps: usize,
-    /// Additive at the fine level: `D^-1 r` plus the coarse correction of `r` itself, no fine
-    /// smoothing products (the coarse levels still cycle multiplicatively).
-    additive: bool,
     /// The `(cm, ck)` the smoothers and the factor are set up for.
     set_for: Option<(f64, f64)>,
     fine_omega: T,
@@ -276,7 +273,6 @@ impl<T: Real> Multigrid<T> {
             levels,
             direct: None,
             sweeps: 1,
-            additive: false,
             set_for: None,
             fine_omega: T::ONE,
             ax: vec![[T::ZERO; 3]; fine.node_count()],
@@ -386,21 +382,6 @@ impl<T: Real> Multigrid<T> {
         slots: &mut [Vec3<T>],
     ) -> Result<()> {
         self.setup(fine_op, fine_dinv, slots)?;
-        if self.additive {
-            // z = D^-1 r + P B_c P^T r: the fine level costs no product of its own
-            z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
-                for a in 0..3 {
-                    zi[a] = fine_dinv[i][a] * r[i][a];
-                }
-            });
-            {
-                let l0 = &mut self.levels[0];
-                restrict(&l0.restr, r, &mut l0.b);
-            }
-            self.cycle(0, fine_op.cm, fine_op.ck);
-            prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, z);
-            return Ok(());
-        }
         let sweeps = self.sweeps;
         // pre-smooth from zero, residual
         jacobi(fine_op, fine_dinv, self.fine_omega, r, z, &mut self.ax, slots, sweeps, true);
