@@ -32,7 +32,15 @@ struct Run {
     cut_ms: f64,
     levels: Option<Vec<usize>>,
     setup_ms: f64,
-    cut_update_ms: f64,
+    /// Per cutting frame of the stroke (medians): the whole `cut` call, and within it the
+    /// multigrid's update of its levels.
+    frame_cut_ms: f64,
+    frame_cut_max_ms: f64,
+    frame_mg_ms: f64,
+    /// The steps during the stroke (median ms, median and largest iteration count).
+    stroke_step_ms: f64,
+    stroke_iterations: f64,
+    stroke_max_iterations: usize,
 }
 
 fn run(h: f64, multigrid: bool, steps: usize) -> Run {
@@ -58,14 +66,43 @@ fn run(h: f64, multigrid: bool, steps: usize) -> Run {
         (median(its), median(ms), median(res))
     };
     let (iterations, ms, residual) = measure(&mut body);
-    // a stroke down across the tube at x = 0.3 severs it
+    // a stroke down across the tube at x = 0.3 severs it, over six frames (one cut and one step
+    // a frame, as the plugin runs it)
     let blade = Blade::straight(DVec3::new(0.3, 0.0, -0.15), DVec3::new(0.3, 0.0, 0.15)).expect("blade");
-    let from = Pose::from_translation(DVec3::new(0.0, 0.12, 0.0));
-    let to = Pose::from_translation(DVec3::new(0.0, -0.14, 0.0));
-    body.cut(&blade, &from, &to, &CutSettings::default()).expect("cut");
-    let cut_update_ms = body.multigrid_setup_ms().unwrap_or(0.0);
-    let (cut_iterations, cut_ms, _) = measure(&mut body);
-    Run { cells, iterations, ms, residual, cut_iterations, cut_ms, levels, setup_ms, cut_update_ms }
+    let y = |k: usize| 0.12 - 0.26 * k as f64 / 6.0;
+    let (mut cut_ms, mut mg_ms, mut step_ms, mut step_its) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for k in 0..6 {
+        let from = Pose::from_translation(DVec3::new(0.0, y(k), 0.0));
+        let to = Pose::from_translation(DVec3::new(0.0, y(k + 1), 0.0));
+        let t = Instant::now();
+        let report = body.cut(&blade, &from, &to, &CutSettings::default()).expect("cut");
+        if report.triangles_added > 0 {
+            cut_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            mg_ms.push(body.multigrid_setup_ms().unwrap_or(0.0));
+        }
+        let s = body.step(1.0 / 60.0).expect("step");
+        step_ms.push(s.total_ms);
+        step_its.push(s.iterations as f64);
+    }
+    let stroke_max_iterations = step_its.iter().copied().fold(0.0, f64::max) as usize;
+    let frame_cut_max_ms = cut_ms.iter().copied().fold(0.0, f64::max);
+    let (cut_iterations, cut_ms_after, _) = measure(&mut body);
+    Run {
+        cells,
+        iterations,
+        ms,
+        residual,
+        cut_iterations,
+        cut_ms: cut_ms_after,
+        levels,
+        setup_ms,
+        frame_cut_ms: median(cut_ms),
+        frame_cut_max_ms,
+        frame_mg_ms: median(mg_ms),
+        stroke_step_ms: median(step_ms),
+        stroke_iterations: median(step_its),
+        stroke_max_iterations,
+    }
 }
 
 /// Rapier's bench beam at cell size `h`, clamped at x = 0.
@@ -132,26 +169,31 @@ fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let sizes: &[usize] = if quick { &[1500, 5000, 20000] } else { &[1500, 5000, 20000, 80000] };
     println!(
-        "| cells | preconditioner | iterations | ms / step | residual | after the cut: iterations | ms / step | levels (nodes) | set-up ms | cut update ms |"
+        "| cells | preconditioner | iterations | ms / step | residual | stroke: cut ms / frame (max) | of it multigrid levels | step ms | iterations (max) | severed: iterations | ms / step | levels (nodes) | set-up ms |"
     );
-    println!("|---:|---|---:|---:|---:|---:|---:|---|---:|---:|");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|");
     for &n in sizes {
         let h = cell_size_for(n);
         let steps = if quick { 5 } else { 9 };
         for mg in [false, true] {
             let r = run(h, mg, steps);
             println!(
-                "| {} | {} | {:.0} | {:.1} | {:.1e} | {:.0} | {:.1} | {} | {:.0} | {:.0} |",
+                "| {} | {} | {:.0} | {:.1} | {:.1e} | {:.1} ({:.1}) | {:.1} | {:.1} | {:.0} ({}) | {:.0} | {:.1} | {} | {:.0} |",
                 r.cells,
                 if mg { "multigrid" } else { "Jacobi" },
                 r.iterations,
                 r.ms,
                 r.residual,
+                r.frame_cut_ms,
+                r.frame_cut_max_ms,
+                r.frame_mg_ms,
+                r.stroke_step_ms,
+                r.stroke_iterations,
+                r.stroke_max_iterations,
                 r.cut_iterations,
                 r.cut_ms,
                 r.levels.map(|l| format!("{l:?}")).unwrap_or_default(),
                 r.setup_ms,
-                r.cut_update_ms
             );
         }
     }

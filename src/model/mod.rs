@@ -529,6 +529,13 @@ impl<T: Real> EfgModel<T> {
     /// `max_nodes` of them (the nearest): `(nodes ascending, phi, grad phi)`, or `None` when no
     /// support up to 3x the base one is well posed.
     pub(crate) fn visible_shape(&self, x: [f64; 3], max_nodes: usize) -> Option<Shape3<T>> {
+        self.visible_shape_within(x, max_nodes).map(|(s, _)| s)
+    }
+
+    /// [`EfgModel::visible_shape`] and the search radius it was found at (the row depends on
+    /// the nodes, cut triangles and dropped nodes within that radius of `x` only; `None` when
+    /// no radius up to three supports gives a well-posed row).
+    pub(crate) fn visible_shape_within(&self, x: [f64; 3], max_nodes: usize) -> Option<(Shape3<T>, f64)> {
         let xv = DVec3::from(x);
         for widen in [1.0, 1.5, 2.0, 3.0] {
             let d = self.support * widen;
@@ -562,7 +569,7 @@ impl<T: Real> EfgModel<T> {
             )
             .is_ok()
             {
-                return Some((nodes, phi, grad));
+                return Some(((nodes, phi, grad), d));
             }
         }
         None

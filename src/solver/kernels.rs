@@ -108,6 +108,21 @@ pub(crate) fn point_forces<T: Real>(
     });
 }
 
+/// Point `p`'s forces alone (pass 1 for one point, linear, no rest term) into `out` (its row's
+/// slots): what assembling a small level's matrix point by point probes.
+pub(crate) fn point_forces_one<T: Real>(model: &EfgModel<T>, p: usize, u: &[Vec3<T>], out: &mut [Vec3<T>]) {
+    let n = model.point_nodes.len(p);
+    if n <= 8 {
+        point_kernel::<T, 8>(model, p, None, u, false, out);
+    } else if n <= 16 {
+        point_kernel::<T, 16>(model, p, None, u, false, out);
+    } else if n <= 32 {
+        point_kernel::<T, 32>(model, p, None, u, false, out);
+    } else {
+        point_kernel::<T, 64>(model, p, None, u, false, out);
+    }
+}
+
 /// One point's forces. `N` bounds the row length (so the per-slot residuals live in a small
 /// stack array).
 #[inline(always)]

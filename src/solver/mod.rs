@@ -757,6 +757,9 @@ impl<T: Real> EfgBody<T> {
         set_preconditioner(&self.model, &self.kdiag, &mut self.work.dinv, cm, ck);
         let t1 = Instant::now();
         let op = Operator { model: &self.model, rot, cm, ck };
+        if let Some(mg) = self.mg.as_mut() {
+            mg.begin_step();
+        }
         let cg = pcg(&op, &self.settings, &mut self.slots, &mut self.work, self.mg.as_mut())?;
         let t2 = Instant::now();
         if !finite(&self.work.x) {

@@ -11,12 +11,20 @@
 //! (`omega = 4 / (3 lambda_max(D^-1 A))`, `lambda_max` by power iteration), the same number of
 //! sweeps before and after, so the V-cycle is a symmetric positive definite preconditioner; the
 //! coarsest level (a few hundred nodes) is solved directly by a dense Cholesky factor
-//! (nalgebra). Cuts are applied to every level with the fine level's new rest-frame triangles,
-//! and the transfer rows and the coarsest factor are rebuilt.
+//! (nalgebra), its matrix assembled point by point from the same kernel as the product.
+//!
+//! Cuts are applied to every level with the fine level's new rest-frame triangles. Only the
+//! transfer rows the cut can change are rewritten, in place in their padded rows: a finer
+//! node's row depends on the coarse level within the radius it was found at (kept per row), so
+//! the rows recomputed are those of the nodes with a new triangle, or a coarse node the cut
+//! dropped, within that radius; rows hold at most the first build's capacity (the nearest
+//! nodes), so a rewritten row always fits. A unit test checks the result equals a full rebuild
+//! bit for bit. The smoothers' weights are re-estimated after each cut (power iteration warm
+//! started from the last vector); the coarsest factor is refreshed when the stroke ends or every
+//! [`REFACTOR_EVERY`] cutting frames, and is stale but still SPD in between.
 //!
 //! What is not here yet (see the issue notes): the GPU V-cycle, corotated coarse operators
-//! (the coarse levels are linear; the fine smoother sees the rotations), transfer rows updated
-//! for the cut's neighbourhood only.
+//! (the coarse levels are linear; the fine smoother sees the rotations).
 
 use std::time::Instant;
 
@@ -30,8 +38,14 @@ use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, Shape};
 use crate::rows::PaddedRows;
 
+/// Cutting frames of one stroke after which the coarsest factor is refreshed even though the
+/// stroke goes on (see [`Multigrid::begin_step`]).
+const REFACTOR_EVERY: usize = 8;
 /// Power iterations for `lambda_max(D^-1 A)`.
 const POWER_ITERATIONS: usize = 12;
+/// Power iterations after a cut, warm-started from the last estimate's vector (the cut changes
+/// the operator near the cut only).
+const WARM_POWER_ITERATIONS: usize = 4;
 
 /// Per node: the other level's nodes and weights (a transfer row).
 type Rows<T> = Vec<Vec<(u32, T)>>;
@@ -44,9 +58,11 @@ struct Packed<T: Real> {
 }
 
 impl<T: Real> Packed<T> {
-    /// Packs `rows`, the capacity being the longest row.
-    fn new(rows: &Rows<T>) -> Result<Self> {
+    /// Packs `rows`, the capacity being the longest row plus a quarter (room for the rows a cut
+    /// rewrites in place; a row that outgrows it repacks the level, counted in `repacks`).
+    fn new(rows: &Rows<T>, min_capacity: usize) -> Result<Self> {
         let cap = rows.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        let cap = (cap + cap / 4 + 2).max(min_capacity);
         let n = rows.len().max(1);
         let mut nodes = PaddedRows::new(n, cap, 64, u32::MAX)?;
         let mut weights = PaddedRows::new(n, cap, 64, T::ZERO)?;
@@ -64,11 +80,17 @@ struct Level<T: Real> {
     model: EfgModel<T>,
     /// Per node of the next finer level: this level's nodes and weights.
     prol: Packed<T>,
+    /// Per node of the next finer level: the radius its `prol` row depends on.
+    reach: Vec<f32>,
+    /// Most coarse nodes a `prol` row holds (set by the first build; 0 before).
+    row_cap: usize,
     /// Per node of this level: the finer nodes and weights (`prol` transposed).
     restr: Packed<T>,
     kdiag: Vec<Vec3<T>>,
     dinv: Vec<Vec3<T>>,
     omega: T,
+    /// The last power-iteration vector (a warm start after a cut).
+    eig: Vec<Vec3<T>>,
     slots: Vec<Vec3<T>>,
     /// Right-hand side, solution, scratch.
     b: Vec<Vec3<T>>,
@@ -90,32 +112,58 @@ pub(crate) struct Multigrid<T: Real> {
     direct: Option<Direct>,
     /// Damped-Jacobi sweeps before and after each coarse correction.
     sweeps: usize,
-    /// The `(cm, ck)` the smoothers and the factor are set up for.
+    /// The `(cm, ck)` the smoothers are set up for (`None` after a cut).
     set_for: Option<(f64, f64)>,
+    /// The `(cm, ck)` the coarsest factor was made for.
+    factored_for: Option<(f64, f64)>,
+    /// Refactor at the next set-up.
+    refactor: bool,
+    /// Cuts since the coarsest level was last factored.
+    cuts_since_factor: usize,
+    /// A cut came since the last [`Multigrid::begin_step`].
+    cut_since_step: bool,
     fine_omega: T,
     /// Fine-level scratch: `A z`, residual.
     ax: Vec<Vec3<T>>,
     t: Vec<Vec3<T>>,
     /// Time spent setting up (ms), last setup.
     pub(crate) setup_ms: f64,
+    /// Times a cut's local transfer update found a row longer than its padded capacity and
+    /// repacked the level's rows instead.
+    pub(crate) repacks: usize,
+    /// Transfer rows the last cut rewrote (all levels).
+    pub(crate) rows_updated: usize,
+    /// The fine level's last power-iteration vector (a warm start after a cut).
+    fine_eig: Vec<Vec3<T>>,
 }
 
 fn zero<T: Real>(v: &mut [Vec3<T>]) {
     v.par_iter_mut().with_min_len(NODE_GRAIN).for_each(|x| *x = [T::ZERO; 3]);
 }
 
-/// `lambda_max(D^-1 A)` by power iteration from a fixed, non-smooth start.
-fn lambda_max<T: Real>(op: &Operator<'_, T>, dinv: &[Vec3<T>], slots: &mut [Vec3<T>], ax: &mut [Vec3<T>]) -> f64 {
+/// `lambda_max(D^-1 A)` by power iteration, from `x` when it holds the last estimate's vector
+/// (a warm start after a cut: [`WARM_POWER_ITERATIONS`]), else from a fixed, non-smooth start.
+/// Leaves the last vector in `x`.
+fn lambda_max<T: Real>(
+    op: &Operator<'_, T>,
+    dinv: &[Vec3<T>],
+    slots: &mut [Vec3<T>],
+    ax: &mut [Vec3<T>],
+    x: &mut Vec<Vec3<T>>,
+) -> f64 {
     let n = dinv.len();
-    let mut x: Vec<Vec3<T>> = (0..n)
-        .map(|i| {
-            let s = |k: usize| T::from_f64(1.0 + 0.5 * (((i * 7 + k * 3) % 11) as f64 / 11.0));
-            [s(0), s(1), s(2)]
-        })
-        .collect();
+    let warm = x.len() == n && x.iter().any(|v| v.iter().any(|c| *c != T::ZERO));
+    if !warm {
+        *x = (0..n)
+            .map(|i| {
+                let s = |k: usize| T::from_f64(1.0 + 0.5 * (((i * 7 + k * 3) % 11) as f64 / 11.0));
+                [s(0), s(1), s(2)]
+            })
+            .collect();
+    }
     let mut lambda = 1.0;
-    for _ in 0..POWER_ITERATIONS {
-        op.apply(&x, slots, ax);
+    for _ in 0..if warm { WARM_POWER_ITERATIONS } else { POWER_ITERATIONS } {
+        op.apply(x, slots, ax);
         let mut norm = 0.0f64;
         let mut xn = 0.0f64;
         for i in 0..n {
@@ -191,41 +239,92 @@ fn residual<T: Real>(
     });
 }
 
-/// The transfer rows between a finer model and a coarser one: per finer node, the coarse
-/// shape functions at its rest position (visible nodes only), and the transpose.
-fn transfer<T: Real>(fine: &EfgModel<T>, coarse: &EfgModel<T>) -> (Rows<T>, Rows<T>) {
-    let prol: Rows<T> = (0..fine.node_count())
-        .into_par_iter()
-        .map(|i| {
-            if fine.fixed[i] {
-                return Vec::new();
-            }
-            let x = cast3::<T, f64>(fine.node_rest[i]);
-            match coarse.shape_at(x) {
-                Ok(rows) => rows.into_iter().map(|(n, phi, _)| (n, phi)).collect(),
-                Err(_) => Vec::new(),
-            }
-        })
-        .collect();
-    let mut restr = vec![Vec::new(); coarse.node_count()];
-    for (i, row) in prol.iter().enumerate() {
+/// One finer node's prolongation row and the radius it depends on.
+type Row<T> = (Vec<(u32, T)>, f32);
+
+/// Prolongation rows with, per finer node, the radius its row depends on.
+type ProlRows<T> = (Rows<T>, Vec<f32>);
+
+/// The coarse shape functions at finer node `i`'s rest position (visible coarse nodes only): its
+/// prolongation row, and the search radius the row depends on (nothing of the coarse level
+/// farther from the node can change it). Every finer node has one, fixed ones too (the V-cycle
+/// skips them where it prolongs, and their residual is zero where it restricts), so a grasp
+/// does not stale the rows.
+fn prol_row<T: Real>(fine: &EfgModel<T>, coarse: &EfgModel<T>, i: usize, max_nodes: usize) -> Row<T> {
+    let x = cast3::<T, f64>(fine.node_rest[i]);
+    match coarse.visible_shape_within(x, max_nodes) {
+        Some(((nodes, phi, _), d)) => (nodes.into_iter().zip(phi).collect(), d as f32),
+        None => (Vec::new(), (3.0 * coarse.support) as f32),
+    }
+}
+
+/// The transfer rows between a finer model and a coarser one: per finer node its prolongation
+/// row (and the radius it depends on), and the transpose (per coarse node, the finer nodes in
+/// ascending order). A row holds at most `max_nodes` coarse nodes (the nearest).
+fn transfer<T: Real>(fine: &EfgModel<T>, coarse: &EfgModel<T>, max_nodes: usize) -> (ProlRows<T>, Rows<T>) {
+    let (prol, reach): (Rows<T>, Vec<f32>) =
+        (0..fine.node_count()).into_par_iter().map(|i| prol_row(fine, coarse, i, max_nodes)).unzip();
+    let restr = transpose(prol.iter().map(|r| r.as_slice()), coarse.node_count());
+    ((prol, reach), restr)
+}
+
+/// Per coarse node, the finer nodes (ascending) whose rows name it, and their weights.
+fn transpose<'a, T: Real>(prol: impl Iterator<Item = &'a [(u32, T)]>, coarse_nodes: usize) -> Rows<T> {
+    let mut restr = vec![Vec::new(); coarse_nodes];
+    for (i, row) in prol.enumerate() {
         for &(j, w) in row {
             restr[j as usize].push((i as u32, w));
         }
     }
-    (prol, restr)
+    restr
 }
 
-/// Coarse nodes held fixed: those whose finer nodes (by restriction weight) are mostly fixed.
-fn coarse_fixed<T: Real>(coarse: &mut EfgModel<T>, restr: &[Vec<(u32, T)>], all: &[Vec<(u32, T)>]) {
-    for j in 0..coarse.node_count() {
-        // `restr` skips fixed finer nodes; `all` has every finer node's weight
-        let free: f64 = restr[j].iter().map(|&(_, w)| w.to_f64().abs()).sum();
-        let total: f64 = all[j].iter().map(|&(_, w)| w.to_f64().abs()).sum();
-        let held = total > 0.0 && (total - free) / total > 0.5;
-        coarse.fixed[j] = held;
-        coarse.prescribed[j] = [T::ZERO; 3];
+/// Whether coarse node `j` is held: the finer nodes it interpolates are mostly fixed (by
+/// restriction weight), or none interpolates it at all (a node the cut dropped, or one every
+/// finer node is cut off from: it has no part in the cycle).
+fn coarse_held<T: Real>(restr: &Packed<T>, finer_fixed: &[bool], j: usize) -> bool {
+    let (mut free, mut total) = (0.0f64, 0.0f64);
+    for (&i, &w) in restr.nodes.row(j).iter().zip(restr.weights.row(j)) {
+        let w = w.to_f64().abs();
+        total += w;
+        if !finer_fixed[i as usize] {
+            free += w;
+        }
     }
+    total == 0.0 || (total - free) / total > 0.5
+}
+
+/// Distance from `x` to the box `[lo, hi]`.
+fn box_distance(x: glam::DVec3, lo: glam::DVec3, hi: glam::DVec3) -> f64 {
+    (lo - x).max(x - hi).max(glam::DVec3::ZERO).length()
+}
+
+/// Finer nodes whose prolongation rows a cut can change: those with one of the new triangles,
+/// or a coarse node the cut dropped, within the radius their row depends on (`reach`).
+fn rows_near<T: Real>(
+    model: &EfgModel<T>,
+    reach: &[f32],
+    tris: &[[glam::DVec3; 3]],
+    dropped: &[glam::DVec3],
+) -> Vec<u32> {
+    let margin = reach.iter().copied().fold(0.0f32, f32::max) as f64;
+    let mut mark = vec![false; model.node_count()];
+    let mut visit = |lo: glam::DVec3, hi: glam::DVec3| {
+        let c = (lo + hi) * 0.5;
+        for n in model.nodes_within(c.to_array(), (hi - lo).length() * 0.5 + margin) {
+            let x = glam::DVec3::from(cast3::<T, f64>(model.node_rest[n as usize]));
+            if box_distance(x, lo, hi) <= reach[n as usize] as f64 * 1.001 + 1e-9 {
+                mark[n as usize] = true;
+            }
+        }
+    };
+    for t in tris {
+        visit(t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+    }
+    for &x in dropped {
+        visit(x, x);
+    }
+    (0..model.node_count() as u32).filter(|&n| mark[n as usize]).collect()
 }
 
 impl<T: Real> Multigrid<T> {
@@ -274,10 +373,17 @@ impl<T: Real> Multigrid<T> {
             direct: None,
             sweeps: 1,
             set_for: None,
+            factored_for: None,
+            refactor: false,
+            cuts_since_factor: 0,
+            cut_since_step: false,
             fine_omega: T::ONE,
             ax: vec![[T::ZERO; 3]; fine.node_count()],
             t: vec![[T::ZERO; 3]; fine.node_count()],
             setup_ms: 0.0,
+            repacks: 0,
+            rows_updated: 0,
+            fine_eig: Vec::new(),
         };
         mg.rebuild_transfers(fine)?;
         mg.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -289,48 +395,180 @@ impl<T: Real> Multigrid<T> {
         self.levels.iter().map(|l| l.model.node_count()).collect()
     }
 
-    /// Transfer rows and coarse fixed nodes from the current models (after a build or a cut).
+    /// Transfer rows and coarse fixed nodes of every level from the current models.
     fn rebuild_transfers(&mut self, fine: &EfgModel<T>) -> Result<()> {
         for k in 0..self.levels.len() {
-            let (head, tail) = self.levels.split_at_mut(k);
-            let finer = head.last().map(|l| &l.model).unwrap_or(fine);
-            let level = &mut tail[0];
-            let (prol, restr) = transfer(finer, &level.model);
-            // every finer node's weights, fixed ones too, to decide which coarse nodes are held
-            let mut all = vec![Vec::new(); level.model.node_count()];
-            for i in 0..finer.node_count() {
-                let x = cast3::<T, f64>(finer.node_rest[i]);
-                if let Ok(rows) = level.model.shape_at(x) {
-                    for (j, w, _) in rows {
-                        all[j as usize].push((i as u32, w));
-                    }
-                }
-            }
-            coarse_fixed(&mut level.model, &restr, &all);
-            level.prol = Packed::new(&prol)?;
-            level.restr = Packed::new(&restr)?;
-            level.kdiag = kernels::stiffness_diagonal(&level.model);
+            self.rebuild_level(fine, k)?;
         }
         self.set_for = None;
         Ok(())
     }
 
-    /// Applies the fine level's new cut triangles to every level and rebuilds the transfers.
+    /// Transfer rows, coarse fixed nodes and stiffness diagonal of level `k`, all rebuilt.
+    fn rebuild_level(&mut self, fine: &EfgModel<T>, k: usize) -> Result<()> {
+        let (head, tail) = self.levels.split_at_mut(k);
+        let finer = head.last().map(|l| &l.model).unwrap_or(fine);
+        let level = &mut tail[0];
+        // the first build sizes the rows; later ones keep at most that many nodes a row (the
+        // nearest), so a cut's rewritten rows always fit
+        let max_nodes = if level.row_cap == 0 { usize::MAX } else { level.row_cap };
+        let ((prol, reach), restr) = transfer(finer, &level.model, max_nodes);
+        level.prol = Packed::new(&prol, level.row_cap)?;
+        if level.row_cap == 0 {
+            level.row_cap = level.prol.nodes.capacity();
+        }
+        level.reach = reach;
+        level.restr = Packed::new(&restr, 0)?;
+        for j in 0..level.model.node_count() {
+            level.model.fixed[j] = coarse_held(&level.restr, &finer.fixed, j);
+            level.model.prescribed[j] = [T::ZERO; 3];
+        }
+        level.kdiag = kernels::stiffness_diagonal(&level.model);
+        Ok(())
+    }
+
+    /// Level `k`'s transfer rows rewritten for the finer nodes near `tris` only (the rows a cut
+    /// can change: a finer node's coarse shape functions reach at most three coarse support
+    /// radii, and a coarse node dropped by the cut lies within two point reaches of it). Returns
+    /// the number of prolongation rows that changed and whether the restriction rows outgrew
+    /// their capacity and were repacked.
+    fn update_level(
+        &mut self,
+        fine: &EfgModel<T>,
+        k: usize,
+        tris: &[[glam::DVec3; 3]],
+        was_dropped: &[bool],
+    ) -> Result<(usize, bool)> {
+        let (head, tail) = self.levels.split_at_mut(k);
+        let finer = head.last().map(|l| &l.model).unwrap_or(fine);
+        let level = &mut tail[0];
+        let c = &level.model;
+        let dropped: Vec<glam::DVec3> = (0..c.node_count())
+            .filter(|&j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false))
+            .map(|j| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j])))
+            .collect();
+        let near = rows_near(finer, &level.reach, tris, &dropped);
+
+        let cap = level.row_cap;
+        let fresh: Vec<(u32, Row<T>)> = near.par_iter().map(|&i| (i, prol_row(finer, c, i as usize, cap))).collect();
+        let mut changed: Vec<(u32, Vec<(u32, T)>)> = Vec::new();
+        for (i, (row, reach)) in fresh {
+            level.reach[i as usize] = reach;
+            changed.push((i, row));
+        }
+        let changed: Vec<(u32, Vec<(u32, T)>)> = changed
+            .into_iter()
+            .filter(|(i, row)| {
+                let i = *i as usize;
+                let (n, w) = (level.prol.nodes.row(i), level.prol.weights.row(i));
+                n.len() != row.len() || row.iter().zip(n.iter().zip(w)).any(|(a, (bn, bw))| a.0 != *bn || a.1 != *bw)
+            })
+            .collect();
+        if changed.is_empty() {
+            return Ok((0, false));
+        }
+        let mut is_changed = vec![false; finer.node_count()];
+        let mut adds: std::collections::BTreeMap<u32, Vec<(u32, T)>> = std::collections::BTreeMap::new();
+        for (i, row) in &changed {
+            is_changed[*i as usize] = true;
+            for &j in level.prol.nodes.row(*i as usize) {
+                adds.entry(j).or_default();
+            }
+            for &(j, w) in row {
+                adds.entry(j).or_default().push((*i, w));
+            }
+        }
+        let rcap = level.restr.nodes.capacity();
+        let mut new_restr = Vec::with_capacity(adds.len());
+        let mut overflow = false;
+        for (j, add) in adds {
+            let old = level.restr.nodes.row(j as usize).iter().zip(level.restr.weights.row(j as usize));
+            let mut row: Vec<(u32, T)> =
+                old.filter(|(i, _)| !is_changed[**i as usize]).map(|(i, w)| (*i, *w)).collect();
+            row.extend(add);
+            row.sort_unstable_by_key(|e| e.0);
+            overflow |= row.len() > rcap;
+            new_restr.push((j, row));
+        }
+        for (i, row) in &changed {
+            let (n, w): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
+            level.prol.nodes.set_row(*i as usize, &n)?;
+            level.prol.weights.set_row(*i as usize, &w)?;
+        }
+        if overflow {
+            // a coarse node gained more finer nodes than its row has room for: the restriction
+            // is repacked from the prolongation rows (no shape functions recomputed)
+            let rows: Vec<Vec<(u32, T)>> = (0..level.prol.nodes.rows())
+                .map(|i| {
+                    level.prol.nodes.row(i).iter().copied().zip(level.prol.weights.row(i).iter().copied()).collect()
+                })
+                .collect();
+            let coarse_nodes = level.model.node_count();
+            level.restr = Packed::new(&transpose(rows.iter().map(Vec::as_slice), coarse_nodes), 0)?;
+            for j in 0..level.model.node_count() {
+                level.model.fixed[j] = coarse_held(&level.restr, &finer.fixed, j);
+            }
+            level.kdiag = kernels::stiffness_diagonal(&level.model);
+            return Ok((changed.len(), true));
+        }
+        for (j, row) in &new_restr {
+            let (n, w): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
+            level.restr.nodes.set_row(*j as usize, &n)?;
+            level.restr.weights.set_row(*j as usize, &w)?;
+            level.model.fixed[*j as usize] = coarse_held(&level.restr, &finer.fixed, *j as usize);
+        }
+        Ok((changed.len(), false))
+    }
+
+    /// Applies the fine level's new cut triangles to every level and rewrites the transfer rows
+    /// the cut can change (a level whose rows outgrow their capacity is repacked).
     pub(crate) fn after_cut(&mut self, fine: &EfgModel<T>, range: std::ops::Range<usize>) -> Result<()> {
         let t0 = Instant::now();
         let tris = fine.cut_surface().triangles()[range].to_vec();
         if tris.is_empty() {
             return Ok(());
         }
+        let mut was_dropped = Vec::with_capacity(self.levels.len());
+        let mut touched = Vec::with_capacity(self.levels.len());
         for level in &mut self.levels {
-            level.model.cut_with_triangles(tris.clone(), &CutSettings::default(), Instant::now())?;
+            was_dropped.push(level.model.node_dropped.clone());
+            let report = level.model.cut_with_triangles(tris.clone(), &CutSettings::default(), Instant::now())?;
+            touched.push(report.touched_nodes);
         }
-        self.rebuild_transfers(fine)?;
+        self.rows_updated = 0;
+        for k in 0..self.levels.len() {
+            let (rows, repacked) = self.update_level(fine, k, &tris, &was_dropped[k])?;
+            self.rows_updated += rows;
+            self.repacks += usize::from(repacked);
+            let level = &mut self.levels[k];
+            if !repacked {
+                for &n in &touched[k] {
+                    level.kdiag[n as usize] = kernels::node_diagonal(&level.model, n as usize);
+                }
+            }
+        }
+        self.set_for = None;
+        self.cuts_since_factor += 1;
+        self.cut_since_step = true;
         self.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(())
     }
 
-    /// Smoother weights and the coarsest factor for `A = cm M + ck K`.
+    /// The transfer rows of every level as a full rebuild from the current models would make
+    /// them (for tests of the local update).
+    #[cfg(test)]
+    fn rows_snapshot(&self) -> Vec<Snapshot> {
+        let rows = |p: &Packed<T>| -> Vec<Vec<(u32, f64)>> {
+            (0..p.nodes.rows())
+                .map(|i| p.nodes.row(i).iter().zip(p.weights.row(i)).map(|(&n, w)| (n, w.to_f64())).collect())
+                .collect()
+        };
+        self.levels.iter().map(|l| (rows(&l.prol), rows(&l.restr), l.model.fixed.clone(), l.kdiag_f64())).collect()
+    }
+
+    /// Smoother weights and the coarsest factor for `A = cm M + ck K`: the weights whenever the
+    /// operator changed (a new time step, a cut), the factor when the time step changed or when
+    /// [`Multigrid::begin_step`] asked for it.
     fn setup(&mut self, fine_op: &Operator<'_, T>, fine_dinv: &[Vec3<T>], slots: &mut [Vec3<T>]) -> Result<()> {
         let (cm, ck) = (fine_op.cm, fine_op.ck);
         let key = (cm.to_f64(), ck.to_f64());
@@ -338,37 +576,87 @@ impl<T: Real> Multigrid<T> {
             return Ok(());
         }
         let t0 = Instant::now();
-        self.fine_omega = T::from_f64(4.0 / (3.0 * lambda_max(fine_op, fine_dinv, slots, &mut self.ax)));
+        self.fine_omega =
+            T::from_f64(4.0 / (3.0 * lambda_max(fine_op, fine_dinv, slots, &mut self.ax, &mut self.fine_eig)));
         let last = self.levels.len() - 1;
         for (k, level) in self.levels.iter_mut().enumerate() {
             super::set_preconditioner(&level.model, &level.kdiag, &mut level.dinv, cm, ck);
             let op = Operator { model: &level.model, rot: None, cm, ck };
             if k < last {
-                level.omega = T::from_f64(4.0 / (3.0 * lambda_max(&op, &level.dinv, &mut level.slots, &mut level.ax)));
+                level.omega = T::from_f64(
+                    4.0 / (3.0 * lambda_max(&op, &level.dinv, &mut level.slots, &mut level.ax, &mut level.eig)),
+                );
             }
         }
-        // the coarsest level, assembled column by column and factored
+        if self.factored_for != Some(key) || self.refactor {
+            self.factor(cm, ck)?;
+            self.factored_for = Some(key);
+            self.refactor = false;
+            self.cuts_since_factor = 0;
+        }
+        self.set_for = Some(key);
+        self.setup_ms += t0.elapsed().as_secs_f64() * 1e3;
+        Ok(())
+    }
+
+    /// Called by the body before each step's solve: a factor made stale by cuts is refreshed
+    /// once the stroke ends (a step with no cut since the last one) or after
+    /// [`REFACTOR_EVERY`] cutting frames of one stroke. A stale factor is still the exact
+    /// inverse of a symmetric positive definite matrix (the coarsest operator before the cut),
+    /// so the V-cycle stays a valid preconditioner in between; it only converges more slowly.
+    pub(crate) fn begin_step(&mut self) {
+        if self.cuts_since_factor > 0 && (!self.cut_since_step || self.cuts_since_factor >= REFACTOR_EVERY) {
+            self.refactor = true;
+            self.set_for = None;
+        }
+        self.cut_since_step = false;
+    }
+
+    /// The coarsest level's operator assembled point by point (each point's kernel probed with
+    /// the unit displacements of its own nodes: the same forces as the matrix-free product, at
+    /// a fraction of the cost of probing the whole level once per column) and factored.
+    fn factor(&mut self, cm: T, ck: T) -> Result<()> {
+        let last = self.levels.len() - 1;
         let level = &mut self.levels[last];
         let n = level.model.node_count();
         let dofs: Vec<usize> = (0..3 * n).filter(|d| !level.model.fixed[d / 3]).collect();
+        let mut index = vec![usize::MAX; 3 * n];
+        for (k, &d) in dofs.iter().enumerate() {
+            index[d] = k;
+        }
         let mut a = DMatrix::<f64>::zeros(dofs.len(), dofs.len());
-        let op = Operator { model: &level.model, rot: None, cm, ck };
+        for (k, &d) in dofs.iter().enumerate() {
+            a[(k, k)] = (cm * level.model.mass[d / 3]).to_f64();
+        }
+        let model = &level.model;
+        let cap = model.point_nodes.capacity();
         let mut e = vec![[T::ZERO; 3]; n];
-        for (c, &d) in dofs.iter().enumerate() {
-            e[d / 3][d % 3] = T::ONE;
-            op.apply(&e, &mut level.slots, &mut level.ax);
-            e[d / 3][d % 3] = T::ZERO;
-            for (r, &dr) in dofs.iter().enumerate() {
-                a[(r, c)] = level.ax[dr / 3][dr % 3].to_f64();
+        let mut out = vec![[T::ZERO; 3]; cap];
+        let ckf = ck.to_f64();
+        for p in 0..model.point_count() {
+            let row = model.point_nodes.row(p);
+            for &nc in row {
+                for ax in 0..3 {
+                    let Some(&c) = index.get(3 * nc as usize + ax).filter(|&&c| c != usize::MAX) else { continue };
+                    e[nc as usize][ax] = T::ONE;
+                    kernels::point_forces_one(model, p, &e, &mut out);
+                    e[nc as usize][ax] = T::ZERO;
+                    for (s, &nr) in row.iter().enumerate() {
+                        for bx in 0..3 {
+                            let r = index[3 * nr as usize + bx];
+                            if r != usize::MAX {
+                                a[(r, c)] -= ckf * out[s][bx].to_f64();
+                            }
+                        }
+                    }
+                }
             }
         }
-        // symmetrise the round-off of the column products
+        // symmetrise the round-off of the probed forces
         let a = (&a + a.transpose()) * 0.5;
         let chol =
             nalgebra::Cholesky::new(a).ok_or(EfgError::NotPositiveDefinite { iteration: 0, curvature: f64::NAN })?;
         self.direct = Some(Direct { dofs, chol });
-        self.set_for = Some(key);
-        self.setup_ms += t0.elapsed().as_secs_f64() * 1e3;
         Ok(())
     }
 
@@ -473,17 +761,29 @@ fn prolong_add<T: Real>(prol: &Packed<T>, x: &[Vec3<T>], fixed: &[bool], z: &mut
     });
 }
 
+/// A level's prolongation rows, restriction rows, fixed nodes and stiffness diagonal.
+#[cfg(test)]
+type Snapshot = (Vec<Vec<(u32, f64)>>, Vec<Vec<(u32, f64)>>, Vec<bool>, Vec<[f64; 3]>);
+
 impl<T: Real> Level<T> {
+    #[cfg(test)]
+    fn kdiag_f64(&self) -> Vec<[f64; 3]> {
+        self.kdiag.iter().map(|d| cast3::<T, f64>(*d)).collect()
+    }
+
     fn new(model: EfgModel<T>) -> Result<Self> {
         let n = model.node_count();
         let slots = vec![[T::ZERO; 3]; model.point_nodes().rows() * model.point_nodes().capacity()];
         let z = || vec![[T::ZERO; 3]; n];
         Ok(Self {
-            prol: Packed::new(&Vec::new())?,
-            restr: Packed::new(&Vec::new())?,
+            prol: Packed::new(&Vec::new(), 0)?,
+            reach: Vec::new(),
+            row_cap: 0,
+            restr: Packed::new(&Vec::new(), 0)?,
             kdiag: z(),
             dinv: z(),
             omega: T::ONE,
+            eig: Vec::new(),
             slots,
             b: z(),
             x: z(),
@@ -491,5 +791,53 @@ impl<T: Real> Level<T> {
             t: z(),
             model,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::DVec3;
+
+    use super::*;
+    use crate::cut::{Blade, Pose};
+    use crate::model::{BuildSettings, Material};
+
+    /// Invariant: the local update of the transfer rows after a cut (only the finer nodes whose
+    /// rows the cut can reach) leaves every level exactly as a full rebuild from the cut models
+    /// would: the same rows, weights, held coarse nodes and stiffness diagonals, bit for bit (the
+    /// same functions on the same inputs; any difference means the local region missed a row).
+    #[test]
+    fn local_transfer_update_equals_a_full_rebuild() {
+        let shape = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [0.4, 0.1, 0.1] };
+        let mut model = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+        model.fix_nodes_where(|p| p[0] < 1e-9);
+        let mut mg = Multigrid::new(&model, &shape, 100).unwrap();
+        assert!(mg.levels.len() >= 2, "two coarse levels at least");
+        // three strokes: a partial one, one crossing it, and one severing the bar's end
+        let strokes = [
+            (DVec3::new(0.13, 0.0, -0.1), DVec3::new(0.13, 0.0, 0.2), 0.12, 0.05),
+            (DVec3::new(0.1, 0.0, 0.05), DVec3::new(0.3, 0.0, 0.05), 0.12, 0.03),
+            (DVec3::new(0.31, 0.0, -0.1), DVec3::new(0.31, 0.0, 0.2), 0.12, -0.02),
+        ];
+        for (a, b, y0, y1) in strokes {
+            let blade = Blade::straight(a, b).unwrap();
+            let from = Pose::from_translation(DVec3::new(0.0, y0, 0.0));
+            let to = Pose::from_translation(DVec3::new(0.0, y1, 0.0));
+            let report = model.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+            assert!(report.triangles_added > 0);
+            mg.after_cut(&model, report.triangle_range.clone()).unwrap();
+            assert!(mg.rows_updated > 0, "the cut rewrote some rows");
+            let local = mg.rows_snapshot();
+            for k in 0..mg.levels.len() {
+                mg.rebuild_level(&model, k).unwrap();
+            }
+            let full = mg.rows_snapshot();
+            for (k, (l, f)) in local.iter().zip(&full).enumerate() {
+                assert!(l.0 == f.0, "level {k}: prolongation rows differ");
+                assert!(l.1 == f.1, "level {k}: restriction rows differ");
+                assert!(l.2 == f.2, "level {k}: held nodes differ");
+                assert!(l.3 == f.3, "level {k}: stiffness diagonals differ");
+            }
+        }
     }
 }
