@@ -31,6 +31,8 @@ struct Run {
     cut_iterations: f64,
     cut_ms: f64,
     levels: Option<Vec<usize>>,
+    /// Multigrid on at the end (after the severed body's steps).
+    multigrid_after: bool,
     setup_ms: f64,
     /// Per cutting frame of the stroke (medians): the whole `cut` call, and within it the
     /// multigrid's update of its levels.
@@ -43,16 +45,15 @@ struct Run {
     stroke_max_iterations: usize,
 }
 
-fn run(h: f64, multigrid: bool, steps: usize) -> Run {
+fn run(h: f64, pre: Preconditioner, steps: usize) -> Run {
     let mut model = EfgModel::<f32>::build(&torus(), Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
     model.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
     let cells = model.cell_count();
-    let settings = SolverSettings::default().max_iterations(2000).relative_tolerance(1e-3);
-    let mut body = EfgBody::new(model, settings).expect("body");
-    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let settings = SolverSettings::default().max_iterations(2000).relative_tolerance(1e-3).preconditioner(pre);
     let t = Instant::now();
-    let levels = if multigrid { Some(body.enable_multigrid(&torus()).expect("multigrid")) } else { None };
-    let setup_ms = t.elapsed().as_secs_f64() * 1e3;
+    let mut body = EfgBody::new(model, settings).expect("body");
+    let setup_ms = if pre == Preconditioner::Multigrid { t.elapsed().as_secs_f64() * 1e3 } else { 0.0 };
+    body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
     let measure = |body: &mut EfgBody<f32>| {
         let (mut its, mut ms, mut res) = (Vec::new(), Vec::new(), Vec::new());
         for k in 0..steps + 2 {
@@ -65,6 +66,14 @@ fn run(h: f64, multigrid: bool, steps: usize) -> Run {
         }
         (median(its), median(ms), median(res))
     };
+    if pre == Preconditioner::Auto {
+        // long enough for the automatic choice to observe Jacobi and try multigrid (so its
+        // row is measured later, on a body nearer rest, than the others')
+        for _ in 0..20 {
+            body.step(1.0 / 60.0).expect("step");
+        }
+    }
+    let levels = body.multigrid_levels();
     let (iterations, ms, residual) = measure(&mut body);
     // a stroke down across the tube at x = 0.3 severs it, over six frames (one cut and one step
     // a frame, as the plugin runs it)
@@ -87,7 +96,9 @@ fn run(h: f64, multigrid: bool, steps: usize) -> Run {
     let stroke_max_iterations = step_its.iter().copied().fold(0.0, f64::max) as usize;
     let frame_cut_max_ms = cut_ms.iter().copied().fold(0.0, f64::max);
     let (cut_iterations, cut_ms_after, _) = measure(&mut body);
+    let multigrid_after = body.multigrid_levels().is_some();
     Run {
+        multigrid_after,
         cells,
         iterations,
         ms,
@@ -136,15 +147,20 @@ fn stiff_beam() {
         let mut stat = beam(h, SolverSettings::default());
         stat.solve_static(20_000, 1e-10).expect("static");
         let reference = tip(&stat);
-        for (name, settings, mg) in [
-            ("Jacobi, 20 iterations", SolverSettings::default().max_iterations(20).relative_tolerance(0.0), false),
-            ("Jacobi, converged", SolverSettings::default().max_iterations(20_000).relative_tolerance(1e-5), false),
-            ("multigrid, converged", SolverSettings::default().max_iterations(20_000).relative_tolerance(1e-5), true),
+        let jacobi = SolverSettings::default().preconditioner(Preconditioner::Jacobi);
+        for (name, settings) in [
+            ("Jacobi, 20 iterations", jacobi.max_iterations(20).relative_tolerance(0.0)),
+            ("Jacobi, converged", jacobi.max_iterations(20_000).relative_tolerance(1e-5)),
+            (
+                "multigrid, converged",
+                jacobi.max_iterations(20_000).relative_tolerance(1e-5).preconditioner(Preconditioner::Multigrid),
+            ),
+            (
+                "automatic, converged",
+                jacobi.max_iterations(20_000).relative_tolerance(1e-5).preconditioner(Preconditioner::Auto),
+            ),
         ] {
             let mut b = beam(h, settings);
-            if mg {
-                b.enable_multigrid(&beam_shape()).expect("multigrid");
-            }
             let (mut its, mut ms) = (Vec::new(), Vec::new());
             for _ in 0..120 {
                 let s = b.step(1.0 / 60.0).expect("step");
@@ -158,6 +174,9 @@ fn stiff_beam() {
                 median(ms),
                 (tip(&b) / reference - 1.0) * 100.0
             );
+            if let Some(note) = b.preconditioner_note() {
+                println!("|  | (automatic: {note}) | | | |");
+            }
         }
     }
 }
@@ -175,12 +194,18 @@ fn main() {
     for &n in sizes {
         let h = cell_size_for(n);
         let steps = if quick { 5 } else { 9 };
-        for mg in [false, true] {
-            let r = run(h, mg, steps);
+        for pre in [Preconditioner::Jacobi, Preconditioner::Multigrid, Preconditioner::Auto] {
+            let r = run(h, pre, steps);
             println!(
                 "| {} | {} | {:.0} | {:.1} | {:.1e} | {:.1} ({:.1}) | {:.1} | {:.1} | {:.0} ({}) | {:.0} | {:.1} | {} | {:.0} |",
                 r.cells,
-                if mg { "multigrid" } else { "Jacobi" },
+                match (pre, r.levels.is_some(), r.multigrid_after) {
+                    (Preconditioner::Jacobi, ..) => "Jacobi",
+                    (Preconditioner::Multigrid, ..) => "multigrid",
+                    (_, true, _) => "automatic (multigrid)",
+                    (_, false, true) => "automatic (Jacobi; multigrid once severed)",
+                    (_, false, false) => "automatic (Jacobi)",
+                },
                 r.iterations,
                 r.ms,
                 r.residual,

@@ -46,8 +46,9 @@ struct ScriptedBlade {
 fn main() -> AppExit {
     let args = ExampleArgs::parse(180);
     let mut settings = args.settings();
-    settings.solver =
-        SolverSettings::default().max_iterations(20).elastic_model(ElasticModel::Corotational).exact_momentum(true);
+    // the plugin's default solve (to a relative residual of 1e-3, the preconditioner chosen by
+    // measurement), corotational for the large rotations of the severed halves
+    settings.solver = settings.solver.elastic_model(ElasticModel::Corotational);
     // the cut keeps it moving; a torus that fell asleep before the blade arrives would not cut
     settings.sleep.enabled = false;
     let cells = args.cells.unwrap_or(8_000);

@@ -32,7 +32,7 @@
 //! body.set_gravity([0.0, -9.81, 0.0])?;
 //! for _ in 0..10 {
 //!     let stats = body.step(1.0 / 60.0)?;
-//!     assert!(stats.iterations <= 50);
+//!     assert!(stats.converged); // to a relative residual of 1e-3, within the cap of 200
 //! }
 //! # Ok(())
 //! # }
@@ -66,8 +66,8 @@ pub use math::Real;
 pub use model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
 pub use rows::PaddedRows;
 pub use solver::{
-    AccuracyEstimate, EfgBody, ElasticModel, Energy, SolverSettings, StepStats, cell_size_for_accuracy,
-    static_compliance,
+    AUTO_MULTIGRID_ITERATIONS, AccuracyEstimate, EfgBody, ElasticModel, Energy, MultigridStats, Preconditioner,
+    PreconditionerInUse, SolverSettings, StepStats, cell_size_for_accuracy, static_compliance,
 };
 
 /// The types most users need.
@@ -79,7 +79,7 @@ pub mod prelude {
         BuildSettings, EfgModel, Material, MeshDefects, OpenMeshPolicy, Quadrature, Shape, TriMesh, WeightFunction,
     };
     pub use crate::rows::PaddedRows;
-    pub use crate::solver::{EfgBody, ElasticModel, Energy, SolverSettings, StepStats};
+    pub use crate::solver::{EfgBody, ElasticModel, Energy, Preconditioner, SolverSettings, StepStats};
     pub use crate::surface::SurfaceMapping;
 }
 

@@ -264,18 +264,21 @@ mod other_precisions_and_quadratures {
 
 /// Invariant: with the multigrid preconditioner on (bodies at half the cell size, so that they
 /// have a coarse level), random strokes never make CG break down (`p^T A p > 0`: the V-cycle
-/// stays SPD on every cut body), every step converges to the default 1e-3 within a cap of 2,000,
-/// and the state stays finite; 200 cases. The most iterations any step needed is printed: some
+/// stays SPD on every cut body), the CG energy `1/2 x^T A x - b^T x` never rises from one
+/// iterate to the next (monotone in the energy norm: what CG guarantees with an SPD
+/// preconditioner, checked directly), every step converges to the default 1e-3 within a cap of
+/// 2,000, and the state stays finite; 200 cases. The most iterations any step needed is printed: some
 /// cut bodies need far more than the uncut ones (a weakness of the coarse levels on fragments,
 /// open in the multigrid issue), which is why the cap is not the uncut body's count.
 fn run_multigrid(shape: &Shape, h: f64, strokes: &[Stroke]) -> Result<usize, TestCaseError> {
     let m = EfgModel::<f64>::build(shape, Material::new(2e4, 0.4, 1000.0), &BuildSettings::new(h / 2.0))
         .expect("valid random body");
-    let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(2000)).unwrap();
-    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
-    if body.enable_multigrid(shape).is_err() {
+    let settings = SolverSettings::default().max_iterations(2000).preconditioner(Preconditioner::Multigrid);
+    let Ok(mut body) = EfgBody::new(m, settings) else {
         return Ok(0); // too small for a coarse level
-    }
+    };
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    body.record_cg_energy(true);
     let mut cuts = 0;
     for s in strokes {
         let points: Vec<DVec3> = s.blade.iter().map(|p| DVec3::from(*p)).collect();
@@ -289,6 +292,14 @@ fn run_multigrid(shape: &Shape, h: f64, strokes: &[Stroke]) -> Result<usize, Tes
             let st = body.step(1.0 / 60.0).map_err(|e| TestCaseError::fail(format!("step failed: {e}")))?;
             prop_assert!(st.converged, "not converged: {st:?}");
             MG_WORST.fetch_max(st.iterations, Ordering::Relaxed);
+            let e = body.cg_energy_trace();
+            prop_assert_eq!(e.len(), st.iterations + 1, "one energy per iterate");
+            // f64 dot products over a few thousand DOFs round to ~1e-13 of the energy's scale;
+            // 1e-9 leaves room for the recurrence residual's drift and fails on any real rise
+            let scale = e.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for k in 1..e.len() {
+                prop_assert!(e[k] <= e[k - 1] + 1e-9 * scale, "energy rose at iteration {k}: {} -> {}", e[k - 1], e[k]);
+            }
         }
     }
     prop_assert!(body.displacements().iter().flatten().all(|v| v.is_finite()), "NaN in the state");

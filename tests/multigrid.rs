@@ -13,13 +13,11 @@ fn beam_shape() -> Shape {
 fn beam(h: f64, multigrid: bool, tol: f64) -> EfgBody<f64> {
     let mut model = EfgModel::<f64>::build(&beam_shape(), Material::soft_tissue(), &BuildSettings::new(h)).unwrap();
     model.fix_nodes_where(|p| p[0] < 1e-9);
-    let settings = SolverSettings::default().max_iterations(5000).relative_tolerance(tol);
+    let pre = if multigrid { Preconditioner::Multigrid } else { Preconditioner::Jacobi };
+    let settings = SolverSettings::default().max_iterations(5000).relative_tolerance(tol).preconditioner(pre);
     let mut body = EfgBody::new(model, settings).unwrap();
     body.set_gravity([0.0, -9.81, 0.0]).unwrap();
-    if multigrid {
-        let levels = body.enable_multigrid(&beam_shape()).unwrap();
-        assert!(!levels.is_empty());
-    }
+    assert_eq!(body.multigrid_levels().is_some_and(|l| !l.is_empty()), multigrid);
     body
 }
 
@@ -102,4 +100,65 @@ fn multigrid_survives_cuts() {
     println!("largest displacement {big:.3} m, multigrid vs Jacobi {diff:.2e} m");
     assert!(big > 0.3, "the severed tip falls: {big}");
     assert!(diff <= 1e-5 * big, "{diff}");
+}
+
+fn auto_beam(h: f64, tol: f64) -> EfgBody<f64> {
+    let mut model = EfgModel::<f64>::build(&beam_shape(), Material::soft_tissue(), &BuildSettings::new(h)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let settings = SolverSettings::default().max_iterations(5000).relative_tolerance(tol);
+    assert_eq!(settings.preconditioner, Preconditioner::Auto, "the default");
+    let mut body = EfgBody::new(model, settings).unwrap();
+    body.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    body
+}
+
+/// Invariant: the automatic choice tries multigrid exactly where Jacobi needs more than
+/// `AUTO_MULTIGRID_ITERATIONS` iterations (here ~200 to 1e-6 at h = 5 mm), reaches a measured
+/// verdict after its trial, and every step converges whichever runs; where Jacobi converges in
+/// a few iterations (a compact block on its base, 1e-3) it never builds multigrid. Which preconditioner wins
+/// the trial is a timing and is not asserted (the benchmark reports it).
+#[test]
+fn auto_tries_multigrid_only_where_jacobi_is_slow() {
+    let mut slow = auto_beam(0.005, 1e-6);
+    let mut tried = false;
+    for _ in 0..24 {
+        let s = slow.step(1.0 / 60.0).unwrap();
+        assert!(s.converged, "{s:?}");
+        tried |= slow.preconditioner_in_use() == bevy_efg::PreconditionerInUse::Multigrid;
+    }
+    let note = slow.preconditioner_note().expect("a verdict after 8 observed and 10 trial steps");
+    println!("slow body: {note}");
+    assert!(tried, "multigrid was tried");
+    assert!(note.contains("Jacobi") && note.contains("ms"), "{note}");
+
+    // a compact block resting on its base: Jacobi converges in a few iterations
+    let cube = Shape::Cuboid { min: [0.0; 3], max: [0.1; 3] };
+    let mut model = EfgModel::<f64>::build(&cube, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    model.fix_nodes_where(|p| p[1] < 1e-9);
+    let mut fast = EfgBody::new(model, SolverSettings::default()).unwrap();
+    fast.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let mut its = Vec::new();
+    for _ in 0..24 {
+        let s = fast.step(1.0 / 60.0).unwrap();
+        assert!(s.converged);
+        its.push(s.iterations);
+        assert_eq!(fast.preconditioner_in_use(), bevy_efg::PreconditionerInUse::Jacobi);
+    }
+    its.sort_unstable();
+    assert!(its[its.len() / 2] <= bevy_efg::AUTO_MULTIGRID_ITERATIONS, "the control: Jacobi is fast here ({its:?})");
+    assert!(fast.preconditioner_note().is_none());
+}
+
+/// Bad input: multigrid asked of a body too small for a coarse level is a typed error, from
+/// `EfgBody::new` and from `set_settings` (which then leaves the settings as they were).
+#[test]
+fn multigrid_on_a_tiny_body_is_an_error() {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.03; 3] };
+    let model = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    let mg = SolverSettings::default().preconditioner(Preconditioner::Multigrid);
+    assert!(matches!(EfgBody::new(model.clone(), mg), Err(EfgError::InvalidSetting(_))));
+    let mut body = EfgBody::new(model, SolverSettings::default()).unwrap();
+    assert!(matches!(body.set_settings(mg), Err(EfgError::InvalidSetting(_))));
+    assert_eq!(body.settings().preconditioner, Preconditioner::Auto);
+    body.step(1.0 / 60.0).unwrap();
 }

@@ -316,8 +316,10 @@ fn auto_backend_falls_back_to_the_cpu_and_says_why() {
 
 /// Invariant: the GPU backend inside a Bevy app agrees with the CPU f32 one: 30 steps of a
 /// sagging beam, surface positions within 1% of the largest displacement. (The kernels agree to
-/// 5e-4 per step, see tests/gpu.rs; 30 steps of PCG capped at 20 iterations in f32 in two
-/// different summation orders drift further apart, so 1% is the stated bound.) Halfway the
+/// 5e-4 per step, see tests/gpu.rs; 30 steps of PCG to 1e-3 in f32 in two different summation
+/// orders drift further apart, so 1% is the stated bound. The CPU is held to Jacobi, the GPU's
+/// preconditioner: the automatic choice would take multigrid for this slow beam, a different
+/// answer at the same tolerance.) Halfway the
 /// solver settings change, which rebuilds the GPU body's solver. Runs on whatever
 /// adapter wgpu finds; with none it says so and returns, unless EFG_REQUIRE_GPU=1.
 #[test]
@@ -332,6 +334,7 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
     let run = |backend: Backend| {
         let mut settings = EfgSettings { backend, allow_software_gpu: true, ..default() };
         settings.sleep.enabled = false;
+        settings.solver.preconditioner = Preconditioner::Jacobi;
         let mut app = app_with(EfgPlugins::default().with_settings(settings));
         let body = app
             .world_mut()

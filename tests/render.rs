@@ -76,6 +76,9 @@ fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
     }
     let mut settings = EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, ..default() };
     settings.sleep.enabled = false;
+    // the GPU runs Jacobi: the CPU too, so both run the same algorithm (the automatic choice
+    // would switch this slow-converging beam to multigrid, whose 1e-3 answer is another one)
+    settings.solver.preconditioner = Preconditioner::Jacobi;
     let mut app = render_app(settings.clone(), vec![], "efg_render_gpu");
     let note = app.world().resource::<EfgGpu>().note.clone();
     println!("GPU: {note}");

@@ -158,9 +158,36 @@ pub struct GpuSolver {
     n: u32,
     node_cap: u32,
     settings: SolverSettings,
+    /// CG iterations the next step dispatches (see [`GpuSolver::iteration_budget`]).
+    budget: usize,
 }
 
+/// The first steps' iteration budget when a tolerance is set.
+const FIRST_BUDGET: usize = 32;
+
 impl GpuSolver {
+    /// CG iterations the next step dispatches: the step runs in one submission with no readback
+    /// inside the loop, so it cannot stop dispatching when it converges (the latch makes the
+    /// rest no-ops, which still cost their dispatches). The budget is learned from the steps
+    /// before: 1.25 times the last step's count plus 4, at most `max_iterations`; a step whose
+    /// need outgrew it ends above the tolerance (its stats say so) and the next has twice the
+    /// budget. With a tolerance of 0 it is `max_iterations` throughout.
+    pub fn iteration_budget(&self) -> usize {
+        self.budget
+    }
+
+    /// The next budget after a step that used `used` of `self.budget` iterations.
+    fn learn_budget(&mut self, used: usize, converged: bool) {
+        let cap = self.settings.max_iterations.max(1);
+        self.budget = if self.settings.relative_tolerance <= 0.0 {
+            cap
+        } else if !converged && used >= self.budget {
+            (self.budget * 2).min(cap)
+        } else {
+            (used + used / 4 + 4).clamp(1, cap)
+        };
+    }
+
     /// The settings its passes were built with.
     pub fn settings(&self) -> &SolverSettings {
         &self.settings
@@ -293,6 +320,11 @@ impl GpuSolver {
             n,
             node_cap,
             settings,
+            budget: if settings.relative_tolerance > 0.0 {
+                settings.max_iterations.clamp(1, FIRST_BUDGET)
+            } else {
+                settings.max_iterations.max(1)
+            },
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -543,7 +575,7 @@ impl GpuSolver {
         run(&mut enc, &[gather_f, rhs]);
         points(&mut enc, X, &self.points_kp);
         run(&mut enc, &[gather_ax, init_r, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
-        for _ in 0..self.settings.max_iterations {
+        for _ in 0..self.budget {
             points(&mut enc, P, &self.points_kp);
             run(
                 &mut enc,
@@ -610,11 +642,13 @@ impl GpuSolver {
         *u_out = u;
         let bb = sc[S_BB as usize] as f64;
         let rr = sc[S_RR as usize] as f64;
-        Ok(Some(GpuStepStats {
+        let stats = GpuStepStats {
             iterations: sc[8] as usize,
             relative_residual: if bb > 0.0 { (rr / bb).sqrt() } else { rr.sqrt() },
             total_ms: started.elapsed().as_secs_f64() * 1e3,
-        }))
+        };
+        self.learn_budget(stats.iterations, stats.relative_residual <= self.settings.relative_tolerance);
+        Ok(Some(stats))
     }
 
     /// Puts back u and v as they were before the step that failed.

@@ -233,6 +233,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         fragment_of: Vec::new(),
         fragment_cache: Vec::new(),
         max_point_support: support,
+        source: Some(std::sync::Arc::new(shape.clone())),
     };
     let mut cell_of_grid = vec![NO_INDEX; dims[0] * dims[1] * dims[2]];
     for (ci, (ijk, _, _)) in active.iter().enumerate() {
@@ -455,5 +456,6 @@ fn convert<T: Real>(m: EfgModel<f64>) -> Result<EfgModel<T>> {
         fragment_of: m.fragment_of,
         fragment_cache: m.fragment_cache,
         max_point_support: m.max_point_support,
+        source: m.source,
     })
 }

@@ -312,6 +312,9 @@ pub struct EfgModel<T: Real> {
     pub(crate) fragment_cache: Vec<crate::cut::Fragment>,
     /// Largest point support radius (m).
     pub(crate) max_point_support: f64,
+    /// The shape the body was built from (prepared: a mesh welded and repaired), shared by the
+    /// clones: what the multigrid rebuilds its coarse levels from.
+    pub(crate) source: Option<std::sync::Arc<Shape>>,
 }
 
 /// Bytes a batched and a full upload of the model's padded rows would move.
@@ -408,6 +411,12 @@ impl<T: Real> EfgModel<T> {
     /// gather runs over.
     pub fn node_slots(&self) -> &PaddedRows<u32> {
         &self.node_slots
+    }
+
+    /// The shape the body was built from, as the build used it (a mesh welded and, where the
+    /// policy allowed, repaired).
+    pub fn source_shape(&self) -> Option<&Shape> {
+        self.source.as_deref()
     }
 
     /// Exact volume of the shape the body was built from.

@@ -93,6 +93,10 @@ pub(crate) trait Simulation: Send {
     fn point_positions(&self) -> Vec<[f32; 3]>;
     /// The cut surface's triangles, rest frame.
     fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]>;
+    /// Which preconditioner the steps run, in words.
+    fn preconditioner(&self) -> String {
+        "Jacobi".into()
+    }
 }
 
 fn cut_triangles_of<T: Real>(m: &EfgModel<T>) -> Vec<[[f32; 3]; 3]> {
@@ -256,6 +260,16 @@ impl<T: Real> Simulation for CpuSim<T> {
     }
     fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]> {
         cut_triangles_of(self.body.model())
+    }
+    fn preconditioner(&self) -> String {
+        let what = match self.body.multigrid_levels() {
+            Some(levels) => format!("multigrid, coarse levels {levels:?} nodes"),
+            None => "Jacobi".into(),
+        };
+        match self.body.preconditioner_note() {
+            Some(note) => format!("{what} (automatic: {note})"),
+            None => what,
+        }
     }
 }
 
@@ -429,6 +443,9 @@ impl Simulation for GpuSim {
     }
     fn held_force(&mut self, _nodes: &[u32], _gravity: [f64; 3]) -> Option<[f64; 3]> {
         None
+    }
+    fn preconditioner(&self) -> String {
+        format!("Jacobi (GPU; {} iterations dispatched a step)", self.solver.iteration_budget())
     }
     fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
         // the stiffness scale lives in the point rows (a batched upload) and the preconditioner

@@ -148,7 +148,7 @@ impl Default for EfgSettings {
             backend: Backend::Auto,
             precision: Precision::F32,
             allow_software_gpu: false,
-            solver: SolverSettings::default().max_iterations(20).exact_momentum(true),
+            solver: SolverSettings::default().exact_momentum(true),
             gravity: Vec3::new(0.0, -9.81, 0.0),
             max_dt: 1.0 / 30.0,
             paused: false,
@@ -700,6 +700,12 @@ impl EfgBodyState {
     /// Wakes a sleeping body.
     pub fn wake(&mut self) {
         self.wake = true;
+    }
+
+    /// Which preconditioner the body's steps run, in words (the GPU backend: Jacobi; on the CPU
+    /// what [`crate::Preconditioner::Auto`] chose and why, once it has).
+    pub fn preconditioner(&mut self) -> String {
+        self.sim.get().preconditioner()
     }
 
     /// Young's modulus relative to the material the body was spawned with (1 until changed).

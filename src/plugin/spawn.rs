@@ -338,7 +338,10 @@ fn choose_gpu(settings: &EfgSettings, gpu: &EfgGpu) -> Result<Option<Arc<GpuCont
 }
 
 /// The cell size whose step fits `budget_ms`: one step timed on a ~1,500-cell probe of the same
-/// body and backend (median of three after a warm-up), scaled linearly in cells.
+/// body and backend (median of three after a warm-up), scaled to the target in cells as a step
+/// converged to the tolerance costs: Jacobi's iterations grow as `1/h`, so the time as
+/// `cells^(4/3)`; where the probe already ran into the iteration cap, linearly. (Where the
+/// automatic preconditioner later chooses multigrid, the step is cheaper than this estimate.)
 fn budget_cell_size(
     shape: &Shape,
     body: &SoftBody,
@@ -349,6 +352,7 @@ fn budget_cell_size(
 ) -> Result<f64> {
     let h0 = (volume / 1500.0).cbrt();
     let mut times = Vec::new();
+    let mut its = Vec::new();
     let cells;
     let dt = 1.0 / 60.0;
     let g = settings.gravity.as_dvec3().to_array();
@@ -360,9 +364,10 @@ fn budget_cell_size(
             let mut u = Vec::new();
             for k in 0..4 {
                 let t = Instant::now();
-                solver.step(ctx, &model, dt, g, &mut u)?;
+                let s = solver.step(ctx, &model, dt, g, &mut u)?;
                 if k > 0 {
                     times.push(t.elapsed().as_secs_f64() * 1e3);
+                    its.push(s.iterations);
                 }
             }
         }
@@ -375,16 +380,24 @@ fn budget_cell_size(
                 let s = b.step(dt)?;
                 if k > 0 {
                     times.push(s.total_ms);
+                    its.push(s.iterations);
                 }
             }
         }
     }
     times.sort_by(f64::total_cmp);
-    let per_cell = (times[1] / cells as f64).max(1e-7);
-    let target = (budget_ms / per_cell).clamp(300.0, 1e6);
+    its.sort_unstable();
+    let capped = its[1] >= settings.solver.max_iterations;
+    let t0 = times[1].max(1e-4);
+    let ratio = budget_ms / t0;
+    // cells grow as ratio (capped: linear) or ratio^(3/4) (converged Jacobi: t ~ cells^(4/3))
+    let grow = if capped { ratio } else { ratio.powf(0.75) };
+    let target = (cells as f64 * grow).clamp(300.0, 1e6);
     info!(
-        "EFG: frame budget {budget_ms} ms: probe {cells} cells took {:.3} ms per step -> about {target:.0} cells",
-        times[1]
+        "EFG: frame budget {budget_ms} ms: probe {cells} cells took {t0:.3} ms per step ({} iterations{}) -> about \
+         {target:.0} cells",
+        its[1],
+        if capped { ", at the cap" } else { "" }
     );
     Ok((volume / target).cbrt() * 1.05)
 }

@@ -12,7 +12,7 @@ use egui_plot::{Legend, Line, Plot, PlotPoints};
 use super::{
     Backend, CuttingTool, EfgBodyState, EfgFrameStats, EfgGpu, EfgSettings, EfgSystems, Grasper, Precision, SoftBody,
 };
-use crate::solver::ElasticModel;
+use crate::solver::{ElasticModel, Preconditioner};
 
 /// The panel and the debug views. Added by [`super::EfgPlugins`] with feature `ui`; without
 /// Bevy's renderer it adds nothing but [`EfgDebugView`].
@@ -147,6 +147,7 @@ fn panel(
                     "last step: {} CG iterations, residual {:.1e}, {:.2} ms",
                     st.step.iterations, st.step.relative_residual, st.step.ms
                 ));
+                ui.label(format!("preconditioner: {}", state.preconditioner()));
                 if st.upload_full > 0 {
                     ui.label(format!(
                         "last cut uploaded {} B batched ({} B full, {:.1}% saved)",
@@ -177,12 +178,18 @@ fn panel(
 
         ui.collapsing("Solver", |ui| {
             let mut s = settings.solver;
-            ui.add(egui::Slider::new(&mut s.max_iterations, 1..=200).text("max CG iterations"));
+            ui.add(egui::Slider::new(&mut s.max_iterations, 1..=500).text("max CG iterations"));
             ui.add(egui::Slider::new(&mut s.relative_tolerance, 1e-8..=1e-1).logarithmic(true).text("tolerance"));
             let mut corot = s.elastic_model == ElasticModel::Corotational;
             ui.checkbox(&mut corot, "corotational (large rotations)");
             s.elastic_model = if corot { ElasticModel::Corotational } else { ElasticModel::Linear };
             ui.checkbox(&mut s.exact_momentum, "exact momentum per piece (CPU)");
+            ui.horizontal(|ui| {
+                ui.label("preconditioner (CPU)");
+                ui.radio_value(&mut s.preconditioner, Preconditioner::Auto, "automatic");
+                ui.radio_value(&mut s.preconditioner, Preconditioner::Jacobi, "Jacobi");
+                ui.radio_value(&mut s.preconditioner, Preconditioner::Multigrid, "multigrid");
+            });
             if s != settings.solver {
                 settings.solver = s;
             }

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use crate::cut::{Blade, CutReport, CutSettings, Pose};
 use crate::error::{EfgError, Result};
 use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
-use crate::model::{EfgModel, Shape};
+use crate::model::EfgModel;
 use kernels::NODE_GRAIN;
 pub use resolution::{AccuracyEstimate, cell_size_for_accuracy, static_compliance};
 
@@ -43,11 +43,35 @@ pub enum ElasticModel {
     Corotational,
 }
 
+/// What preconditions the step's CG.
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Preconditioner {
+    /// The diagonal: one vector product an iteration, iterations growing as `1/h` and with the
+    /// stiffness. What the GPU backend always uses (its V-cycle is not written yet).
+    Jacobi,
+    /// The geometric multigrid V-cycle (CPU): iterations independent of the resolution and
+    /// of the stiffness, each costing about four Jacobi iterations (see the `multigrid` module
+    /// docs). A body too small for a coarse level refuses it with an error.
+    Multigrid,
+    /// Jacobi while it converges cheaply; when the steps need more than
+    /// [`AUTO_MULTIGRID_ITERATIONS`] iterations (median of 8), multigrid is built and measured
+    /// against Jacobi over the next steps, and the faster one kept. A cap below that count
+    /// keeps Jacobi. [`EfgBody::preconditioner_in_use`] says which runs.
+    #[default]
+    Auto,
+}
+
+/// The median Jacobi iteration count above which [`Preconditioner::Auto`] tries multigrid: a
+/// V-cycle costs about four Jacobi iterations and multigrid converges in 8-13 where Jacobi needs
+/// 14-280 (`examples/multigrid_benchmark`), so below ~48 Jacobi is the faster one.
+pub const AUTO_MULTIGRID_ITERATIONS: usize = 48;
+
 /// Settings of the step and of its CG solve.
 #[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolverSettings {
-    /// CG iteration cap.
+    /// CG iteration cap: a safety net (the stopping rule is `relative_tolerance`).
     pub max_iterations: usize,
     /// Stop when `|r| / |b|` falls below this (the paper's threshold 1).
     pub relative_tolerance: f64,
@@ -65,17 +89,20 @@ pub struct SolverSettings {
     /// step (resting on a table) lost 43% of gravity's impulse per step at 20 iterations. CPU
     /// only: the GPU backend ignores it. Off by default in the core; on in the Bevy plugin.
     pub exact_momentum: bool,
+    /// The CG's preconditioner (CPU; the GPU backend runs Jacobi).
+    pub preconditioner: Preconditioner,
 }
 
 impl Default for SolverSettings {
     fn default() -> Self {
         Self {
-            max_iterations: 50,
+            max_iterations: 200,
             relative_tolerance: 1e-3,
             curvature_tolerance: 0.0,
             elastic_model: ElasticModel::Linear,
             threads: 0,
             exact_momentum: false,
+            preconditioner: Preconditioner::Auto,
         }
     }
 }
@@ -107,6 +134,13 @@ impl SolverSettings {
     #[must_use]
     pub fn exact_momentum(mut self, on: bool) -> Self {
         self.exact_momentum = on;
+        self
+    }
+
+    /// Sets the preconditioner.
+    #[must_use]
+    pub fn preconditioner(mut self, p: Preconditioner) -> Self {
+        self.preconditioner = p;
         self
     }
 
@@ -188,6 +222,43 @@ pub struct EfgBody<T: Real> {
     piece_of: Vec<u32>,
     /// The multigrid preconditioner, when enabled ([`EfgBody::enable_multigrid`]).
     mg: Option<multigrid::Multigrid<T>>,
+    /// [`Preconditioner::Auto`]'s measurements and verdict.
+    auto: AutoChoice,
+}
+
+/// What [`Preconditioner::Auto`] has measured.
+#[derive(Default)]
+struct AutoChoice {
+    /// The last steps on Jacobi: (iterations, ms).
+    jacobi: Vec<(f64, f64)>,
+    jacobi_ms: f64,
+    jacobi_its: f64,
+    /// ms of the steps since multigrid was turned on for the trial.
+    trial: Vec<f64>,
+    settled: bool,
+    note: Option<String>,
+}
+
+/// Which preconditioner a body's steps run now ([`EfgBody::preconditioner_in_use`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PreconditionerInUse {
+    /// The diagonal.
+    Jacobi,
+    /// The multigrid V-cycle.
+    Multigrid,
+}
+
+/// The multigrid's levels and its last cut update ([`EfgBody::multigrid_stats`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MultigridStats {
+    /// Node counts of the coarse levels, finest first.
+    pub levels: Vec<usize>,
+    /// The last set-up or cut update (ms), with the set-up of the steps since.
+    pub setup_ms: f64,
+    /// Transfer rows the last cut rewrote (all levels).
+    pub rows_updated: usize,
+    /// Times a cut found restriction rows longer than their capacity and repacked a level.
+    pub repacks: usize,
 }
 
 #[derive(Default)]
@@ -200,6 +271,8 @@ struct Work<T> {
     ap: Vec<Vec3<T>>,
     tmp: Vec<Vec3<T>>,
     dinv: Vec<Vec3<T>>,
+    /// When recording ([`EfgBody::record_cg_energy`]): the CG energy after each iteration.
+    energy: Option<Vec<f64>>,
 }
 
 /// The operator `A p = cm M p + ck K p` (fixed rows left as they are for the caller to filter).
@@ -279,6 +352,19 @@ fn finite<T: Real>(v: &[Vec3<T>]) -> bool {
     v.par_iter().all(|x| x[0].is_finite() && x[1].is_finite() && x[2].is_finite())
 }
 
+/// Appends the CG energy `1/2 x^T A x - b^T x` of the iterate, as `-1/2 x^T (b + r)` (with
+/// `A x = b - r` on the free DOFs; exact where the fixed DOFs of `x` are zero, a step without
+/// prescribed motion), when recording.
+fn record_energy<T: Real>(w: &mut Work<T>) {
+    if w.energy.is_none() {
+        return;
+    }
+    let f = -0.5 * (dot(&w.x, &w.b).to_f64() + dot(&w.x, &w.r).to_f64());
+    if let Some(e) = w.energy.as_mut() {
+        e.push(f);
+    }
+}
+
 struct CgResult {
     iterations: usize,
     relative_residual: f64,
@@ -324,6 +410,10 @@ fn pcg<T: Real>(
     let tiny = (T::MIN_POSITIVE / T::EPSILON).to_f64();
     let mut first_curvature = None;
     let mut it = 0;
+    if let Some(e) = w.energy.as_mut() {
+        e.clear();
+    }
+    record_energy(w);
     while it < settings.max_iterations {
         // The second and third tests catch a residual decayed into the subnormal range (a body
         // long at rest), where the recurrences would otherwise divide 0 by 0.
@@ -356,6 +446,7 @@ fn pcg<T: Real>(
             m.apply(op, &w.dinv, &w.r, &mut w.z, slots)?;
         }
         it += 1;
+        record_energy(w);
         let (rho_new, rr_new) = dot_and_norm(&w.r, &w.z);
         rr = rr_new.to_f64();
         if settings.curvature_tolerance > 0.0 && d.to_f64() <= settings.curvature_tolerance * d0 {
@@ -391,7 +482,7 @@ impl<T: Real> EfgBody<T> {
         let cap = model.point_nodes.capacity();
         let kdiag = pool.install(|| kernels::stiffness_diagonal(&model));
         let z = || vec![[T::ZERO; 3]; nn];
-        Ok(Self {
+        let mut body = Self {
             settings,
             pool: Arc::new(pool),
             u: z(),
@@ -401,11 +492,16 @@ impl<T: Real> EfgBody<T> {
             rot: vec![identity(); np],
             kdiag,
             slots: vec![[T::ZERO; 3]; np * cap],
-            work: Work { b: z(), x: z(), r: z(), z: z(), p: z(), ap: z(), tmp: z(), dinv: z() },
+            work: Work { b: z(), x: z(), r: z(), z: z(), p: z(), ap: z(), tmp: z(), dinv: z(), energy: None },
             model,
             piece_of: Vec::new(),
             mg: None,
-        })
+            auto: AutoChoice::default(),
+        };
+        if body.settings.preconditioner == Preconditioner::Multigrid {
+            body.enable_multigrid()?;
+        }
+        Ok(body)
     }
 
     /// The model.
@@ -426,7 +522,29 @@ impl<T: Real> EfgBody<T> {
     /// Changes the solver settings (the thread pool is kept).
     pub fn set_settings(&mut self, settings: SolverSettings) -> Result<()> {
         settings.validate()?;
+        let before = self.settings;
         self.settings = settings;
+        if settings.preconditioner != before.preconditioner
+            && let Err(e) = self.apply_preconditioner()
+        {
+            self.settings = before;
+            return Err(e);
+        }
+        Ok(())
+    }
+
+    /// Puts the settings' preconditioner in place: Jacobi and Auto start on the diagonal (Auto
+    /// observing afresh), Multigrid builds its levels.
+    fn apply_preconditioner(&mut self) -> Result<()> {
+        self.auto = AutoChoice::default();
+        match self.settings.preconditioner {
+            Preconditioner::Jacobi | Preconditioner::Auto => self.mg = None,
+            Preconditioner::Multigrid => {
+                if self.mg.is_none() {
+                    self.enable_multigrid()?;
+                }
+            }
+        }
         Ok(())
     }
 
@@ -541,6 +659,9 @@ impl<T: Real> EfgBody<T> {
         self.model.scale_stiffness_where(|_| true, factor)?;
         let model = &self.model;
         self.kdiag = self.pool.install(|| kernels::stiffness_diagonal(model));
+        if let Some(mg) = self.mg.as_mut() {
+            self.pool.install(|| mg.scale_stiffness(factor))?;
+        }
         Ok(())
     }
 
@@ -568,11 +689,18 @@ impl<T: Real> EfgBody<T> {
     }
 
     /// Preconditions the step's CG with a geometric multigrid V-cycle instead of Jacobi: the
-    /// body is built again from `shape` (the shape its model was built from) at 2h, 4h, ... down
-    /// to a few hundred nodes (see the `multigrid` module docs). Returns the coarse levels'
-    /// node counts. Cuts are applied to every level. The static solve keeps Jacobi.
-    pub fn enable_multigrid(&mut self, shape: &Shape) -> Result<Vec<usize>> {
-        let mg = self.pool.install(|| multigrid::Multigrid::new(&self.model, shape, 400))?;
+    /// body is built again from the shape its model was built from
+    /// ([`EfgModel::source_shape`]) at 2h, 4h, ... down to a few hundred nodes (see the
+    /// `multigrid` module docs). Returns the coarse levels' node counts. Cuts are applied to
+    /// every level. The static solve keeps Jacobi. The settings' preconditioner is left as it
+    /// is: under [`Preconditioner::Auto`] the automatic choice may turn it off again.
+    pub fn enable_multigrid(&mut self) -> Result<Vec<usize>> {
+        let shape = self
+            .model
+            .source
+            .clone()
+            .ok_or_else(|| EfgError::InvalidSetting("multigrid needs the shape the model was built from".into()))?;
+        let mg = self.pool.install(|| multigrid::Multigrid::new(&self.model, &shape, 400))?;
         let levels = mg.level_nodes();
         self.mg = Some(mg);
         Ok(levels)
@@ -583,15 +711,105 @@ impl<T: Real> EfgBody<T> {
         self.mg = None;
     }
 
+    /// Records, from the next step on, the CG energy `1/2 x^T A x - b^T x` of each iterate of
+    /// each step's solve ([`EfgBody::cg_energy_trace`]): a diagnostic (two dot products an
+    /// iteration). CG with an SPD preconditioner decreases it monotonically, whatever the
+    /// preconditioner, so a rise means the preconditioner is not SPD.
+    pub fn record_cg_energy(&mut self, on: bool) {
+        self.work.energy = on.then(Vec::new);
+    }
+
+    /// The CG energy before and after each iteration of the last step, when recording (see
+    /// [`EfgBody::record_cg_energy`]; exact where no fixed node moves in the step).
+    pub fn cg_energy_trace(&self) -> &[f64] {
+        self.work.energy.as_deref().unwrap_or(&[])
+    }
+
+    /// Which preconditioner the steps run now.
+    pub fn preconditioner_in_use(&self) -> PreconditionerInUse {
+        if self.mg.is_some() { PreconditionerInUse::Multigrid } else { PreconditionerInUse::Jacobi }
+    }
+
+    /// What [`Preconditioner::Auto`] measured and chose, once it has (e.g. "multigrid: 13.1 ms a
+    /// step against Jacobi's 74.0 ms at 280 iterations").
+    pub fn preconditioner_note(&self) -> Option<&str> {
+        self.auto.note.as_deref()
+    }
+
     /// The coarse levels' node counts, finest first, when multigrid is on.
     pub fn multigrid_levels(&self) -> Option<Vec<usize>> {
         self.mg.as_ref().map(|m| m.level_nodes())
     }
 
     /// Time the multigrid's last set-up or cut update took (ms; building the levels, or applying
-    /// a cut to them and rebuilding their transfers), when multigrid is on.
+    /// a cut to them and rewriting their transfer rows, plus the set-up of the steps since),
+    /// when multigrid is on.
     pub fn multigrid_setup_ms(&self) -> Option<f64> {
         self.mg.as_ref().map(|m| m.setup_ms)
+    }
+
+    /// The multigrid's levels and what its last cut update did, when multigrid is on.
+    pub fn multigrid_stats(&self) -> Option<MultigridStats> {
+        self.mg.as_ref().map(|m| MultigridStats {
+            levels: m.level_nodes(),
+            setup_ms: m.setup_ms,
+            rows_updated: m.rows_updated,
+            repacks: m.repacks,
+        })
+    }
+
+    /// [`Preconditioner::Auto`]'s bookkeeping after a step: Jacobi's iterations and times
+    /// while it observes, multigrid's times during its trial, then the verdict.
+    fn choose_preconditioner(&mut self, iterations: usize, ms: f64) {
+        const WINDOW: usize = 8;
+        if self.settings.preconditioner != Preconditioner::Auto || self.auto.settled {
+            return;
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        if self.mg.is_none() {
+            self.auto.jacobi.push((iterations as f64, ms));
+            if self.auto.jacobi.len() > WINDOW {
+                self.auto.jacobi.remove(0);
+            }
+            let mut its: Vec<f64> = self.auto.jacobi.iter().map(|j| j.0).collect();
+            if its.len() < WINDOW || median(&mut its) <= AUTO_MULTIGRID_ITERATIONS as f64 {
+                return;
+            }
+            let mut times: Vec<f64> = self.auto.jacobi.iter().map(|j| j.1).collect();
+            self.auto.jacobi_ms = median(&mut times);
+            self.auto.jacobi_its = median(&mut its);
+            match self.enable_multigrid() {
+                Ok(_) => self.auto.trial.clear(),
+                Err(e) => {
+                    self.auto.settled = true;
+                    self.auto.note = Some(format!("Jacobi kept: no multigrid for this body ({e})"));
+                }
+            }
+            return;
+        }
+        // the first two multigrid steps carry its set-up
+        self.auto.trial.push(ms);
+        if self.auto.trial.len() < WINDOW + 2 {
+            return;
+        }
+        let mut t = self.auto.trial[2..].to_vec();
+        let mg_ms = median(&mut t);
+        self.auto.settled = true;
+        if mg_ms < self.auto.jacobi_ms {
+            self.auto.note = Some(format!(
+                "multigrid: {mg_ms:.1} ms a step against Jacobi's {:.1} ms at {:.0} iterations",
+                self.auto.jacobi_ms, self.auto.jacobi_its
+            ));
+        } else {
+            self.mg = None;
+            self.auto.note = Some(format!(
+                "Jacobi kept ({:.0} iterations, {:.1} ms a step): multigrid took {mg_ms:.1} ms",
+                self.auto.jacobi_its, self.auto.jacobi_ms
+            ));
+        }
     }
 
     fn after_cut(&mut self, report: CutReport) -> Result<CutReport> {
@@ -783,6 +1001,7 @@ impl<T: Real> EfgBody<T> {
         }
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        self.choose_preconditioner(cg.iterations, ms(t0, t3));
         Ok(StepStats {
             iterations: cg.iterations,
             relative_residual: cg.relative_residual,

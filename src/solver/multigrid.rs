@@ -554,6 +554,18 @@ impl<T: Real> Multigrid<T> {
         Ok(())
     }
 
+    /// Scales every level's stiffness by `factor` (the body's material changed live); the
+    /// smoothers and the coarsest factor are set up again at the next step.
+    pub(crate) fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
+        for level in &mut self.levels {
+            level.model.scale_stiffness_where(|_| true, factor)?;
+            level.kdiag = kernels::stiffness_diagonal(&level.model);
+        }
+        self.set_for = None;
+        self.refactor = true;
+        Ok(())
+    }
+
     /// The transfer rows of every level as a full rebuild from the current models would make
     /// them (for tests of the local update).
     #[cfg(test)]
