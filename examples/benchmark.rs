@@ -918,7 +918,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     writeln!(md, "![truncation](bench/2b_truncation.png)\n")?;
     writeln!(md, "| CG cap | precision | field error | ms per step |\n|---:|---|---:|---:|\n{ttable}")?;
-    writeln!(md, "`torus_cut` uses one point per cell, f32, a cap of 20.\n")?;
+    writeln!(
+        md,
+        "`torus_cut` uses one point per cell, f32 and the default solve: converged to 1e-3, the preconditioner chosen by measurement. This section times steps at a fixed cap; what a cap does to the *dynamic* state, and what a converged step costs with Jacobi and with multigrid, is charted in [MULTIGRID.md](MULTIGRID.md) (`multigrid_benchmark --chart`): on this beam a cap of 20 leaves the tip 25-73% off after 1 s, a converged step 2.5% (still swinging) and -0.04% after 5 s.\n"
+    )?;
 
     // 3. Batched against full upload
     writeln!(md, "## 3. Batched against full upload\n")?;

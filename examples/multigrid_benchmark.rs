@@ -12,6 +12,7 @@
 //! cargo run --release --no-default-features --example multigrid_benchmark            # 1.5k .. 80k cells
 //! cargo run --release --no-default-features --example multigrid_benchmark -- --quick  # 1.5k .. 20k
 //! cargo run --release --no-default-features --example multigrid_benchmark -- --beam   # the beam only
+//! cargo run --release --no-default-features --example multigrid_benchmark -- --chart  # dynamic accuracy against ms
 //! ```
 
 use std::time::Instant;
@@ -21,7 +22,7 @@ mod torus_common;
 
 use bevy_efg::prelude::*;
 use glam::DVec3;
-use torus_common::{cell_size_for, median, torus};
+use torus_common::{cell_size_for, median, stiff_beam_material, stiff_beam_shape, stiff_beam_theory_tip, torus};
 
 struct Run {
     cells: usize,
@@ -118,17 +119,12 @@ fn run(h: f64, pre: Preconditioner, steps: usize) -> Run {
 
 /// Rapier's bench beam at cell size `h`, clamped at x = 0.
 fn beam(h: f64, settings: SolverSettings) -> EfgBody<f64> {
-    let shape = beam_shape();
     let mut model =
-        EfgModel::<f64>::build(&shape, Material::new(1.2e7, 0.0, 100.0), &BuildSettings::new(h)).expect("beam");
+        EfgModel::<f64>::build(&stiff_beam_shape(), stiff_beam_material(), &BuildSettings::new(h)).expect("beam");
     model.fix_nodes_where(|p| p[0] < 1e-9);
     let mut body = EfgBody::new(model, settings).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
     body
-}
-
-fn beam_shape() -> Shape {
-    Shape::Cuboid { min: [0.0, -0.1, -0.1], max: [2.0, 0.1, 0.1] }
 }
 
 /// Mean vertical displacement of the nodes at the free end.
@@ -181,9 +177,86 @@ fn stiff_beam() {
     }
 }
 
+/// The honest chart: the stiff beam released from rest at 60 Hz under each solver setting, its
+/// dynamic state after 1 s and 5 s against the converged trajectory (multigrid to 1e-10) and its
+/// tip against beam theory, beside the median ms per step.
+fn chart() {
+    println!();
+    println!(
+        "rapier's stiff beam released from rest, 60 Hz, f64, 2 threads: the dynamic state after 1 s and 5 s against the \
+         converged trajectory (multigrid to 1e-10; the field error is the largest nodal difference over the largest \
+         displacement) and the tip against beam theory ({:.5} m, Euler-Bernoulli plus shear), against ms per step:",
+        stiff_beam_theory_tip()
+    );
+    println!(
+        "| cells | solver | iterations (median, max) | ms / step | field error 1 s | 5 s | tip vs theory 1 s | 5 s | reference tip vs theory 5 s |"
+    );
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|");
+    let jacobi = SolverSettings::default().threads(2).preconditioner(Preconditioner::Jacobi);
+    for h in [0.05, 0.025] {
+        let reference = SolverSettings::default()
+            .threads(2)
+            .max_iterations(20_000)
+            .relative_tolerance(1e-10)
+            .preconditioner(Preconditioner::Multigrid);
+        let run = |settings: SolverSettings| {
+            let mut b = beam(h, settings);
+            let (mut its, mut ms, mut states) = (Vec::new(), Vec::new(), Vec::new());
+            for k in 1..=300 {
+                let s = b.step(1.0 / 60.0).expect("step");
+                its.push(s.iterations as f64);
+                ms.push(s.total_ms);
+                if k == 60 || k == 300 {
+                    states.push((b.displacements().to_vec(), tip(&b)));
+                }
+            }
+            let worst = its.iter().copied().fold(0.0, f64::max);
+            (median(its), worst, median(ms), states, b.model().cell_count())
+        };
+        let (_, _, _, ref_states, _) = run(reference);
+        let theory = -stiff_beam_theory_tip();
+        let settings = [
+            ("Jacobi, cap 10", jacobi.max_iterations(10)),
+            ("Jacobi, cap 20 (rapier's and our old default)", jacobi.max_iterations(20)),
+            ("Jacobi, cap 50", jacobi.max_iterations(50)),
+            ("Jacobi, converged (1e-3)", jacobi.max_iterations(20_000)),
+            ("multigrid, converged (1e-3)", jacobi.max_iterations(20_000).preconditioner(Preconditioner::Multigrid)),
+            (
+                "automatic, converged (1e-3; the default)",
+                jacobi.max_iterations(20_000).preconditioner(Preconditioner::Auto),
+            ),
+        ];
+        for (name, s) in settings {
+            let (its, worst, ms, states, cells) = run(s);
+            let field = |k: usize| {
+                let (u, r) = (&states[k].0, &ref_states[k].0);
+                let big = r.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+                let d = u
+                    .iter()
+                    .zip(r)
+                    .map(|(a, b)| (0..3).map(|i| (a[i] - b[i]).abs()).fold(0.0, f64::max))
+                    .fold(0.0, f64::max);
+                d / big
+            };
+            let vs = |k: usize| (states[k].1 / theory - 1.0) * 100.0;
+            println!(
+                "| {cells} | {name} | {its:.0} ({worst:.0}) | {ms:.2} | {:.1e} | {:.1e} | {:+.2}% | {:+.2}% | {:+.2}% |",
+                field(0),
+                field(1),
+                vs(0),
+                vs(1),
+                (ref_states[1].1 / theory - 1.0) * 100.0
+            );
+        }
+    }
+}
+
 fn main() {
     if std::env::args().any(|a| a == "--beam") {
         return stiff_beam();
+    }
+    if std::env::args().any(|a| a == "--chart") {
+        return chart();
     }
     let quick = std::env::args().any(|a| a == "--quick");
     let sizes: &[usize] = if quick { &[1500, 5000, 20000] } else { &[1500, 5000, 20000, 80000] };

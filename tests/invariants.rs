@@ -138,15 +138,16 @@ fn f32_tracks_f64() {
 /// impulse of gravity (less the mass damping's share), however few CG iterations it is given:
 /// after 30 steps capped at 2 iterations the momentum matches the exact recursion
 /// `p' = (p + dt M g) / (1 + dt alpha)` to 1e-9 relative (f64 round-off over 30 steps). Without
-/// it, the same capped solve falls short (asserted, so the test shows what the option fixes).
+/// it, the same capped solve falls short (asserted, so the test shows what the option fixes);
+/// solved to the default tolerance instead, it needs no correction (within 1e-3).
 #[test]
 fn exact_momentum_makes_a_capped_solve_fall_at_the_right_rate() {
     let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
     let mat = Material::soft_tissue();
-    let run = |exact: bool| {
+    let run = |exact: bool, cap: usize| {
         let m = EfgModel::<f64>::build(&shape, mat, &BuildSettings::new(0.01)).unwrap();
         let total = m.total_mass();
-        let s = SolverSettings::default().max_iterations(2).exact_momentum(exact);
+        let s = SolverSettings::default().max_iterations(cap).exact_momentum(exact);
         let mut b = EfgBody::new(m, s).unwrap();
         b.set_gravity([0.0, -9.81, 0.0]).unwrap();
         // a squeezed start, so that the elastic forces are far from zero (they sum to zero)
@@ -160,12 +161,18 @@ fn exact_momentum_makes_a_capped_solve_fall_at_the_right_rate() {
         }
         (b.momentum()[1], p)
     };
-    let (got, want) = run(true);
+    let (got, want) = run(true, 2);
     println!("exact momentum: {got:.9e} against {want:.9e}");
     assert!((got / want - 1.0).abs() < 1e-9, "{got} vs {want}");
-    let (short, _) = run(false);
+    let (short, _) = run(false, 2);
     println!("without: {short:.6e} ({:.1}% of the exact)", 100.0 * short / want);
     assert!((short / want - 1.0).abs() > 1e-3, "the capped solve alone was already exact: {short}");
+    let (converged, _) = run(false, 200);
+    let off = converged / want - 1.0;
+    println!("converged to 1e-3, without: {converged:.9e} ({off:+.2e} off the exact)");
+    // a converged solve needs no correction: what is left is the residual's share of the
+    // impulse, below the tolerance (the question the multigrid issue asked of exact_momentum)
+    assert!(off.abs() < 1e-3, "{converged} vs {want}");
 }
 
 /// Invariant: stiffness regions. Scaling every point's stiffness by 2 scales K by exactly 2, so
