@@ -195,14 +195,28 @@ fn assert_well_posed(m: &EfgModel<f64>) {
     }
 }
 
-/// Bad strokes are refused and cut nothing: NaN poses, a teleport, a degenerate blade.
+/// Bad strokes are refused and cut nothing: NaN poses, a zero or unnormalised rotation
+/// quaternion (which would collapse or scale the blade), a teleport, a degenerate blade.
 #[test]
 fn bad_strokes_are_refused() {
     let mut body = EfgBody::new(bar(0.005), SolverSettings::default()).unwrap();
     let before = body.model().point_nodes().clone();
-    let (blade, from, _) = vertical_stroke(0.05, 0.0);
+    let (blade, from, to) = vertical_stroke(0.05, 0.0);
     let nan = Pose::from_translation(DVec3::new(f64::NAN, 0.0, 0.0));
     assert!(matches!(body.cut(&blade, &from, &nan, &CutSettings::default()), Err(EfgError::NonFiniteInput(_))));
+    for q in [
+        DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0),
+        DQuat::from_xyzw(0.0, 0.0, 0.0, 2.0),
+        DQuat::from_xyzw(0.0, 0.0, 0.1, 1.0),
+    ] {
+        let bad = Pose::new(to.translation, q);
+        assert!(!bad.is_valid());
+        let r = body.cut(&blade, &from, &bad, &CutSettings::default());
+        assert!(matches!(r, Err(EfgError::NonFiniteInput(_))), "{q:?}: {r:?}");
+    }
+    // a rotation unit to f32 round-off is a valid pose
+    let drift = DQuat::from_xyzw(0.0, 0.0, 0.0, 1.0 + 1e-6);
+    assert!(Pose::new(to.translation, drift).is_valid());
     let far = Pose::from_translation(DVec3::new(50.0, 0.0, 0.0));
     assert!(matches!(body.cut(&blade, &from, &far, &CutSettings::default()), Err(EfgError::BladeJump { .. })));
     assert_eq!(body.model().point_nodes(), &before);
@@ -404,4 +418,54 @@ fn a_cut_through_a_plane_of_nodes_separates() {
         let right = xs.iter().all(|&x| x >= 0.05 - 1e-12);
         assert!(left || right, "a piece on both sides of the cut");
     }
+}
+
+/// Every report accounts for every node: a bar 0.3 m long at 1 cm cells, clamped at x = 0,
+/// sliced top to bottom by parallel strokes at x = 0.0051 + s k (1 mm past a node plane). After
+/// each slice the report's fragments plus the nodes dropped as dust so far are all the body's
+/// nodes, none in two pieces. Slices 2 cm apart leave slabs two node planes thick: all 15 are
+/// listed, and the clamped end (x = 0 to 5.1 mm, one node plane, 25 nodes) is dust. Slices 1 cm apart (the issue's 30) leave slabs one node plane thick, which carry
+/// no well-posed shape function: each becomes dust, dropped and counted in `nodes_dropped`
+/// (what the issue saw as "0 fragments"; `CutReport::fragments` documents it).
+#[test]
+fn parallel_slices_account_for_every_node() {
+    let slice = |spacing: f64, count: usize| {
+        let shape = Shape::Cuboid { min: [0.0; 3], max: [0.3, 0.04, 0.04] };
+        let mut model =
+            EfgModel::<f64>::build(&shape, Material::new(5e4, 0.3, 1000.0), &BuildSettings::new(0.01)).unwrap();
+        model.fix_nodes_where(|p| p[0] < 1e-9);
+        let nodes = model.node_count();
+        let mut body = EfgBody::new(model, SolverSettings::default()).unwrap();
+        let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.01), DVec3::new(0.0, 0.0, 0.05)).unwrap();
+        let mut dust = 0;
+        let mut last = Vec::new();
+        for k in 0..count {
+            let x = 0.0051 + spacing * k as f64;
+            let from = Pose::from_translation(DVec3::new(x, 0.06, 0.0));
+            let to = Pose::from_translation(DVec3::new(x, -0.02, 0.0));
+            let r = body.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+            dust += r.nodes_dropped;
+            let in_pieces: usize = r.fragments.iter().map(|f| f.nodes.len()).sum();
+            let mut seen = vec![false; nodes];
+            for f in &r.fragments {
+                for &n in f.nodes.iter() {
+                    assert!(!seen[n as usize], "slice {k}: node {n} in two pieces");
+                    seen[n as usize] = true;
+                }
+            }
+            assert_eq!(
+                in_pieces + dust,
+                nodes,
+                "slice {k}: {} pieces, {in_pieces} nodes, {dust} dropped",
+                r.fragments.len()
+            );
+            last = r.fragments;
+        }
+        println!("{count} slices {spacing} m apart: {} pieces, {dust} of {nodes} nodes dropped as dust", last.len());
+        (last.len(), dust, nodes)
+    };
+    let (pieces, dust, _) = slice(0.02, 15);
+    assert_eq!((pieces, dust), (15, 25), "slabs two node planes thick are all listed");
+    let (pieces, dust, nodes) = slice(0.01, 30);
+    assert_eq!((pieces, dust), (0, nodes), "slabs one node plane thick are all dust");
 }

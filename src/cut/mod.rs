@@ -49,9 +49,18 @@ impl Pose {
         self.rotation * p + self.translation
     }
 
-    fn is_finite(&self) -> bool {
-        self.translation.is_finite() && self.rotation.is_finite()
+    /// Whether the pose is usable: finite, and its rotation a unit quaternion to within
+    /// [`Pose::UNIT_TOLERANCE`] (a zero or unnormalised quaternion would scale the blade, and a
+    /// zero one collapse it to a point).
+    pub fn is_valid(&self) -> bool {
+        self.translation.is_finite()
+            && self.rotation.is_finite()
+            && (self.rotation.length() - 1.0).abs() <= Self::UNIT_TOLERANCE
     }
+
+    /// How far from 1 a pose's quaternion length may be (f32 transforms drift by ~1e-6; a
+    /// quaternion built from angles is unit to round-off).
+    pub const UNIT_TOLERANCE: f64 = 1e-3;
 
     fn lerp(&self, other: &Pose, s: f64) -> Pose {
         Pose {
@@ -125,6 +134,13 @@ pub struct CutReport {
     /// Nodes dropped because nothing sees them any more (dust), this cut.
     pub nodes_dropped: usize,
     /// The connected pieces of the body after the cut, largest first.
+    ///
+    /// A piece that cannot be simulated is not listed: one with fewer than
+    /// [`CutSettings::min_fragment_nodes`] nodes, or one too thin to carry a well-posed shape
+    /// function (under about one cell: a slab holding a single plane of nodes). Its nodes are
+    /// dropped as dust, counted in [`CutReport::nodes_dropped`] and held still; a bar sliced
+    /// every cell can therefore report no fragments at all. The listed pieces' nodes plus every
+    /// node dropped so far are all the body's nodes (`tests/cutting.rs`).
     pub fragments: Vec<Fragment>,
     /// Bytes a batched upload of the dirty rows moves, against a full upload.
     pub upload: UploadBytes,
@@ -376,8 +392,10 @@ impl<T: Real> EfgModel<T> {
         deformed: Option<(&[Vec3<T>], &mut RestEdge)>,
     ) -> Result<CutReport> {
         let t0 = Instant::now();
-        if !from.is_finite() || !to.is_finite() {
-            return Err(EfgError::NonFiniteInput(format!("blade pose {from:?} -> {to:?}")));
+        if !from.is_valid() || !to.is_valid() {
+            return Err(EfgError::NonFiniteInput(format!(
+                "blade pose {from:?} -> {to:?} (a pose must be finite, its rotation a unit quaternion)"
+            )));
         }
         let g = self.grid;
         let h = g.cell_size;

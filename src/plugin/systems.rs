@@ -57,7 +57,7 @@ pub(crate) fn grasp(
         }
         g.force = force.map(|f| f.as_vec3());
         let pose = pose_of(&world_transform(l, t, child));
-        if !pose.translation.is_finite() || !pose.rotation.is_finite() {
+        if !pose.is_valid() {
             continue;
         }
         if g.closed && g.held.is_empty() {
