@@ -2,8 +2,10 @@
 //! allocation, a row-length array, and rows grouped into batches that are marked dirty when a row
 //! changes, so that an upload moves only the batches a cut touched.
 //!
-//! After [`PaddedRows::new`] nothing is ever reallocated: rows are rewritten in place, and a row
-//! that would grow past the capacity is an [`EfgError::RowOverflow`], never a write out of bounds.
+//! After [`PaddedRows::new`] nothing is reallocated by a row's rewrite: rows are rewritten in
+//! place, and a row that would grow past the capacity is an [`EfgError::RowOverflow`], never a
+//! write out of bounds. The one reallocation is explicit: [`PaddedRows::grow_rows`] adds rows
+//! (callers grow in large steps, and the next upload is a full one).
 
 use crate::error::{EfgError, Result};
 
@@ -110,6 +112,19 @@ impl<T: Copy> PaddedRows<T> {
         self.lens[i] = values.len() as u32;
         self.mark_dirty(i);
         Ok(())
+    }
+
+    /// Grows the array to `rows` rows (no-op if it has that many): every row keeps its values, the
+    /// new ones are empty, and every batch is marked dirty, since a device copy must be
+    /// reallocated and uploaded whole. The one reallocation padded rows make; callers grow in
+    /// large, amortised steps.
+    pub fn grow_rows(&mut self, rows: usize) {
+        if rows <= self.rows() {
+            return;
+        }
+        self.data.resize(rows * self.capacity, self.fill);
+        self.lens.resize(rows, 0);
+        self.dirty = vec![true; rows.div_ceil(self.batch_rows)];
     }
 
     /// Appends `value` to row `i`. Fails, changing nothing, if the row is full.

@@ -10,7 +10,9 @@
 //! boundary edge gets exactly one cap triangle using it the other way round. A cut that ends
 //! inside a triangle opens it as far as its far vertex (the crack tip). The split is rebuilt from
 //! the uncut mesh after every cut (its first `base` vertices never change numbering); the new
-//! vertices live in rows reserved at creation, so nothing is reallocated.
+//! vertices live in rows reserved at creation (half the mesh plus 1,024). When a long session's
+//! cuts need more, the rows grow by half at once ([`SurfaceMapping::storage_grows`] counts it;
+//! the next upload is a full one): a split is never skipped for lack of room.
 
 use std::collections::HashMap;
 
@@ -31,8 +33,11 @@ pub struct SurfaceMapping<T: Real> {
     base: TriMesh,
     /// Base vertex -> the base triangles using it.
     base_vertex_tris: Vec<Vec<u32>>,
-    /// Splits that did not fit the reserved rows (the previous split was kept).
+    /// Splits that could not be installed (the previous split was kept): none since the rows
+    /// grow; kept so that callers can assert it.
     splits_skipped: usize,
+    /// Times the vertex rows grew past the reserve.
+    storage_grows: usize,
     /// Per vertex past the base ones: the base vertex it was made from (its side's end of the
     /// crossed edge; for a cap centre, a vertex of its loop's).
     origin: Vec<u32>,
@@ -90,6 +95,7 @@ impl<T: Real> SurfaceMapping<T> {
             mesh,
             base_vertex_tris,
             splits_skipped: 0,
+            storage_grows: 0,
             origin: Vec::new(),
             rest,
             vertex_nodes,
@@ -116,10 +122,17 @@ impl<T: Real> SurfaceMapping<T> {
         if v < n0 { v as u32 } else { self.origin.get(v - n0).copied().unwrap_or(0) }
     }
 
-    /// Splits that needed more vertices than the rows reserved at creation (half the mesh's
-    /// vertices plus 1,024) and were skipped, keeping the previous split.
+    /// Splits that were skipped, keeping the previous split: 0, since a split that needs more
+    /// vertex rows than reserved grows them instead (see [`SurfaceMapping::storage_grows`]).
     pub fn splits_skipped(&self) -> usize {
         self.splits_skipped
+    }
+
+    /// Times a split needed more vertex rows than there were and the rows grew (by half, at
+    /// least to what the split needs plus a quarter of the base mesh): each is one reallocation
+    /// and one full upload of the mapping, amortised over the cuts after it.
+    pub fn storage_grows(&self) -> usize {
+        self.storage_grows
     }
 
     /// Vertex -> nodes rows.
@@ -459,9 +472,12 @@ impl<T: Real> SurfaceMapping<T> {
         triangles: Vec<[u32; 3]>,
     ) -> Result<usize> {
         let n0 = self.base.positions.len();
-        if n0 + extra.len() > self.vertex_nodes.rows() {
-            self.splits_skipped += 1;
-            return Ok(0);
+        let needed = n0 + extra.len();
+        if needed > self.vertex_nodes.rows() {
+            let rows = (self.vertex_nodes.rows() * 3 / 2).max(needed + n0 / 4 + 1024);
+            self.vertex_nodes.grow_rows(rows);
+            self.weights.grow_rows(rows);
+            self.storage_grows += 1;
         }
         let old_total = self.mesh.positions.len();
         let mut rows: Vec<(Vec<u32>, Vec<T>)> = at

@@ -274,3 +274,51 @@ fn a_curved_cut_leaves_no_vertex_between_two_pieces() {
     println!("longest edge at rest {rest:.4} m, pulled apart {pulled:.4} m");
     assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
 }
+
+/// Invariant: a long cutting session never runs the render surface out of room. Forty strokes
+/// through the sphere in random planes (a fixed-seed generator), each followed by
+/// `update_after_cut`: no split is ever skipped, the vertex rows grow past the reserve (so the
+/// growth is exercised: half the mesh plus 1,024 rows are used up after a few strokes), and
+/// after every stroke the split surface is closed and consistently oriented.
+#[test]
+fn a_long_session_never_runs_out_of_vertex_rows() {
+    let (mut m, mesh) = sphere_body();
+    let reserve = mesh.positions.len() / 2 + 1024;
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let mut seed = 0x2545_f491_4f6c_dd1du64;
+    let mut rnd = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut added = 0;
+    for k in 0..40 {
+        // a random plane through the sphere: normal n, offset d; the blade spans it along t1
+        // and sweeps along t2
+        let n = DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
+        let t1 = n.any_orthonormal_vector();
+        let t2 = n.cross(t1);
+        let c = n * (rnd() - 0.5) * 0.04;
+        let blade = Blade::straight(c - 0.1 * t1, c + 0.1 * t1).unwrap();
+        let r = m
+            .cut(
+                &blade,
+                &Pose::from_translation(0.08 * t2),
+                &Pose::from_translation(-0.08 * t2),
+                &CutSettings::default(),
+            )
+            .unwrap();
+        added = s.update_after_cut(&m, &r).unwrap().max(added);
+        assert_eq!(s.splits_skipped(), 0, "stroke {k}");
+        s.mesh().validate().unwrap_or_else(|e| panic!("stroke {k}: the split surface is not closed: {e}"));
+    }
+    println!(
+        "40 strokes: {} vertices ({} base, reserve {reserve}), rows grew {} times to {}",
+        s.mesh().positions.len(),
+        s.base_mesh().positions.len(),
+        s.storage_grows(),
+        s.vertex_nodes().rows()
+    );
+    assert!(s.storage_grows() >= 1, "the session should outgrow the reserve ({} vertices)", s.mesh().positions.len());
+}

@@ -36,6 +36,8 @@ pub struct GpuSurface {
     triangle_count: usize,
     node_count: usize,
     cap: usize,
+    /// Vertex rows the buffers hold (the mapping's rows grow in a long cutting session).
+    rows: usize,
 }
 
 impl GpuSurface {
@@ -120,6 +122,7 @@ impl GpuSurface {
             triangle_count: mesh.triangles.len(),
             node_count,
             cap,
+            rows,
         };
         me.upload(ctx, surface);
         Ok(me)
@@ -130,6 +133,7 @@ impl GpuSurface {
     pub fn is_current(&self, surface: &SurfaceMapping<f32>) -> bool {
         surface.mesh().positions.len() == self.vertex_count as usize
             && surface.mesh().triangles.len() == self.triangle_count
+            && surface.vertex_nodes().rows() == self.rows
     }
 
     /// Uploads the dirty batches of the mapping and clears its dirty marks; returns the bytes.
