@@ -38,6 +38,13 @@ pub struct SurfaceMapping<T: Real> {
     splits_skipped: usize,
     /// Times the vertex rows grew past the reserve.
     storage_grows: usize,
+    /// The rows of the last split's edge vertices, by (crossed edge, side): where the vertex
+    /// was mapped and its nodes and weights. The split is rebuilt from the base mesh after every
+    /// cut, but a vertex whose edge, crossing and neighbourhood the new cut did not change keeps
+    /// its row, so a cut's surface work follows what it touched, not the cut so far.
+    row_cache: HashMap<SplitKey, CachedRow<T>>,
+    /// Split vertices the last update mapped afresh, and reused from the cache.
+    mapped_last: (usize, usize),
     /// Per vertex past the base ones: the base vertex it was made from (its side's end of the
     /// crossed edge; for a cap centre, a vertex of its loop's).
     origin: Vec<u32>,
@@ -46,6 +53,20 @@ pub struct SurfaceMapping<T: Real> {
     weights: PaddedRows<T>,
     cells: HashMap<[i64; 3], Vec<u32>>,
     node_count: usize,
+}
+
+/// A split vertex's identity: the base edge it lies on (ascending) and the side (the edge's
+/// end) it belongs to.
+type SplitKey = ((u32, u32), u32);
+
+/// A split vertex's mapping, as the last split made it.
+#[derive(Debug, Clone)]
+struct CachedRow<T> {
+    at: [f64; 3],
+    nodes: Vec<u32>,
+    weights: Vec<T>,
+    /// The radius the row depends on.
+    reach: f64,
 }
 
 /// Row capacity of a vertex (nodes it may be mapped to).
@@ -96,6 +117,8 @@ impl<T: Real> SurfaceMapping<T> {
             base_vertex_tris,
             splits_skipped: 0,
             storage_grows: 0,
+            row_cache: HashMap::new(),
+            mapped_last: (0, 0),
             origin: Vec::new(),
             rest,
             vertex_nodes,
@@ -133,6 +156,12 @@ impl<T: Real> SurfaceMapping<T> {
     /// and one full upload of the mapping, amortised over the cuts after it.
     pub fn storage_grows(&self) -> usize {
         self.storage_grows
+    }
+
+    /// The last update's split vertices on cut edges: how many were mapped afresh (their edge,
+    /// crossing or neighbourhood changed), and how many kept their row from the split before.
+    pub fn split_rows_mapped(&self) -> (usize, usize) {
+        self.mapped_last
     }
 
     /// Vertex -> nodes rows.
@@ -237,7 +266,8 @@ impl<T: Real> SurfaceMapping<T> {
                 changed += 1;
             }
         }
-        changed += self.split(model)?;
+        let tris = tris.to_vec();
+        changed += self.split(model, &tris)?;
         Ok(changed)
     }
 
@@ -269,7 +299,7 @@ impl<T: Real> SurfaceMapping<T> {
 
     /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
     /// (re)mapped.
-    fn split(&mut self, model: &EfgModel<T>) -> Result<usize> {
+    fn split(&mut self, model: &EfgModel<T>, new_tris: &[[DVec3; 3]]) -> Result<usize> {
         let cut = model.cut_surface();
         if cut.is_empty() {
             return Ok(0);
@@ -302,7 +332,15 @@ impl<T: Real> SurfaceMapping<T> {
             edges.iter().zip(hits).filter_map(|(e, t)| t.map(|t| (*e, t))).collect();
         if crossed.is_empty() {
             self.origin.clear();
-            return self.commit_split(model, Vec::new(), Vec::new(), &[], self.base.triangles.clone());
+            return self.commit_split(
+                model,
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                &[],
+                self.base.triangles.clone(),
+                new_tris,
+            );
         }
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
         // 2. a triangle with all three edges crossed has no consistent sides: its edges stay
@@ -332,7 +370,8 @@ impl<T: Real> SurfaceMapping<T> {
         let mut extra: Vec<[f64; 3]> = Vec::new(); // rest positions of new vertices
         let mut at: Vec<[f64; 3]> = Vec::new(); // where each is mapped (nudged to its side)
         let mut origin: Vec<u32> = Vec::new(); // the base vertex each copies
-        let mut copies: HashMap<((u32, u32), u32), u32> = HashMap::new();
+        let mut keys: Vec<Option<SplitKey>> = Vec::new(); // each edge vertex's identity
+        let mut copies: HashMap<SplitKey, u32> = HashMap::new();
         let mut copy = |e: (u32, u32), side: u32, extra: &mut Vec<[f64; 3]>, at: &mut Vec<[f64; 3]>| -> u32 {
             *copies.entry((e, side)).or_insert_with(|| {
                 let t = crossed[&e];
@@ -340,6 +379,7 @@ impl<T: Real> SurfaceMapping<T> {
                 extra.push(p.to_array());
                 at.push(p.lerp(pos(side), 1e-3).to_array());
                 origin.push(side);
+                keys.push(Some((e, side)));
                 (n0 + extra.len() - 1) as u32
             })
         };
@@ -452,7 +492,8 @@ impl<T: Real> SurfaceMapping<T> {
             centres.push((c as usize, lp.iter().map(|e| e.0).collect()));
         }
         let skipped = self.splits_skipped;
-        self.commit_split(model, extra, at, &centres, triangles)?;
+        keys.resize(extra.len(), None); // the cap centres
+        self.commit_split(model, extra, at, keys, &centres, triangles, new_tris)?;
         if self.splits_skipped == skipped {
             self.origin = origin;
         }
@@ -463,13 +504,16 @@ impl<T: Real> SurfaceMapping<T> {
     /// centre (`centres`: the vertex and its loop) follows the average of its loop's vertices
     /// rather than the nodes around its own position: on a curved cut that position can lie in
     /// the piece across the cut, whose nodes would drag the cap after it.
+    #[allow(clippy::too_many_arguments)]
     fn commit_split(
         &mut self,
         model: &EfgModel<T>,
         extra: Vec<[f64; 3]>,
         at: Vec<[f64; 3]>,
+        keys: Vec<Option<SplitKey>>,
         centres: &[(usize, Vec<u32>)],
         triangles: Vec<[u32; 3]>,
+        new_tris: &[[DVec3; 3]],
     ) -> Result<usize> {
         let n0 = self.base.positions.len();
         let needed = n0 + extra.len();
@@ -480,11 +524,48 @@ impl<T: Real> SurfaceMapping<T> {
             self.storage_grows += 1;
         }
         let old_total = self.mesh.positions.len();
-        let mut rows: Vec<(Vec<u32>, Vec<T>)> = at
+        // A vertex's row depends on the nodes, dropped nodes and cut triangles within three
+        // supports of where it is mapped: one with the same edge, side and position, no new
+        // triangle that near and none of its nodes dropped keeps its row (what a fresh mapping
+        // would give, bit for bit). Cap centres are set from their loops below.
+        let near_new = |x: DVec3, reach: f64| {
+            let r = reach * 1.001 + 1e-12;
+            new_tris.iter().any(|t| {
+                let (lo, hi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+                (lo - x).max(x - hi).max(DVec3::ZERO).length() <= r && point_triangle_distance(x, t) <= r
+            })
+        };
+        let is_centre: std::collections::HashSet<usize> = centres.iter().map(|(c, _)| *c - n0).collect();
+        let cache = std::mem::take(&mut self.row_cache);
+        let rows: Vec<(Vec<u32>, Vec<T>, f64, bool)> = at
             .par_iter()
             .enumerate()
-            .map(|(k, x)| map_vertex(model, n0 + k, *x).unwrap_or_else(|_| nearest_visible(model, *x)))
+            .map(|(k, x)| {
+                if is_centre.contains(&k) {
+                    return (Vec::new(), Vec::new(), 0.0, true);
+                }
+                if let Some(c) = keys[k].and_then(|key| cache.get(&key))
+                    && c.at == *x
+                    && !near_new(DVec3::from(*x), c.reach)
+                    && !c.nodes.iter().any(|&n| model.is_dropped(n as usize))
+                {
+                    return (c.nodes.clone(), c.weights.clone(), c.reach, true);
+                }
+                let (n, w, reach) = map_vertex_within(model, *x);
+                (n, w, reach, false)
+            })
             .collect();
+        let reused = rows.iter().filter(|r| r.3).count() - is_centre.len();
+        self.mapped_last = (extra.len() - is_centre.len() - reused, reused);
+        self.row_cache = keys
+            .iter()
+            .zip(&at)
+            .zip(&rows)
+            .filter_map(|((key, x), (n, w, reach, _))| {
+                key.map(|key| (key, CachedRow { at: *x, nodes: n.clone(), weights: w.clone(), reach: *reach }))
+            })
+            .collect();
+        let mut rows: Vec<(Vec<u32>, Vec<T>)> = rows.into_iter().map(|(n, w, ..)| (n, w)).collect();
         for (c, lp) in centres {
             let mut sum: HashMap<u32, f64> = HashMap::new();
             for &v in lp {
@@ -504,10 +585,12 @@ impl<T: Real> SurfaceMapping<T> {
             heavy.truncate(VERTEX_CAPACITY);
             heavy.sort_by_key(|e| e.0);
             let total: f64 = heavy.iter().map(|e| e.1).sum();
-            if total.abs() > 1e-12 {
-                rows[*c - n0] =
-                    (heavy.iter().map(|e| e.0).collect(), heavy.iter().map(|e| T::from_f64(e.1 / total)).collect());
-            }
+            rows[*c - n0] = if total.abs() > 1e-12 {
+                (heavy.iter().map(|e| e.0).collect(), heavy.iter().map(|e| T::from_f64(e.1 / total)).collect())
+            } else {
+                let x = at[*c - n0];
+                map_vertex(model, *c, x).unwrap_or_else(|_| nearest_visible(model, x))
+            };
         }
         for (k, (nodes, w)) in rows.iter().enumerate() {
             if nodes.as_slice() != self.vertex_nodes.row(n0 + k) || w.as_slice() != self.weights.row(n0 + k) {
@@ -590,8 +673,116 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
 
 /// The nodes visible from vertex `x` within its support (widened up to 3x until the moment
 /// matrix is well posed), at most a row's capacity, and their MLS values.
+/// The distance from `p` to the triangle `t` (closest point by Voronoi regions, Ericson's
+/// Real-Time Collision Detection 5.1.5).
+fn point_triangle_distance(p: DVec3, t: &[DVec3; 3]) -> f64 {
+    let (a, b, c) = (t[0], t[1], t[2]);
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return p.distance(a);
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return p.distance(b);
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return p.distance(a + ab * (d1 / (d1 - d3)));
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return p.distance(c);
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return p.distance(a + ac * (d2 / (d2 - d6)));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return p.distance(b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))));
+    }
+    let denom = va + vb + vc;
+    if !(denom.abs() > 0.0) {
+        return 0.0; // a degenerate (zero-area) triangle: counted as near, which is safe here
+    }
+    let (v, w) = (vb / denom, vc / denom);
+    p.distance(a + ab * v + ac * w)
+}
+
+/// [`map_vertex`], or where that fails [`nearest_visible`], with the radius the row depends on
+/// (nothing of the model farther from `x` can change it).
+fn map_vertex_within<T: Real>(model: &EfgModel<T>, x: [f64; 3]) -> (Vec<u32>, Vec<T>, f64) {
+    match model.visible_shape_within(x, VERTEX_CAPACITY) {
+        Some(((nodes, phi, _), d)) => (nodes, phi, d),
+        None => {
+            let (n, w) = nearest_visible(model, x);
+            (n, w, 3.0 * model.support_radius())
+        }
+    }
+}
+
 fn map_vertex<T: Real>(model: &EfgModel<T>, v: usize, x: [f64; 3]) -> Result<(Vec<u32>, Vec<T>)> {
     model.visible_shape(x, VERTEX_CAPACITY).map(|(nodes, phi, _)| (nodes, phi)).ok_or_else(|| {
         EfgError::SingularMoment { point: v, reason: "surface vertex: too few visible nodes within 3 supports".into() }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::DVec3;
+
+    use super::*;
+    use crate::cut::{Blade, CutSettings, Pose};
+    use crate::model::{BuildSettings, Material, Shape};
+
+    /// Invariant: the rows a split keeps from the split before (edge, side and position
+    /// unchanged, no new cut triangle or dropped node within the radius the row depends on) are
+    /// exactly what mapping them afresh gives: after 12 strokes in random planes, re-splitting
+    /// with the cache emptied changes no row, bit for bit; and the cache did keep rows.
+    #[test]
+    fn kept_split_rows_equal_fresh_ones() {
+        let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
+        let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.008)).unwrap();
+        let mut s = SurfaceMapping::new(&m, TriMesh::uv_sphere([0.0; 3], 0.0495, 48, 24)).unwrap();
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut kept = 0;
+        for _ in 0..12 {
+            let n = DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
+            let (t1, t2) = (n.any_orthonormal_vector(), n.cross(n.any_orthonormal_vector()));
+            let c = n * (rnd() - 0.5) * 0.06;
+            let blade = Blade::straight(c - 0.1 * t1, c + 0.1 * t1).unwrap();
+            let r = m
+                .cut(
+                    &blade,
+                    &Pose::from_translation(0.08 * t2),
+                    &Pose::from_translation(-0.08 * t2),
+                    &CutSettings::default(),
+                )
+                .unwrap();
+            s.update_after_cut(&m, &r).unwrap();
+            kept += s.split_rows_mapped().1;
+        }
+        assert!(kept > 0, "the cache kept no row");
+        let rows = |s: &SurfaceMapping<f64>| -> Vec<(Vec<u32>, Vec<f64>)> {
+            (0..s.mesh.positions.len()).map(|v| (s.vertex_nodes.row(v).to_vec(), s.weights.row(v).to_vec())).collect()
+        };
+        let before = rows(&s);
+        s.row_cache.clear();
+        s.split(&m, &[]).unwrap();
+        assert_eq!(s.split_rows_mapped().1, 0, "nothing kept with the cache emptied");
+        let after = rows(&s);
+        assert_eq!(before.len(), after.len());
+        for (v, (a, b)) in before.iter().zip(&after).enumerate() {
+            assert!(a == b, "vertex {v}: kept row {a:?} differs from a fresh one {b:?}");
+        }
+    }
 }

@@ -293,6 +293,8 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
         (seed >> 11) as f64 / (1u64 << 53) as f64
     };
     let mut added = 0;
+    let mut ms = Vec::new();
+    let (mut fresh_total, mut kept_total) = (0, 0);
     for k in 0..40 {
         // a random plane through the sphere: normal n, offset d; the blade spans it along t1
         // and sweeps along t2
@@ -309,10 +311,21 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
                 &CutSettings::default(),
             )
             .unwrap();
+        let t = std::time::Instant::now();
         added = s.update_after_cut(&m, &r).unwrap().max(added);
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let (fresh, kept) = s.split_rows_mapped();
+        fresh_total += fresh;
+        kept_total += kept;
         assert_eq!(s.splits_skipped(), 0, "stroke {k}");
         s.mesh().validate().unwrap_or_else(|e| panic!("stroke {k}: the split surface is not closed: {e}"));
     }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    println!(
+        "surface update per stroke: first 10 {:.1} ms, last 10 {:.1} ms (printed, not asserted); split vertices mapped afresh {fresh_total}, kept {kept_total}",
+        mean(&ms[..10]),
+        mean(&ms[30..])
+    );
     println!(
         "40 strokes: {} vertices ({} base, reserve {reserve}), rows grew {} times to {}",
         s.mesh().positions.len(),
