@@ -45,6 +45,8 @@ pub struct SurfaceMapping<T: Real> {
     row_cache: HashMap<SplitKey, CachedRow<T>>,
     /// Split vertices the last update mapped afresh, and reused from the cache.
     mapped_last: (usize, usize),
+    /// The cap triangles of the split (the last ones of the mesh's triangles).
+    caps: std::ops::Range<usize>,
     /// Per vertex past the base ones: the base vertex it was made from (its side's end of the
     /// crossed edge; for a cap centre, a vertex of its loop's).
     origin: Vec<u32>,
@@ -119,6 +121,7 @@ impl<T: Real> SurfaceMapping<T> {
             storage_grows: 0,
             row_cache: HashMap::new(),
             mapped_last: (0, 0),
+            caps: 0..0,
             origin: Vec::new(),
             rest,
             vertex_nodes,
@@ -156,6 +159,12 @@ impl<T: Real> SurfaceMapping<T> {
     /// and one full upload of the mapping, amortised over the cuts after it.
     pub fn storage_grows(&self) -> usize {
         self.storage_grows
+    }
+
+    /// The triangles of [`Self::mesh`] that cap the cut faces (the rest is the skin): what a
+    /// renderer shades apart, with the cut sheet's own normals and the interior's colour.
+    pub fn cap_triangles(&self) -> std::ops::Range<usize> {
+        self.caps.clone()
     }
 
     /// The last update's split vertices on cut edges: how many were mapped afresh (their edge,
@@ -332,6 +341,7 @@ impl<T: Real> SurfaceMapping<T> {
             edges.iter().zip(hits).filter_map(|(e, t)| t.map(|t| (*e, t))).collect();
         if crossed.is_empty() {
             self.origin.clear();
+            self.caps = 0..0;
             return self.commit_split(
                 model,
                 Vec::new(),
@@ -478,7 +488,18 @@ impl<T: Real> SurfaceMapping<T> {
             }
         }
         let mut centres: Vec<(usize, Vec<u32>)> = Vec::new();
+        let cap_start = triangles.len();
         for lp in loops {
+            // the cap runs against its loop (each boundary edge once the other way round):
+            // triangulated by ear clipping in the loop's plane, so that a non-convex cross-section
+            // never folds; a loop whose projection is not a simple polygon gets a fan round its
+            // centre, as before
+            let ring: Vec<u32> = lp.iter().rev().map(|e| e.1).collect();
+            let points: Vec<DVec3> = ring.iter().map(|&v| all(v, &extra)).collect();
+            if let Some(tris) = ear_clip(&points) {
+                triangles.extend(tris.iter().map(|t| t.map(|k| ring[k])));
+                continue;
+            }
             let centre = lp.iter().map(|e| all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
             let nudge = lp.iter().map(|e| mapped_at(e.0, &at) - all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
             extra.push(centre.to_array());
@@ -493,9 +514,11 @@ impl<T: Real> SurfaceMapping<T> {
         }
         let skipped = self.splits_skipped;
         keys.resize(extra.len(), None); // the cap centres
+        let caps = cap_start..triangles.len();
         self.commit_split(model, extra, at, keys, &centres, triangles, new_tris)?;
         if self.splits_skipped == skipped {
             self.origin = origin;
+            self.caps = caps;
         }
         Ok(self.mesh.positions.len() - n0)
     }
@@ -673,6 +696,82 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
 
 /// The nodes visible from vertex `x` within its support (widened up to 3x until the moment
 /// matrix is well posed), at most a row's capacity, and their MLS values.
+/// Triangulates the polygon `poly` (3D points in order, roughly planar) by ear clipping in the
+/// plane of its Newell normal: triangles of indices into `poly`, oriented as `poly` runs. Among
+/// up to six valid ears after the last one clipped, the best shaped (largest smallest angle) is
+/// taken. `None` when the projection is not a simple polygon (no ear left) or is degenerate.
+fn ear_clip(poly: &[DVec3]) -> Option<Vec<[usize; 3]>> {
+    use glam::DVec2;
+    let n = poly.len();
+    if n < 3 {
+        return None;
+    }
+    let mut normal = DVec3::ZERO;
+    for i in 0..n {
+        let (a, b) = (poly[i], poly[(i + 1) % n]);
+        normal += DVec3::new((a.y - b.y) * (a.z + b.z), (a.z - b.z) * (a.x + b.x), (a.x - b.x) * (a.y + b.y));
+    }
+    let len = normal.length();
+    if !(len > 0.0 && len.is_finite()) {
+        return None;
+    }
+    let normal = normal / len;
+    let e1 = normal.any_orthonormal_vector();
+    let e2 = normal.cross(e1);
+    // counter-clockwise in (e1, e2): the Newell normal is the one the polygon turns about
+    let p: Vec<DVec2> = poly.iter().map(|q| DVec2::new(q.dot(e1), q.dot(e2))).collect();
+    let (lo, hi) = p.iter().fold((p[0], p[0]), |(lo, hi), q| (lo.min(*q), hi.max(*q)));
+    let eps = 1e-12 * (hi - lo).length_squared();
+    let cross = |o: DVec2, a: DVec2, b: DVec2| (a - o).perp_dot(b - o);
+    let min_angle = |a: DVec2, b: DVec2, c: DVec2| {
+        let ang = |o: DVec2, x: DVec2, y: DVec2| (x - o).angle_to(y - o).abs();
+        ang(a, b, c).min(ang(b, c, a)).min(ang(c, a, b))
+    };
+    let mut ring: Vec<usize> = (0..n).collect();
+    let mut out = Vec::with_capacity(n - 2);
+    let mut start = 0;
+    while ring.len() > 3 {
+        let m = ring.len();
+        let mut best: Option<(usize, f64)> = None;
+        let mut found = 0;
+        for step in 0..m {
+            let k = (start + step) % m;
+            let (a, b, c) = (ring[(k + m - 1) % m], ring[k], ring[(k + 1) % m]);
+            if cross(p[a], p[b], p[c]) <= eps {
+                continue; // reflex or flat
+            }
+            let blocked = ring.iter().any(|&j| {
+                j != a
+                    && j != b
+                    && j != c
+                    && cross(p[a], p[b], p[j]) >= -eps
+                    && cross(p[b], p[c], p[j]) >= -eps
+                    && cross(p[c], p[a], p[j]) >= -eps
+            });
+            if blocked {
+                continue;
+            }
+            let q = min_angle(p[a], p[b], p[c]);
+            if best.is_none_or(|(_, bq)| q > bq) {
+                best = Some((k, q));
+            }
+            found += 1;
+            if found >= 6 {
+                break;
+            }
+        }
+        let (k, _) = best?;
+        out.push([ring[(k + m - 1) % m], ring[k], ring[(k + 1) % m]]);
+        ring.remove(k);
+        start = k % ring.len();
+    }
+    if cross(p[ring[0]], p[ring[1]], p[ring[2]]) <= eps {
+        return None;
+    }
+    out.push([ring[0], ring[1], ring[2]]);
+    Some(out)
+}
+
 /// The distance from `p` to the triangle `t` (closest point by Voronoi regions, Ericson's
 /// Real-Time Collision Detection 5.1.5).
 fn point_triangle_distance(p: DVec3, t: &[DVec3; 3]) -> f64 {

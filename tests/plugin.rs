@@ -68,7 +68,9 @@ fn index_count(app: &App, h: &Handle<Mesh>) -> usize {
     }
 }
 
-/// A Bevy mesh's triangles as a `TriMesh` (to validate closedness).
+/// A Bevy mesh's triangles as a `TriMesh` (to validate closedness), its coincident vertices
+/// welded: the cut faces have their own copies of their rim vertices (a sharp rim), at the
+/// same positions as the skin's.
 fn closed_mesh(app: &App, h: &Handle<Mesh>) -> TriMesh {
     let m = app.world().resource::<Assets<Mesh>>().get(h).unwrap();
     let Some(VertexAttributeValues::Float32x3(p)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
@@ -79,6 +81,8 @@ fn closed_mesh(app: &App, h: &Handle<Mesh>) -> TriMesh {
         used.iter().map(|&v| p[v as usize].map(|c| c as f64)).collect(),
         i.chunks_exact(3).map(|t| [remap[&t[0]], remap[&t[1]], remap[&t[2]]]).collect(),
     )
+    .welded()
+    .0
 }
 
 fn mesh_mean_y(app: &App, h: &Handle<Mesh>) -> f32 {
@@ -192,6 +196,38 @@ fn blade_cuts_off_a_fragment_entity_that_falls() {
     for h in [&mesh, &fmesh] {
         closed_mesh(&app, h).validate().expect("a closed, oriented piece");
     }
+    // the cut face: vertices of its own, in the interior colour, shaded flat with the face's
+    // normal, apart from the skin's at the rim (a sharp edge, not the skin's normals smeared
+    // over it): at least 90% of them within 25 degrees of the face's mean normal, and at least
+    // 90% of the rim's copies more than 25 degrees from the skin vertex at the same place
+    let m = app.world().resource::<Assets<Mesh>>().get(&mesh).unwrap();
+    let Some(VertexAttributeValues::Float32x4(colors)) = m.attribute(Mesh::ATTRIBUTE_COLOR) else {
+        panic!("the generated mesh has colours")
+    };
+    let Some(VertexAttributeValues::Float32x3(normals)) = m.attribute(Mesh::ATTRIBUTE_NORMAL) else { panic!() };
+    let Some(VertexAttributeValues::Float32x3(pos)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
+    let Some(Indices::U32(idx)) = m.indices() else { panic!() };
+    let used: std::collections::BTreeSet<u32> = idx.iter().copied().collect();
+    let is_cap = |v: u32| colors[v as usize] == bevy_efg::plugin::DEFAULT_INTERIOR_COLOR;
+    let cap: Vec<u32> = used.iter().copied().filter(|&v| is_cap(v)).collect();
+    assert!(!cap.is_empty(), "the cut face has vertices in the interior colour");
+    let n = |v: u32| Vec3::from(normals[v as usize]);
+    let mean = cap.iter().map(|&v| n(v)).sum::<Vec3>().normalize();
+    let flat = cap.iter().filter(|&&v| n(v).dot(mean) > 25f32.to_radians().cos()).count();
+    let skin_at: std::collections::HashMap<[u32; 3], u32> =
+        used.iter().copied().filter(|&v| !is_cap(v)).map(|v| (pos[v as usize].map(f32::to_bits), v)).collect();
+    let rim: Vec<(u32, u32)> =
+        cap.iter().filter_map(|&v| skin_at.get(&pos[v as usize].map(f32::to_bits)).map(|&s| (v, s))).collect();
+    let sharp = rim.iter().filter(|(c, s)| n(*c).dot(n(*s)) < 25f32.to_radians().cos()).count();
+    println!(
+        "cut face: {} vertices of the body's {} ({flat} within 25 degrees of its mean normal {mean:?}); rim: {sharp} of {} \
+         copies sharp against the skin",
+        cap.len(),
+        used.len(),
+        rim.len()
+    );
+    assert!(flat * 10 >= cap.len() * 9, "the face is not shaded flat: {flat} of {}", cap.len());
+    assert!(!rim.is_empty() && sharp * 10 >= rim.len() * 9, "the rim is smeared: {sharp} of {}", rim.len());
     let y0 = mesh_mean_y(&app, &fmesh);
     for _ in 0..30 {
         app.update();

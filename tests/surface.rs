@@ -335,3 +335,82 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
     );
     assert!(s.storage_grows() >= 1, "the session should outgrow the reserve ({} vertices)", s.mesh().positions.len());
 }
+
+/// A prism of C-shaped cross-section (0.1 m square with a notch 7 x 4 cm open to +x), 0.1 m
+/// tall in z, its walls subdivided every 2.5 cm.
+fn c_prism() -> TriMesh {
+    let c = [[0.0, 0.0], [0.1, 0.0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.07], [0.1, 0.07], [0.1, 0.1], [0.0, 0.1]];
+    // the C triangulated by hand (counter-clockwise seen from +z)
+    let face = [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 7], [4, 5, 6], [4, 6, 7]];
+    let layers = 4;
+    let mut positions = Vec::new();
+    for l in 0..=layers {
+        let z = 0.1 * l as f64 / layers as f64;
+        positions.extend(c.iter().map(|p| [p[0], p[1], z]));
+    }
+    let id = |l: usize, k: usize| (l * 8 + k % 8) as u32;
+    let mut triangles = Vec::new();
+    for t in face {
+        triangles.push([id(0, t[0]), id(0, t[2]), id(0, t[1])]); // bottom, facing -z
+        triangles.push([id(layers, t[0]), id(layers, t[1]), id(layers, t[2])]); // top, +z
+    }
+    for l in 0..layers {
+        for k in 0..8 {
+            let (a, b, c2, d) = (id(l, k), id(l, k + 1), id(l + 1, k + 1), id(l + 1, k));
+            triangles.push([a, b, c2]);
+            triangles.push([a, c2, d]);
+        }
+    }
+    TriMesh::new(positions, triangles)
+}
+
+/// Invariant: the cap of a non-convex cross-section does not fold. The C-shaped prism cut
+/// across at z = 0.0512 (off its wall vertices' layers): every cap triangle of the lower piece faces +z and every one of the upper
+/// piece -z (the cut sheet's normal, outward), and the caps tile the C's area exactly on each
+/// side (0.0072 m^2, to 1e-9). A fan round the loop's centre, the caps before, folds here: the
+/// C's centroid (4.4, 5.0) cm lies in the notch, outside the section. The smallest angle of the
+/// cap triangles is printed.
+#[test]
+fn a_c_shaped_cross_section_caps_without_folding() {
+    let mesh = c_prism();
+    mesh.validate().expect("the test prism is closed");
+    let shape = Shape::Mesh(mesh.clone());
+    let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let blade = Blade::straight(DVec3::new(-0.05, 0.0, 0.0512), DVec3::new(0.15, 0.0, 0.0512)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.0, 0.15, 0.0)),
+            &Pose::from_translation(DVec3::new(0.0, -0.05, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    s.update_after_cut(&m, &r).unwrap();
+    s.mesh().validate().expect("closed after the cut");
+    let caps = s.cap_triangles();
+    assert!(!caps.is_empty(), "the cut made caps");
+    let x = &s.mesh().positions;
+    let (mut area_lo, mut area_hi, mut min_angle) = (0.0, 0.0, f64::MAX);
+    for t in &s.mesh().triangles[caps.clone()] {
+        let [a, b, c] = t.map(|v| DVec3::from(x[v as usize]));
+        let n = (b - a).cross(c - a);
+        let below = s.vertex_origin(t[0] as usize);
+        let lower = s.mesh().positions[below as usize][2] < 0.0512;
+        let facing = if lower { n.z } else { -n.z };
+        assert!(facing > 0.0, "cap triangle {t:?} ({} piece) faces {n:?}", if lower { "lower" } else { "upper" });
+        if lower {
+            area_lo += 0.5 * n.length();
+        } else {
+            area_hi += 0.5 * n.length();
+        }
+        let ang = |o: DVec3, p: DVec3, q: DVec3| (p - o).angle_between(q - o);
+        min_angle = min_angle.min(ang(a, b, c)).min(ang(b, c, a)).min(ang(c, a, b));
+    }
+    println!(
+        "C section: {} cap triangles, areas {area_lo:.6} / {area_hi:.6} m^2 (exact 0.0072), smallest angle {:.1} degrees",
+        caps.len(),
+        min_angle.to_degrees()
+    );
+    assert!((area_lo - 0.0072).abs() < 1e-9 && (area_hi - 0.0072).abs() < 1e-9, "{area_lo} {area_hi}");
+}

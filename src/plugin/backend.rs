@@ -66,6 +66,8 @@ pub(crate) trait Simulation: Send {
     fn rest_mesh(&self) -> &crate::model::TriMesh;
     /// The uncut surface's vertex whose attributes vertex `v` copies.
     fn vertex_origin(&self, v: usize) -> u32;
+    /// The triangles of [`Simulation::rest_mesh`] that cap cut faces.
+    fn cap_triangles(&self) -> std::ops::Range<usize>;
     /// Node positions (current) and velocities, f64.
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)>;
     /// Adds `du` to the displacements and `dv` to the velocities (contact projection).
@@ -179,6 +181,9 @@ impl<T: Real> Simulation for CpuSim<T> {
     }
     fn vertex_origin(&self, v: usize) -> u32 {
         self.surface.vertex_origin(v)
+    }
+    fn cap_triangles(&self) -> std::ops::Range<usize> {
+        self.surface.cap_triangles()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let x = self.body.positions().into_iter().map(cast3::<T, f64>).collect();
@@ -378,6 +383,9 @@ impl Simulation for GpuSim {
     }
     fn vertex_origin(&self, v: usize) -> u32 {
         self.surface.vertex_origin(v)
+    }
+    fn cap_triangles(&self) -> std::ops::Range<usize> {
+        self.surface.cap_triangles()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let (u, v) = self.solver.read_state(&self.ctx)?;

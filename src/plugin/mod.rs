@@ -452,6 +452,10 @@ pub struct SoftBody {
     /// What to do with a mesh that is not closed (default: repair small holes, seams and
     /// flipped triangles, with a warning in the log; refuse a mostly open one).
     pub open_mesh: OpenMeshPolicy,
+    /// The colour of the cut faces (linear RGBA, multiplying the material's base colour as
+    /// vertex colours do): the tissue's inside. The faces are shaded apart from the skin, with
+    /// the cut sheet's own normals.
+    pub interior_color: [f32; 4],
 }
 
 impl SoftBody {
@@ -466,7 +470,15 @@ impl SoftBody {
             friction: 0.5,
             surface_segments: 64,
             open_mesh: OpenMeshPolicy::default(),
+            interior_color: DEFAULT_INTERIOR_COLOR,
         }
+    }
+
+    /// The colour of the cut faces, the tissue's inside (see [`SoftBody::interior_color`]).
+    #[must_use]
+    pub fn with_interior_color(mut self, color: Color) -> Self {
+        self.interior_color = color.to_linear().to_f32_array();
+        self
     }
 
     /// What to do with a mesh that is not closed ([`OpenMeshPolicy::Refuse`] to insist on a
@@ -559,6 +571,10 @@ impl SoftBody {
         self
     }
 }
+
+/// The cut faces' default colour (linear RGBA): a deeper red than most tissue's skin, so that a
+/// cut shows.
+pub const DEFAULT_INTERIOR_COLOR: [f32; 4] = [0.55, 0.12, 0.12, 1.0];
 
 /// Per-body measurements of the last step.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Reflect)]
@@ -653,6 +669,11 @@ pub struct EfgBodyState {
     wake: bool,
     friction: f32,
     cell_size: f64,
+    /// The cut faces' colour.
+    interior_color: [f32; 4],
+    /// Bevy vertices from this index on are the cut faces' own copies of their surface
+    /// vertices (shaded with the caps' normals); `usize::MAX` while there are none.
+    cap_from: usize,
     /// Per node: how far outside the rest surface it lies (contact), computed on first contact.
     node_offset: Vec<f32>,
     /// Young's modulus relative to the material the body was spawned with.

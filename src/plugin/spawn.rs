@@ -107,6 +107,8 @@ pub(crate) fn spawn_bodies(
                         wake: false,
                         friction: body.friction,
                         cell_size: built.cell_size,
+                        interior_color: body.interior_color,
+                        cap_from: usize::MAX,
                         node_offset: Vec::new(),
                         stiffness_scale: 1.0,
                         stats,

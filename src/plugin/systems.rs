@@ -6,7 +6,6 @@ use bevy::math::DVec3;
 use bevy::mesh::Indices;
 use bevy::prelude::*;
 
-use super::backend::Simulation;
 use super::*;
 use crate::cut::Pose;
 
@@ -279,15 +278,26 @@ pub(crate) fn writeback(
             repartition(&mut commands, e, b, &mut meshes, &mut separated);
         }
         b.moved = false;
-        let normals = match b.sim.get().vertex_normals(&b.positions) {
-            Ok(n) => n,
-            Err(err) => {
-                error!("EFG body {e}: {err}");
-                continue;
-            }
-        };
         let pos: Vec<[f32; 3]> = b.vertex_map.iter().map(|&v| b.positions[v as usize]).collect();
-        let nor: Vec<[f32; 3]> = b.vertex_map.iter().map(|&v| normals[v as usize]).collect();
+        let nor: Vec<[f32; 3]> = if b.cap_from < b.vertex_map.len() {
+            // a sharp rim: the skin's normals from the skin alone, the caps' from the caps
+            let sim = b.sim.get();
+            let (skin, cap) = split_normals(&b.positions, &sim.rest_mesh().triangles, sim.cap_triangles());
+            b.vertex_map
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| if i < b.cap_from { skin[v as usize] } else { cap[v as usize] })
+                .collect()
+        } else {
+            let normals = match b.sim.get().vertex_normals(&b.positions) {
+                Ok(n) => n,
+                Err(err) => {
+                    error!("EFG body {e}: {err}");
+                    continue;
+                }
+            };
+            b.vertex_map.iter().map(|&v| normals[v as usize]).collect()
+        };
         let handles = std::iter::once(b.mesh.clone()).chain(b.pieces.iter().skip(1).map(|p| p.mesh.clone()));
         for h in handles {
             if let Some(mut m) = meshes.get_mut(&h) {
@@ -422,25 +432,82 @@ fn repartition(
     b.pieces = new_pieces;
 }
 
+/// Per surface vertex, area-weighted normals of the skin triangles and of the cap triangles
+/// (`caps`) apart: the rim of a cut face is sharp.
+fn split_normals(x: &[[f32; 3]], tris: &[[u32; 3]], caps: std::ops::Range<usize>) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let mut skin = vec![Vec3::ZERO; x.len()];
+    let mut cap = vec![Vec3::ZERO; x.len()];
+    for (t, tri) in tris.iter().enumerate() {
+        let [a, b, c] = tri.map(|v| Vec3::from(x.get(v as usize).copied().unwrap_or_default()));
+        let n = (b - a).cross(c - a);
+        let acc = if caps.contains(&t) { &mut cap } else { &mut skin };
+        for &v in tri {
+            if let Some(s) = acc.get_mut(v as usize) {
+                *s += n;
+            }
+        }
+    }
+    let unit = |v: Vec<Vec3>| v.into_iter().map(|n| n.normalize_or(Vec3::Y).to_array()).collect();
+    (unit(skin), unit(cap))
+}
+
 /// Once a cut has split the surface, the body's mesh is generated from the surface itself (its
 /// vertices, the cut's new ones included, and its triangles); UVs follow each vertex's origin.
+/// The cut faces get their own copies of their vertices (after the surface's: `cap_from`), so
+/// they are shaded with their own normals and take the interior colour.
 fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     let sim = b.sim.get();
     let nv = sim.vertex_count();
+    let caps = sim.cap_triangles();
+    let mut copy_of: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
+    let mut cap_src: Vec<u32> = Vec::new();
+    let mut all: Vec<u32> = Vec::with_capacity(sim.rest_mesh().triangles.len() * 3);
+    for (t, tri) in sim.rest_mesh().triangles.iter().enumerate() {
+        if caps.contains(&t) {
+            for &v in tri {
+                let i = *copy_of.entry(v).or_insert_with(|| {
+                    cap_src.push(v);
+                    (nv + cap_src.len() - 1) as u32
+                });
+                all.push(i);
+            }
+        } else {
+            all.extend_from_slice(tri);
+        }
+    }
+    let vertex_map: Vec<u32> = (0..nv as u32).chain(cap_src.iter().copied()).collect();
     let mut m = Mesh::new(bevy::mesh::PrimitiveTopology::TriangleList, bevy::asset::RenderAssetUsages::default());
-    m.insert_attribute(Mesh::ATTRIBUTE_POSITION, b.positions.clone());
-    m.insert_attribute(Mesh::ATTRIBUTE_NORMAL, vec![[0.0f32, 1.0, 0.0]; nv]);
+    let pos: Vec<[f32; 3]> =
+        vertex_map.iter().map(|&v| b.positions.get(v as usize).copied().unwrap_or_default()).collect();
+    m.insert_attribute(Mesh::ATTRIBUTE_POSITION, pos);
+    m.insert_attribute(Mesh::ATTRIBUTE_NORMAL, vec![[0.0f32, 1.0, 0.0]; vertex_map.len()]);
     // each vertex copies the attributes of the uncut vertex it came from
-    fn by_origin<const N: usize>(sim: &dyn Simulation, base: &[[f32; N]], fill: [f32; N]) -> Vec<[f32; N]> {
-        (0..sim.vertex_count()).map(|v| base.get(sim.vertex_origin(v) as usize).copied().unwrap_or(fill)).collect()
-    }
+    let by_origin = |base: &[[f32; 2]]| -> Vec<[f32; 2]> {
+        vertex_map
+            .iter()
+            .map(|&v| base.get(sim.vertex_origin(v as usize) as usize).copied().unwrap_or([0.0; 2]))
+            .collect()
+    };
     if let Some(uv) = &b.uv {
-        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, by_origin(&**sim, uv, [0.0; 2]));
+        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, by_origin(uv));
     }
-    if let Some(c) = &b.colors {
-        m.insert_attribute(Mesh::ATTRIBUTE_COLOR, by_origin(&**sim, c, [1.0; 4]));
-    }
-    let all: Vec<u32> = sim.rest_mesh().triangles.iter().flatten().copied().collect();
+    // the skin keeps its colours (white where the source had none: the material shows), the cut
+    // faces take the interior's
+    let colors: Vec<[f32; 4]> = vertex_map
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if i >= nv {
+                b.interior_color
+            } else {
+                b.colors
+                    .as_ref()
+                    .and_then(|c| c.get(sim.vertex_origin(v as usize) as usize).copied())
+                    .unwrap_or([1.0; 4])
+            }
+        })
+        .collect();
+    m.insert_attribute(Mesh::ATTRIBUTE_COLOR, colors);
     m.insert_indices(Indices::U32(all.clone()));
     for h in std::iter::once(b.mesh.clone()).chain(b.pieces.iter().skip(1).map(|p| p.mesh.clone())) {
         if let Some(mut slot) = meshes.get_mut(&h) {
@@ -448,7 +515,8 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
         }
     }
     b.all_indices = all;
-    b.vertex_map = (0..nv as u32).collect();
+    b.cap_from = if cap_src.is_empty() { usize::MAX } else { nv };
+    b.vertex_map = vertex_map;
     b.generated = true;
 }
 
