@@ -267,7 +267,7 @@ mod other_precisions_and_quadratures {
 /// stays SPD on every cut body), the CG energy `1/2 x^T A x - b^T x` never rises from one
 /// iterate to the next (monotone in the energy norm: what CG guarantees with an SPD
 /// preconditioner, checked directly), every step converges to the default 1e-3 within a cap of
-/// 2,000, and the state stays finite; 200 cases. The most iterations any step needed is printed: some
+/// 2,000, and the state stays finite; 1,000 cases. The most iterations any step needed is printed: some
 /// cut bodies need far more than the uncut ones (a weakness of the coarse levels on fragments,
 /// open in the multigrid issue), which is why the cap is not the uncut body's count.
 fn run_multigrid(shape: &Shape, h: f64, strokes: &[Stroke]) -> Result<usize, TestCaseError> {
@@ -310,7 +310,7 @@ static MG_CUTS: AtomicUsize = AtomicUsize::new(0);
 static MG_WORST: AtomicUsize = AtomicUsize::new(0);
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 200, failure_persistence: None, rng_seed: seed(), ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 1000, failure_persistence: None, rng_seed: seed(), ..ProptestConfig::default() })]
 
     #[test]
     fn random_cuts_with_multigrid_never_break_cg((shape, h) in shape_strategy(), strokes in prop::collection::vec(stroke_strategy(), 1..4)) {

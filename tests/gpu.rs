@@ -457,3 +457,37 @@ fn a_rebuilt_solver_uploads_the_whole_model() {
     assert!(sag(&first) > 0.0 && sag(&first) < 5e-3, "the block sags {} m", sag(&first));
     assert_eq!(first, second);
 }
+
+/// Invariant: the GPU's learned iteration budget. Its loop has no readback, so it dispatches a
+/// budget of iterations rather than the whole cap: a soft cantilever solved to 1e-5 (a few
+/// hundred Jacobi iterations) starts at 32, a step that runs out of budget reports itself
+/// unconverged and doubles it, and within 12 steps every step converges; the budget never
+/// exceeds the cap, and once learned stays within 1.25x + 4 of what the steps use.
+#[test]
+fn the_gpu_learns_its_iteration_budget() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Cuboid { min: [0.0, -0.02, -0.02], max: [0.2, 0.02, 0.02] };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let settings = SolverSettings::default().max_iterations(400).relative_tolerance(1e-5);
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, settings).unwrap();
+    assert_eq!(gpu.iteration_budget(), 32);
+    let mut u = Vec::new();
+    let mut log = Vec::new();
+    for _ in 0..16 {
+        let budget = gpu.iteration_budget();
+        let s = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+        let converged = s.relative_residual <= 1e-5;
+        log.push((budget, s.iterations, converged));
+        assert!(gpu.iteration_budget() <= 400);
+        if !converged {
+            assert_eq!(s.iterations, budget, "an unconverged step used its whole budget");
+            assert_eq!(gpu.iteration_budget(), (2 * budget).min(400), "and the next doubles it");
+        } else {
+            assert!(gpu.iteration_budget() <= s.iterations + s.iterations / 4 + 4);
+        }
+    }
+    println!("(budget, iterations, converged) per step: {log:?}");
+    assert!(!log[0].2, "the first step needs more than 32 iterations");
+    assert!(log[12..].iter().all(|l| l.2), "the last steps converge");
+}
