@@ -489,6 +489,15 @@ impl<T: Real> SurfaceMapping<T> {
         }
         let mut centres: Vec<(usize, Vec<u32>)> = Vec::new();
         let cap_start = triangles.len();
+        // a cap's diagonal must not be an edge the mesh already has (a loop that passes twice
+        // by the same skin edge's ends): it would be used four times
+        let mut edge_set: std::collections::HashSet<(u32, u32)> = std::collections::HashSet::new();
+        for t in &triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                edge_set.insert((a.min(b), a.max(b)));
+            }
+        }
         for lp in loops {
             // the cap runs against its loop (each boundary edge once the other way round):
             // triangulated by ear clipping in the loop's plane, so that a non-convex cross-section
@@ -496,8 +505,18 @@ impl<T: Real> SurfaceMapping<T> {
             // centre, as before
             let ring: Vec<u32> = lp.iter().rev().map(|e| e.1).collect();
             let points: Vec<DVec3> = ring.iter().map(|&v| all(v, &extra)).collect();
-            if let Some(tris) = ear_clip(&points) {
-                triangles.extend(tris.iter().map(|t| t.map(|k| ring[k])));
+            let mut unique = ring.clone();
+            unique.sort_unstable();
+            unique.dedup();
+            let forbidden = |a: usize, b: usize| edge_set.contains(&(ring[a].min(ring[b]), ring[a].max(ring[b])));
+            if let Some(tris) = ear_clip(&points, forbidden).filter(|_| unique.len() == ring.len()) {
+                for t in &tris {
+                    let t = t.map(|k| ring[k]);
+                    for k in 0..3 {
+                        edge_set.insert((t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])));
+                    }
+                    triangles.push(t);
+                }
                 continue;
             }
             let centre = lp.iter().map(|e| all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
@@ -699,8 +718,9 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
 /// Triangulates the polygon `poly` (3D points in order, roughly planar) by ear clipping in the
 /// plane of its Newell normal: triangles of indices into `poly`, oriented as `poly` runs. Among
 /// up to six valid ears after the last one clipped, the best shaped (largest smallest angle) is
-/// taken. `None` when the projection is not a simple polygon (no ear left) or is degenerate.
-fn ear_clip(poly: &[DVec3]) -> Option<Vec<[usize; 3]>> {
+/// taken; an ear whose new diagonal `forbidden` names is not. `None` when the projection is not
+/// a simple polygon (no ear left) or is degenerate.
+fn ear_clip(poly: &[DVec3], forbidden: impl Fn(usize, usize) -> bool) -> Option<Vec<[usize; 3]>> {
     use glam::DVec2;
     let n = poly.len();
     if n < 3 {
@@ -737,8 +757,8 @@ fn ear_clip(poly: &[DVec3]) -> Option<Vec<[usize; 3]>> {
         for step in 0..m {
             let k = (start + step) % m;
             let (a, b, c) = (ring[(k + m - 1) % m], ring[k], ring[(k + 1) % m]);
-            if cross(p[a], p[b], p[c]) <= eps {
-                continue; // reflex or flat
+            if cross(p[a], p[b], p[c]) <= eps || forbidden(a, c) {
+                continue; // reflex or flat, or its diagonal is already an edge
             }
             let blocked = ring.iter().any(|&j| {
                 j != a

@@ -135,6 +135,146 @@ pub(crate) struct Multigrid<T: Real> {
     pub(crate) rows_updated: usize,
     /// The fine level's last power-iteration vector (a warm start after a cut).
     fine_eig: Vec<Vec3<T>>,
+    /// The free pieces' rigid-body modes, deflated in the V-cycle's result.
+    rigid: Rigid,
+}
+
+/// The rigid-body modes of the body's free pieces (those with no fixed node), added to the
+/// V-cycle as a second, additive coarse space: `B' r = B r + Z (Z^T A Z)^-1 Z^T r`, six modes a
+/// piece (three translations, three rotations about its centroid). A piece a cut sets free is
+/// small and its near-rigid motion barely resolved by the coarse levels, whose nodes it may not
+/// see at all; this term corrects exactly those modes. `Z^T A Z` is `cm Z^T M Z` (the stiffness
+/// vanishes on rigid motions), a 6x6 per piece from the masses alone; each term is SPD, so the
+/// sum stays a valid preconditioner.
+#[derive(Default)]
+struct Rigid {
+    /// Per node: its free piece, or `u32::MAX`.
+    piece: Vec<u32>,
+    /// Per free piece: its centroid (rest) and the factor of its 6x6 `Z^T A Z`.
+    centre: Vec<[f64; 3]>,
+    factor: Vec<Option<nalgebra::Cholesky<f64, nalgebra::U6>>>,
+}
+
+/// Mode `k` (0-2 translations, 3-5 rotations about `c`) at rest position `x`.
+fn rigid_mode(k: usize, x: [f64; 3], c: [f64; 3]) -> [f64; 3] {
+    let d = [x[0] - c[0], x[1] - c[1], x[2] - c[2]];
+    match k {
+        0 => [1.0, 0.0, 0.0],
+        1 => [0.0, 1.0, 0.0],
+        2 => [0.0, 0.0, 1.0],
+        3 => [0.0, -d[2], d[1]],
+        4 => [d[2], 0.0, -d[0]],
+        _ => [-d[1], d[0], 0.0],
+    }
+}
+
+impl Rigid {
+    /// The free pieces of the operator's model and the factors of their `Z^T A Z`.
+    fn setup<T: Real>(&mut self, op: &Operator<'_, T>) {
+        let model = op.model;
+        let n = model.node_count();
+        let mut label_piece: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
+        let mut held: Vec<bool> = Vec::new();
+        let mut sums: Vec<([f64; 3], f64)> = Vec::new();
+        let mut piece = vec![u32::MAX; n];
+        for (i, slot) in piece.iter_mut().enumerate() {
+            let Some(l) = model.fragment_label(i) else { continue };
+            let next = label_piece.len() as u32;
+            let p = *label_piece.entry(l).or_insert(next);
+            if p as usize == held.len() {
+                held.push(false);
+                sums.push(([0.0; 3], 0.0));
+            }
+            held[p as usize] |= model.fixed[i];
+            let m = model.mass[i].to_f64();
+            let x = cast3::<T, f64>(model.node_rest[i]);
+            for a in 0..3 {
+                sums[p as usize].0[a] += m * x[a];
+            }
+            sums[p as usize].1 += m;
+            *slot = p;
+        }
+        // only free pieces: renumber them densely
+        let mut free_index = vec![u32::MAX; held.len()];
+        self.centre.clear();
+        for (p, h) in held.iter().enumerate() {
+            if !h && sums[p].1 > 0.0 {
+                free_index[p] = self.centre.len() as u32;
+                self.centre.push(std::array::from_fn(|a| sums[p].0[a] / sums[p].1));
+            }
+        }
+        for p in piece.iter_mut() {
+            if *p != u32::MAX {
+                *p = free_index[*p as usize];
+            }
+        }
+        self.piece = piece;
+        let pieces = self.centre.len();
+        self.factor = vec![None; pieces];
+        if pieces == 0 {
+            return;
+        }
+        // Z^T A Z = cm Z^T M Z: the stiffness (and the hourglass penalty, zero on linear fields)
+        // vanishes on rigid motions, so no product is needed; under corotation this is the
+        // unrotated body's, an SPD approximation (all the preconditioner needs)
+        let cm = op.cm.to_f64();
+        let mut g = vec![[[0.0f64; 6]; 6]; pieces];
+        for i in 0..n {
+            let p = self.piece[i];
+            if p == u32::MAX {
+                continue;
+            }
+            let x = cast3::<T, f64>(model.node_rest[i]);
+            let m = cm * model.mass[i].to_f64();
+            let modes: [[f64; 3]; 6] = std::array::from_fn(|k| rigid_mode(k, x, self.centre[p as usize]));
+            for j in 0..6 {
+                for k in 0..6 {
+                    g[p as usize][j][k] += m * (0..3).map(|a| modes[j][a] * modes[k][a]).sum::<f64>();
+                }
+            }
+        }
+        for (p, gp) in g.iter().enumerate() {
+            let m = nalgebra::Matrix6::<f64>::from_fn(|r, c| 0.5 * (gp[r][c] + gp[c][r]));
+            self.factor[p] = nalgebra::Cholesky::new(m);
+        }
+    }
+
+    /// `z += Z (Z^T A Z)^-1 Z^T r` over the free pieces.
+    fn apply<T: Real>(&self, model: &EfgModel<T>, r: &[Vec3<T>], z: &mut [Vec3<T>]) {
+        let pieces = self.centre.len();
+        if pieces == 0 || self.piece.len() != r.len() {
+            return;
+        }
+        let mut y = vec![nalgebra::Vector6::<f64>::zeros(); pieces];
+        for (i, &p) in self.piece.iter().enumerate() {
+            if p == u32::MAX || model.fixed[i] {
+                continue;
+            }
+            let x = cast3::<T, f64>(model.node_rest[i]);
+            for k in 0..6 {
+                let m = rigid_mode(k, x, self.centre[p as usize]);
+                y[p as usize][k] += (0..3).map(|a| m[a] * r[i][a].to_f64()).sum::<f64>();
+            }
+        }
+        for (p, yp) in y.iter_mut().enumerate() {
+            match &self.factor[p] {
+                Some(f) => *yp = f.solve(yp),
+                None => *yp = nalgebra::Vector6::zeros(),
+            }
+        }
+        for (i, &p) in self.piece.iter().enumerate() {
+            if p == u32::MAX || model.fixed[i] {
+                continue;
+            }
+            let x = cast3::<T, f64>(model.node_rest[i]);
+            for k in 0..6 {
+                let m = rigid_mode(k, x, self.centre[p as usize]);
+                for a in 0..3 {
+                    z[i][a] += T::from_f64(m[a] * y[p as usize][k]);
+                }
+            }
+        }
+    }
 }
 
 fn zero<T: Real>(v: &mut [Vec3<T>]) {
@@ -384,6 +524,7 @@ impl<T: Real> Multigrid<T> {
             repacks: 0,
             rows_updated: 0,
             fine_eig: Vec::new(),
+            rigid: Rigid::default(),
         };
         mg.rebuild_transfers(fine)?;
         mg.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -600,6 +741,7 @@ impl<T: Real> Multigrid<T> {
                 );
             }
         }
+        self.rigid.setup(fine_op);
         if self.factored_for != Some(key) || self.refactor {
             self.factor(cm, ck)?;
             self.factored_for = Some(key);
@@ -696,6 +838,8 @@ impl<T: Real> Multigrid<T> {
         prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, z);
         // post-smooth
         jacobi(fine_op, fine_dinv, self.fine_omega, r, z, &mut self.ax, slots, sweeps, false);
+        // the free pieces' rigid modes
+        self.rigid.apply(fine_op.model, r, z);
         Ok(())
     }
 
