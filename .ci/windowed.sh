@@ -49,7 +49,9 @@ key() { xdotool keydown "$1"; sleep "$2"; xdotool keyup "$1"; }
 # The tools go where the cursor points at the organ's mid-height (5 cm); with the default camera
 # and a 1280x720 window, world x = 7 cm (the organ's end) is at (692, 385) and the tumour's
 # centre x = 10.5 cm at (730, 396). Slow frames (lavapipe, ~2 fps here) advance time by at most
-# 0.25 s each, so the keys are held long enough for the lowest position at any frame rate.
+# 0.25 s each, so the keys are held long enough for the lowest position at any frame rate (the
+# converged solve makes frames slower: the forceps' keys are held 10 s and 4 s). After the cut
+# the piece with the tumour slumps away from the blade: the forceps go to (790, 415), over it.
 # The scalpel over the organ's end, left button held, lowered through the organ to the table.
 xdotool mousemove --window "$w" 692 385
 xdotool key 1
@@ -60,13 +62,13 @@ xdotool mouseup 1
 sleep 1
 key w 3 # out of the way
 # The forceps over the tumour, lowered onto the table, closed, lifted.
-xdotool mousemove --window "$w" 730 396
+xdotool mousemove --window "$w" 790 415
 xdotool key 2
 sleep 1
-key s 5
+key s 10
 xdotool mousedown 1
 sleep 1
-key w 2
+key w 4
 sleep 2
 xdotool mouseup 1
 xdotool key Escape

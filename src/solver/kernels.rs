@@ -94,32 +94,35 @@ pub(crate) fn point_forces<T: Real>(
 ) {
     let cap = model.point_nodes.capacity();
     slots.par_chunks_mut(cap).with_min_len(POINT_GRAIN).enumerate().for_each(|(p, out)| {
-        let n = model.point_nodes.len(p);
-        let r = rot.map(|r| &r[p]);
-        if n <= 8 {
-            point_kernel::<T, 8>(model, p, r, u, rest, out);
-        } else if n <= 16 {
-            point_kernel::<T, 16>(model, p, r, u, rest, out);
-        } else if n <= 32 {
-            point_kernel::<T, 32>(model, p, r, u, rest, out);
-        } else {
-            point_kernel::<T, 64>(model, p, r, u, rest, out);
-        }
+        point_dispatch(model, p, rot.map(|r| &r[p]), u, rest, out);
     });
 }
 
 /// Point `p`'s forces alone (pass 1 for one point, linear, no rest term) into `out` (its row's
 /// slots): what assembling a small level's matrix point by point probes.
 pub(crate) fn point_forces_one<T: Real>(model: &EfgModel<T>, p: usize, u: &[Vec3<T>], out: &mut [Vec3<T>]) {
+    point_dispatch(model, p, None, u, false, out);
+}
+
+/// [`point_kernel`] with the smallest row bound that fits point `p`'s row.
+#[inline(always)]
+fn point_dispatch<T: Real>(
+    model: &EfgModel<T>,
+    p: usize,
+    rot: Option<&Mat3<T>>,
+    u: &[Vec3<T>],
+    rest: bool,
+    out: &mut [Vec3<T>],
+) {
     let n = model.point_nodes.len(p);
     if n <= 8 {
-        point_kernel::<T, 8>(model, p, None, u, false, out);
+        point_kernel::<T, 8>(model, p, rot, u, rest, out);
     } else if n <= 16 {
-        point_kernel::<T, 16>(model, p, None, u, false, out);
+        point_kernel::<T, 16>(model, p, rot, u, rest, out);
     } else if n <= 32 {
-        point_kernel::<T, 32>(model, p, None, u, false, out);
+        point_kernel::<T, 32>(model, p, rot, u, rest, out);
     } else {
-        point_kernel::<T, 64>(model, p, None, u, false, out);
+        point_kernel::<T, 64>(model, p, rot, u, rest, out);
     }
 }
 

@@ -245,32 +245,32 @@ impl Rigid {
         if pieces == 0 || self.piece.len() != r.len() {
             return;
         }
-        let mut y = vec![nalgebra::Vector6::<f64>::zeros(); pieces];
-        for (i, &p) in self.piece.iter().enumerate() {
+        // each free node's piece and its six modes there
+        let modes = |i: usize| -> Option<(usize, [[f64; 3]; 6])> {
+            let p = self.piece[i];
             if p == u32::MAX || model.fixed[i] {
-                continue;
+                return None;
             }
             let x = cast3::<T, f64>(model.node_rest[i]);
-            for k in 0..6 {
-                let m = rigid_mode(k, x, self.centre[p as usize]);
-                y[p as usize][k] += (0..3).map(|a| m[a] * r[i][a].to_f64()).sum::<f64>();
+            Some((p as usize, std::array::from_fn(|k| rigid_mode(k, x, self.centre[p as usize]))))
+        };
+        let mut y = vec![nalgebra::Vector6::<f64>::zeros(); pieces];
+        for i in 0..r.len() {
+            if let Some((p, m)) = modes(i) {
+                for k in 0..6 {
+                    y[p][k] += (0..3).map(|a| m[k][a] * r[i][a].to_f64()).sum::<f64>();
+                }
             }
         }
         for (p, yp) in y.iter_mut().enumerate() {
-            match &self.factor[p] {
-                Some(f) => *yp = f.solve(yp),
-                None => *yp = nalgebra::Vector6::zeros(),
-            }
+            *yp = self.factor[p].as_ref().map_or_else(nalgebra::Vector6::zeros, |f| f.solve(yp));
         }
-        for (i, &p) in self.piece.iter().enumerate() {
-            if p == u32::MAX || model.fixed[i] {
-                continue;
-            }
-            let x = cast3::<T, f64>(model.node_rest[i]);
-            for k in 0..6 {
-                let m = rigid_mode(k, x, self.centre[p as usize]);
-                for a in 0..3 {
-                    z[i][a] += T::from_f64(m[a] * y[p as usize][k]);
+        for (i, zi) in z.iter_mut().enumerate() {
+            if let Some((p, m)) = modes(i) {
+                for k in 0..6 {
+                    for a in 0..3 {
+                        zi[a] += T::from_f64(m[k][a] * y[p][k]);
+                    }
                 }
             }
         }
