@@ -57,7 +57,9 @@ pub enum Preconditioner {
     /// Jacobi while it converges cheaply; when the steps need more than
     /// [`AUTO_MULTIGRID_ITERATIONS`] iterations (median of 8), multigrid is built and measured
     /// against Jacobi over the next steps, and the faster one kept. A cap below that count
-    /// keeps Jacobi. [`EfgBody::preconditioner_in_use`] says which runs.
+    /// keeps Jacobi. [`EfgBody::preconditioner_in_use`] says which runs. The choice depends
+    /// on measured times, so two runs can choose differently (their trajectories then agree
+    /// to the tolerance, not bit for bit): pin `Jacobi` or `Multigrid` for reproducible runs.
     #[default]
     Auto,
 }
