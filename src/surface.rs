@@ -491,11 +491,20 @@ impl<T: Real> SurfaceMapping<T> {
         let cap_start = triangles.len();
         // a cap's diagonal must not be an edge the mesh already has (a loop that passes twice
         // by the same skin edge's ends): it would be used four times
+        // (only edges between two loop vertices can be such a diagonal: a mask, not a hash of
+        // every edge of the mesh, on this per-cut path)
+        let mut on_loop = vec![false; n0 + extra.len()];
+        for e in loops.iter().flatten() {
+            on_loop[e.0 as usize] = true;
+            on_loop[e.1 as usize] = true;
+        }
         let mut edge_set: std::collections::HashSet<(u32, u32)> = std::collections::HashSet::new();
         for t in &triangles {
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
-                edge_set.insert((a.min(b), a.max(b)));
+                if on_loop[a as usize] && on_loop[b as usize] {
+                    edge_set.insert((a.min(b), a.max(b)));
+                }
             }
         }
         for lp in loops {
