@@ -12,7 +12,7 @@
 //!
 //! | feature | default | what it adds |
 //! |---|---|---|
-//! | (core) | always | [`model`], [`rows`], [`solver`], [`cut`], [`surface`], [`gpu`], [`math`]: no Bevy |
+//! | (core) | always | [`model`], [`rows`], [`solver`], [`cut`], [`contact`], [`surface`], [`gpu`], [`math`]: no Bevy |
 //! | `plugin` | yes | `plugin`: `EfgPlugins`, `SoftBody` components, system sets, mesh writeback, messages (Bevy with only app, ECS, asset, mesh, log) |
 //! | `rapier` | yes | two-way contact with bevy_rapier3d colliders, rapier-driven tools and forceps |
 //! | `render` | yes | Bevy's renderer: bodies draw, the GPU backend shares Bevy's `RenderDevice`, `FrameCapture` renders headless to PNG |
@@ -43,6 +43,7 @@
 //! | [`model`] | [`Material`], [`Shape`] / [`TriMesh`], [`BuildSettings`], [`EfgModel`], MLS shape functions |
 //! | [`rows`] | [`PaddedRows`]: fixed-capacity rows, row lengths, dirty batches, upload byte counts |
 //! | [`solver`] | [`EfgBody`]: implicit step, static solve, explicit baseline, energy, critical step |
+//! | [`contact`] | [`SoftContact`](contact::SoftContact): soft bodies touching each other and themselves (parry BVH, projection, Coulomb friction, exact momentum exchange) |
 //! | [`cut`] | [`Blade`](cut::Blade), [`Pose`](cut::Pose), the swept cut surface, visibility update, refill, fragments |
 //! | [`surface`] | [`SurfaceMapping`](surface::SurfaceMapping): render mesh -> node weights in padded rows |
 //! | [`gpu`] | [`GpuSolver`](gpu::GpuSolver), [`GpuStiffness`](gpu::GpuStiffness), [`GpuSurface`](gpu::GpuSurface): WGSL kernels on any `wgpu::Device` |
@@ -50,6 +51,7 @@
 //! | `plugin` | (feature `plugin`) the Bevy plugin group, components, resources, messages; rapier contact, rendering and the panel behind their features |
 #![warn(missing_docs)]
 
+pub mod contact;
 pub mod cut;
 pub mod error;
 pub mod gpu;

@@ -1,0 +1,621 @@
+//! Contact between soft bodies: two bodies, two pieces of one cut body, or two distant parts of
+//! one piece (self contact), on their deformed render surfaces.
+//!
+//! **Detection.** Every piece's deformed triangles sit in a [parry](parry3d) BVH that is refitted
+//! each frame and rebuilt only when a cut changed the triangles. A surface vertex of one piece
+//! that lies inside another piece's surface, by the side of the nearest triangle within the
+//! capture radius (the bodies' band plus how far both moved in the last step), is a contact:
+//! the triangle's outward normal, the barycentric point on it and the depth.
+//!
+//! **Response.** The same projection and Coulomb friction as the contact with rapier colliders,
+//! but between two sets of nodes: the gap along the normal is a linear function of the nodal
+//! displacements, `g = n . (sum_i phi_i x_i - sum_j psi_j x_j)` (`phi` the vertex's mapping
+//! weights, `psi` the triangle's barycentric blend of its vertices' weights), and each correction
+//! is the least-kinetic-energy nodal change that closes it: `du_k = c_k n P / m_k` with
+//! `P = -g / sum_k c_k^2 / m_k`. Velocities get the same kind of impulse (approach removed,
+//! tangential slip reduced by at most `mu` times the normal impulse, accumulated and clamped per
+//! contact: sequential impulses), a few Gauss-Seidel sweeps over all contacts. Since both weight
+//! sets are partitions of unity (`sum c_k = 1 - 1`), the impulse one body gains the other loses,
+//! exactly up to round-off; fixed or held nodes have no inverse mass and take what reaches them.
+//! Nothing here adds stiffness, so contact cannot make a step unstable.
+//!
+//! Nothing in this module imports Bevy; the plugin's `soft_contact` system is glue over it.
+
+use std::collections::HashMap;
+
+use glam::{DVec3, Vec3};
+use parry3d::bounding_volume::{Aabb, BoundingVolume};
+use parry3d::partitioning::{Bvh, BvhBuildStrategy, BvhWorkspace};
+use parry3d::query::PointQuery;
+
+/// A vertex that belongs to no piece (dust, or not in any triangle).
+pub const NO_PIECE: u32 = u32::MAX;
+
+/// How contact between soft bodies behaves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+pub struct SoftContactSettings {
+    /// Whether soft bodies touch each other at all.
+    pub enabled: bool,
+    /// Gauss-Seidel sweeps over all contacts per step.
+    pub sweeps: usize,
+    /// Two parts of one piece touch only when their rest shapes lie at least this many times the
+    /// band apart (the parts next to a vertex are not contact).
+    pub self_exclusion: f64,
+}
+
+impl Default for SoftContactSettings {
+    fn default() -> Self {
+        Self { enabled: true, sweeps: 4, self_exclusion: 3.0 }
+    }
+}
+
+/// A body's render surface as contact sees it: deformed positions, rest positions (for self
+/// contact), triangles and the piece of each vertex.
+#[derive(Debug, Clone, Copy)]
+pub struct ContactSurface<'a> {
+    /// Stable key of the body (its BVHs are kept under it from frame to frame).
+    pub key: u64,
+    /// Changes whenever the triangles or the pieces change (a cut): the BVHs are rebuilt.
+    pub topology: u64,
+    /// Deformed vertex positions, world frame.
+    pub positions: &'a [[f32; 3]],
+    /// Rest vertex positions, the same numbering (self contact's exclusion).
+    pub rest_positions: &'a [[f64; 3]],
+    /// Triangles (outward by the right-hand rule).
+    pub triangles: &'a [[u32; 3]],
+    /// Piece label per vertex ([`NO_PIECE`]: none); empty when the body is one piece.
+    pub vertex_piece: &'a [u32],
+    /// Depth a vertex may sink before it is no longer caught (m): about a cell.
+    pub band: f64,
+    /// How far any vertex moved in the last step (m): added to the capture radius.
+    pub motion: f64,
+    /// Coulomb friction coefficient (a pair uses the mean of its two).
+    pub friction: f64,
+    /// Whether distant parts of one piece touch (a flap folded onto its own surface).
+    pub self_contact: bool,
+}
+
+/// Where a surface vertex gets its motion from: its nodes and weights.
+pub trait ContactRows {
+    /// Vertex `v`'s nodes and their weights (a partition of unity).
+    fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>);
+}
+
+impl<T: crate::Real> ContactRows for crate::surface::SurfaceMapping<T> {
+    fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
+        self.vertex_row_into(v, nodes, weights);
+    }
+}
+
+/// One detected contact: vertex `vertex` of body `vertex_body` lies `depth` inside triangle
+/// `triangle` of body `triangle_body`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contact {
+    /// Body (index into the surfaces given to [`SoftContact::detect`]) of the vertex.
+    pub vertex_body: u32,
+    /// The vertex.
+    pub vertex: u32,
+    /// Its piece.
+    pub vertex_piece: u32,
+    /// Body of the triangle.
+    pub triangle_body: u32,
+    /// The triangle.
+    pub triangle: u32,
+    /// Its piece.
+    pub triangle_piece: u32,
+    /// The nearest point on the triangle, barycentric.
+    pub barycentric: [f64; 3],
+    /// The triangle's outward unit normal (pushes the vertex out).
+    pub normal: [f64; 3],
+    /// How deep the vertex is inside (m, > 0).
+    pub depth: f64,
+}
+
+/// What detection skipped, and why (nothing is skipped silently).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Skipped {
+    /// Bodies with a non-finite vertex position (left out entirely).
+    pub non_finite_bodies: Vec<u32>,
+    /// Degenerate (zero-area) triangles left out.
+    pub degenerate_triangles: usize,
+}
+
+/// A body's nodal state for the response.
+#[derive(Debug, Clone, Copy)]
+pub struct ContactNodes<'a> {
+    /// Node velocities (m/s).
+    pub velocities: &'a [[f64; 3]],
+    /// Node inverse masses (1/kg); 0 for fixed or held nodes.
+    pub inverse_masses: &'a [f64],
+}
+
+/// The impulse between two pieces over the step: what piece `a` received (piece `b` received
+/// the opposite).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairImpulse {
+    /// (body, piece) of one side.
+    pub a: (u32, u32),
+    /// (body, piece) of the other.
+    pub b: (u32, u32),
+    /// Impulse on `a` (N s), world frame.
+    pub impulse_on_a: [f64; 3],
+    /// Contacts between them.
+    pub contacts: usize,
+}
+
+/// The response: per body the nodal corrections (empty where nothing touched it), and the
+/// impulse per touching pair.
+#[derive(Debug, Clone, Default)]
+pub struct Resolution {
+    /// Per body: displacement corrections (m), one per node, or empty.
+    pub du: Vec<Vec<[f64; 3]>>,
+    /// Per body: velocity corrections (m/s), one per node, or empty.
+    pub dv: Vec<Vec<[f64; 3]>>,
+    /// Per pair of pieces in contact.
+    pub pairs: Vec<PairImpulse>,
+}
+
+struct PieceTree {
+    piece: u32,
+    /// Triangles of the piece (body numbering); BVH leaf `i` is `triangles[i]`.
+    triangles: Vec<u32>,
+    bvh: Bvh,
+    aabb: Aabb,
+}
+
+#[derive(Default)]
+struct BodyCache {
+    topology: Option<u64>,
+    pieces: Vec<PieceTree>,
+    used: bool,
+}
+
+/// Contact between soft bodies, with its broad phase kept from frame to frame.
+#[derive(Default)]
+pub struct SoftContact {
+    caches: HashMap<u64, BodyCache>,
+    workspace: BvhWorkspace,
+    contacts: Vec<Contact>,
+    skipped: Skipped,
+}
+
+impl std::fmt::Debug for SoftContact {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SoftContact")
+            .field("bodies", &self.caches.len())
+            .field("contacts", &self.contacts.len())
+            .finish()
+    }
+}
+
+fn piece_of(s: &ContactSurface, v: u32) -> u32 {
+    if s.vertex_piece.is_empty() { 0 } else { s.vertex_piece.get(v as usize).copied().unwrap_or(NO_PIECE) }
+}
+
+fn vec(p: [f32; 3]) -> DVec3 {
+    Vec3::from(p).as_dvec3()
+}
+
+impl SoftContact {
+    /// An empty contact world.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The contacts the last [`SoftContact::detect`] found.
+    pub fn contacts(&self) -> &[Contact] {
+        &self.contacts
+    }
+
+    /// What the last detection skipped.
+    pub fn skipped(&self) -> &Skipped {
+        &self.skipped
+    }
+
+    /// Finds every surface vertex inside another piece's surface (or, with self contact, inside
+    /// a distant part of its own piece). Bodies with a non-finite position are skipped (see
+    /// [`SoftContact::skipped`]); `asleep[i]` bodies are compared only with awake ones.
+    pub fn detect(
+        &mut self,
+        surfaces: &[ContactSurface],
+        asleep: &[bool],
+        settings: &SoftContactSettings,
+    ) -> &[Contact] {
+        self.contacts.clear();
+        self.skipped = Skipped::default();
+        for c in self.caches.values_mut() {
+            c.used = false;
+        }
+        if !settings.enabled {
+            return &self.contacts;
+        }
+        let mut ok = vec![true; surfaces.len()];
+        for (i, s) in surfaces.iter().enumerate() {
+            if s.positions.iter().any(|p| !p.iter().all(|c| c.is_finite()))
+                || !(s.band.is_finite() && s.motion.is_finite())
+            {
+                ok[i] = false;
+                self.skipped.non_finite_bodies.push(i as u32);
+                continue;
+            }
+            let cache = self.caches.entry(s.key).or_default();
+            cache.used = true;
+            self.skipped.degenerate_triangles += refresh(cache, s, &mut self.workspace);
+        }
+        self.caches.retain(|_, c| c.used);
+        // every pair of pieces whose boxes, grown by the capture radius, meet
+        for i in 0..surfaces.len() {
+            if !ok[i] {
+                continue;
+            }
+            for j in i..surfaces.len() {
+                if !ok[j] || (asleep.get(i) == Some(&true) && asleep.get(j) == Some(&true)) {
+                    continue;
+                }
+                let (si, sj) = (&surfaces[i], &surfaces[j]);
+                let radius = si.band.max(sj.band) + si.motion + sj.motion;
+                let (ci, cj) = (&self.caches[&si.key], &self.caches[&sj.key]);
+                for (pa, a) in ci.pieces.iter().enumerate() {
+                    for (pb, b) in cj.pieces.iter().enumerate() {
+                        if i == j && pb < pa {
+                            continue;
+                        }
+                        let same = i == j && pa == pb;
+                        if same && !si.self_contact {
+                            continue;
+                        }
+                        if !a.aabb.loosened(radius as f32).intersects(&b.aabb) {
+                            continue;
+                        }
+                        let exclusion = if same { settings.self_exclusion * si.band } else { 0.0 };
+                        collide(&mut self.contacts, (i, si, a), (j, sj, b), radius, exclusion);
+                        if !same {
+                            collide(&mut self.contacts, (j, sj, b), (i, si, a), radius, 0.0);
+                        }
+                    }
+                }
+            }
+        }
+        &self.contacts
+    }
+
+    /// Resolves the last detection's contacts: positions projected apart, approach and slip
+    /// removed by impulses. `nodes[i]` is `None` for a body with no contact (it gets no
+    /// correction); `rows[i]` maps body `i`'s vertices onto its nodes.
+    pub fn resolve(
+        &self,
+        surfaces: &[ContactSurface],
+        rows: &[&dyn ContactRows],
+        nodes: &[Option<ContactNodes>],
+        settings: &SoftContactSettings,
+    ) -> Resolution {
+        let n = surfaces.len();
+        let mut out = Resolution { du: vec![Vec::new(); n], dv: vec![Vec::new(); n], pairs: Vec::new() };
+        // the merged terms (body, node, coefficient) of each contact's gap
+        let mut terms: Vec<(u32, u32, f64)> = Vec::new();
+        let mut ranges = Vec::with_capacity(self.contacts.len());
+        let mut w_inv = Vec::with_capacity(self.contacts.len());
+        let (mut rn, mut rw) = (Vec::new(), Vec::new());
+        for c in &self.contacts {
+            let start = terms.len();
+            let (vb, tb) = (c.vertex_body as usize, c.triangle_body as usize);
+            let (Some(Some(na)), Some(Some(nb))) = (nodes.get(vb), nodes.get(tb)) else {
+                ranges.push(start..start);
+                w_inv.push(0.0);
+                continue;
+            };
+            rows[vb].vertex_row(c.vertex as usize, &mut rn, &mut rw);
+            for (&k, &w) in rn.iter().zip(&rw) {
+                add_term(&mut terms, start, (c.vertex_body, k, w));
+            }
+            let tri = surfaces[tb].triangles[c.triangle as usize];
+            for (corner, &v) in tri.iter().enumerate() {
+                rows[tb].vertex_row(v as usize, &mut rn, &mut rw);
+                for (&k, &w) in rn.iter().zip(&rw) {
+                    add_term(&mut terms, start, (c.triangle_body, k, -w * c.barycentric[corner]));
+                }
+            }
+            let mut w = 0.0;
+            terms.retain_mut_from(start, |t| {
+                let im = if t.0 as usize == vb { na.inverse_masses } else { nb.inverse_masses };
+                let m = im.get(t.1 as usize).copied().unwrap_or(0.0);
+                w += t.2 * t.2 * m;
+                t.2.abs() > 0.0
+            });
+            ranges.push(start..terms.len());
+            w_inv.push(w);
+            for b in [vb, tb] {
+                if out.du[b].is_empty() {
+                    let len = nodes[b].map_or(0, |s| s.velocities.len());
+                    out.du[b] = vec![[0.0; 3]; len];
+                    out.dv[b] = vec![[0.0; 3]; len];
+                }
+            }
+        }
+        let inv_mass =
+            |b: u32, k: u32| nodes[b as usize].and_then(|s| s.inverse_masses.get(k as usize).copied()).unwrap_or(0.0);
+        let velocity = |b: u32, k: u32| {
+            nodes[b as usize]
+                .and_then(|s| s.velocities.get(k as usize).copied())
+                .map(DVec3::from)
+                .unwrap_or(DVec3::ZERO)
+        };
+        let mut normal_impulse = vec![0.0f64; self.contacts.len()];
+        let mut slip_impulse = vec![DVec3::ZERO; self.contacts.len()];
+        for _ in 0..settings.sweeps.max(1) {
+            for (ci, c) in self.contacts.iter().enumerate() {
+                let w = w_inv[ci];
+                if !(w > 0.0) {
+                    continue;
+                }
+                let r = ranges[ci].clone();
+                let nrm = DVec3::from(c.normal);
+                // positions: close the remaining gap
+                let mut gap = -c.depth;
+                for &(b, k, cf) in &terms[r.clone()] {
+                    gap += cf * nrm.dot(DVec3::from(out.du[b as usize][k as usize]));
+                }
+                if gap < 0.0 {
+                    let p = -gap / w;
+                    for &(b, k, cf) in &terms[r.clone()] {
+                        let d = nrm * (cf * p * inv_mass(b, k));
+                        let du = &mut out.du[b as usize][k as usize];
+                        *du = (DVec3::from(*du) + d).to_array();
+                    }
+                }
+                // velocities: no approach, Coulomb slip (accumulated impulses, clamped)
+                let mut rel = DVec3::ZERO;
+                for &(b, k, cf) in &terms[r.clone()] {
+                    rel += (velocity(b, k) + DVec3::from(out.dv[b as usize][k as usize])) * cf;
+                }
+                let vn = rel.dot(nrm);
+                let new_normal = (normal_impulse[ci] - vn / w).max(0.0);
+                let dn = new_normal - normal_impulse[ci];
+                normal_impulse[ci] = new_normal;
+                let vt = rel - nrm * vn;
+                let mu =
+                    (surfaces[c.vertex_body as usize].friction + surfaces[c.triangle_body as usize].friction) * 0.5;
+                let mut slip = slip_impulse[ci] - vt / w;
+                let limit = mu * new_normal;
+                if slip.length() > limit {
+                    slip *= limit / slip.length();
+                }
+                let dt = slip - slip_impulse[ci];
+                slip_impulse[ci] = slip;
+                let j = nrm * dn + dt;
+                if j == DVec3::ZERO {
+                    continue;
+                }
+                for &(b, k, cf) in &terms[r.clone()] {
+                    let d = j * (cf * inv_mass(b, k));
+                    let dv = &mut out.dv[b as usize][k as usize];
+                    *dv = (DVec3::from(*dv) + d).to_array();
+                }
+            }
+        }
+        // the impulse per pair of pieces
+        let mut pairs: HashMap<((u32, u32), (u32, u32)), (DVec3, usize)> = HashMap::new();
+        for (ci, c) in self.contacts.iter().enumerate() {
+            if !(w_inv[ci] > 0.0) {
+                continue;
+            }
+            let j = DVec3::from(c.normal) * normal_impulse[ci] + slip_impulse[ci];
+            let (va, tb) = ((c.vertex_body, c.vertex_piece), (c.triangle_body, c.triangle_piece));
+            let (key, sign) = if va <= tb { ((va, tb), 1.0) } else { ((tb, va), -1.0) };
+            let e = pairs.entry(key).or_insert((DVec3::ZERO, 0));
+            e.0 += j * sign;
+            e.1 += 1;
+        }
+        out.pairs = pairs
+            .into_iter()
+            .map(|((a, b), (j, n))| PairImpulse { a, b, impulse_on_a: j.to_array(), contacts: n })
+            .collect();
+        out.pairs.sort_by_key(|p| (p.a, p.b));
+        out
+    }
+}
+
+/// Adds `t` to the terms from `start`, merging a node already there (self contact).
+fn add_term(terms: &mut Vec<(u32, u32, f64)>, start: usize, t: (u32, u32, f64)) {
+    if let Some(e) = terms[start..].iter_mut().find(|e| e.0 == t.0 && e.1 == t.1) {
+        e.2 += t.2;
+    } else {
+        terms.push(t);
+    }
+}
+
+trait RetainFrom<T> {
+    fn retain_mut_from(&mut self, start: usize, f: impl FnMut(&mut T) -> bool);
+}
+
+impl<T> RetainFrom<T> for Vec<T> {
+    fn retain_mut_from(&mut self, start: usize, mut f: impl FnMut(&mut T) -> bool) {
+        let mut tail = self.split_off(start);
+        tail.retain_mut(|t| f(t));
+        self.append(&mut tail);
+    }
+}
+
+fn triangle_aabb(s: &ContactSurface, t: [u32; 3]) -> Aabb {
+    let p = t.map(|v| Vec3::from(s.positions[v as usize]));
+    Aabb::new(p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]))
+}
+
+/// Brings a body's BVHs up to date: rebuilt when its topology changed, else leaves updated and
+/// refitted. Returns the degenerate triangles left out.
+fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspace) -> usize {
+    let mut degenerate = 0;
+    let area = |t: [u32; 3]| {
+        let p = t.map(|v| vec(s.positions[v as usize]));
+        (p[1] - p[0]).cross(p[2] - p[0]).length()
+    };
+    if cache.topology != Some(s.topology) {
+        cache.topology = Some(s.topology);
+        let mut by_piece: HashMap<u32, Vec<u32>> = HashMap::new();
+        for (ti, t) in s.triangles.iter().enumerate() {
+            if t.iter().any(|&v| v as usize >= s.positions.len()) {
+                degenerate += 1;
+                continue;
+            }
+            let p = piece_of(s, t[0]);
+            if p != NO_PIECE {
+                by_piece.entry(p).or_default().push(ti as u32);
+            }
+        }
+        let mut pieces: Vec<_> = by_piece.into_iter().collect();
+        pieces.sort_by_key(|(p, _)| *p);
+        cache.pieces = pieces
+            .into_iter()
+            .map(|(piece, triangles)| {
+                let leaves: Vec<Aabb> = triangles.iter().map(|&t| triangle_aabb(s, s.triangles[t as usize])).collect();
+                let bvh = Bvh::from_leaves(BvhBuildStrategy::Binned, &leaves);
+                let aabb = bvh.root_aabb();
+                PieceTree { piece, triangles, bvh, aabb }
+            })
+            .collect();
+    } else {
+        for p in &mut cache.pieces {
+            for (leaf, &t) in p.triangles.iter().enumerate() {
+                let aabb = triangle_aabb(s, s.triangles[t as usize]);
+                p.bvh.update_partially_if_present(aabb, leaf as u32, 0.0);
+            }
+            p.bvh.refit(workspace);
+            p.aabb = p.bvh.root_aabb();
+        }
+    }
+    for p in &cache.pieces {
+        degenerate += p.triangles.iter().filter(|&&t| !(area(s.triangles[t as usize]) > 0.0)).count();
+    }
+    degenerate
+}
+
+/// The vertices of piece `a` (body `ia`) inside piece `b` (body `ib`).
+fn collide(
+    out: &mut Vec<Contact>,
+    (ia, sa, a): (usize, &ContactSurface, &PieceTree),
+    (ib, sb, b): (usize, &ContactSurface, &PieceTree),
+    radius: f64,
+    exclusion: f64,
+) {
+    let zone = b.aabb.loosened(radius as f32);
+    let mut seen = vec![false; sa.positions.len()];
+    for &t in &a.triangles {
+        for v in sa.triangles[t as usize] {
+            if std::mem::replace(&mut seen[v as usize], true) || piece_of(sa, v) != a.piece {
+                continue;
+            }
+            let x = Vec3::from(sa.positions[v as usize]);
+            if !zone.contains_local_point(x) {
+                continue;
+            }
+            let xd = x.as_dvec3();
+            let rest = DVec3::from(sa.rest_positions.get(v as usize).copied().unwrap_or([f64::NAN; 3]));
+            let best = b.bvh.find_best(
+                radius as f32,
+                |node, _| node.aabb().distance_to_local_point(x, true),
+                |leaf, _| {
+                    let ti = b.triangles[leaf as usize];
+                    let tri = sb.triangles[ti as usize];
+                    if exclusion > 0.0 {
+                        if tri.contains(&v) {
+                            return None;
+                        }
+                        let r =
+                            tri.map(|w| DVec3::from(sb.rest_positions.get(w as usize).copied().unwrap_or([0.0; 3])));
+                        if closest_on_triangle(rest, &r).0.distance(rest) < exclusion {
+                            return None;
+                        }
+                    }
+                    let p = tri.map(|w| vec(sb.positions[w as usize]));
+                    let (q, bary) = closest_on_triangle(xd, &p);
+                    let nrm = (p[1] - p[0]).cross(p[2] - p[0]);
+                    let len = nrm.length();
+                    if !(len > 0.0) {
+                        return None;
+                    }
+                    Some((q.distance(xd) as f32, (ti, bary, nrm / len, (xd - q).dot(nrm / len))))
+                },
+            );
+            let Some((_, (_, (ti, bary, nrm, signed)))) = best else { continue };
+            if signed < 0.0 {
+                out.push(Contact {
+                    vertex_body: ia as u32,
+                    vertex: v,
+                    vertex_piece: a.piece,
+                    triangle_body: ib as u32,
+                    triangle: ti,
+                    triangle_piece: b.piece,
+                    barycentric: bary,
+                    normal: nrm.to_array(),
+                    depth: -signed,
+                });
+            }
+        }
+    }
+}
+
+/// The point of triangle `t` nearest `p` and its barycentric coordinates (Ericson, Real-Time
+/// Collision Detection 5.1.5).
+pub fn closest_on_triangle(p: DVec3, t: &[DVec3; 3]) -> (DVec3, [f64; 3]) {
+    let (a, b, c) = (t[0], t[1], t[2]);
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return (a, [1.0, 0.0, 0.0]);
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return (b, [0.0, 1.0, 0.0]);
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        let v = d1 / (d1 - d3);
+        return (a + ab * v, [1.0 - v, v, 0.0]);
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return (c, [0.0, 0.0, 1.0]);
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        let w = d2 / (d2 - d6);
+        return (a + ac * w, [1.0 - w, 0.0, w]);
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        return (b + (c - b) * w, [0.0, 1.0 - w, w]);
+    }
+    let denom = va + vb + vc;
+    if !(denom.abs() > 0.0) {
+        return (a, [1.0, 0.0, 0.0]); // degenerate: its corner
+    }
+    let (v, w) = (vb / denom, vc / denom);
+    (a + ab * v + ac * w, [1.0 - v - w, v, w])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_nearest_point_of_a_triangle_is_its_barycentric_blend() {
+        // invariant: q = sum b_i t_i and the b_i sum to 1; tolerance: f64 round-off
+        let t = [DVec3::ZERO, DVec3::X, DVec3::Y];
+        for p in [
+            DVec3::new(0.2, 0.2, 1.0),
+            DVec3::new(2.0, 0.1, -1.0),
+            DVec3::new(-1.0, -1.0, 0.0),
+            DVec3::new(0.7, 0.7, 0.3),
+        ] {
+            let (q, b) = closest_on_triangle(p, &t);
+            let blend = t[0] * b[0] + t[1] * b[1] + t[2] * b[2];
+            assert!((blend - q).length() < 1e-12, "{p}: {q} vs {blend}");
+            assert!((b.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+            assert!(b.iter().all(|&x| x >= -1e-12));
+        }
+    }
+}

@@ -1,0 +1,219 @@
+//! Contact between soft bodies in the core (no App): `bevy_efg::contact` between two bodies
+//! stepped by `EfgBody` with their surfaces mapped by `SurfaceMapping`.
+
+use bevy_efg::contact::{ContactNodes, ContactRows, ContactSurface, SoftContact, SoftContactSettings};
+use bevy_efg::prelude::*;
+
+struct Piece {
+    body: EfgBody<f64>,
+    surface: SurfaceMapping<f64>,
+    positions: Vec<[f32; 3]>,
+    previous: Vec<[f32; 3]>,
+}
+
+fn block(min: [f64; 3], max: [f64; 3], h: f64, material: Material) -> Piece {
+    let model = EfgModel::<f64>::build(&Shape::Cuboid { min, max }, material, &BuildSettings::new(h)).unwrap();
+    let surface = SurfaceMapping::new(&model, TriMesh::cuboid_subdivided(min, max, 8)).unwrap();
+    let body = EfgBody::new(model, SolverSettings::default().exact_momentum(true).relative_tolerance(1e-8)).unwrap();
+    let mut p = Piece { body, surface, positions: Vec::new(), previous: Vec::new() };
+    p.refresh();
+    p.previous = p.positions.clone();
+    p
+}
+
+impl Piece {
+    fn refresh(&mut self) {
+        let mut x = Vec::new();
+        self.surface.positions_into(self.body.displacements(), &mut x).unwrap();
+        self.positions = x.iter().map(|p| p.map(|c| c as f32)).collect();
+    }
+    fn motion(&self) -> f64 {
+        self.positions
+            .iter()
+            .zip(&self.previous)
+            .map(|(a, b)| (0..3).map(|k| ((a[k] - b[k]) as f64).powi(2)).sum::<f64>().sqrt())
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Steps every piece, then contact: detection on the new surfaces, response, corrections applied.
+/// Returns the contacts found.
+fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usize {
+    for p in world.iter_mut() {
+        p.body.step(dt).unwrap();
+        p.previous = std::mem::take(&mut p.positions);
+        p.refresh();
+    }
+    let settings = SoftContactSettings::default();
+    let surfaces: Vec<ContactSurface> = world
+        .iter()
+        .enumerate()
+        .map(|(i, p)| ContactSurface {
+            key: i as u64,
+            topology: 0,
+            positions: &p.positions,
+            rest_positions: &p.surface.mesh().positions,
+            triangles: &p.surface.mesh().triangles,
+            vertex_piece: &[],
+            band: h,
+            motion: p.motion(),
+            friction: 0.5,
+            self_contact: false,
+        })
+        .collect();
+    let found = contact.detect(&surfaces, &[], &settings).len();
+    let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
+    let im: Vec<Vec<f64>> = world
+        .iter()
+        .map(|p| {
+            let m = p.body.model();
+            (0..m.node_count())
+                .map(|k| if m.is_fixed(k) || m.masses()[k] <= 0.0 { 0.0 } else { 1.0 / m.masses()[k] })
+                .collect()
+        })
+        .collect();
+    let nodes: Vec<Option<ContactNodes>> =
+        v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let r = contact.resolve(&surfaces, &rows, &nodes, &settings);
+    drop(surfaces);
+    for (i, p) in world.iter_mut().enumerate() {
+        if r.du[i].is_empty() {
+            continue;
+        }
+        let u: Vec<[f64; 3]> =
+            p.body.displacements().iter().zip(&r.du[i]).map(|(u, d)| std::array::from_fn(|a| u[a] + d[a])).collect();
+        let v: Vec<[f64; 3]> =
+            p.body.velocities().iter().zip(&r.dv[i]).map(|(v, d)| std::array::from_fn(|a| v[a] + d[a])).collect();
+        p.body.set_displacements(&u).unwrap();
+        p.body.set_velocities(&v).unwrap();
+        p.refresh();
+    }
+    found
+}
+
+fn total_momentum(world: &[Piece]) -> [f64; 3] {
+    let mut m = [0.0; 3];
+    for p in world {
+        let q = p.body.momentum();
+        for a in 0..3 {
+            m[a] += q[a];
+        }
+    }
+    m
+}
+
+/// Deepest a vertex of one block lies inside the other (axis-aligned boxes of their deformed
+/// surfaces along x: the blocks meet face to face).
+fn overlap_x(a: &Piece, b: &Piece) -> f64 {
+    let amax = a.positions.iter().map(|p| p[0]).fold(f32::MIN, f32::max);
+    let bmin = b.positions.iter().map(|p| p[0]).fold(f32::MAX, f32::min);
+    (amax - bmin) as f64
+}
+
+#[test]
+fn two_free_blocks_collide_exchange_momentum_exactly_and_do_not_pass_through() {
+    // Two 4 cm blocks, no gravity, no damping; the left one moves at 0.5 m/s towards the other.
+    let h = 0.01;
+    let material = Material::new(5.0e4, 0.3, 1000.0);
+    let mut world = vec![
+        block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
+        block([0.045, 0.0, 0.0], [0.085, 0.04, 0.04], h, material),
+    ];
+    let n = world[0].body.model().node_count();
+    world[0].body.set_velocities(&vec![[0.5, 0.0, 0.0]; n]).unwrap();
+    let p0 = total_momentum(&world);
+    let mut contact = SoftContact::new();
+    let dt = 1.0 / 240.0;
+    let (mut touched, mut worst) = (0, f64::NEG_INFINITY);
+    for _ in 0..240 {
+        touched += step(&mut world, &mut contact, dt, h);
+        worst = worst.max(overlap_x(&world[0], &world[1]));
+    }
+    let p1 = total_momentum(&world);
+    let (q0, q1) = (world[0].body.momentum(), world[1].body.momentum());
+    println!(
+        "contacts {touched}; momentum before {p0:?}, after {p1:?} (left {q0:?}, right {q1:?}); deepest overlap {worst:.2e} m"
+    );
+    assert!(touched > 0, "the blocks never touched");
+    // Invariant: no external force, so the total momentum is kept. The contact's own exchange is
+    // exact to round-off; the solve (to 1e-8, momentum projected exactly) keeps each body's. The
+    // tolerance is 1e-6 of the initial momentum: f32 surface positions feed only the gaps.
+    let scale = p0[0].abs();
+    for a in 0..3 {
+        assert!((p1[a] - p0[a]).abs() <= 1e-6 * scale, "axis {a}: {} vs {}", p1[a], p0[a]);
+    }
+    // The collision happened: the right block carries most of the momentum now (an inelastic
+    // contact between equal masses would leave half; the elastic rebound gives it more).
+    assert!(q1[0] > 0.4 * p0[0], "the right block got {} of {}", q1[0], p0[0]);
+    // They never passed through: at most one step's approach (0.5 m/s * dt = 2 mm) plus a
+    // millimetre of the deformed faces' bulge inside each other at any step.
+    assert!(worst < 0.5 * dt + 1e-3, "overlap {worst} m");
+}
+
+#[test]
+fn one_resolution_exchanges_momentum_exactly() {
+    // Two blocks overlapping by 2 mm, approaching each other: one resolve's corrections carry
+    // no net momentum (sum m dv = 0) and no net mass-weighted shift (sum m du = 0), to f64
+    // round-off (1e-12 relative to the larger body's momentum), since every term is a partition
+    // of unity split between the two sides.
+    let h = 0.01;
+    let material = Material::new(5.0e4, 0.3, 1000.0);
+    let mut world = vec![
+        block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
+        block([0.038, 0.005, 0.0], [0.078, 0.045, 0.04], h, material),
+    ];
+    for (i, p) in world.iter_mut().enumerate() {
+        let n = p.body.model().node_count();
+        let s = if i == 0 { 0.3 } else { -0.3 };
+        p.body.set_velocities(&vec![[s, 0.1 * s, 0.0]; n]).unwrap();
+    }
+    let settings = SoftContactSettings::default();
+    let surfaces: Vec<ContactSurface> = world
+        .iter()
+        .enumerate()
+        .map(|(i, p)| ContactSurface {
+            key: i as u64,
+            topology: 0,
+            positions: &p.positions,
+            rest_positions: &p.surface.mesh().positions,
+            triangles: &p.surface.mesh().triangles,
+            vertex_piece: &[],
+            band: h,
+            motion: 0.0,
+            friction: 0.8,
+            self_contact: false,
+        })
+        .collect();
+    let mut contact = SoftContact::new();
+    let found = contact.detect(&surfaces, &[], &settings).len();
+    assert!(found > 10, "{found} contacts");
+    let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
+    let m: Vec<Vec<f64>> = world.iter().map(|p| p.body.model().masses().to_vec()).collect();
+    let im: Vec<Vec<f64>> = m.iter().map(|m| m.iter().map(|&m| 1.0 / m).collect()).collect();
+    let nodes: Vec<Option<ContactNodes>> =
+        v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let r = contact.resolve(&surfaces, &rows, &nodes, &settings);
+    let (mut dp, mut dx) = ([0.0f64; 3], [0.0f64; 3]);
+    for b in 0..2 {
+        for (k, (du, dv)) in r.du[b].iter().zip(&r.dv[b]).enumerate() {
+            for a in 0..3 {
+                dp[a] += m[b][k] * dv[a];
+                dx[a] += m[b][k] * du[a];
+            }
+        }
+    }
+    let pa: f64 = (0..r.dv[0].len()).map(|k| m[0][k] * r.dv[0][k][0]).sum();
+    let p_scale = world[0].body.model().total_mass() * 0.3;
+    println!("{found} contacts; net momentum {dp:?}, net mass shift {dx:?}; left body's change {pa:.3e}");
+    assert!(pa < -0.01 * p_scale, "the approach was not stopped: {pa}");
+    for a in 0..3 {
+        assert!(dp[a].abs() <= 1e-12 * p_scale, "momentum {dp:?}");
+        assert!(dx[a].abs() <= 1e-12 * world[0].body.model().total_mass() * 0.002, "shift {dx:?}");
+    }
+    // the pair's reported impulse is what the left body received
+    assert_eq!(r.pairs.len(), 1);
+    let j = r.pairs[0].impulse_on_a;
+    assert!((j[0] - pa).abs() <= 1e-9 * p_scale, "{j:?} vs {pa}");
+}
