@@ -10,14 +10,16 @@
 //! **Response.** The same projection and Coulomb friction as the contact with rapier colliders,
 //! but between two sets of nodes: the gap along the normal is a linear function of the nodal
 //! displacements, `g = n . (sum_i phi_i x_i - sum_j psi_j x_j)` (`phi` the vertex's mapping
-//! weights, `psi` the triangle's barycentric blend of its vertices' weights), and each correction
-//! is the least-kinetic-energy nodal change that closes it: `du_k = c_k n P / m_k` with
-//! `P = -g / sum_k c_k^2 / m_k`. Velocities get the same kind of impulse (approach removed,
-//! tangential slip reduced by at most `mu` times the normal impulse, accumulated and clamped per
-//! contact: sequential impulses), a few Gauss-Seidel sweeps over all contacts. Since both weight
-//! sets are partitions of unity (`sum c_k = 1 - 1`), the impulse one body gains the other loses,
-//! exactly up to round-off; fixed or held nodes have no inverse mass and take what reaches them.
-//! Nothing here adds stiffness, so contact cannot make a step unstable.
+//! weights, `psi` the triangle's barycentric blend of its vertices' weights). An impulse `J`
+//! along it is spread over each side's free nodes in proportion to weight times mass,
+//! `dv_k = phi_k J / sum_j phi_j m_j` (so each side gains exactly `J` of momentum, and a light
+//! node at the body's edge is not flung as a least-kinetic-energy split would fling it), with
+//! `J` chosen so that the vertex's gap (positions) or approach (velocities) closes exactly.
+//! Tangential slip is reduced by at most `mu` times the normal impulse (accumulated and clamped
+//! per contact: sequential impulses), a few Gauss-Seidel sweeps over all contacts. Since the two
+//! sides' impulses are opposite, the momentum one body gains the other loses, exactly up to
+//! round-off; fixed or held nodes take no share. Nothing here adds stiffness, so contact cannot
+//! make a step unstable.
 //!
 //! Nothing in this module imports Bevy; the plugin's `soft_contact` system is glue over it.
 
@@ -39,14 +41,15 @@ pub struct SoftContactSettings {
     pub enabled: bool,
     /// Gauss-Seidel sweeps over all contacts per step.
     pub sweeps: usize,
-    /// Two parts of one piece touch only when their rest shapes lie at least this many times the
-    /// band apart (the parts next to a vertex are not contact).
-    pub self_exclusion: f64,
+    /// A vertex touches a triangle only where they face each other: the vertex's normal and the
+    /// triangle's make a cosine below minus this. Without it a side face's vertices that sank
+    /// into a face across would all be pushed onto that face's plane and crumple the side.
+    pub facing: f64,
 }
 
 impl Default for SoftContactSettings {
     fn default() -> Self {
-        Self { enabled: true, sweeps: 4, self_exclusion: 3.0 }
+        Self { enabled: true, sweeps: 8, facing: 0.2 }
     }
 }
 
@@ -60,8 +63,11 @@ pub struct ContactSurface<'a> {
     pub topology: u64,
     /// Deformed vertex positions, world frame.
     pub positions: &'a [[f32; 3]],
-    /// Rest vertex positions, the same numbering (self contact's exclusion).
+    /// Rest vertex positions, the same numbering (contact within one piece).
     pub rest_positions: &'a [[f64; 3]],
+    /// The triangles `[start, end)` that cap cut faces: within one piece, the two faces of a
+    /// slit touch even without self contact (a half-cut flap does not sag through the cut).
+    pub cap_triangles: (usize, usize),
     /// Triangles (outward by the right-hand rule).
     pub triangles: &'a [[u32; 3]],
     /// Piece label per vertex ([`NO_PIECE`]: none); empty when the body is one piece.
@@ -72,7 +78,10 @@ pub struct ContactSurface<'a> {
     pub motion: f64,
     /// Coulomb friction coefficient (a pair uses the mean of its two).
     pub friction: f64,
-    /// Whether distant parts of one piece touch (a flap folded onto its own surface).
+    /// Whether distant parts of one piece touch (a flap folded onto its own surface). Within a
+    /// piece, a vertex and a triangle touch only where no node moves both (material joins what
+    /// shares nodes) and the vertex did not lie behind the triangle at rest (the far side of
+    /// the body is not contact).
     pub self_contact: bool,
 }
 
@@ -88,16 +97,20 @@ impl<T: crate::Real> ContactRows for crate::surface::SurfaceMapping<T> {
     }
 }
 
-/// One detected contact: vertex `vertex` of body `vertex_body` lies `depth` inside triangle
-/// `triangle` of body `triangle_body`.
+/// One detected contact: a probe point of body `probe_body` lies `depth` inside triangle
+/// `triangle` of body `triangle_body`. Probes are the surface vertices and, on triangles larger
+/// than the band (a cut face's, a coarse mesh's), points spread over the triangle, so that
+/// a large face cannot sink into another between its corners.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Contact {
-    /// Body (index into the surfaces given to [`SoftContact::detect`]) of the vertex.
-    pub vertex_body: u32,
-    /// The vertex.
-    pub vertex: u32,
+    /// Body (index into the surfaces given to [`SoftContact::detect`]) of the probe.
+    pub probe_body: u32,
+    /// The probe's surface vertices: a vertex `v` is `[v, v, v]`.
+    pub probe: [u32; 3],
+    /// The probe's weights on them (barycentric; `[1, 0, 0]` for a vertex).
+    pub probe_barycentric: [f64; 3],
     /// Its piece.
-    pub vertex_piece: u32,
+    pub probe_piece: u32,
     /// Body of the triangle.
     pub triangle_body: u32,
     /// The triangle.
@@ -156,6 +169,9 @@ pub struct Resolution {
     pub pairs: Vec<PairImpulse>,
 }
 
+/// (body, piece) of each side of a pair.
+type PairKey = ((u32, u32), (u32, u32));
+
 struct PieceTree {
     piece: u32,
     /// Triangles of the piece (body numbering); BVH leaf `i` is `triangles[i]`.
@@ -168,6 +184,11 @@ struct PieceTree {
 struct BodyCache {
     topology: Option<u64>,
     pieces: Vec<PieceTree>,
+    /// Area-weighted vertex normals of the deformed surface.
+    normals: Vec<Vec3>,
+    /// Per vertex: whether it is on a cut face (within a piece without self contact only these
+    /// touch, and only cut faces).
+    caps: Vec<bool>,
     used: bool,
 }
 
@@ -213,12 +234,15 @@ impl SoftContact {
         &self.skipped
     }
 
-    /// Finds every surface vertex inside another piece's surface (or, with self contact, inside
-    /// a distant part of its own piece). Bodies with a non-finite position are skipped (see
-    /// [`SoftContact::skipped`]); `asleep[i]` bodies are compared only with awake ones.
+    /// Finds every surface vertex inside another piece's surface, inside the other face of a
+    /// slit in its own piece, or (with self contact) inside a distant part of its own piece.
+    /// `rows[i]` maps body `i`'s vertices onto its nodes. Bodies with a non-finite position are
+    /// skipped (see [`SoftContact::skipped`]); `asleep[i]` bodies are compared only with awake
+    /// ones.
     pub fn detect(
         &mut self,
         surfaces: &[ContactSurface],
+        rows: &[&dyn ContactRows],
         asleep: &[bool],
         settings: &SoftContactSettings,
     ) -> &[Contact] {
@@ -244,6 +268,7 @@ impl SoftContact {
             self.skipped.degenerate_triangles += refresh(cache, s, &mut self.workspace);
         }
         self.caches.retain(|_, c| c.used);
+
         // every pair of pieces whose boxes, grown by the capture radius, meet
         for i in 0..surfaces.len() {
             if !ok[i] {
@@ -262,16 +287,17 @@ impl SoftContact {
                             continue;
                         }
                         let same = i == j && pa == pb;
-                        if same && !si.self_contact {
+                        if same && !si.self_contact && !ci.caps.contains(&true) {
                             continue;
                         }
                         if !a.aabb.loosened(radius as f32).intersects(&b.aabb) {
                             continue;
                         }
-                        let exclusion = if same { settings.self_exclusion * si.band } else { 0.0 };
-                        collide(&mut self.contacts, (i, si, a), (j, sj, b), radius, exclusion);
+                        let f = settings.facing;
+                        let within = same.then_some(rows[i]);
+                        collide(&mut self.contacts, (i, si, a, ci), (j, sj, b, cj), radius, within, f);
                         if !same {
-                            collide(&mut self.contacts, (j, sj, b), (i, si, a), radius, 0.0);
+                            collide(&mut self.contacts, (j, sj, b, cj), (i, si, a, ci), radius, None, f);
                         }
                     }
                 }
@@ -292,39 +318,65 @@ impl SoftContact {
     ) -> Resolution {
         let n = surfaces.len();
         let mut out = Resolution { du: vec![Vec::new(); n], dv: vec![Vec::new(); n], pairs: Vec::new() };
-        // the merged terms (body, node, coefficient) of each contact's gap
-        let mut terms: Vec<(u32, u32, f64)> = Vec::new();
+        // Per contact, the merged terms (body, node, gap coefficient c, response coefficient a):
+        // the gap's gradient is c (the vertex's weights, minus the triangle point's), and an
+        // impulse J changes node k's velocity by a_k J, where each side's impulse is spread over
+        // its free nodes in proportion to weight times mass (a_k = phi_k / sum_j phi_j m_j): the
+        // side gains exactly J of momentum, and a light node at the body's edge is not flung
+        // (the least-kinetic-energy split would move it by depth / phi_k).
+        let mut terms: Vec<Term> = Vec::new();
         let mut ranges = Vec::with_capacity(self.contacts.len());
         let mut w_inv = Vec::with_capacity(self.contacts.len());
         let (mut rn, mut rw) = (Vec::new(), Vec::new());
+        let mut side: Vec<(u32, f64)> = Vec::new();
         for c in &self.contacts {
             let start = terms.len();
-            let (vb, tb) = (c.vertex_body as usize, c.triangle_body as usize);
+            let (vb, tb) = (c.probe_body as usize, c.triangle_body as usize);
             let (Some(Some(na)), Some(Some(nb))) = (nodes.get(vb), nodes.get(tb)) else {
                 ranges.push(start..start);
                 w_inv.push(0.0);
                 continue;
             };
-            rows[vb].vertex_row(c.vertex as usize, &mut rn, &mut rw);
-            for (&k, &w) in rn.iter().zip(&rw) {
-                add_term(&mut terms, start, (c.vertex_body, k, w));
-            }
-            let tri = surfaces[tb].triangles[c.triangle as usize];
-            for (corner, &v) in tri.iter().enumerate() {
-                rows[tb].vertex_row(v as usize, &mut rn, &mut rw);
-                for (&k, &w) in rn.iter().zip(&rw) {
-                    add_term(&mut terms, start, (c.triangle_body, k, -w * c.barycentric[corner]));
+            for (body, state, sign) in [(vb, na, 1.0), (tb, nb, -1.0)] {
+                side.clear();
+                let (tri, bary) = if sign > 0.0 {
+                    (c.probe, c.probe_barycentric)
+                } else {
+                    (surfaces[tb].triangles[c.triangle as usize], c.barycentric)
+                };
+                for (corner, &v) in tri.iter().enumerate() {
+                    if bary[corner] == 0.0 {
+                        continue;
+                    }
+                    rows[body].vertex_row(v as usize, &mut rn, &mut rw);
+                    for (&k, &w) in rn.iter().zip(&rw) {
+                        let w = w * bary[corner];
+                        match side.iter_mut().find(|e| e.0 == k) {
+                            Some(e) => e.1 += w,
+                            None => side.push((k, w)),
+                        }
+                    }
+                }
+                let im = |k: u32| state.inverse_masses.get(k as usize).copied().unwrap_or(0.0);
+                let moving: f64 = side.iter().filter(|e| im(e.0) > 0.0).map(|&(k, w)| w / im(k)).sum();
+                for &(k, w) in &side {
+                    let a = if im(k) > 0.0 && moving > 0.0 { w / moving } else { 0.0 };
+                    let t = Term { body: body as u32, node: k, c: sign * w, a: sign * a };
+                    match terms[start..].iter_mut().find(|e| e.body == t.body && e.node == t.node) {
+                        Some(e) => {
+                            e.c += t.c;
+                            e.a += t.a;
+                        }
+                        None => terms.push(t),
+                    }
                 }
             }
-            let mut w = 0.0;
-            terms.retain_mut_from(start, |t| {
-                let im = if t.0 as usize == vb { na.inverse_masses } else { nb.inverse_masses };
-                let m = im.get(t.1 as usize).copied().unwrap_or(0.0);
-                w += t.2 * t.2 * m;
-                t.2.abs() > 0.0
-            });
+            // the gap's change per unit impulse; no node moves by more than twice the gap it
+            // closes (a vertex held almost only by fixed nodes would fling its free ones)
+            let w: f64 = terms[start..].iter().map(|t| t.c * t.a).sum();
+            let a_max = terms[start..].iter().map(|t| t.a.abs()).fold(0.0, f64::max);
             ranges.push(start..terms.len());
-            w_inv.push(w);
+            w_inv.push(w.max(0.5 * a_max));
             for b in [vb, tb] {
                 if out.du[b].is_empty() {
                     let len = nodes[b].map_or(0, |s| s.velocities.len());
@@ -333,8 +385,6 @@ impl SoftContact {
                 }
             }
         }
-        let inv_mass =
-            |b: u32, k: u32| nodes[b as usize].and_then(|s| s.inverse_masses.get(k as usize).copied()).unwrap_or(0.0);
         let velocity = |b: u32, k: u32| {
             nodes[b as usize]
                 .and_then(|s| s.velocities.get(k as usize).copied())
@@ -343,9 +393,27 @@ impl SoftContact {
         };
         let mut normal_impulse = vec![0.0f64; self.contacts.len()];
         let mut slip_impulse = vec![DVec3::ZERO; self.contacts.len()];
+        // Many probes share each node (a face's probes outnumber its nodes): each contact's step
+        // is relaxed by the number of contacts on its busiest node, so that the sweep averages
+        // them instead of piling every one's full correction onto the shared nodes (which
+        // overshoots and diverges); both sides keep opposite impulses, so momentum stays exact.
+        let mut load: Vec<Vec<f64>> = out.du.iter().map(|d| vec![0.0; d.len()]).collect();
+        let a_max: Vec<f64> =
+            ranges.iter().map(|r| terms[r.clone()].iter().map(|t| t.a.abs()).fold(0.0, f64::max)).collect();
+        for (ci, r) in ranges.iter().enumerate() {
+            for t in &terms[r.clone()] {
+                if a_max[ci] > 0.0 {
+                    load[t.body as usize][t.node as usize] += t.a.abs() / a_max[ci];
+                }
+            }
+        }
+        let relax: Vec<f64> = ranges
+            .iter()
+            .map(|r| 1.0 / terms[r.clone()].iter().map(|t| load[t.body as usize][t.node as usize]).fold(1.0, f64::max))
+            .collect();
         for _ in 0..settings.sweeps.max(1) {
             for (ci, c) in self.contacts.iter().enumerate() {
-                let w = w_inv[ci];
+                let w = w_inv[ci] / relax[ci];
                 if !(w > 0.0) {
                     continue;
                 }
@@ -353,29 +421,27 @@ impl SoftContact {
                 let nrm = DVec3::from(c.normal);
                 // positions: close the remaining gap
                 let mut gap = -c.depth;
-                for &(b, k, cf) in &terms[r.clone()] {
-                    gap += cf * nrm.dot(DVec3::from(out.du[b as usize][k as usize]));
+                for t in &terms[r.clone()] {
+                    gap += t.c * nrm.dot(DVec3::from(out.du[t.body as usize][t.node as usize]));
                 }
                 if gap < 0.0 {
                     let p = -gap / w;
-                    for &(b, k, cf) in &terms[r.clone()] {
-                        let d = nrm * (cf * p * inv_mass(b, k));
-                        let du = &mut out.du[b as usize][k as usize];
-                        *du = (DVec3::from(*du) + d).to_array();
+                    for t in &terms[r.clone()] {
+                        let du = &mut out.du[t.body as usize][t.node as usize];
+                        *du = (DVec3::from(*du) + nrm * (t.a * p)).to_array();
                     }
                 }
                 // velocities: no approach, Coulomb slip (accumulated impulses, clamped)
                 let mut rel = DVec3::ZERO;
-                for &(b, k, cf) in &terms[r.clone()] {
-                    rel += (velocity(b, k) + DVec3::from(out.dv[b as usize][k as usize])) * cf;
+                for t in &terms[r.clone()] {
+                    rel += (velocity(t.body, t.node) + DVec3::from(out.dv[t.body as usize][t.node as usize])) * t.c;
                 }
                 let vn = rel.dot(nrm);
                 let new_normal = (normal_impulse[ci] - vn / w).max(0.0);
                 let dn = new_normal - normal_impulse[ci];
                 normal_impulse[ci] = new_normal;
                 let vt = rel - nrm * vn;
-                let mu =
-                    (surfaces[c.vertex_body as usize].friction + surfaces[c.triangle_body as usize].friction) * 0.5;
+                let mu = (surfaces[c.probe_body as usize].friction + surfaces[c.triangle_body as usize].friction) * 0.5;
                 let mut slip = slip_impulse[ci] - vt / w;
                 let limit = mu * new_normal;
                 if slip.length() > limit {
@@ -387,21 +453,20 @@ impl SoftContact {
                 if j == DVec3::ZERO {
                     continue;
                 }
-                for &(b, k, cf) in &terms[r.clone()] {
-                    let d = j * (cf * inv_mass(b, k));
-                    let dv = &mut out.dv[b as usize][k as usize];
-                    *dv = (DVec3::from(*dv) + d).to_array();
+                for t in &terms[r.clone()] {
+                    let dv = &mut out.dv[t.body as usize][t.node as usize];
+                    *dv = (DVec3::from(*dv) + j * t.a).to_array();
                 }
             }
         }
         // the impulse per pair of pieces
-        let mut pairs: HashMap<((u32, u32), (u32, u32)), (DVec3, usize)> = HashMap::new();
+        let mut pairs: HashMap<PairKey, (DVec3, usize)> = HashMap::new();
         for (ci, c) in self.contacts.iter().enumerate() {
             if !(w_inv[ci] > 0.0) {
                 continue;
             }
             let j = DVec3::from(c.normal) * normal_impulse[ci] + slip_impulse[ci];
-            let (va, tb) = ((c.vertex_body, c.vertex_piece), (c.triangle_body, c.triangle_piece));
+            let (va, tb) = ((c.probe_body, c.probe_piece), (c.triangle_body, c.triangle_piece));
             let (key, sign) = if va <= tb { ((va, tb), 1.0) } else { ((tb, va), -1.0) };
             let e = pairs.entry(key).or_insert((DVec3::ZERO, 0));
             e.0 += j * sign;
@@ -416,25 +481,15 @@ impl SoftContact {
     }
 }
 
-/// Adds `t` to the terms from `start`, merging a node already there (self contact).
-fn add_term(terms: &mut Vec<(u32, u32, f64)>, start: usize, t: (u32, u32, f64)) {
-    if let Some(e) = terms[start..].iter_mut().find(|e| e.0 == t.0 && e.1 == t.1) {
-        e.2 += t.2;
-    } else {
-        terms.push(t);
-    }
-}
-
-trait RetainFrom<T> {
-    fn retain_mut_from(&mut self, start: usize, f: impl FnMut(&mut T) -> bool);
-}
-
-impl<T> RetainFrom<T> for Vec<T> {
-    fn retain_mut_from(&mut self, start: usize, mut f: impl FnMut(&mut T) -> bool) {
-        let mut tail = self.split_off(start);
-        tail.retain_mut(|t| f(t));
-        self.append(&mut tail);
-    }
+/// One node's part in a contact.
+#[derive(Debug, Clone, Copy)]
+struct Term {
+    body: u32,
+    node: u32,
+    /// Its coefficient in the gap (and the relative velocity).
+    c: f64,
+    /// Its velocity change per unit impulse.
+    a: f64,
 }
 
 fn triangle_aabb(s: &ContactSurface, t: [u32; 3]) -> Aabb {
@@ -452,6 +507,14 @@ fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspa
     };
     if cache.topology != Some(s.topology) {
         cache.topology = Some(s.topology);
+        cache.caps = vec![false; s.positions.len()];
+        for t in s.triangles.get(s.cap_triangles.0..s.cap_triangles.1).unwrap_or(&[]) {
+            for &v in t {
+                if let Some(c) = cache.caps.get_mut(v as usize) {
+                    *c = true;
+                }
+            }
+        }
         let mut by_piece: HashMap<u32, Vec<u32>> = HashMap::new();
         for (ti, t) in s.triangles.iter().enumerate() {
             if t.iter().any(|&v| v as usize >= s.positions.len()) {
@@ -484,54 +547,136 @@ fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspa
             p.aabb = p.bvh.root_aabb();
         }
     }
+    cache.normals.clear();
+    cache.normals.resize(s.positions.len(), Vec3::ZERO);
+    for t in s.triangles {
+        if t.iter().any(|&v| v as usize >= s.positions.len()) {
+            continue;
+        }
+        let p = t.map(|v| Vec3::from(s.positions[v as usize]));
+        let n = (p[1] - p[0]).cross(p[2] - p[0]);
+        for v in t {
+            cache.normals[*v as usize] += n;
+        }
+    }
+    for n in &mut cache.normals {
+        *n = n.normalize_or_zero();
+    }
     for p in &cache.pieces {
         degenerate += p.triangles.iter().filter(|&&t| !(area(s.triangles[t as usize]) > 0.0)).count();
     }
     degenerate
 }
 
-/// The vertices of piece `a` (body `ia`) inside piece `b` (body `ib`).
+/// The probes of piece `a` (body `ia`) inside piece `b` (body `ib`); `within` (the body's rows)
+/// when the two are one piece.
 fn collide(
     out: &mut Vec<Contact>,
-    (ia, sa, a): (usize, &ContactSurface, &PieceTree),
-    (ib, sb, b): (usize, &ContactSurface, &PieceTree),
+    (ia, sa, a, ca): (usize, &ContactSurface, &PieceTree, &BodyCache),
+    (ib, sb, b, _cb): (usize, &ContactSurface, &PieceTree, &BodyCache),
     radius: f64,
-    exclusion: f64,
+    within: Option<&dyn ContactRows>,
+    facing: f64,
 ) {
     let zone = b.aabb.loosened(radius as f32);
     let mut seen = vec![false; sa.positions.len()];
+    let caps_only = within.is_some() && !sa.self_contact;
+    let spacing = sa.band;
+    let (mut own, mut w, mut probes) = (Vec::new(), Vec::new(), Vec::new());
+    let buffer = std::cell::RefCell::new((Vec::new(), Vec::new()));
+    let cap_range = sb.cap_triangles.0..sb.cap_triangles.1;
     for &t in &a.triangles {
-        for v in sa.triangles[t as usize] {
-            if std::mem::replace(&mut seen[v as usize], true) || piece_of(sa, v) != a.piece {
-                continue;
+        let tri = sa.triangles[t as usize];
+        let is_cap = (sa.cap_triangles.0..sa.cap_triangles.1).contains(&(t as usize));
+        if caps_only && !is_cap {
+            continue;
+        }
+        let p = tri.map(|v| vec(sa.positions[v as usize]));
+        let face = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+        let r = tri.map(|v| DVec3::from(sa.rest_positions.get(v as usize).copied().unwrap_or([0.0; 3])));
+        let rest_face = (r[1] - r[0]).cross(r[2] - r[0]).normalize_or_zero();
+        // the probes of this triangle: its corners not yet seen, and points inside a large one
+        probes.clear();
+        for (k, &v) in tri.iter().enumerate() {
+            if !std::mem::replace(&mut seen[v as usize], true) && piece_of(sa, v) == a.piece {
+                let nv = ca.normals.get(v as usize).copied().unwrap_or(Vec3::ZERO).as_dvec3();
+                probes.push(([v; 3], [1.0, 0.0, 0.0], p[k], nv));
             }
-            let x = Vec3::from(sa.positions[v as usize]);
+        }
+        let longest = (p[1] - p[0]).length().max((p[2] - p[1]).length()).max((p[0] - p[2]).length());
+        let n = (longest / spacing).ceil().min(6.0) as usize;
+        if n >= 2 {
+            for i in 0..=n {
+                for j in 0..=(n - i) {
+                    let k = n - i - j;
+                    if i == n || j == n || k == n {
+                        continue; // a corner
+                    }
+                    let bary = [i as f64 / n as f64, j as f64 / n as f64, k as f64 / n as f64];
+                    probes.push((tri, bary, p[0] * bary[0] + p[1] * bary[1] + p[2] * bary[2], face));
+                }
+            }
+        }
+        for &(pv, pb, xd, nv) in &probes {
+            let x = xd.as_vec3();
             if !zone.contains_local_point(x) {
                 continue;
             }
-            let xd = x.as_dvec3();
-            let rest = DVec3::from(sa.rest_positions.get(v as usize).copied().unwrap_or([f64::NAN; 3]));
+            let rest = (0..3)
+                .map(|k| DVec3::from(sa.rest_positions.get(pv[k] as usize).copied().unwrap_or([f64::NAN; 3])) * pb[k])
+                .sum::<DVec3>();
+            if let Some(rows) = within {
+                own.clear();
+                let mut nodes = Vec::new();
+                for k in 0..3 {
+                    if pb[k] != 0.0 {
+                        rows.vertex_row(pv[k] as usize, &mut nodes, &mut w);
+                        own.extend_from_slice(&nodes);
+                    }
+                }
+                own.sort_unstable();
+                own.dedup();
+            }
             let best = b.bvh.find_best(
                 radius as f32,
                 |node, _| node.aabb().distance_to_local_point(x, true),
                 |leaf, _| {
                     let ti = b.triangles[leaf as usize];
                     let tri = sb.triangles[ti as usize];
-                    if exclusion > 0.0 {
-                        if tri.contains(&v) {
+                    if let Some(rows) = within {
+                        // One piece: the two faces of a slit (cut faces that faced each other at
+                        // rest), or with self contact parts that share no node; never what lay
+                        // behind the triangle at rest (the far side of the body).
+                        let on_cap = cap_range.contains(&(ti as usize));
+                        if (caps_only && !on_cap) || tri.iter().any(|u| pv.contains(u)) {
                             return None;
                         }
                         let r =
-                            tri.map(|w| DVec3::from(sb.rest_positions.get(w as usize).copied().unwrap_or([0.0; 3])));
-                        if closest_on_triangle(rest, &r).0.distance(rest) < exclusion {
+                            tri.map(|u| DVec3::from(sb.rest_positions.get(u as usize).copied().unwrap_or([0.0; 3])));
+                        let rn = (r[1] - r[0]).cross(r[2] - r[0]).normalize_or_zero();
+                        if (rest - r[0]).dot(rn) < -0.5 * sa.band {
                             return None;
                         }
+                        let slit = is_cap && on_cap && rest_face.dot(rn) < -0.9;
+                        if !slit {
+                            if caps_only {
+                                return None;
+                            }
+                            let mut buf = buffer.borrow_mut();
+                            let (nodes, weights) = &mut *buf;
+                            for &u in &tri {
+                                rows.vertex_row(u as usize, nodes, weights);
+                                if nodes.iter().any(|n| own.binary_search(n).is_ok()) {
+                                    return None;
+                                }
+                            }
+                        }
                     }
-                    let p = tri.map(|w| vec(sb.positions[w as usize]));
-                    let (q, bary) = closest_on_triangle(xd, &p);
-                    let nrm = (p[1] - p[0]).cross(p[2] - p[0]);
+                    let q3 = tri.map(|u| vec(sb.positions[u as usize]));
+                    let (q, bary) = closest_on_triangle(xd, &q3);
+                    let nrm = (q3[1] - q3[0]).cross(q3[2] - q3[0]);
                     let len = nrm.length();
-                    if !(len > 0.0) {
+                    if !(len > 0.0) || nv.dot(nrm / len) > -facing {
                         return None;
                     }
                     Some((q.distance(xd) as f32, (ti, bary, nrm / len, (xd - q).dot(nrm / len))))
@@ -540,9 +685,10 @@ fn collide(
             let Some((_, (_, (ti, bary, nrm, signed)))) = best else { continue };
             if signed < 0.0 {
                 out.push(Contact {
-                    vertex_body: ia as u32,
-                    vertex: v,
-                    vertex_piece: a.piece,
+                    probe_body: ia as u32,
+                    probe: pv,
+                    probe_barycentric: pb,
+                    probe_piece: a.piece,
                     triangle_body: ib as u32,
                     triangle: ti,
                     triangle_piece: b.piece,

@@ -774,3 +774,298 @@ fn forceps_close_on_one_piece_not_across_a_kerf() {
     assert!(right1 - right0 > 0.005, "the held piece rose {} m", right1 - right0);
     assert!((left1 - left0).abs() < 0.001, "the piece across the kerf moved {} m", left1 - left0);
 }
+
+/// The mean over `steps` updates of `f` evaluated after each.
+fn mean_over(app: &mut App, steps: usize, mut f: impl FnMut(&mut App) -> f32) -> f32 {
+    let mut sum = 0.0;
+    for _ in 0..steps {
+        app.update();
+        sum += f(app);
+    }
+    sum / steps as f32
+}
+
+/// The vertices of piece `e` (a body's or fragment's own mesh) as they are drawn now.
+fn piece_vertices(app: &App, e: Entity) -> Vec<Vec3> {
+    let h = &app.world().get::<Mesh3d>(e).expect("a mesh").0;
+    let m = app.world().resource::<Assets<Mesh>>().get(h).unwrap();
+    let Some(VertexAttributeValues::Float32x3(p)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
+    let Some(Indices::U32(i)) = m.indices() else { panic!("u32 indices") };
+    let used: std::collections::BTreeSet<u32> = i.iter().copied().collect();
+    used.iter().map(|&v| Vec3::from(p[v as usize])).collect()
+}
+
+/// Invariant: the top 2 cm of a block (its base clamped) cut off by a horizontal blade rest on
+/// the block: the piece is a fragment of the same body, touching its parent across the cut.
+/// Without soft contact it would fall through (free fall: 0.3 m in the 0.25 s after the cut).
+/// Tolerances: the fragment's lowest vertex stays above the block's top beneath it less one
+/// step's fall (g dt^2 = 2.7 mm) and 1 mm of the faces' deformation; the force between the two
+/// pieces, averaged over the last 30 of 120 steps, is the fragment's weight within 10% (it
+/// still rings slightly: Rayleigh damping only).
+#[test]
+#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
+fn a_piece_cut_off_the_top_rests_on_its_block() {
+    let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, 0.0, -0.05], max: [0.05, 0.06, 0.05] })
+                .with_material(Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.0125)
+                .fixed_below(0.005),
+        )
+        .id();
+    app.update();
+    // a blade along x at y = 0.04, swept along z through the block
+    let blade = Blade::straight([-0.1, 0.0, 0.0].into(), [0.1, 0.0, 0.0].into()).unwrap();
+    let tool = app
+        .world_mut()
+        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(0.0, 0.04, -0.1)))
+        .id();
+    let mut seps = Inbox::<FragmentSeparated>::new();
+    for k in 0..30 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.z = -0.1 + 0.2 * (k as f32 + 1.0) / 30.0;
+        app.update();
+        seps.poll(&app);
+    }
+    app.world_mut().entity_mut(tool).despawn();
+    assert_eq!(seps.got.len(), 1, "one piece came off: {:?}", seps.got);
+    let (frag, mass) = (seps.got[0].fragment, seps.got[0].mass as f32);
+    for _ in 0..90 {
+        app.update();
+    }
+    let force = mean_over(&mut app, 30, |app| app.world().resource::<EfgSoftContacts>().force_on(frag).y);
+    let top = piece_vertices(&app, frag);
+    let base = piece_vertices(&app, body);
+    // the block's top under the fragment's lowest vertex
+    let low = top.iter().copied().min_by(|a, b| a.y.total_cmp(&b.y)).unwrap();
+    let under = base
+        .iter()
+        .filter(|p| (p.x - low.x).abs() < 0.01 && (p.z - low.z).abs() < 0.01)
+        .map(|p| p.y)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let pairs = app.world().resource::<EfgSoftContacts>().pairs.clone();
+    println!(
+        "fragment {mass:.4} kg: lowest vertex {:.2} mm, block top beneath {:.2} mm; force from the block {force:.4} N \
+         against weight {:.4} N; pairs {pairs:?}",
+        low.y * 1e3,
+        under * 1e3,
+        mass * G
+    );
+    assert!(low.y > under - 0.0027 - 0.001, "the fragment sank {} m into the block", under - low.y);
+    assert!(low.y > 0.03, "the fragment fell to {} m", low.y);
+    assert!((force - mass * G).abs() < 0.1 * mass * G, "the block carries {force} N of {} N", mass * G);
+}
+
+/// Invariant: two soft blocks stacked on a fixed rapier table come to rest: the table carries
+/// both weights and the lower block the upper one's, each within 10% (averaged over the last 30
+/// of 180 steps; the stack still rings slightly), and the upper block never sinks into the lower
+/// one by more than one step's fall plus 1 mm.
+#[test]
+#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
+fn two_soft_blocks_stack_on_a_rapier_table() {
+    let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
+    let table = app
+        .world_mut()
+        .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
+        .id();
+    let material = Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0);
+    let lower = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, 0.001, -0.05], max: [0.05, 0.041, 0.05] })
+                .with_material(material)
+                .with_cell_size(0.01),
+        )
+        .id();
+    let upper = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.03, 0.046, -0.03], max: [0.03, 0.076, 0.03] })
+                .with_material(material)
+                .with_cell_size(0.01),
+        )
+        .id();
+    app.update();
+    let (m_low, m_up) = (state(&mut app, lower).total_mass() as f32, state(&mut app, upper).total_mass() as f32);
+    let mut worst = f32::NEG_INFINITY;
+    for _ in 0..150 {
+        app.update();
+        let top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+        let bottom = state(&mut app, upper).surface_positions().iter().map(|p| p[1]).fold(f32::MAX, f32::min);
+        worst = worst.max(top - bottom);
+    }
+    let (mut on_table, mut on_lower) = (0.0, 0.0);
+    for _ in 0..30 {
+        app.update();
+        on_table += app.world().get::<ContactForce>(table).map(|f| -f.force.y).unwrap_or(0.0) / 30.0;
+        on_lower += -app.world().resource::<EfgSoftContacts>().force_on(lower).y / 30.0;
+    }
+    println!(
+        "table carries {on_table:.3} N of {:.3} N; the lower block {on_lower:.3} N of {:.3} N; deepest overlap {:.2} mm",
+        (m_low + m_up) * G,
+        m_up * G,
+        worst * 1e3
+    );
+    assert!((on_table - (m_low + m_up) * G).abs() < 0.1 * (m_low + m_up) * G, "table {on_table} N");
+    assert!((on_lower - m_up * G).abs() < 0.1 * m_up * G, "lower block {on_lower} N");
+    assert!(worst < 0.0027 + 0.001, "the upper block sank {worst} m into the lower");
+}
+
+/// A strip clamped at its left end, its right end taken by forceps and carried up, back over
+/// the strip and down onto it, the held end 6 mm above the strip's top (the strip is 1 cm
+/// thick, so its end's underside is pressed 4 mm into the strip). Returns how deep the folded
+/// end's vertices lie below the strip's top beneath them at the end (m).
+fn fold_strip(self_contact: bool) -> f32 {
+    let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [0.0, 0.0, -0.02], max: [0.16, 0.01, 0.02] })
+                .with_material(Material::new(1e5, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.005)
+                .with_self_contact(self_contact)
+                .fixed_in_box(Vec3::new(-0.1, -0.1, -0.1), Vec3::new(0.03, 0.1, 0.1)),
+        )
+        .id();
+    let forceps = app.world_mut().spawn((Grasper::new(0.008), Transform::from_xyz(0.155, 0.01, 0.0))).id();
+    app.update();
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    let path = |s: f32| -> Vec3 {
+        // up 6 cm, back 9 cm, down to 6 mm above the strip's top
+        if s < 1.0 {
+            Vec3::new(0.155, 0.01 + 0.06 * s, 0.0)
+        } else if s < 2.0 {
+            Vec3::new(0.155 - 0.09 * (s - 1.0), 0.07, 0.0)
+        } else {
+            Vec3::new(0.065, 0.07 - 0.054 * (s - 2.0).min(1.0), 0.0)
+        }
+    };
+    for k in 0..240 {
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation = path(k as f32 / 60.0);
+        app.update();
+    }
+    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let st = state(&mut app, body);
+    let rest = st.surface_positions().to_vec();
+    let mut st_rest = Vec::new();
+    // rest positions (body frame = world at spawn)
+    let mut app_ref = app;
+    st_rest.extend(app_ref.world_mut().get_mut::<EfgBodyState>(body).unwrap().rest_surface_positions().iter().copied());
+    // the strip's top under the fold: rest top-face vertices between x = 3.5 and 10 cm
+    let strip: Vec<Vec3> = rest
+        .iter()
+        .zip(&st_rest)
+        .filter(|(_, r)| r[1] > 0.0099 && r[0] > 0.035 && r[0] < 0.10)
+        .map(|(p, _)| Vec3::from(*p))
+        .collect();
+    // the folded end: vertices whose rest x is beyond 13 cm
+    let mut deepest = f32::NEG_INFINITY;
+    for (p, r) in rest.iter().zip(&st_rest) {
+        if r[0] < 0.13 {
+            continue;
+        }
+        let p = Vec3::from(*p);
+        let top = strip
+            .iter()
+            .filter(|q| (q.x - p.x).abs() < 0.004 && (q.z - p.z).abs() < 0.004)
+            .map(|q| q.y)
+            .fold(f32::NEG_INFINITY, f32::max);
+        if top.is_finite() {
+            deepest = deepest.max(top - p.y);
+        }
+    }
+    println!(
+        "self contact {self_contact}: forceps hold {held} nodes; the folded end lies {:.2} mm below the strip's top",
+        deepest * 1e3
+    );
+    assert!(held > 0);
+    deepest
+}
+
+/// Invariant: a strip folded back onto itself by forceps does not pass through itself with self
+/// contact on: its pressed end stays above the strip's top beneath it within 1.5 mm (the
+/// strip's top is sampled at its vertices, 5 mm apart, so a bent face lies up to ~1 mm between
+/// them); with self contact off the same fold sinks the end more than 3 mm in (the control: the
+/// test can fail).
+#[test]
+#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
+fn a_strip_folded_onto_itself_does_not_pass_through_itself() {
+    let with = fold_strip(true);
+    let without = fold_strip(false);
+    assert!(without > 0.003, "the control did not press the end in: {without} m");
+    assert!(with < 0.0015, "the folded end sank {with} m into the strip");
+}
+
+/// An app on the CPU with contact between soft bodies turned on (it is off by default) and the
+/// given gravity.
+fn soft_contact_app(gravity: Vec3) -> App {
+    let mut settings = EfgSettings { backend: Backend::Cpu, gravity, ..Default::default() };
+    settings.soft_contact.enabled = true;
+    app_with(EfgPlugins::default().with_settings(settings))
+}
+
+/// Invariant: two soft blocks spawned overlapping by 3 mm, without gravity, are pushed apart by
+/// the contact between them through the plugin's path (detection on the stepped surfaces, one
+/// state read per body, corrections, the pair's force reported): after 30 steps the overlap is
+/// under 0.5 mm (a tenth of a cell: the faces' own bending), one pair was reported whose force
+/// (summed over the steps) pushed the blocks apart, and the blocks' mean position along x moved by less than
+/// 0.1 mm (the exchange is exact: what one block gains the other loses; equal masses).
+#[test]
+fn overlapping_soft_blocks_are_pushed_apart_by_the_plugin() {
+    let mut app = soft_contact_app(Vec3::ZERO);
+    let material = Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0);
+    let spawn = |app: &mut App, x0: f32| {
+        app.world_mut()
+            .spawn(
+                SoftBody::from_shape(Shape::Cuboid { min: [x0 as f64, 0.0, 0.0], max: [x0 as f64 + 0.04, 0.04, 0.04] })
+                    .with_material(material)
+                    .with_cell_size(0.01),
+            )
+            .id()
+    };
+    let (a, b) = (spawn(&mut app, 0.0), spawn(&mut app, 0.037));
+    app.update();
+    let mean_x = |app: &mut App| {
+        let xs = |app: &mut App, e| {
+            let p = state(app, e).surface_positions();
+            p.iter().map(|p| p[0]).sum::<f32>() / p.len() as f32
+        };
+        (xs(app, a) + xs(app, b)) * 0.5
+    };
+    let overlap = |app: &mut App| {
+        let right_of_a = state(app, a).surface_positions().iter().map(|p| p[0]).fold(f32::MIN, f32::max);
+        let left_of_b = state(app, b).surface_positions().iter().map(|p| p[0]).fold(f32::MAX, f32::min);
+        right_of_a - left_of_b
+    };
+    // spawned 3 mm into each other, their mean position at x = 38.5 mm; the first update built
+    // them, stepped once and resolved the contact
+    let (x0, o0) = (0.0385, 0.003);
+    let mut pairs = app.world().resource::<EfgSoftContacts>().pairs.clone();
+    let first = overlap(&mut app);
+    // the force on the left block, summed over the steps (the first step only moves positions)
+    let mut push_on_a = 0.0;
+    for _ in 0..30 {
+        app.update();
+        let now = &app.world().resource::<EfgSoftContacts>().pairs;
+        for p in now {
+            push_on_a += if p.a == a { p.force_on_a.x } else { -p.force_on_a.x };
+        }
+        if pairs.is_empty() {
+            pairs = now.clone();
+        }
+    }
+    let (x1, o1) = (mean_x(&mut app), overlap(&mut app));
+    println!(
+        "overlap {:.2} -> {:.2} (first step) -> {:.2} mm; mean x {:.3} -> {:.3} mm; first pairs {pairs:?}",
+        o0 * 1e3,
+        first * 1e3,
+        o1 * 1e3,
+        x0 * 1e3,
+        x1 * 1e3
+    );
+    assert!(o1 < 0.0005, "still overlapping by {o1} m");
+    assert_eq!(pairs.len(), 1, "{pairs:?}");
+    assert!(push_on_a < 0.0, "the force on the left block points left: {push_on_a} N summed");
+    assert!((x1 - x0).abs() < 1e-4, "the pair's mean position moved {} m", x1 - x0);
+}

@@ -53,6 +53,7 @@ fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usiz
             topology: 0,
             positions: &p.positions,
             rest_positions: &p.surface.mesh().positions,
+            cap_triangles: (0, 0),
             triangles: &p.surface.mesh().triangles,
             vertex_piece: &[],
             band: h,
@@ -61,7 +62,8 @@ fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usiz
             self_contact: false,
         })
         .collect();
-    let found = contact.detect(&surfaces, &[], &settings).len();
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let found = contact.detect(&surfaces, &rows, &[], &settings).len();
     let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
     let im: Vec<Vec<f64>> = world
         .iter()
@@ -74,7 +76,6 @@ fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usiz
         .collect();
     let nodes: Vec<Option<ContactNodes>> =
         v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
-    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
     let r = contact.resolve(&surfaces, &rows, &nodes, &settings);
     drop(surfaces);
     for (i, p) in world.iter_mut().enumerate() {
@@ -159,7 +160,7 @@ fn one_resolution_exchanges_momentum_exactly() {
     // of unity split between the two sides.
     let h = 0.01;
     let material = Material::new(5.0e4, 0.3, 1000.0);
-    let mut world = vec![
+    let mut world = [
         block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
         block([0.038, 0.005, 0.0], [0.078, 0.045, 0.04], h, material),
     ];
@@ -177,6 +178,7 @@ fn one_resolution_exchanges_momentum_exactly() {
             topology: 0,
             positions: &p.positions,
             rest_positions: &p.surface.mesh().positions,
+            cap_triangles: (0, 0),
             triangles: &p.surface.mesh().triangles,
             vertex_piece: &[],
             band: h,
@@ -186,14 +188,14 @@ fn one_resolution_exchanges_momentum_exactly() {
         })
         .collect();
     let mut contact = SoftContact::new();
-    let found = contact.detect(&surfaces, &[], &settings).len();
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let found = contact.detect(&surfaces, &rows, &[], &settings).len();
     assert!(found > 10, "{found} contacts");
     let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
     let m: Vec<Vec<f64>> = world.iter().map(|p| p.body.model().masses().to_vec()).collect();
     let im: Vec<Vec<f64>> = m.iter().map(|m| m.iter().map(|&m| 1.0 / m).collect()).collect();
     let nodes: Vec<Option<ContactNodes>> =
         v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
-    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
     let r = contact.resolve(&surfaces, &rows, &nodes, &settings);
     let (mut dp, mut dx) = ([0.0f64; 3], [0.0f64; 3]);
     for b in 0..2 {
@@ -216,4 +218,50 @@ fn one_resolution_exchanges_momentum_exactly() {
     assert_eq!(r.pairs.len(), 1);
     let j = r.pairs[0].impulse_on_a;
     assert!((j[0] - pa).abs() <= 1e-9 * p_scale, "{j:?} vs {pa}");
+}
+
+#[test]
+fn a_non_finite_body_and_a_degenerate_triangle_are_skipped_not_fatal() {
+    // Bad input: one body's surface has a NaN vertex, another has a zero-area triangle. The NaN
+    // body is left out (and named in `skipped`), the degenerate triangle is counted and left out,
+    // and the remaining overlapping pair is still detected.
+    let h = 0.01;
+    let material = Material::new(5.0e4, 0.3, 1000.0);
+    let world = [
+        block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
+        block([0.038, 0.0, 0.0], [0.078, 0.04, 0.04], h, material),
+        block([0.0, 0.05, 0.0], [0.04, 0.09, 0.04], h, material),
+    ];
+    let mut bad = world[2].positions.clone();
+    bad[3][1] = f32::NAN;
+    let mut tris = world[1].surface.mesh().triangles.clone();
+    tris.push([0, 0, 1]); // zero area
+    let surface = |i: usize, positions: &'static [[f32; 3]], triangles: &'static [[u32; 3]]| ContactSurface {
+        key: i as u64,
+        topology: 0,
+        positions,
+        rest_positions: &[],
+        cap_triangles: (0, 0),
+        triangles,
+        vertex_piece: &[],
+        band: h,
+        motion: 0.0,
+        friction: 0.5,
+        self_contact: false,
+    };
+    let leak = |v: Vec<[f32; 3]>| -> &'static [[f32; 3]] { Box::leak(v.into_boxed_slice()) };
+    let leak_t = |v: Vec<[u32; 3]>| -> &'static [[u32; 3]] { Box::leak(v.into_boxed_slice()) };
+    let surfaces = [
+        surface(0, leak(world[0].positions.clone()), leak_t(world[0].surface.mesh().triangles.clone())),
+        surface(1, leak(world[1].positions.clone()), leak_t(tris)),
+        surface(2, leak(bad), leak_t(world[2].surface.mesh().triangles.clone())),
+    ];
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let mut contact = SoftContact::new();
+    let found = contact.detect(&surfaces, &rows, &[], &SoftContactSettings::default()).to_vec();
+    let skipped = contact.skipped().clone();
+    println!("{} contacts; skipped {skipped:?}", found.len());
+    assert_eq!(skipped.non_finite_bodies, vec![2]);
+    assert_eq!(skipped.degenerate_triangles, 1);
+    assert!(!found.is_empty() && found.iter().all(|c| c.probe_body != 2 && c.triangle_body != 2));
 }

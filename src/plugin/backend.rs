@@ -388,7 +388,11 @@ impl Simulation for GpuSim {
         self.surface.cap_triangles()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
-        let (u, v) = self.solver.read_state(&self.ctx)?;
+        // one readback per step: the soft contact and the rapier contact share it
+        let (u, v) = match self.state_cache.take() {
+            Some(state) => state,
+            None => self.solver.read_state(&self.ctx)?,
+        };
         self.u = u.clone();
         let x = self
             .model
@@ -409,7 +413,8 @@ impl Simulation for GpuSim {
         let u: Vec<Vec3<f32>> = u.iter().zip(du).map(|(u, d)| std::array::from_fn(|a| u[a] + d[a] as f32)).collect();
         let v: Vec<Vec3<f32>> = v.iter().zip(dv).map(|(v, d)| std::array::from_fn(|a| v[a] + d[a] as f32)).collect();
         self.solver.set_state(&self.ctx, &u, &v)?;
-        self.u = u;
+        self.u = u.clone();
+        self.state_cache = Some((u, v));
         Ok(())
     }
     fn masses(&self) -> Vec<f64> {

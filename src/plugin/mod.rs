@@ -51,6 +51,7 @@ mod backend;
 mod contact;
 #[cfg(feature = "render")]
 mod render;
+mod soft_contact;
 mod spawn;
 mod systems;
 #[cfg(feature = "ui")]
@@ -72,9 +73,11 @@ pub use render::{
     CaptureCamera, CaptureTarget, CapturedFrames, FrameCapture, FrameStats, RenderStopped, measure_and_save,
     tolerant_render_errors,
 };
+pub use soft_contact::{EfgSoftContacts, SoftContactPair};
 #[cfg(feature = "ui")]
 pub use ui::{EfgDebugView, EfgUiPlugin};
 
+pub use crate::contact::SoftContactSettings;
 use crate::cut::{Blade, CutSettings, Pose};
 use crate::gpu::GpuContext;
 use crate::model::{Material, OpenMeshPolicy, Quadrature, Shape};
@@ -140,6 +143,11 @@ pub struct EfgSettings {
     pub paused: bool,
     /// Sleeping bodies.
     pub sleep: SleepSettings,
+    /// Contact between soft bodies (and between the pieces of a cut body). **Experimental and off
+    /// by default**: bodies that collide are pushed apart with their momentum exchanged exactly,
+    /// but a body resting on another (a stack, a cut-off piece on its organ) still sinks through
+    /// it over a few steps; turn it on with `soft_contact.enabled = true`.
+    pub soft_contact: SoftContactSettings,
 }
 
 impl Default for EfgSettings {
@@ -153,6 +161,8 @@ impl Default for EfgSettings {
             max_dt: 1.0 / 30.0,
             paused: false,
             sleep: SleepSettings::default(),
+            // experimental and off: resting contact between soft bodies does not hold yet (#15)
+            soft_contact: SoftContactSettings { enabled: false, ..SoftContactSettings::default() },
         }
     }
 }
@@ -168,6 +178,9 @@ pub enum EfgSystems {
     Cut,
     /// Advances every awake body by the time step.
     Step,
+    /// Contact between soft bodies, the pieces of a cut body, and (opted in) distant parts of
+    /// one piece.
+    SoftContact,
     /// Contact with rapier colliders (feature `rapier`).
     Contact,
     /// Writes positions, normals and indices into the meshes (in [`PostUpdate`]).
@@ -288,17 +301,28 @@ impl Plugin for EfgCorePlugin {
             .insert_resource(gpu)
             .insert_resource(EfgSchedule(s))
             .init_resource::<EfgFrameStats>()
+            .init_resource::<EfgSoftContacts>()
+            .register_type::<EfgSoftContacts>()
             .add_message::<BodyReady>()
             .add_message::<BodySpawnFailed>()
             .add_message::<BodyCut>()
             .add_message::<FragmentSeparated>()
             .configure_sets(
                 s,
-                (EfgSystems::Spawn, EfgSystems::Tools, EfgSystems::Cut, EfgSystems::Step, EfgSystems::Contact).chain(),
+                (
+                    EfgSystems::Spawn,
+                    EfgSystems::Tools,
+                    EfgSystems::Cut,
+                    EfgSystems::Step,
+                    EfgSystems::SoftContact,
+                    EfgSystems::Contact,
+                )
+                    .chain(),
             )
             .add_systems(s, spawn::spawn_bodies.in_set(EfgSystems::Spawn))
             .add_systems(s, (systems::apply_settings, systems::grasp).chain().in_set(EfgSystems::Tools))
             .add_systems(s, systems::step_bodies.in_set(EfgSystems::Step))
+            .add_systems(s, soft_contact::soft_contact.in_set(EfgSystems::SoftContact))
             .add_systems(PostUpdate, systems::writeback.in_set(EfgSystems::Writeback));
         #[cfg(feature = "render")]
         app.add_systems(PostUpdate, render::prepare_drawables.after(EfgSystems::Writeback));
@@ -456,6 +480,10 @@ pub struct SoftBody {
     /// vertex colours do): the tissue's inside. The faces are shaded apart from the skin, with
     /// the cut sheet's own normals.
     pub interior_color: [f32; 4],
+    /// Whether distant parts of the body touch each other (a flap folded onto its own surface;
+    /// off by default: it costs a query per surface vertex each step). Other bodies and the
+    /// pieces a cut separates touch whatever this says.
+    pub self_contact: bool,
 }
 
 impl SoftBody {
@@ -468,6 +496,7 @@ impl SoftBody {
             fixed: Vec::new(),
             regions: Vec::new(),
             friction: 0.5,
+            self_contact: false,
             surface_segments: 64,
             open_mesh: OpenMeshPolicy::default(),
             interior_color: DEFAULT_INTERIOR_COLOR,
@@ -564,7 +593,14 @@ impl SoftBody {
         self
     }
 
-    /// Friction against colliders.
+    /// Lets distant parts of the body touch each other (see [`SoftBody::self_contact`]).
+    #[must_use]
+    pub fn with_self_contact(mut self, on: bool) -> Self {
+        self.self_contact = on;
+        self
+    }
+
+    /// Friction against colliders and other soft bodies.
     #[must_use]
     pub fn with_friction(mut self, mu: f32) -> Self {
         self.friction = mu;
@@ -609,6 +645,9 @@ pub struct BodyStats {
     pub sleeping: bool,
     /// Surface vertices in contact in the last step.
     pub contacts: usize,
+    /// Surface vertices inside another soft body or piece (or, with self contact, a distant
+    /// part of their own) in the last step.
+    pub soft_contacts: usize,
 }
 
 /// Totals over all bodies for the last step (a resource, e.g. for a panel).
@@ -623,6 +662,8 @@ pub struct EfgFrameStats {
     pub cut_ms: f64,
     /// Sum of contact times (ms).
     pub contact_ms: f64,
+    /// Contact between soft bodies, all bodies together (ms).
+    pub soft_contact_ms: f64,
     /// Most PCG iterations of any body.
     pub iterations: usize,
     /// Bytes uploaded.
@@ -678,6 +719,12 @@ pub struct EfgBodyState {
     node_offset: Vec<f32>,
     /// Young's modulus relative to the material the body was spawned with.
     stiffness_scale: f64,
+    /// Distant parts of the body touch each other.
+    self_contact: bool,
+    /// Counts the cuts that changed the surface (soft contact rebuilds its BVHs on a change).
+    topology_generation: u64,
+    /// The piece label of each surface vertex as of `topology_generation` (empty: one piece).
+    vertex_piece: (u64, Vec<u32>),
     stats: BodyStats,
 }
 

@@ -111,6 +111,9 @@ pub(crate) fn spawn_bodies(
                         cap_from: usize::MAX,
                         node_offset: Vec::new(),
                         stiffness_scale: 1.0,
+                        self_contact: body.self_contact,
+                        topology_generation: 0,
+                        vertex_piece: (0, Vec::new()),
                         stats,
                     },
                 ));

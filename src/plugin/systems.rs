@@ -13,9 +13,10 @@ use crate::cut::Pose;
 /// follow the piece through later cuts (which renumber pieces, largest first).
 #[derive(Debug, Clone)]
 pub(crate) struct Piece {
-    entity: Entity,
+    pub(crate) entity: Entity,
     mesh: Handle<Mesh>,
-    anchor: u32,
+    /// A node of the piece (follows it through renumbering).
+    pub(crate) anchor: u32,
 }
 
 fn pose_of(t: &GlobalTransform) -> Pose {
@@ -173,6 +174,7 @@ pub(crate) fn cut_bodies(
                         b.wake = true;
                         // the surface is split anew with every cut triangle: its mesh follows
                         b.topology_changed = true;
+                        b.topology_generation += 1;
                         b.stats.pieces = r.fragments.len();
                         b.fragments = r.fragments.clone();
                         cuts.write(BodyCut {
