@@ -141,6 +141,51 @@ fn body_from_mesh_rests_on_a_rapier_table() {
     assert!((-mean - mass * G).abs() < 0.1 * mass * G, "table carries {mean} N, weight {} N", mass * G);
 }
 
+/// Invariant: a soft block (8 x 4 x 8 cm, 30 kPa, 1 cm cells) dropped 1 mm onto a fixed rapier
+/// table rests on it at its own height: after 3 s its top lies 40 mm above the table less its
+/// static sag under its own weight (rho g H^2 / 2E = 0.26 mm, uniaxial), within one step's fall
+/// under gravity (g dt^2 = 2.7 mm) and 1 mm of the faces' own bending; and the table carries its
+/// weight within 10% (mean over the last 30 steps). Before the nodes touching a static collider
+/// were held through the step, the block's node layers piled up at the table one after another
+/// and its top ended 14 mm low, whatever its stiffness.
+#[test]
+fn a_block_resting_on_a_rapier_table_keeps_its_height() {
+    let mut app = app(Backend::Cpu);
+    let table = app
+        .world_mut()
+        .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
+        .id();
+    let (e, rho, height) = (3e4, 1000.0, 0.04);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.04, 0.001, -0.04], max: [0.04, 0.001 + height, 0.04] })
+                .with_material(Material::new(e, 0.3, rho).with_damping(8.0, 0.0))
+                .with_cell_size(0.01),
+        )
+        .id();
+    app.update();
+    let mass = state(&mut app, body).total_mass() as f32;
+    for _ in 0..150 {
+        app.update();
+    }
+    let force = mean_over(&mut app, 30, |app| app.world().get::<ContactForce>(table).map_or(0.0, |f| -f.force.y));
+    let p = state(&mut app, body).surface_positions();
+    let top = p.iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+    let bottom = p.iter().map(|p| p[1]).fold(f32::MAX, f32::min);
+    let sag = (rho * G as f64 * height * height / (2.0 * e)) as f32;
+    println!(
+        "top {:.2} mm, bottom {:.2} mm (expected top {:.2} mm); table carries {force:.3} N of {:.3} N",
+        top * 1e3,
+        bottom * 1e3,
+        (height as f32 - sag) * 1e3,
+        mass * G
+    );
+    assert!((top - (height as f32 - sag)).abs() < 0.0027 + 0.001, "top at {top} m");
+    assert!(bottom > -0.0027 - 0.001, "the block sank {bottom} m into the table");
+    assert!((force - mass * G).abs() < 0.1 * mass * G, "table carries {force} N of {} N", mass * G);
+}
+
 /// Invariant: a kinematic blade moved down through a box fixed on its left emits a cut message,
 /// changes the body mesh's index count (the surface is split and capped: both pieces' meshes are
 /// closed), and separates the right part as its own entity, which

@@ -85,7 +85,18 @@ pub(crate) trait Simulation: Send {
     /// The force the tissue puts on held nodes (a grasp), N: their weight minus the elastic force
     /// the rest of the body pulls them with, at the current state (quasi-static: inertia left
     /// out). `None` where the backend cannot tell (the GPU backend).
-    fn held_force(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<[f64; 3]>;
+    fn held_force(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<[f64; 3]> {
+        let f = self.held_forces(nodes, gravity)?;
+        let mut out = [0.0; 3];
+        for f in f {
+            for a in 0..3 {
+                out[a] += f[a];
+            }
+        }
+        Some(out)
+    }
+    /// [`Simulation::held_force`] per node.
+    fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>>;
     /// Makes the body `factor` times as stiff (a live Young's modulus).
     fn scale_stiffness(&mut self, factor: f64) -> Result<()>;
     /// Node positions now (rest + displacement), f32, without a GPU readback (the GPU body's
@@ -238,17 +249,16 @@ impl<T: Real> Simulation for CpuSim<T> {
     fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
         self.body.scale_stiffness(factor)
     }
-    fn held_force(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<[f64; 3]> {
+    fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {
         let f = self.body.elastic_forces();
         let m = self.body.model().masses();
-        let mut out = [0.0; 3];
-        for &n in nodes {
-            let (fi, mi) = (f.get(n as usize)?, m.get(n as usize)?.to_f64());
-            for a in 0..3 {
-                out[a] += mi * gravity[a] + fi[a].to_f64();
-            }
-        }
-        Some(out)
+        nodes
+            .iter()
+            .map(|&n| {
+                let (fi, mi) = (f.get(n as usize)?, m.get(n as usize)?.to_f64());
+                Some(std::array::from_fn(|a| mi * gravity[a] + fi[a].to_f64()))
+            })
+            .collect()
     }
     fn node_positions(&self, out: &mut Vec<[f32; 3]>) {
         out.clear();
@@ -454,7 +464,7 @@ impl Simulation for GpuSim {
         self.solver = solver;
         Ok(())
     }
-    fn held_force(&mut self, _nodes: &[u32], _gravity: [f64; 3]) -> Option<[f64; 3]> {
+    fn held_forces(&mut self, _nodes: &[u32], _gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {
         None
     }
     fn preconditioner(&self) -> String {

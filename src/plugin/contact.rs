@@ -1,17 +1,37 @@
-//! Two-way contact between rapier colliders and the bodies' render surfaces.
+//! Two-way contact between rapier colliders and the bodies' nodes.
 //!
-//! After each step, every surface vertex found inside a collider is pushed back onto the
-//! collider's surface and its velocity relative to the collider loses its approaching normal part
-//! and, by Coulomb's law, up to `mu` times that much of its tangential part. A vertex correction
-//! is spread over the vertex's nodes by its mapping weights (the least-norm nodal change that
-//! moves the vertex by exactly the correction), a few Gauss-Seidel sweeps over all contacts.
-//! This is a projection, not a penalty: it adds no stiffness, so it cannot make the step unstable
-//! whatever the time step or the collider's speed.
+//! After each step, every free node (not fixed, with mass) found inside a collider is pushed back
+//! along the direction to the collider's nearest surface point, by its depth less its offset: a
+//! node lying outside the rest surface (the offset, along the nearest surface vertex's normal)
+//! may sink that far, so the rendered surface, not the node lattice, touches the collider. Its
+//! velocity relative to the collider then loses its approaching normal part and, by Coulomb's
+//! law, up to `mu` times that much of its tangential part (`mu` the mean of the body's friction
+//! and the collider's [`Friction`] coefficient, taken as 0.5 where it has none). The corrections
+//! are nodal: one pass over the nearby colliders, each seeing the corrections of those before it,
+//! then added to the nodes' displacements and velocities at once. This is a projection, not a
+//! penalty: it adds no stiffness, so it cannot make the step unstable whatever the time step or
+//! the collider's speed.
 //!
-//! The momentum the correction gives the body is taken from the collider: a dynamic rigid body
-//! receives the opposite impulse at the contact point ([`ExternalImpulse`]), so momentum is
-//! conserved. Every collider that touched a body gets [`ContactForce`]: the force and torque the
-//! soft bodies applied to it over the last step (what a haptic device renders for a tool).
+//! The momentum the velocity correction gives the body is taken from the collider: a dynamic
+//! rigid body receives the opposite impulse at the contact point ([`ExternalImpulse`]), so
+//! momentum is conserved. Every collider that touched a body gets [`ContactForce`]: the force and
+//! torque the soft bodies applied to it over the last step (what a haptic device renders for a
+//! tool).
+//!
+//! **Resting on static colliders.** A correction after the implicit step alone cannot carry a
+//! resting body: the step does not see the collider, so the touching node layer is stopped after
+//! each step while the layers above go on falling, and the layers pile up at the collider one
+//! after another (a 4 cm block with 1 cm cells dropped 1 mm onto a rapier table ended with its
+//! top 14 mm low, for E = 30 kPa and 300 kPa alike). So on the CPU backends a node that touches a
+//! static collider (no rigid body, or `RigidBody::Fixed`) is also *held* where the correction put
+//! it through the next step: the implicit step then sees the support, and the tissue above rests
+//! on it as its stiffness says (the same block's top within 0.04 mm of its static sag; the table
+//! carries its weight to 0.1%). After the step a held node stays held while the force it puts on
+//! the collider (its weight and the tissue's elastic force, quasi-static) presses into the
+//! collider within the friction cone, and is released where the tissue pulls it off or drags it
+//! harder than friction allows; the force of the held nodes is what the collider's
+//! [`ContactForce`] reports for them. The GPU backend, which does not measure nodal forces on the
+//! CPU, keeps the correction alone (and settles low as above; #15).
 
 use std::time::Instant;
 
@@ -30,8 +50,22 @@ pub struct ContactForce {
     pub force: Vec3,
     /// Torque (N m) about the collider's position.
     pub torque: Vec3,
-    /// Surface vertices in contact.
+    /// Body nodes that put a force on this collider in the last step (the field is named for the
+    /// surface vertices an earlier version projected).
     pub vertices: usize,
+}
+
+/// A node resting on a static collider, held where it touches it through the next step.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ContactHold {
+    node: u32,
+    collider: Entity,
+    /// The collider's outward normal where the node touches it.
+    normal: DVec3,
+    /// Where it touches (world), for the torque.
+    point: DVec3,
+    /// The force the node put on the collider when last measured (N).
+    force: DVec3,
 }
 
 /// Colliders with this component pass through soft bodies (a cutting tool's blade has it
@@ -65,6 +99,17 @@ type ColliderQuery<'a> = (
     Option<&'a Velocity>,
     Option<&'a ReadMassProperties>,
 );
+/// A collider as the contact sees it: entity, shape, world transform, friction, rigid body,
+/// velocity, mass properties.
+type Near<'a> = (
+    Entity,
+    &'a Collider,
+    GlobalTransform,
+    Option<&'a Friction>,
+    Option<&'a RigidBody>,
+    Option<&'a Velocity>,
+    Option<&'a ReadMassProperties>,
+);
 type ColliderFilter = (Without<Sensor>, Without<NoSoftContact>, Without<CuttingTool>, Without<EfgBodyState>);
 
 #[allow(clippy::type_complexity)]
@@ -82,14 +127,20 @@ fn contact(
     if settings.paused || dt <= 0.0 {
         return;
     }
-    let list: Vec<_> = colliders
+    let list: Vec<Near> = colliders
         .iter()
         .map(|(e, c, l, g, child, fr, rb, vel, mp)| (e, c, world_transform(l, g, child), fr, rb, vel, mp))
         .collect();
     let mut momentum = vec![(DVec3::ZERO, DVec3::ZERO, 0usize); list.len()];
+    let gravity = settings.gravity.as_dvec3().to_array();
     for (e, mut b) in &mut bodies {
         let b = &mut *b;
         let t0 = Instant::now();
+        // the nodes held on static colliders through this step: kept while the tissue presses
+        // them onto the collider within the friction cone, released otherwise
+        if !b.contact_holds.is_empty() {
+            keep_holds(e, b, &list, gravity, dt, &mut momentum);
+        }
         let (lo, hi) = b.bounds();
         let margin = Vec3::splat(b.cell_size as f32);
         // colliders whose bounding sphere meets the body's bounds
@@ -124,6 +175,10 @@ fn contact(
         let mut dv = vec![[0.0f64; 3]; n];
         let mut touching = 0;
         let mu_body = b.friction as f64;
+        // nodes that touch a static collider are held there through the next step (on the CPU
+        // backends, which measure the force a held node puts on its holder)
+        let holds_here = b.kind != BackendKind::Gpu;
+        let mut new_holds: Vec<ContactHold> = Vec::new();
         for &i in &near {
             let (_, c, t, fr, rb, vel, mp) = &list[i];
             let (_, rot, tr) = t.to_scale_rotation_translation();
@@ -132,6 +187,7 @@ fn contact(
             let r = ((a.maxs - a.mins).length() * 0.5 * t.scale().max_element()) as f64;
             let com = mp.map(|m| t.transform_point(m.get().local_center_of_mass)).unwrap_or(tr);
             let moving = matches!(rb, Some(RigidBody::Dynamic) | Some(RigidBody::KinematicVelocityBased));
+            let still = matches!(rb, None | Some(RigidBody::Fixed));
             let mu = (mu_body + fr.map(|f| f.coefficient as f64).unwrap_or(0.5)) * 0.5;
             for k in 0..n {
                 if masses[k] <= 0.0 || b.sim.get().is_fixed(k) {
@@ -159,6 +215,10 @@ fn contact(
                 touching += 1;
                 for a in 0..3 {
                     du[k][a] += normal[a] * excess;
+                }
+                if holds_here && still && !new_holds.iter().any(|h| h.node == k as u32) {
+                    let (point, force) = (p.point.as_dvec3(), DVec3::ZERO);
+                    new_holds.push(ContactHold { node: k as u32, collider: list[i].0, normal, point, force });
                 }
                 let vc = match (vel, moving) {
                     (Some(v), true) => (v.linear + v.angular.cross(p.point - com)).as_dvec3(),
@@ -194,6 +254,15 @@ fn contact(
         if let Err(err) = b.sim.get().correct(&du, &dv) {
             error!("EFG body {e}: contact: {err}");
         }
+        for h in new_holds {
+            let k = h.node as usize;
+            let rest = DVec3::from(b.sim.get().rest_node(k));
+            let at = DVec3::from(x_nodes[k]) + DVec3::from(du[k]) - rest;
+            match b.sim.get().hold(k, Some(at.to_array())) {
+                Ok(()) => b.contact_holds.push(h),
+                Err(err) => error!("EFG body {e}: contact: {err}"),
+            }
+        }
         if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
             error!("EFG body {e}: {err}");
         }
@@ -227,6 +296,62 @@ fn contact(
             Ok(mut x) => *x += imp,
             Err(_) => {
                 commands.entity(*entity).insert(imp);
+            }
+        }
+    }
+}
+
+/// The holds of the last step: a held node stays held while the force it puts on its collider
+/// (its weight and the tissue's elastic force, quasi-static) presses into the collider within
+/// the friction cone; it is released where the tissue pulls it off or drags it along harder
+/// than friction allows, or where its collider went or is no longer static. The force of the kept ones is reported
+/// on their colliders. A sleeping body keeps its holds and their last forces.
+fn keep_holds(
+    e: Entity,
+    b: &mut EfgBodyState,
+    list: &[Near],
+    gravity: [f64; 3],
+    dt: f64,
+    momentum: &mut [(DVec3, DVec3, usize)],
+) {
+    let asleep = b.stats.sleeping && !b.wake;
+    let holds = std::mem::take(&mut b.contact_holds);
+    let forces = if asleep {
+        None
+    } else {
+        let nodes: Vec<u32> = holds.iter().map(|h| h.node).collect();
+        b.sim.get().held_forces(&nodes, gravity)
+    };
+    for (i, mut h) in holds.into_iter().enumerate() {
+        let slot = list.iter().position(|c| c.0 == h.collider);
+        let keep = match (slot, &forces) {
+            (Some(ci), _) if !matches!(list[ci].4, None | Some(RigidBody::Fixed)) => None,
+            (Some(ci), _) if asleep => Some(ci),
+            (Some(ci), Some(f)) => {
+                let f = DVec3::from(f[i]);
+                let pressing = f.dot(h.normal);
+                let slip = (f - h.normal * pressing).length();
+                let mu = (b.friction as f64 + list[ci].3.map(|f| f.coefficient as f64).unwrap_or(0.5)) * 0.5;
+                h.force = f;
+                (pressing < 0.0 && slip <= mu * -pressing).then_some(ci)
+            }
+            _ => None,
+        };
+        match keep {
+            Some(ci) => {
+                let slot = &mut momentum[ci];
+                let j = -h.force * dt; // momentum given to the body
+                let tr = list[ci].2.translation().as_dvec3();
+                slot.0 += j;
+                slot.1 += (h.point - tr).cross(-j);
+                slot.2 += 1;
+                b.contact_holds.push(h);
+            }
+            None => {
+                if let Err(err) = b.sim.get().hold(h.node as usize, None) {
+                    error!("EFG body {e}: contact release: {err}");
+                }
+                b.wake = true;
             }
         }
     }

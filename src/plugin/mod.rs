@@ -29,9 +29,11 @@
 //! Each fixed step (the schedule is [`FixedUpdate`] unless [`EfgPlugins::in_schedule`] says
 //! otherwise) runs the sets of [`EfgSystems`] in order: `Spawn` builds the bodies added since the
 //! last step, `Tools` reads the tools' poses and grasps, `Cut` cuts, `Step` advances every body by
-//! the schedule's time step, `Contact` pushes the bodies' surfaces out of rapier colliders and
-//! hands the reaction to dynamic bodies (feature `rapier`). `Writeback` runs in [`PostUpdate`]:
-//! it writes positions and normals into the body's mesh, and new indices when a cut split it.
+//! the schedule's time step, `SoftContact` resolves contact between soft bodies (experimental,
+//! off by default: [`EfgSettings::soft_contact`]), `Contact` pushes the bodies' nodes out of
+//! rapier colliders and hands the reaction to dynamic bodies (feature `rapier`). `Writeback` runs
+//! in [`PostUpdate`]: it writes positions and normals into the body's mesh, and new indices when
+//! a cut split it.
 //!
 //! # Frames
 //!
@@ -384,13 +386,14 @@ pub enum Resolution {
     /// coarse probe of the same body on the same backend (the step's cost is linear in cells).
     FrameBudgetMs(f64),
     /// A resolution whose discretisation error is estimated to stay below this relative error
-    /// (e.g. 0.01), the coarsest by that estimate: measured on the body's static sag under gravity. Two coarse probes (about
-    /// 800 and 3,200 cells) are solved statically in f64; their compliance (the work of gravity,
-    /// `sum m g . u`) taken as `W* + C h^2` (the rate `tests/cantilever.rs` measures) gives `C`,
-    /// the limit `W*`, and the cell size where `|C| h^2 / |W*|` meets the target. The estimate
-    /// errs on the fine side: on rapier's clamped beam a 2% target picks 9,300 cells whose
-    /// realised error is 0.42% (`tests/plugin.rs`). The body must be held by fixed nodes (a free
-    /// body has no static sag).
+    /// (e.g. 0.01), the coarsest by that estimate: measured on the body's static sag under
+    /// gravity. Two coarse probes (about 800 and 3,200 cells) are solved statically in f64; their
+    /// compliance (the work of gravity, `sum m g . u`) taken as `W* + C h^2` (the rate
+    /// `tests/cantilever.rs` measures) gives `C`, the limit `W*`, and the cell size where
+    /// `|C| h^2 / |W*|` meets the target. The estimate errs on the fine side: the realised error
+    /// comes out below the target (measured on rapier's clamped beam: docs/BENCHMARKS.md §8;
+    /// `tests/plugin.rs` holds a 2% target there to 2.5%). The body must be held by fixed nodes
+    /// (a free body has no static sag).
     AccuracyTarget(f64),
 }
 
@@ -643,7 +646,7 @@ pub struct BodyStats {
     pub pieces: usize,
     /// Whether the body sleeps.
     pub sleeping: bool,
-    /// Surface vertices in contact in the last step.
+    /// Nodes pushed out of rapier colliders in the last step (counted once per collider).
     pub contacts: usize,
     /// Surface vertices inside another soft body or piece (or, with self contact, a distant
     /// part of their own) in the last step.
@@ -717,6 +720,8 @@ pub struct EfgBodyState {
     cap_from: usize,
     /// Per node: how far outside the rest surface it lies (contact), computed on first contact.
     node_offset: Vec<f32>,
+    /// Nodes that rest on a static collider, held where they touch it through the next step.
+    contact_holds: Vec<contact::ContactHold>,
     /// Young's modulus relative to the material the body was spawned with.
     stiffness_scale: f64,
     /// Distant parts of the body touch each other.

@@ -110,6 +110,7 @@ pub(crate) fn spawn_bodies(
                         interior_color: body.interior_color,
                         cap_from: usize::MAX,
                         node_offset: Vec::new(),
+                        contact_holds: Vec::new(),
                         stiffness_scale: 1.0,
                         self_contact: body.self_contact,
                         topology_generation: 0,
