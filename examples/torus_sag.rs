@@ -1,9 +1,15 @@
-//! The paper's test body without the cut (cutting arrives with the cutting issue): a soft torus
-//! resting on its lowest nodes sags under gravity and settles. Headless: it prints what it
-//! measures each half second and a summary, then exits.
+//! The paper's test body, uncut (`torus_cut` cuts it): a soft torus resting on its lowest nodes
+//! sags under gravity for 3 s of 1/60 s implicit steps, each capped at 20 PCG iterations, on the
+//! core `EfgBody` alone (no Bevy). Headless: it prints the body it built (cells, nodes, fixed
+//! nodes, cell size, build time), then every half second the top nodes' mean sag, the step's CG
+//! iterations, residual and time, and the kinetic energy, then the median and worst step and the
+//! body's memory per cell, and exits.
+//!
+//! Flags: `--f64` (double precision; f32 otherwise), `--corotational` (linear elasticity
+//! otherwise), `--cells N` (about N cells; 20,000 by default).
 //!
 //! ```text
-//! cargo run --release --example torus_sag                    # f32, linear, 20k cells
+//! cargo run --release --example torus_sag                    # f32, linear, ~20k cells
 //! cargo run --release --example torus_sag -- --f64 --corotational --cells 5000
 //! ```
 

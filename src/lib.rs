@@ -10,13 +10,13 @@
 //! render surface onto its nodes ([`surface`]); nothing in these modules imports Bevy. The Bevy
 //! plugin (`plugin`, feature `plugin`) is glue over them.
 //!
-//! | feature | default | what it adds |
-//! |---|---|---|
-//! | (core) | always | [`model`], [`rows`], [`solver`], [`cut`], [`contact`], [`surface`], [`gpu`], [`math`]: no Bevy |
-//! | `plugin` | yes | `plugin`: `EfgPlugins`, `SoftBody` components, system sets, mesh writeback, messages (Bevy with only app, ECS, asset, mesh, log) |
-//! | `rapier` | yes | two-way contact with bevy_rapier3d colliders, rapier-driven tools and forceps |
-//! | `render` | yes | Bevy's renderer: bodies draw, the GPU backend shares Bevy's `RenderDevice`, `FrameCapture` renders headless to PNG |
-//! | `ui` | yes | `EfgUiPlugin`: the egui panel (settings live, timings and CG iterations plotted, debug views) |
+//! | feature | default | turns on | what it adds |
+//! |---|---|---|---|
+//! | (core) | always | | [`model`], [`rows`], [`solver`], [`cut`], [`contact`], [`surface`], [`gpu`], [`math`], [`error`]: no Bevy |
+//! | `plugin` | yes | | `plugin`: `EfgPlugins`, `SoftBody` components, cutting tools and forceps, system sets, mesh writeback, messages (Bevy with only app, ECS, asset, mesh, log) |
+//! | `rapier` | yes | `plugin` | `EfgContactPlugin`: two-way contact between bevy_rapier3d colliders and bodies (impulses to dynamic rigid bodies, `ContactForce` on each collider) |
+//! | `render` | yes | `plugin` | Bevy's renderer, PBR, windows (X11), gizmos: bodies draw, the GPU backend steps on Bevy's `RenderDevice`, `FrameCapture` renders headless to PNG |
+//! | `ui` | yes | `render` | `EfgUiPlugin`: the egui panel (settings live, timings and CG iterations plotted, debug views) |
 //!
 //! A headless simulation (a server, a CI test) builds far faster with
 //! `default-features = false, features = ["plugin", "rapier"]`.
@@ -48,6 +48,7 @@
 //! | [`surface`] | [`SurfaceMapping`](surface::SurfaceMapping): render mesh -> node weights in padded rows |
 //! | [`gpu`] | [`GpuSolver`](gpu::GpuSolver), [`GpuStiffness`](gpu::GpuStiffness), [`GpuSurface`](gpu::GpuSurface): WGSL kernels on any `wgpu::Device` |
 //! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
+//! | [`error`] | [`EfgError`] and [`Result`] |
 //! | `plugin` | (feature `plugin`) the Bevy plugin group, components, resources, messages; rapier contact, rendering and the panel behind their features |
 #![warn(missing_docs)]
 

@@ -1,12 +1,21 @@
-//! The wgpu backend (first part): a buffer set mirroring the model's padded rows, filled by
-//! batched uploads of the dirty rows only, and the matrix-free `K p` product as two WGSL compute
-//! passes without float atomics: a point pass writing each point's force on each slot, a node
-//! pass gathering them over the inverse adjacency. It runs on any `wgpu::Device`: one this crate
-//! creates headless ([`GpuContext::headless`]) or one the caller owns (Bevy's `RenderDevice`).
-//! Every kernel has its CPU reference in `solver::kernels` and a parity test.
+//! The wgpu backend. [`GpuStiffness`] is a buffer set mirroring the model's padded rows, filled
+//! by batched uploads of the dirty rows only, with the matrix-free `K p` product as two WGSL
+//! compute passes without float atomics: a point pass writing each point's force on each slot, a
+//! node pass gathering them over the inverse adjacency. [`GpuSolver`] runs the whole implicit
+//! step on the device (Jacobi-preconditioned PCG, linear or corotational, the corotational frames
+//! updated by a kernel of their own), with no readback inside the loop and one per step: blocking
+//! ([`GpuSolver::step`]) or collected a frame later ([`GpuSolver::submit_step`] /
+//! [`GpuSolver::try_collect`]). [`GpuSurface`] maps the render surface (deformed vertex positions
+//! and vertex normals) on the device. It all runs on any `wgpu::Device`: one this crate creates
+//! headless ([`GpuContext::headless`]) or one the caller owns ([`GpuContext::from_device`]; the
+//! plugin passes Bevy's `RenderDevice` when Bevy renders). Each kernel mirrors a CPU reference
+//! (`solver::kernels`, the CPU step, `SurfaceMapping`) and `tests/gpu.rs` compares them.
 //!
-//! Not built yet (see the GPU issue): the PCG loop on the GPU, the corotational kernel, the
-//! surface-mapping kernel, asynchronous readback.
+//! Not on the GPU: the multigrid preconditioner (the GPU step runs Jacobi whatever
+//! `SolverSettings::preconditioner` says) and `SolverSettings::exact_momentum` (ignored). The
+//! plugin uses neither [`GpuSurface`] (it maps the surface on the CPU from the displacements the
+//! step reads back) nor the asynchronous readback (it steps with the blocking
+//! [`GpuSolver::step`]).
 
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;

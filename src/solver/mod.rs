@@ -88,7 +88,8 @@ pub struct SolverSettings {
     /// by the uniform velocity change that makes its momentum change exact: on a free piece the
     /// rows of K sum to zero, so the exact solution satisfies `(1 + dt alpha) sum m dv = sum b`,
     /// and a capped CG does not. Without it, a body whose contact nodes are projected every
-    /// step (resting on a table) lost 43% of gravity's impulse per step at 20 iterations. CPU
+    /// step (resting on a table) loses a large share of gravity's impulse each step under a low
+    /// iteration cap (measured: docs/DESIGN_NOTES.md, "Exact momentum per free piece"). CPU
     /// only: the GPU backend ignores it. Off by default in the core; on in the Bevy plugin.
     pub exact_momentum: bool,
     /// The CG's preconditioner (CPU; the GPU backend runs Jacobi).

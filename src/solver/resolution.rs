@@ -56,10 +56,10 @@ pub fn static_compliance(model: EfgModel<f64>, gravity: [f64; 3]) -> Result<f64>
 /// Two probes of about 800 and 3,200 cells are solved statically; their compliance taken as
 /// `W* + C h^2` (the rate `tests/cantilever.rs` measures) gives `C` and `W*`, and `h` follows
 /// from `|C| h^2 / |W*| = target`, kept between the coarse probe's and a million cells'. The
-/// estimate errs on the fine side at these coarse probes (on rapier's clamped beam a 2% target
-/// picks 9,300 cells whose realised error is 0.42%): it is pre-asymptotic, and fitting the rate
-/// from a third probe was tried and is unreliable there, where the grid's alignment with the
-/// boundary changes from one probe to the next.
+/// estimate errs on the fine side at these coarse probes (the realised error comes out below the
+/// target; measured on rapier's clamped beam: docs/BENCHMARKS.md §8): it is pre-asymptotic, and
+/// fitting the rate from a third probe was tried and is unreliable there, where the grid's
+/// alignment with the boundary changes from one probe to the next.
 pub fn cell_size_for_accuracy(
     build: impl Fn(f64) -> Result<EfgModel<f64>>,
     volume: f64,
