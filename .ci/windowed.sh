@@ -49,15 +49,17 @@ key() { xdotool keydown "$1"; sleep "$2"; xdotool keyup "$1"; }
 # The tools go where the cursor points at the organ's mid-height (5 cm); with the default camera
 # and a 1280x720 window, world x = 7 cm (the organ's end) is at (692, 385) and the tumour's
 # centre x = 10.5 cm at (730, 396). Slow frames (lavapipe, ~2 fps here) advance time by at most
-# 0.25 s each, so the keys are held long enough for the lowest position at any frame rate (the
-# converged solve makes frames slower: the forceps' keys are held 10 s and 4 s). After the cut
+# 0.25 s each (3.75 cm of tool travel at 0.15 m/s), so the keys are held long enough for the
+# lowest position at ~1 fps too (the converged solve and the table's held nodes make frames
+# slower; measured: at 5 s the scalpel stopped at 3.25 cm, above the organ's bottom): the
+# scalpel's and the forceps' down keys are held 10 s, the lift 4 s. After the cut
 # the piece with the tumour slumps away from the blade: the forceps go to (790, 415), over it.
 # The scalpel over the organ's end, left button held, lowered through the organ to the table.
 xdotool mousemove --window "$w" 692 385
 xdotool key 1
 sleep 1
 xdotool mousedown 1
-key s 5
+key s 10
 xdotool mouseup 1
 sleep 1
 key w 3 # out of the way
