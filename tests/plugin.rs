@@ -184,6 +184,8 @@ fn a_block_resting_on_a_rapier_table_keeps_its_height() {
     assert!((top - (height as f32 - sag)).abs() < 0.0027 + 0.001, "top at {top} m");
     assert!(bottom > -0.0027 - 0.001, "the block sank {bottom} m into the table");
     assert!((force - mass * G).abs() < 0.1 * mass * G, "table carries {force} N of {} N", mass * G);
+    // the resting nodes count as contacts (they are held, not pushed out)
+    assert!(state(&mut app, body).stats().contacts > 0, "no contacts counted at rest");
 }
 
 /// Invariant: a kinematic blade moved down through a box fixed on its left emits a cut message,

@@ -22,6 +22,22 @@ fn block(min: [f64; 3], max: [f64; 3], h: f64, material: Material) -> Piece {
 }
 
 impl Piece {
+    /// The block's surface as contact sees it (body `i`, one piece, capture band `h`).
+    fn contact_surface(&self, i: usize, h: f64, motion: f64, friction: f64) -> ContactSurface<'_> {
+        ContactSurface {
+            key: i as u64,
+            topology: 0,
+            positions: &self.positions,
+            rest_positions: &self.surface.mesh().positions,
+            cap_triangles: (0, 0),
+            triangles: &self.surface.mesh().triangles,
+            vertex_piece: &[],
+            band: h,
+            motion,
+            friction,
+            self_contact: false,
+        }
+    }
     fn refresh(&mut self) {
         let mut x = Vec::new();
         self.surface.positions_into(self.body.displacements(), &mut x).unwrap();
@@ -45,23 +61,8 @@ fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usiz
         p.refresh();
     }
     let settings = SoftContactSettings::default();
-    let surfaces: Vec<ContactSurface> = world
-        .iter()
-        .enumerate()
-        .map(|(i, p)| ContactSurface {
-            key: i as u64,
-            topology: 0,
-            positions: &p.positions,
-            rest_positions: &p.surface.mesh().positions,
-            cap_triangles: (0, 0),
-            triangles: &p.surface.mesh().triangles,
-            vertex_piece: &[],
-            band: h,
-            motion: p.motion(),
-            friction: 0.5,
-            self_contact: false,
-        })
-        .collect();
+    let surfaces: Vec<ContactSurface> =
+        world.iter().enumerate().map(|(i, p)| p.contact_surface(i, h, p.motion(), 0.5)).collect();
     let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
     let found = contact.detect(&surfaces, &rows, &[], &settings).len();
     let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
@@ -170,23 +171,8 @@ fn one_resolution_exchanges_momentum_exactly() {
         p.body.set_velocities(&vec![[s, 0.1 * s, 0.0]; n]).unwrap();
     }
     let settings = SoftContactSettings::default();
-    let surfaces: Vec<ContactSurface> = world
-        .iter()
-        .enumerate()
-        .map(|(i, p)| ContactSurface {
-            key: i as u64,
-            topology: 0,
-            positions: &p.positions,
-            rest_positions: &p.surface.mesh().positions,
-            cap_triangles: (0, 0),
-            triangles: &p.surface.mesh().triangles,
-            vertex_piece: &[],
-            band: h,
-            motion: 0.0,
-            friction: 0.8,
-            self_contact: false,
-        })
-        .collect();
+    let surfaces: Vec<ContactSurface> =
+        world.iter().enumerate().map(|(i, p)| p.contact_surface(i, h, 0.0, 0.8)).collect();
     let mut contact = SoftContact::new();
     let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
     let found = contact.detect(&surfaces, &rows, &[], &settings).len();

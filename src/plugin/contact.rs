@@ -155,7 +155,7 @@ fn contact(
             })
             .collect();
         if near.is_empty() {
-            b.stats.contacts = 0;
+            b.stats.contacts = b.contact_holds.len();
             b.stats.contact_ms = t0.elapsed().as_secs_f64() * 1e3;
             continue;
         }
@@ -245,7 +245,7 @@ fn contact(
                 slot.2 += 1;
             }
         }
-        b.stats.contacts = touching;
+        b.stats.contacts = touching + b.contact_holds.len();
         if touching == 0 {
             b.stats.contact_ms = t0.elapsed().as_secs_f64() * 1e3;
             continue;

@@ -646,7 +646,8 @@ pub struct BodyStats {
     pub pieces: usize,
     /// Whether the body sleeps.
     pub sleeping: bool,
-    /// Nodes pushed out of rapier colliders in the last step (counted once per collider).
+    /// Nodes pushed out of rapier colliders in the last step (counted once per collider), and
+    /// nodes held on static colliders.
     pub contacts: usize,
     /// Surface vertices inside another soft body or piece (or, with self contact, a distant
     /// part of their own) in the last step.
