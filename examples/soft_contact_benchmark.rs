@@ -1,8 +1,8 @@
 //! Contact between two soft bodies, per frame: detection (BVH refit and probe queries) and
 //! response, against the implicit step of the two bodies, on the core path (`EfgBody`,
 //! `SurfaceMapping`, `bevy_efg::contact`), f32, the machine's threads. Two boxes of about
-//! `cells` cells each (2:1:1), the right one pressed 2 mm into the left, no gravity; 30 frames
-//! at 1/60 s, medians.
+//! `cells` cells each (2:1:1), the right one pressed 2 mm into the left, their far ends fixed
+//! so that they stay pressed together, no gravity; 30 frames at 1/60 s, medians.
 //!
 //! ```text
 //! cargo run --release --no-default-features --example soft_contact_benchmark            # 2.5k and 10k cells
@@ -24,9 +24,12 @@ struct Body {
     positions: Vec<[f32; 3]>,
 }
 
-fn body(min: [f64; 3], max: [f64; 3], h: f64) -> Body {
-    let model = EfgModel::<f32>::build(&Shape::Cuboid { min, max }, Material::soft_tissue(), &BuildSettings::new(h))
-        .expect("a box builds");
+/// A box with its far end (`clamp_x` within half a cell) fixed, so that the pair stays pressed.
+fn body(min: [f64; 3], max: [f64; 3], h: f64, clamp_x: f64) -> Body {
+    let mut model =
+        EfgModel::<f32>::build(&Shape::Cuboid { min, max }, Material::soft_tissue(), &BuildSettings::new(h))
+            .expect("a box builds");
+    model.fix_nodes_where(|x| (x[0] - clamp_x).abs() < 0.5 * h);
     let n = ((max[0] - min[0]) / (0.5 * h)).ceil() as u32;
     let surface = SurfaceMapping::new(&model, TriMesh::cuboid_subdivided(min, max, n)).expect("the surface maps");
     let body = EfgBody::new(model, SolverSettings::default()).expect("a body");
@@ -47,8 +50,8 @@ fn run(cells: usize) {
     // a 2:1:1 box of `cells` cells: h^3 * cells = 2 L^3
     let l = 0.05;
     let h = (2.0 * l * l * l / cells as f64).cbrt();
-    let mut world =
-        [body([0.0, 0.0, 0.0], [2.0 * l, l, l], h), body([2.0 * l - 0.002, 0.0, 0.0], [4.0 * l - 0.002, l, l], h)];
+    let (a, b) = ([0.0, 0.0, 0.0], [2.0 * l - 0.002, 0.0, 0.0]);
+    let mut world = [body(a, [2.0 * l, l, l], h, 0.0), body(b, [4.0 * l - 0.002, l, l], h, 4.0 * l - 0.002)];
     let mut contact = SoftContact::new();
     let settings = SoftContactSettings::default();
     let (mut step, mut detect, mut resolve, mut found) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
