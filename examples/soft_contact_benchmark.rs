@@ -11,7 +11,7 @@
 
 use std::time::Instant;
 
-use bevy_efg::contact::{ContactNodes, ContactRows, ContactSurface, SoftContact, SoftContactSettings};
+use bevy_efg::contact::{ContactNodes, ContactRows, ContactSurface, SoftContact, SoftContactSettings, inverse_masses};
 use bevy_efg::prelude::*;
 
 #[path = "torus_common/mod.rs"]
@@ -86,15 +86,7 @@ fn run(cells: usize) {
         let t2 = Instant::now();
         let v: Vec<Vec<[f64; 3]>> =
             world.iter().map(|b| b.body.velocities().iter().map(|v| v.map(|c| c as f64)).collect()).collect();
-        let im: Vec<Vec<f64>> = world
-            .iter()
-            .map(|b| {
-                let m = b.body.model();
-                (0..m.node_count())
-                    .map(|k| if m.is_fixed(k) || m.masses()[k] <= 0.0 { 0.0 } else { 1.0 / m.masses()[k] as f64 })
-                    .collect()
-            })
-            .collect();
+        let im: Vec<Vec<f64>> = world.iter().map(|b| inverse_masses(b.body.model())).collect();
         let nodes: Vec<Option<ContactNodes>> =
             v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
         let r = contact.resolve(&surfaces, &rows, &nodes, &settings);

@@ -134,6 +134,20 @@ pub struct Skipped {
     pub degenerate_triangles: usize,
 }
 
+/// [`ContactNodes::inverse_masses`] of a model's nodes: `1/m`, or 0 for fixed (held) or massless
+/// nodes, which take no share of an impulse.
+pub fn inverse_masses<T: crate::Real>(model: &crate::model::EfgModel<T>) -> Vec<f64> {
+    model
+        .masses()
+        .iter()
+        .enumerate()
+        .map(|(k, m)| {
+            let m = m.to_f64();
+            if model.is_fixed(k) || m <= 0.0 { 0.0 } else { 1.0 / m }
+        })
+        .collect()
+}
+
 /// A body's nodal state for the response.
 #[derive(Debug, Clone, Copy)]
 pub struct ContactNodes<'a> {

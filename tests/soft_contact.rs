@@ -1,7 +1,7 @@
 //! Contact between soft bodies in the core (no App): `bevy_efg::contact` between two bodies
 //! stepped by `EfgBody` with their surfaces mapped by `SurfaceMapping`.
 
-use bevy_efg::contact::{ContactNodes, ContactRows, ContactSurface, SoftContact, SoftContactSettings};
+use bevy_efg::contact::{ContactNodes, ContactRows, ContactSurface, SoftContact, SoftContactSettings, inverse_masses};
 use bevy_efg::prelude::*;
 
 struct Piece {
@@ -66,15 +66,7 @@ fn step(world: &mut [Piece], contact: &mut SoftContact, dt: f64, h: f64) -> usiz
     let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
     let found = contact.detect(&surfaces, &rows, &[], &settings).len();
     let v: Vec<Vec<[f64; 3]>> = world.iter().map(|p| p.body.velocities().to_vec()).collect();
-    let im: Vec<Vec<f64>> = world
-        .iter()
-        .map(|p| {
-            let m = p.body.model();
-            (0..m.node_count())
-                .map(|k| if m.is_fixed(k) || m.masses()[k] <= 0.0 { 0.0 } else { 1.0 / m.masses()[k] })
-                .collect()
-        })
-        .collect();
+    let im: Vec<Vec<f64>> = world.iter().map(|p| inverse_masses(p.body.model())).collect();
     let nodes: Vec<Option<ContactNodes>> =
         v.iter().zip(&im).map(|(v, im)| Some(ContactNodes { velocities: v, inverse_masses: im })).collect();
     let r = contact.resolve(&surfaces, &rows, &nodes, &settings);

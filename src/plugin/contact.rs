@@ -187,8 +187,8 @@ fn contact(
             let r = ((a.maxs - a.mins).length() * 0.5 * t.scale().max_element()) as f64;
             let com = mp.map(|m| t.transform_point(m.get().local_center_of_mass)).unwrap_or(tr);
             let moving = matches!(rb, Some(RigidBody::Dynamic) | Some(RigidBody::KinematicVelocityBased));
-            let still = matches!(rb, None | Some(RigidBody::Fixed));
-            let mu = (mu_body + fr.map(|f| f.coefficient as f64).unwrap_or(0.5)) * 0.5;
+            let still = is_static(*rb);
+            let mu = pair_friction(mu_body, *fr);
             for k in 0..n {
                 if masses[k] <= 0.0 || b.sim.get().is_fixed(k) {
                     continue;
@@ -217,8 +217,14 @@ fn contact(
                     du[k][a] += normal[a] * excess;
                 }
                 if holds_here && still && !new_holds.iter().any(|h| h.node == k as u32) {
-                    let (point, force) = (p.point.as_dvec3(), DVec3::ZERO);
-                    new_holds.push(ContactHold { node: k as u32, collider: list[i].0, normal, point, force });
+                    let point = p.point.as_dvec3();
+                    new_holds.push(ContactHold {
+                        node: k as u32,
+                        collider: list[i].0,
+                        normal,
+                        point,
+                        force: DVec3::ZERO,
+                    });
                 }
                 let vc = match (vel, moving) {
                     (Some(v), true) => (v.linear + v.angular.cross(p.point - com)).as_dvec3(),
@@ -301,11 +307,23 @@ fn contact(
     }
 }
 
+/// A collider that does not move: no rigid body, or a fixed one (its nodes may be held on it).
+fn is_static(rb: Option<&RigidBody>) -> bool {
+    matches!(rb, None | Some(RigidBody::Fixed))
+}
+
+/// Coulomb's coefficient between a body and a collider: the mean of the two (0.5 for a collider
+/// without [`Friction`]).
+fn pair_friction(body: f64, collider: Option<&Friction>) -> f64 {
+    (body + collider.map_or(0.5, |f| f.coefficient as f64)) * 0.5
+}
+
 /// The holds of the last step: a held node stays held while the force it puts on its collider
 /// (its weight and the tissue's elastic force, quasi-static) presses into the collider within
 /// the friction cone; it is released where the tissue pulls it off or drags it along harder
-/// than friction allows, or where its collider went or is no longer static. The force of the kept ones is reported
-/// on their colliders. A sleeping body keeps its holds and their last forces.
+/// than friction allows, or where its collider went or is no longer static. The force of the
+/// kept ones is reported on their colliders. A sleeping body keeps its holds and their last
+/// forces.
 fn keep_holds(
     e: Entity,
     b: &mut EfgBodyState,
@@ -325,13 +343,13 @@ fn keep_holds(
     for (i, mut h) in holds.into_iter().enumerate() {
         let slot = list.iter().position(|c| c.0 == h.collider);
         let keep = match (slot, &forces) {
-            (Some(ci), _) if !matches!(list[ci].4, None | Some(RigidBody::Fixed)) => None,
+            (Some(ci), _) if !is_static(list[ci].4) => None,
             (Some(ci), _) if asleep => Some(ci),
             (Some(ci), Some(f)) => {
                 let f = DVec3::from(f[i]);
                 let pressing = f.dot(h.normal);
                 let slip = (f - h.normal * pressing).length();
-                let mu = (b.friction as f64 + list[ci].3.map(|f| f.coefficient as f64).unwrap_or(0.5)) * 0.5;
+                let mu = pair_friction(b.friction as f64, list[ci].3);
                 h.force = f;
                 (pressing < 0.0 && slip <= mu * -pressing).then_some(ci)
             }
