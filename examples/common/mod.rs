@@ -441,16 +441,22 @@ fn finish_headless(
         exit.write(code);
         return;
     }
+    let ok = all && blank.is_empty() && passed;
     if !all || !blank.is_empty() {
         eprintln!(
             "error: {} of {} frames arrived; blank or unwritten: {blank:?}",
             captured.frames.len(),
             capture.frames.len()
         );
-        exit.write(AppExit::error());
-    } else {
-        exit.write(if passed { AppExit::Success } else { AppExit::error() });
     }
+    // The verdict is final and every frame is written: end the process here. Tearing down the
+    // renderer afterwards once aborted a finished, passing run on Mesa's GL llvmpipe ("double
+    // free or corruption" after the last frame was written; seen in CI, 2026-12-15), which would
+    // turn the verdict into a crash.
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let _ = std::io::stderr().flush();
+    std::process::exit(if ok { 0 } else { 1 });
 }
 
 /// A windowed run's end: `Esc` or `--seconds` asks to quit; with `--screenshot` the window is
