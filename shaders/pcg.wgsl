@@ -57,6 +57,7 @@ const S_ITERS: u32 = 8u;
 const S_BREAK: u32 = 9u;
 const S_FAIL_D: u32 = 10u;
 const S_D0: u32 = 11u;
+const S_OMEGA: u32 = 12u;   // the multigrid's fine smoothing weight (written by the CPU set-up)
 const S_PARTIAL: u32 = 16u;
 
 const CHUNK: u32 = 256u;
@@ -132,12 +133,24 @@ fn rhs(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (is_fixed(i)) {
         vput(X, i, (vget(PRESC, i) - vget(U, i)) * (1.0 / params.dt) - vget(V, i));
         vput(B, i, vec3<f32>(0.0));
-        vput(DINV, i, vec3<f32>(0.0));
     } else {
         let g = vec3<f32>(params.gx, params.gy, params.gz);
         vput(B, i, params.dt * (vget(F, i) + vget(EXT, i) + m * g - params.alpha_m * m * vget(V, i)));
         vput(X, i, vec3<f32>(0.0));
-        vput(DINV, i, vec3<f32>(1.0) / (params.cm * m + params.ck * vget(KD, i)));
+    }
+}
+
+// The Jacobi preconditioner: DINV = 1 / (cm m + ck diag K), zero at fixed nodes.
+@compute @workgroup_size(64)
+fn dinv(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    if (is_fixed(i)) {
+        vput(DINV, i, vec3<f32>(0.0));
+    } else {
+        vput(DINV, i, vec3<f32>(1.0) / (params.cm * state[at(MASS, i)] + params.ck * vget(KD, i)));
     }
 }
 
@@ -272,4 +285,51 @@ fn finish(@builtin(global_invocation_id) gid: vec3<u32>) {
     } else {
         vput(U, i, vget(U, i) + params.dt * v);
     }
+}
+
+// The multigrid V-cycle's fine level (z = B r with r in R, z in Z; AP and TMP are its scratch,
+// free between the CG's uses of them). The coarse levels are in multigrid.wgsl and transfer.wgsl.
+
+// The first damped-Jacobi sweep from zero: Z = omega DINV R.
+@compute @workgroup_size(64)
+fn mg_smooth_first(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(Z, i, scalars[S_OMEGA] * vget(DINV, i) * vget(R, i));
+}
+
+// A damped-Jacobi sweep after AP = A Z: Z += omega DINV (R - AP).
+@compute @workgroup_size(64)
+fn mg_smooth(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(Z, i, vget(Z, i) + scalars[S_OMEGA] * vget(DINV, i) * (vget(R, i) - vget(AP, i)));
+}
+
+// The residual restricted to the coarse levels: TMP = R - AP, zero at fixed nodes.
+@compute @workgroup_size(64)
+fn mg_residual(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    if (is_fixed(i)) {
+        vput(TMP, i, vec3<f32>(0.0));
+    } else {
+        vput(TMP, i, vget(R, i) - vget(AP, i));
+    }
+}
+
+// After the first V-cycle: P = Z.
+@compute @workgroup_size(64)
+fn copy_zp(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(P, i, vget(Z, i));
 }

@@ -159,6 +159,11 @@ impl<T: Copy> PaddedRows<T> {
         self.dirty[i / self.batch_rows] = true;
     }
 
+    /// Marks every batch dirty (a fresh device copy needs them all).
+    pub fn mark_all_dirty(&mut self) {
+        self.dirty.iter_mut().for_each(|d| *d = true);
+    }
+
     /// Rows per batch.
     #[inline]
     pub fn batch_rows(&self) -> usize {

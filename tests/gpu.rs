@@ -3,7 +3,8 @@
 //! and fails instead where `EFG_REQUIRE_GPU=1`.
 
 use bevy_efg::gpu::{
-    GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, PCG_WGSL, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL,
+    DIRECT_WGSL, GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, MULTIGRID_WGSL, PCG_WGSL, SURFACE_MAP_WGSL,
+    SURFACE_NORMALS_WGSL, TRANSFER_WGSL,
 };
 use bevy_efg::prelude::*;
 use glam::DVec3;
@@ -17,6 +18,9 @@ fn shaders_validate_without_a_gpu() {
         ("surface_map", SURFACE_MAP_WGSL),
         ("pcg", PCG_WGSL),
         ("surface_normals", SURFACE_NORMALS_WGSL),
+        ("multigrid", MULTIGRID_WGSL),
+        ("transfer", TRANSFER_WGSL),
+        ("direct", DIRECT_WGSL),
     ] {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
@@ -490,4 +494,125 @@ fn the_gpu_learns_its_iteration_budget() {
     println!("(budget, iterations, converged) per step: {log:?}");
     assert!(!log[0].2, "the first step needs more than 32 iterations");
     assert!(log[12..].iter().all(|l| l.2), "the last steps converge");
+}
+
+/// A clamped soft-tissue cantilever, 0.24 x 0.04 x 0.04 m at cell size `h` (1 cm: one coarse
+/// level; 5 mm: two), f32, linear elasticity, with the multigrid preconditioner or Jacobi.
+fn mg_beam(h: f64, pre: Preconditioner, tol: f64) -> (EfgModel<f32>, SolverSettings) {
+    let shape = Shape::Cuboid { min: [0.0, -0.02, -0.02], max: [0.24, 0.02, 0.02] };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let settings = SolverSettings::default().max_iterations(400).relative_tolerance(tol).preconditioner(pre);
+    (model, settings)
+}
+
+/// Largest |a - b| relative to the largest |b| entry.
+fn rel_diff(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+    let scale = b.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs() as f64));
+    let diff = a.iter().zip(b).flat_map(|(x, y)| (0..3).map(move |k| (x[k] - y[k]).abs() as f64)).fold(0.0, f64::max);
+    diff / scale
+}
+
+/// Invariant: the device V-cycle equals the CPU one (`EfgBody::precondition`) applied to the
+/// same residual, before and after a cut that crosses the bar (the levels, their transfer rows
+/// and the coarsest inverse updated by the cut's batches). Both run the same f32 smoothing,
+/// products and gathers in the same order; they differ in multiply-add fusion (about 1e-7 per
+/// operation, as the `K p` parity test) and in the coarsest solve, which the CPU does by a
+/// Cholesky solve in f64 and the device by the f32 rounding of the inverse times an f32 vector
+/// (error about cond(A_coarsest) x 6e-8, with cond ~ 1e2 here). Tolerance: 2e-5 of the largest
+/// entry, above both (measured on lavapipe: 6e-7 uncut, 5e-7 after the cut).
+#[test]
+fn gpu_vcycle_equals_cpu_vcycle() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let (model, settings) = mg_beam(0.005, Preconditioner::Multigrid, 1e-3);
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    let mut gpu_model = model.clone();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut gpu_model, settings).unwrap();
+    let levels = gpu.multigrid_levels().expect("the GPU runs the V-cycle");
+    assert_eq!(Some(levels.clone()), cpu.multigrid_levels(), "the same hierarchy");
+    assert!(levels.len() >= 2, "two coarse levels at least: {levels:?}");
+    let dt = 1.0 / 60.0;
+    let check = |cpu: &mut EfgBody<f32>, gpu: &mut bevy_efg::gpu::GpuSolver, m: &EfgModel<f32>, what: &str| {
+        let r = field(m);
+        let want = cpu.precondition(dt, &r).unwrap();
+        let got = gpu.precondition(&ctx, m, dt, &r).unwrap();
+        let d = rel_diff(&got, &want);
+        println!("{what}: levels {levels:?}, max |z_gpu - z_cpu| / max |z_cpu| = {d:.2e}");
+        assert!(d < 2e-5, "{what}: {d:e}");
+        // and it is not Jacobi: D^-1 r differs from the V-cycle by far more than the tolerance
+        let mut jacobi = EfgBody::new(m.clone(), settings.preconditioner(Preconditioner::Jacobi)).unwrap();
+        let dr = jacobi.precondition(dt, &r).unwrap();
+        assert!(rel_diff(&dr, &want) > 1e-2, "{what}: the V-cycle is not just the diagonal");
+    };
+    check(&mut cpu, &mut gpu, &gpu_model, "uncut");
+    let blade = Blade::straight(DVec3::new(0.12, 0.0, -0.05), DVec3::new(0.12, 0.0, 0.05)).unwrap();
+    let (a, b) =
+        (Pose::from_translation(DVec3::new(0.0, 0.05, 0.0)), Pose::from_translation(DVec3::new(0.0, -0.005, 0.0)));
+    cpu.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+    let r = gpu_model.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+    assert!(r.triangles_added > 0);
+    let up = gpu.upload(&ctx, &mut gpu_model);
+    assert!(gpu.take_multigrid_error().is_none());
+    println!("the cut uploaded {up} bytes (fine rows and the levels' batches)");
+    check(&mut cpu, &mut gpu, &gpu_model, "after a cut through 5/6 of the bar");
+}
+
+/// Invariant: the GPU step with the V-cycle converges as the CPU one does (iteration counts
+/// within 2 of each other, each step to 1e-5) and in far fewer iterations than the GPU's Jacobi
+/// (under half), and its displacements equal the CPU multigrid step's to 2e-3 of the largest
+/// (the bound of the Jacobi parity test, `gpu_step_matches_cpu_step`: both solve to the same
+/// tolerance, so they differ by the solve's error, ~1e-5, plus f32 round-off).
+#[test]
+fn gpu_multigrid_step_converges_like_the_cpu() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let (model, settings) = mg_beam(0.01, Preconditioner::Multigrid, 1e-5);
+    let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
+    cpu.set_gravity([0.0, -9.81, 0.0]).unwrap();
+    let mut m_mg = model.clone();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut m_mg, settings).unwrap();
+    let mut m_j = model.clone();
+    let mut jac =
+        bevy_efg::gpu::GpuSolver::new(&ctx, &mut m_j, settings.preconditioner(Preconditioner::Jacobi)).unwrap();
+    assert!(jac.multigrid_levels().is_none());
+    let (mut u, mut uj) = (Vec::new(), Vec::new());
+    let mut log = Vec::new();
+    for step in 0..12 {
+        let c = cpu.step(1.0 / 60.0).unwrap();
+        let g = gpu.step(&ctx, &m_mg, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+        let j = jac.step(&ctx, &m_j, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut uj).unwrap();
+        log.push((c.iterations, g.iterations, j.iterations));
+        // the first steps learn the GPU's iteration budget (an unconverged step doubles it)
+        if step >= 6 {
+            assert!(g.relative_residual <= 1e-5, "step {step}: {g:?}");
+            assert!(c.iterations.abs_diff(g.iterations) <= 2, "step {step}: cpu {c:?} gpu {g:?}");
+            assert!(2 * g.iterations < j.iterations, "step {step}: multigrid {g:?}, Jacobi {j:?}");
+            let d = rel_diff(&u, cpu.displacements());
+            assert!(d < 2e-3, "step {step}: {d:e}");
+        }
+    }
+    println!("iterations (cpu multigrid, gpu multigrid, gpu Jacobi) per step: {log:?}");
+}
+
+/// Invariant: `Preconditioner::Auto` on the GPU follows the CPU body's rule: on a body where
+/// Jacobi needs more than `AUTO_MULTIGRID_ITERATIONS` (a soft cantilever to 1e-5: ~80), it
+/// builds the V-cycle after 8 steps, times it over the next 10 and reaches a verdict it reports;
+/// on a body where Jacobi is cheap (the same bar to 1e-1) it never builds it.
+#[test]
+fn gpu_auto_tries_multigrid_only_where_jacobi_is_slow() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    for (tol, slow) in [(1e-5, true), (1e-1, false)] {
+        let (mut model, settings) = mg_beam(0.01, Preconditioner::Auto, tol);
+        let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, settings).unwrap();
+        let mut u = Vec::new();
+        let mut tried = false;
+        let mut its = Vec::new();
+        for _ in 0..24 {
+            let s = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
+            its.push(s.iterations);
+            tried |= gpu.multigrid_levels().is_some();
+        }
+        println!("tolerance {tol}: iterations {its:?}; verdict {:?}", gpu.preconditioner_note());
+        assert_eq!(tried, slow, "tolerance {tol}");
+        assert_eq!(gpu.preconditioner_note().is_some(), slow, "tolerance {tol}");
+    }
 }

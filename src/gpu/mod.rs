@@ -2,8 +2,9 @@
 //! by batched uploads of the dirty rows only, with the matrix-free `K p` product as two WGSL
 //! compute passes without float atomics: a point pass writing each point's force on each slot, a
 //! node pass gathering them over the inverse adjacency. [`GpuSolver`] runs the whole implicit
-//! step on the device (Jacobi-preconditioned PCG, linear or corotational, the corotational frames
-//! updated by a kernel of their own), with no readback inside the loop and one per step: blocking
+//! step on the device (PCG preconditioned by Jacobi or by the multigrid V-cycle, linear or
+//! corotational, the corotational frames updated by a kernel of their own), with no readback
+//! inside the loop and one per step: blocking
 //! ([`GpuSolver::step`]) or collected a frame later ([`GpuSolver::submit_step`] /
 //! [`GpuSolver::try_collect`]). [`GpuSurface`] maps the render surface (deformed vertex positions
 //! and vertex normals) on the device. It all runs on any `wgpu::Device`: one this crate creates
@@ -11,8 +12,10 @@
 //! plugin passes Bevy's `RenderDevice` when Bevy renders). Each kernel mirrors a CPU reference
 //! (`solver::kernels`, the CPU step, `SurfaceMapping`) and `tests/gpu.rs` compares them.
 //!
-//! Not on the GPU: the multigrid preconditioner (the GPU step runs Jacobi whatever
-//! `SolverSettings::preconditioner` says) and `SolverSettings::exact_momentum` (ignored). The
+//! The multigrid V-cycle runs on the device where `SolverSettings::preconditioner` is
+//! `Multigrid` (its set-up on the CPU, its levels, transfers and coarsest inverse uploaded in
+//! batches; `Auto` runs Jacobi on the GPU). Not on the GPU: the CPU V-cycle's rigid-mode term
+//! for free pieces, and `SolverSettings::exact_momentum` (ignored). The
 //! plugin uses neither [`GpuSurface`] (it maps the surface on the CPU from the displacements the
 //! step reads back) nor the asynchronous readback (it steps with the blocking
 //! [`GpuSolver::step`]).
@@ -34,7 +37,14 @@ pub const PCG_WGSL: &str = include_str!("../../shaders/pcg.wgsl");
 pub const SURFACE_MAP_WGSL: &str = include_str!("../../shaders/surface_map.wgsl");
 /// The surface normals' WGSL source.
 pub const SURFACE_NORMALS_WGSL: &str = include_str!("../../shaders/surface_normals.wgsl");
+/// The multigrid coarse levels' WGSL source (smoothing, residual, products' gather).
+pub const MULTIGRID_WGSL: &str = include_str!("../../shaders/multigrid.wgsl");
+/// The multigrid transfers' WGSL source (restriction and prolongation as row gathers).
+pub const TRANSFER_WGSL: &str = include_str!("../../shaders/transfer.wgsl");
+/// The multigrid coarsest level's WGSL source (a dense inverse times the right-hand side).
+pub const DIRECT_WGSL: &str = include_str!("../../shaders/direct.wgsl");
 
+mod multigrid;
 mod step;
 mod surface;
 pub use step::{GpuSolver, GpuStepStats, NodalField};

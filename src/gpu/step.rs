@@ -1,5 +1,5 @@
 //! The implicit step on the GPU: the same backward-Euler PCG as the CPU path (linear or
-//! corotational),
+//! corotational; preconditioned by Jacobi or by the multigrid V-cycle of `multigrid.rs`),
 //! with every vector resident on the device, no readback inside the loop (a convergence latch on
 //! the GPU turns the remaining iterations of a fixed budget into no-ops), and one readback of
 //! the displacements (plus the solve's scalars) per step.
@@ -7,11 +7,12 @@
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
 
+use super::multigrid::{FinerSide, GpuMultigrid};
 use super::{GpuContext, GpuStiffness, PCG_WGSL};
 use crate::error::{EfgError, Result};
 use crate::math::Vec3;
 use crate::model::EfgModel;
-use crate::solver::SolverSettings;
+use crate::solver::{AutoAction, AutoChoice, Preconditioner, SolverSettings};
 
 // Vector slots of the state buffer (see shaders/pcg.wgsl).
 const U: u32 = 0;
@@ -36,6 +37,7 @@ const S_RHO_NEW: u32 = 4;
 const S_RR: u32 = 5;
 const S_BB: u32 = 6;
 const S_FAIL_D: usize = 10;
+const S_OMEGA: u64 = 12;
 const S_PARTIAL: u64 = 16;
 const CHUNK: u32 = 256;
 
@@ -96,6 +98,12 @@ struct Passes {
     prepare: Pass,
     gather_f: Pass,
     rhs: Pass,
+    dinv: Pass,
+    gather_az: Pass,
+    mg_smooth_first: Pass,
+    mg_smooth: Pass,
+    mg_residual: Pass,
+    copy_zp: Pass,
     gather_ax: Pass,
     init_r: Pass,
     dot_rz: (Pass, Pass),
@@ -117,6 +125,12 @@ impl Passes {
             &self.prepare,
             &self.gather_f,
             &self.rhs,
+            &self.dinv,
+            &self.gather_az,
+            &self.mg_smooth_first,
+            &self.mg_smooth,
+            &self.mg_residual,
+            &self.copy_zp,
             &self.gather_ax,
             &self.init_r,
             &self.dot_rz.0,
@@ -160,10 +174,22 @@ pub struct GpuSolver {
     settings: SolverSettings,
     /// CG iterations the next step dispatches (see [`GpuSolver::iteration_budget`]).
     budget: usize,
+    /// The multigrid V-cycle, where the settings ask for it.
+    mg: Option<GpuMultigrid>,
+    /// Why the V-cycle was turned off after a cut (see [`GpuSolver::upload`]).
+    mg_error: Option<EfgError>,
+    /// The fine stiffness diagonal (the multigrid's CPU set-up reads it).
+    kdiag: Vec<Vec3<f32>>,
+    /// [`Preconditioner::Auto`]'s measurements (the CPU body's rule, on the GPU's step times).
+    auto: AutoChoice,
+    /// Auto asked for multigrid: built at the next submission (which has the model).
+    auto_build: bool,
 }
 
 /// The first steps' iteration budget when a tolerance is set.
 const FIRST_BUDGET: usize = 32;
+/// The multigrid's coarsest level has at most about this many nodes (as on the CPU).
+const COARSEST_NODES: usize = 400;
 
 impl GpuSolver {
     /// CG iterations the next step dispatches: the step runs in one submission with no readback
@@ -325,6 +351,11 @@ impl GpuSolver {
             } else {
                 settings.max_iterations.max(1)
             },
+            mg: None,
+            mg_error: None,
+            kdiag: Vec::new(),
+            auto: AutoChoice::default(),
+            auto_build: false,
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -340,7 +371,48 @@ impl GpuSolver {
         me.sync_constraints(ctx, model);
         let kd = crate::solver::kernels::stiffness_diagonal(model);
         write_vec(&me, KD, &kd);
+        if settings.preconditioner == Preconditioner::Multigrid {
+            me.enable_multigrid(ctx, model)?;
+        }
         Ok(me)
+    }
+
+    /// Builds the multigrid hierarchy for `model` (on the CPU) and its device mirror.
+    fn enable_multigrid(&mut self, ctx: &GpuContext, model: &EfgModel<f32>) -> Result<()> {
+        let shape = model
+            .source_shape()
+            .cloned()
+            .ok_or_else(|| EfgError::InvalidSetting("multigrid needs the shape the model was built from".into()))?;
+        let cpu = crate::solver::multigrid::Multigrid::new(model, &shape, COARSEST_NODES)?;
+        let mg = GpuMultigrid::new(ctx, cpu, model, self.fine_side())?;
+        self.kdiag = crate::solver::kernels::stiffness_diagonal(model);
+        self.mg = Some(mg);
+        // a budget learned on Jacobi would dispatch far too many V-cycles
+        self.budget = self.budget.min(FIRST_BUDGET);
+        Ok(())
+    }
+
+    /// What [`Preconditioner::Auto`] measured and chose, once it has (as
+    /// [`crate::EfgBody::preconditioner_note`]).
+    pub fn preconditioner_note(&self) -> Option<&str> {
+        self.auto.note.as_deref()
+    }
+
+    /// Where the multigrid's level 0 meets the fine level: the PCG state's residual copy (TMP),
+    /// the preconditioned vector (Z) and the fixed flags.
+    fn fine_side(&self) -> FinerSide<'_> {
+        FinerSide { state: &self.state, n: self.n, residual: TMP, solution: Z, fixed: FIXED }
+    }
+
+    /// The multigrid's coarse levels' node counts, finest first, when the V-cycle runs.
+    pub fn multigrid_levels(&self) -> Option<Vec<usize>> {
+        self.mg.as_ref().map(GpuMultigrid::level_nodes)
+    }
+
+    /// Bytes the multigrid has uploaded so far (its levels' rows, transfer rows, per-node
+    /// constants and the coarsest inverse), when the V-cycle runs.
+    pub fn multigrid_uploaded_bytes(&self) -> Option<u64> {
+        self.mg.as_ref().map(|m| m.uploaded_bytes)
     }
 
     /// Re-uploads fixed flags and prescribed displacements (after the caller changed them).
@@ -378,6 +450,9 @@ impl GpuSolver {
 
     /// After a cut: uploads the dirty row batches and the stiffness diagonal of the nodes in
     /// dirty adjacency batches; returns the bytes moved. Nothing is reallocated.
+    /// With the multigrid V-cycle, the cut reaches its levels too (the CPU hierarchy's local
+    /// update, then the dirty batches); an error there leaves the V-cycle out (Jacobi from then
+    /// on) rather than fail the body, and is returned by [`GpuSolver::take_multigrid_error`].
     pub fn upload(&mut self, ctx: &GpuContext, model: &mut EfgModel<f32>) -> u64 {
         let ranges = model.node_slots().dirty_row_ranges();
         let mut bytes = 0;
@@ -385,8 +460,27 @@ impl GpuSolver {
             let kd: Vec<Vec3<f32>> = (s..e).map(|i| crate::solver::kernels::node_diagonal(model, i)).collect();
             ctx.queue.write_buffer(&self.state, (KD as u64 * self.n as u64 + s as u64) * 12, bytemuck::cast_slice(&kd));
             bytes += (kd.len() * 12) as u64;
+            if self.mg.is_some() {
+                self.kdiag[s..e].copy_from_slice(&kd);
+            }
         }
-        bytes + self.stiffness.upload(ctx, model)
+        bytes += self.stiffness.upload(ctx, model);
+        if let Some(mut mg) = self.mg.take() {
+            match mg.after_cut(ctx, model, self.fine_side()) {
+                Ok(b) => {
+                    bytes += b;
+                    self.mg = Some(mg);
+                }
+                Err(e) => self.mg_error = Some(e),
+            }
+        }
+        bytes
+    }
+
+    /// The error that turned the multigrid V-cycle off after a cut, if one did (the steps run
+    /// Jacobi since); taking it clears it.
+    pub fn take_multigrid_error(&mut self) -> Option<EfgError> {
+        self.mg_error.take()
     }
 
     fn pass(
@@ -439,6 +533,12 @@ impl GpuSolver {
             prepare: mk("prepare", base, ng),
             gather_f: mk("gather", Params { mode: 1, dst: F, ..base }, ng),
             rhs: mk("rhs", base, ng),
+            dinv: mk("dinv", base, ng),
+            gather_az: mk("gather", Params { mode: 0, src: Z, dst: AP, ..base }, ng),
+            mg_smooth_first: mk("mg_smooth_first", base, ng),
+            mg_smooth: mk("mg_smooth", base, ng),
+            mg_residual: mk("mg_residual", base, ng),
+            copy_zp: mk("copy_zp", base, ng),
             gather_ax: mk("gather", Params { mode: 0, src: X, dst: AP, ..base }, ng),
             init_r: mk("init_r", base, ng),
             dot_rz: dot(R, Z, S_RHO_NEW),
@@ -477,17 +577,10 @@ impl GpuSolver {
         }
     }
 
-    /// Encodes and submits one step and starts the asynchronous readback of the displacements;
-    /// returns at once. Collect it with [`GpuSolver::try_collect`] (a frame later, typically).
-    /// A step submitted while another is uncollected is refused.
-    pub fn submit_step(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
-        if self.pending.is_some() {
-            return Err(EfgError::InvalidSetting("the previous GPU step has not been collected".into()));
-        }
-        if !(dt.is_finite() && dt > 0.0 && gravity.iter().all(|g| g.is_finite())) {
-            return Err(EfgError::NonFiniteInput(format!("time step {dt}, gravity {gravity:?}")));
-        }
-        let t0 = std::time::Instant::now();
+    /// Writes the passes' step-wide uniforms (they change only with dt, gravity, damping or
+    /// tolerances) and, with the V-cycle, runs its CPU set-up for this operator and uploads
+    /// what it changed.
+    fn write_common(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
         let mat = model.material();
         let ck = dt * dt + dt * mat.stiffness_damping;
         let common = Params {
@@ -504,7 +597,6 @@ impl GpuSolver {
             ..Params::default()
         };
         let passes = self.passes.as_ref().expect("built in new");
-        // The passes' uniforms change only with dt, gravity, damping or tolerances.
         if self.last_common.as_ref() != Some(&common) {
             for p in passes.all() {
                 let params = Params {
@@ -522,10 +614,114 @@ impl GpuSolver {
             }
             self.last_common = Some(common);
         }
+        if let Some(mg) = self.mg.as_mut() {
+            // the CPU hierarchy's operator is the f32 one the device applies
+            let (omega, changed) = mg.prepare(ctx, model, &self.kdiag, common.cm, common.ck)?;
+            if changed {
+                ctx.queue.write_buffer(&self.scalars, S_OMEGA * 4, bytemuck::bytes_of(&omega));
+            }
+        }
+        Ok(())
+    }
+
+    /// Encodes one V-cycle, `Z = B R` (the fine smoothing here, the coarse levels in
+    /// `multigrid.rs`). AP and TMP are its scratch.
+    fn encode_vcycle(&self, enc: &mut wgpu::CommandEncoder, mg: &GpuMultigrid) {
+        let passes = self.passes.as_ref().expect("built in new");
+        self.encode_passes(enc, &[&passes.mg_smooth_first]);
+        self.encode_points(enc, Z, &self.points_kp);
+        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_residual]);
+        mg.encode_coarse(enc);
+        self.encode_points(enc, Z, &self.points_kp);
+        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_smooth]);
+    }
+
+    fn encode_passes(&self, enc: &mut wgpu::CommandEncoder, passes: &[&Pass]) {
+        let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+        for p in passes {
+            cp.set_pipeline(&p.pipeline);
+            cp.set_bind_group(0, &p.group, &[]);
+            cp.dispatch_workgroups(p.groups, 1, 1);
+        }
+    }
+
+    /// The point pass of `K` applied to state vector `src`.
+    fn encode_points(&self, enc: &mut wgpu::CommandEncoder, src: u32, group: &wgpu::BindGroup) {
+        let s = &self.stiffness;
+        let vec_bytes = self.n as u64 * 12;
+        enc.copy_buffer_to_buffer(&self.state, src as u64 * vec_bytes, &s.u, 0, vec_bytes);
+        let mut cp =
+            enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("points"), timestamp_writes: None });
+        cp.set_pipeline(&s.points_pipeline);
+        cp.set_bind_group(0, group, &[]);
+        cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
+    }
+
+    /// One V-cycle of the multigrid preconditioner on the device, `z = B r`, for the operator of
+    /// a step of `dt` (linear stiffness, or the corotated one with the last step's frames),
+    /// read back blocking: a diagnostic to compare with the CPU V-cycle
+    /// ([`crate::EfgBody::precondition`]). An error when the solver runs Jacobi.
+    pub fn precondition(
+        &mut self,
+        ctx: &GpuContext,
+        model: &EfgModel<f32>,
+        dt: f64,
+        r: &[Vec3<f32>],
+    ) -> Result<NodalField> {
+        if r.len() != self.n as usize {
+            return Err(EfgError::InvalidSetting(format!("expected {} nodal values, got {}", self.n, r.len())));
+        }
+        if self.mg.is_none() {
+            return Err(EfgError::InvalidSetting("the GPU solver runs Jacobi: no V-cycle to apply".into()));
+        }
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}")));
+        }
+        self.write_common(ctx, model, dt, [0.0; 3])?;
+        self.write(ctx, R, r);
+        let mut enc =
+            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("precondition") });
+        let passes = self.passes.as_ref().expect("built in new");
+        self.encode_passes(&mut enc, &[&passes.dinv]);
+        let mg = self.mg.as_ref().expect("checked above");
+        mg.encode_setup(&mut enc);
+        self.encode_vcycle(&mut enc, mg);
+        let bytes = self.n as u64 * 12;
+        enc.copy_buffer_to_buffer(&self.state, Z as u64 * bytes, &self.backup, 0, bytes);
+        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("precondition_readback"),
+            size: bytes.max(16),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let raw = super::read_back(ctx, &self.backup, &staging, bytes, enc)?;
+        Ok(bytemuck::cast_slice::<u8, [f32; 3]>(&raw[..bytes as usize]).to_vec())
+    }
+
+    /// Encodes and submits one step and starts the asynchronous readback of the displacements;
+    /// returns at once. Collect it with [`GpuSolver::try_collect`] (a frame later, typically).
+    /// A step submitted while another is uncollected is refused.
+    pub fn submit_step(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
+        if self.pending.is_some() {
+            return Err(EfgError::InvalidSetting("the previous GPU step has not been collected".into()));
+        }
+        if !(dt.is_finite() && dt > 0.0 && gravity.iter().all(|g| g.is_finite())) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}, gravity {gravity:?}")));
+        }
+        let t0 = std::time::Instant::now();
+        if std::mem::take(&mut self.auto_build)
+            && let Err(e) = self.enable_multigrid(ctx, model)
+        {
+            self.auto.refused(&e);
+        }
+        self.write_common(ctx, model, dt, gravity)?;
+        let passes = self.passes.as_ref().expect("built in new");
         let Passes {
             prepare,
             gather_f,
             rhs,
+            dinv,
+            copy_zp,
             gather_ax,
             init_r,
             dot_rz,
@@ -539,6 +735,7 @@ impl GpuSolver {
             beta,
             update_p,
             finish,
+            ..
         } = passes;
         let s = &self.stiffness;
         let vec_bytes = self.n as u64 * 12;
@@ -572,18 +769,22 @@ impl GpuSolver {
         }
         run(&mut enc, &[prepare]);
         points(&mut enc, TMP, &self.points_force);
-        run(&mut enc, &[gather_f, rhs]);
+        run(&mut enc, &[gather_f, rhs, dinv]);
         points(&mut enc, X, &self.points_kp);
-        run(&mut enc, &[gather_ax, init_r, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
+        run(&mut enc, &[gather_ax, init_r]);
+        if let Some(mg) = &self.mg {
+            mg.encode_setup(&mut enc);
+            self.encode_vcycle(&mut enc, mg);
+            run(&mut enc, &[copy_zp]);
+        }
+        run(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
         for _ in 0..self.budget {
             points(&mut enc, P, &self.points_kp);
-            run(
-                &mut enc,
-                &[
-                    gather_ap, &dot_pap.0, &dot_pap.1, alpha, update_xr, &dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1,
-                    beta, update_p,
-                ],
-            );
+            run(&mut enc, &[gather_ap, &dot_pap.0, &dot_pap.1, alpha, update_xr]);
+            if let Some(mg) = &self.mg {
+                self.encode_vcycle(&mut enc, mg);
+            }
+            run(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, beta, update_p]);
         }
         run(&mut enc, &[finish]);
         // One readback: u, then the first 16 scalars.
@@ -648,6 +849,13 @@ impl GpuSolver {
             total_ms: started.elapsed().as_secs_f64() * 1e3,
         };
         self.learn_budget(stats.iterations, stats.relative_residual <= self.settings.relative_tolerance);
+        if self.settings.preconditioner == Preconditioner::Auto {
+            match self.auto.observe(self.mg.is_some(), stats.iterations, stats.total_ms) {
+                AutoAction::Keep => {}
+                AutoAction::TryMultigrid => self.auto_build = true,
+                AutoAction::BackToJacobi => self.mg = None,
+            }
+        }
         Ok(Some(stats))
     }
 

@@ -468,7 +468,15 @@ impl Simulation for GpuSim {
         None
     }
     fn preconditioner(&self) -> String {
-        format!("Jacobi (GPU; {} iterations dispatched a step)", self.solver.iteration_budget())
+        let what = match self.solver.multigrid_levels() {
+            Some(levels) => format!("multigrid (GPU), coarse levels {levels:?}"),
+            None => "Jacobi (GPU)".to_string(),
+        };
+        let what = format!("{what}; {} iterations dispatched a step", self.solver.iteration_budget());
+        match self.solver.preconditioner_note() {
+            Some(note) => format!("{what} (automatic: {note})"),
+            None => what,
+        }
     }
     fn scale_stiffness(&mut self, factor: f64) -> Result<()> {
         // the stiffness scale lives in the point rows (a batched upload) and the preconditioner

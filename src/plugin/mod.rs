@@ -776,8 +776,8 @@ impl EfgBodyState {
         self.wake = true;
     }
 
-    /// Which preconditioner the body's steps run, in words (the GPU backend: Jacobi; on the CPU
-    /// what [`crate::Preconditioner::Auto`] chose and why, once it has).
+    /// Which preconditioner the body's steps run, in words (Jacobi or the multigrid V-cycle, on
+    /// the CPU or the GPU, and what [`crate::Preconditioner::Auto`] chose and why, once it has).
     pub fn preconditioner(&mut self) -> String {
         self.sim.get().preconditioner()
     }

@@ -185,7 +185,7 @@ fn panel(
             s.elastic_model = if corot { ElasticModel::Corotational } else { ElasticModel::Linear };
             ui.checkbox(&mut s.exact_momentum, "exact momentum per piece (CPU)");
             ui.horizontal(|ui| {
-                ui.label("preconditioner (CPU)");
+                ui.label("preconditioner");
                 ui.radio_value(&mut s.preconditioner, Preconditioner::Auto, "automatic");
                 ui.radio_value(&mut s.preconditioner, Preconditioner::Jacobi, "Jacobi");
                 ui.radio_value(&mut s.preconditioner, Preconditioner::Multigrid, "multigrid");

@@ -11,7 +11,7 @@
 //! guaranteed monotone).
 
 pub(crate) mod kernels;
-mod multigrid;
+pub(crate) mod multigrid;
 mod resolution;
 
 use std::sync::Arc;
@@ -48,9 +48,10 @@ pub enum ElasticModel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Preconditioner {
     /// The diagonal: one vector product an iteration, iterations growing as `1/h` and with the
-    /// stiffness. What the GPU backend always uses (its V-cycle is not written yet).
+    /// stiffness.
     Jacobi,
-    /// The geometric multigrid V-cycle (CPU): iterations independent of the resolution and
+    /// The geometric multigrid V-cycle (on the CPU, and on the device for the GPU backend, set
+    /// up on the CPU): iterations independent of the resolution and
     /// of the stiffness, each costing about four Jacobi iterations (see the `multigrid` module
     /// docs). A body too small for a coarse level refuses it with an error.
     Multigrid,
@@ -229,9 +230,10 @@ pub struct EfgBody<T: Real> {
     auto: AutoChoice,
 }
 
-/// What [`Preconditioner::Auto`] has measured.
+/// What [`Preconditioner::Auto`] has measured, and its decisions: the same on the CPU body and
+/// the GPU solver (`gpu::GpuSolver`), which each act on them.
 #[derive(Default)]
-struct AutoChoice {
+pub(crate) struct AutoChoice {
     /// The last steps on Jacobi: (iterations, ms).
     jacobi: Vec<(f64, f64)>,
     jacobi_ms: f64,
@@ -239,7 +241,76 @@ struct AutoChoice {
     /// ms of the steps since multigrid was turned on for the trial.
     trial: Vec<f64>,
     settled: bool,
-    note: Option<String>,
+    pub(crate) note: Option<String>,
+}
+
+/// What [`AutoChoice::observe`] asks the caller to do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum AutoAction {
+    /// Go on as it is.
+    Keep,
+    /// Build multigrid and run it from the next step (report a failure with
+    /// [`AutoChoice::refused`]).
+    TryMultigrid,
+    /// The trial lost: back to Jacobi.
+    BackToJacobi,
+}
+
+impl AutoChoice {
+    /// After a step that took `ms` and `iterations`, with multigrid on or not: Jacobi is watched
+    /// until the median of its last 8 steps exceeds [`AUTO_MULTIGRID_ITERATIONS`], then
+    /// multigrid is tried for 10 steps (the first two carry its set-up) and the faster kept.
+    pub(crate) fn observe(&mut self, multigrid_on: bool, iterations: usize, ms: f64) -> AutoAction {
+        const WINDOW: usize = 8;
+        if self.settled {
+            return AutoAction::Keep;
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        if !multigrid_on {
+            self.jacobi.push((iterations as f64, ms));
+            if self.jacobi.len() > WINDOW {
+                self.jacobi.remove(0);
+            }
+            let mut its: Vec<f64> = self.jacobi.iter().map(|j| j.0).collect();
+            if its.len() < WINDOW || median(&mut its) <= AUTO_MULTIGRID_ITERATIONS as f64 {
+                return AutoAction::Keep;
+            }
+            let mut times: Vec<f64> = self.jacobi.iter().map(|j| j.1).collect();
+            self.jacobi_ms = median(&mut times);
+            self.jacobi_its = median(&mut its);
+            self.trial.clear();
+            return AutoAction::TryMultigrid;
+        }
+        self.trial.push(ms);
+        if self.trial.len() < WINDOW + 2 {
+            return AutoAction::Keep;
+        }
+        let mut t = self.trial[2..].to_vec();
+        let mg_ms = median(&mut t);
+        self.settled = true;
+        if mg_ms < self.jacobi_ms {
+            self.note = Some(format!(
+                "multigrid: {mg_ms:.1} ms a step against Jacobi's {:.1} ms at {:.0} iterations",
+                self.jacobi_ms, self.jacobi_its
+            ));
+            AutoAction::Keep
+        } else {
+            self.note = Some(format!(
+                "Jacobi kept ({:.0} iterations, {:.1} ms a step): multigrid took {mg_ms:.1} ms",
+                self.jacobi_its, self.jacobi_ms
+            ));
+            AutoAction::BackToJacobi
+        }
+    }
+
+    /// Multigrid could not be built for the trial: Jacobi stays, for good.
+    pub(crate) fn refused(&mut self, e: &EfgError) {
+        self.settled = true;
+        self.note = Some(format!("Jacobi kept: no multigrid for this body ({e})"));
+    }
 }
 
 /// Which preconditioner a body's steps run now ([`EfgBody::preconditioner_in_use`]).
@@ -279,7 +350,7 @@ struct Work<T> {
 }
 
 /// The operator `A p = cm M p + ck K p` (fixed rows left as they are for the caller to filter).
-struct Operator<'a, T: Real> {
+pub(crate) struct Operator<'a, T: Real> {
     model: &'a EfgModel<T>,
     rot: Option<&'a [Mat3<T>]>,
     cm: T,
@@ -764,54 +835,17 @@ impl<T: Real> EfgBody<T> {
     /// [`Preconditioner::Auto`]'s bookkeeping after a step: Jacobi's iterations and times
     /// while it observes, multigrid's times during its trial, then the verdict.
     fn choose_preconditioner(&mut self, iterations: usize, ms: f64) {
-        const WINDOW: usize = 8;
-        if self.settings.preconditioner != Preconditioner::Auto || self.auto.settled {
+        if self.settings.preconditioner != Preconditioner::Auto {
             return;
         }
-        let median = |v: &mut Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
-        if self.mg.is_none() {
-            self.auto.jacobi.push((iterations as f64, ms));
-            if self.auto.jacobi.len() > WINDOW {
-                self.auto.jacobi.remove(0);
-            }
-            let mut its: Vec<f64> = self.auto.jacobi.iter().map(|j| j.0).collect();
-            if its.len() < WINDOW || median(&mut its) <= AUTO_MULTIGRID_ITERATIONS as f64 {
-                return;
-            }
-            let mut times: Vec<f64> = self.auto.jacobi.iter().map(|j| j.1).collect();
-            self.auto.jacobi_ms = median(&mut times);
-            self.auto.jacobi_its = median(&mut its);
-            match self.enable_multigrid() {
-                Ok(_) => self.auto.trial.clear(),
-                Err(e) => {
-                    self.auto.settled = true;
-                    self.auto.note = Some(format!("Jacobi kept: no multigrid for this body ({e})"));
+        match self.auto.observe(self.mg.is_some(), iterations, ms) {
+            AutoAction::Keep => {}
+            AutoAction::TryMultigrid => {
+                if let Err(e) = self.enable_multigrid() {
+                    self.auto.refused(&e);
                 }
             }
-            return;
-        }
-        // the first two multigrid steps carry its set-up
-        self.auto.trial.push(ms);
-        if self.auto.trial.len() < WINDOW + 2 {
-            return;
-        }
-        let mut t = self.auto.trial[2..].to_vec();
-        let mg_ms = median(&mut t);
-        self.auto.settled = true;
-        if mg_ms < self.auto.jacobi_ms {
-            self.auto.note = Some(format!(
-                "multigrid: {mg_ms:.1} ms a step against Jacobi's {:.1} ms at {:.0} iterations",
-                self.auto.jacobi_ms, self.auto.jacobi_its
-            ));
-        } else {
-            self.mg = None;
-            self.auto.note = Some(format!(
-                "Jacobi kept ({:.0} iterations, {:.1} ms a step): multigrid took {mg_ms:.1} ms",
-                self.auto.jacobi_its, self.auto.jacobi_ms
-            ));
+            AutoAction::BackToJacobi => self.mg = None,
         }
     }
 
@@ -835,6 +869,41 @@ impl<T: Real> EfgBody<T> {
             self.v[i] = [T::ZERO; 3];
         }
         Ok(report)
+    }
+
+    /// The step's preconditioner applied once, `z = B r`, for the operator of a step of `dt`
+    /// (the multigrid V-cycle when it is on, else Jacobi's `D^-1 r`; zero at fixed nodes): a
+    /// diagnostic, e.g. to compare with the device V-cycle ([`crate::gpu::GpuSolver::precondition`]).
+    pub fn precondition(&mut self, dt: f64, r: &[Vec3<T>]) -> Result<Vec<Vec3<T>>> {
+        self.check_len(r.len())?;
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(EfgError::NonFiniteInput(format!("time step {dt}")));
+        }
+        let mat = self.model.material;
+        let cm = T::from_f64(1.0 + dt * mat.mass_damping);
+        let ck = T::from_f64(dt * dt + dt * mat.stiffness_damping);
+        let pool = self.pool.clone();
+        pool.install(|| {
+            set_preconditioner(&self.model, &self.kdiag, &mut self.work.dinv, cm, ck);
+            let corot = self.settings.elastic_model == ElasticModel::Corotational;
+            let rot = if corot { Some(self.rot.as_slice()) } else { None };
+            let op = Operator { model: &self.model, rot, cm, ck };
+            let fixed = &self.model.fixed;
+            let r: Vec<Vec3<T>> = r.iter().enumerate().map(|(i, v)| if fixed[i] { [T::ZERO; 3] } else { *v }).collect();
+            let mut z = vec![[T::ZERO; 3]; r.len()];
+            match self.mg.as_mut() {
+                Some(mg) => {
+                    mg.begin_step();
+                    mg.apply(&op, &self.work.dinv, &r, &mut z, &mut self.slots)?;
+                }
+                None => {
+                    for (i, zi) in z.iter_mut().enumerate() {
+                        *zi = std::array::from_fn(|a| r[i][a] * self.work.dinv[i][a]);
+                    }
+                }
+            }
+            Ok(z)
+        })
     }
 
     /// The matrix-free product `out = K p` (linear stiffness with the hourglass penalty, or the

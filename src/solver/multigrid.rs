@@ -1,4 +1,4 @@
-//! Geometric multigrid preconditioner for the implicit step's CG (a first, CPU-only version).
+//! Geometric multigrid preconditioner for the implicit step's CG, set up on the CPU, run on the CPU or the GPU.
 //!
 //! The body lives on a regular background grid, so its coarse levels are the same shape built
 //! again at 2h, 4h, ... (rediscretisation: each level is an [`EfgModel`] with its own
@@ -23,8 +23,10 @@
 //! started from the last vector); the coarsest factor is refreshed when the stroke ends or every
 //! [`REFACTOR_EVERY`] cutting frames, and is stale but still SPD in between.
 //!
-//! What is not here yet (see the issue notes): the GPU V-cycle, corotated coarse operators
-//! (the coarse levels are linear; the fine smoother sees the rotations).
+//! The device runs the same V-cycle (`gpu::multigrid`), set up here ([`Multigrid::prepare`]):
+//! its levels are this hierarchy's models and rows, uploaded in batches. Not here yet:
+//! corotated coarse operators (the coarse levels are linear; the fine smoother sees the
+//! rotations).
 
 use std::time::Instant;
 
@@ -52,9 +54,9 @@ type Rows<T> = Vec<Vec<(u32, T)>>;
 
 /// Transfer rows packed as the paper's padded rows (one allocation, a row-length array): what a
 /// GPU version uploads, and contiguous for the CPU's gathers.
-struct Packed<T: Real> {
-    nodes: PaddedRows<u32>,
-    weights: PaddedRows<T>,
+pub(crate) struct Packed<T: Real> {
+    pub(crate) nodes: PaddedRows<u32>,
+    pub(crate) weights: PaddedRows<T>,
 }
 
 impl<T: Real> Packed<T> {
@@ -76,19 +78,19 @@ impl<T: Real> Packed<T> {
 }
 
 /// One coarse level.
-struct Level<T: Real> {
-    model: EfgModel<T>,
+pub(crate) struct Level<T: Real> {
+    pub(crate) model: EfgModel<T>,
     /// Per node of the next finer level: this level's nodes and weights.
-    prol: Packed<T>,
+    pub(crate) prol: Packed<T>,
     /// Per node of the next finer level: the radius its `prol` row depends on.
     reach: Vec<f32>,
     /// Most coarse nodes a `prol` row holds (set by the first build; 0 before).
     row_cap: usize,
     /// Per node of this level: the finer nodes and weights (`prol` transposed).
-    restr: Packed<T>,
-    kdiag: Vec<Vec3<T>>,
+    pub(crate) restr: Packed<T>,
+    pub(crate) kdiag: Vec<Vec3<T>>,
     dinv: Vec<Vec3<T>>,
-    omega: T,
+    pub(crate) omega: T,
     /// The last power-iteration vector (a warm start after a cut).
     eig: Vec<Vec3<T>>,
     slots: Vec<Vec3<T>>,
@@ -108,8 +110,10 @@ struct Direct {
 
 /// A multigrid hierarchy for one body (see the module docs).
 pub(crate) struct Multigrid<T: Real> {
-    levels: Vec<Level<T>>,
+    pub(crate) levels: Vec<Level<T>>,
     direct: Option<Direct>,
+    /// Times the coarsest level was factored (a GPU mirror re-uploads its inverse when it moves).
+    pub(crate) factor_generation: u64,
     /// Damped-Jacobi sweeps before and after each coarse correction.
     sweeps: usize,
     /// The `(cm, ck)` the smoothers are set up for (`None` after a cut).
@@ -122,7 +126,7 @@ pub(crate) struct Multigrid<T: Real> {
     cuts_since_factor: usize,
     /// A cut came since the last [`Multigrid::begin_step`].
     cut_since_step: bool,
-    fine_omega: T,
+    pub(crate) fine_omega: T,
     /// Fine-level scratch: `A z`, residual.
     ax: Vec<Vec3<T>>,
     t: Vec<Vec3<T>>,
@@ -511,6 +515,7 @@ impl<T: Real> Multigrid<T> {
         let mut mg = Self {
             levels,
             direct: None,
+            factor_generation: 0,
             sweeps: 1,
             set_for: None,
             factored_for: None,
@@ -811,7 +816,39 @@ impl<T: Real> Multigrid<T> {
         let chol =
             nalgebra::Cholesky::new(a).ok_or(EfgError::NotPositiveDefinite { iteration: 0, curvature: f64::NAN })?;
         self.direct = Some(Direct { dofs, chol });
+        self.factor_generation += 1;
         Ok(())
+    }
+
+    /// The set-up a device V-cycle needs, done here on the CPU: smoother weights and the
+    /// coarsest factor for `A = cm M + ck K` of the fine model `fine` (linear: the fine weight
+    /// comes from the unrotated operator, whose largest eigenvalue the rotations barely move;
+    /// the 10% margin of [`lambda_max`] covers the rest), refreshed only when the operator
+    /// changed, as [`Multigrid::apply`] does. Returns whether anything was set up.
+    pub(crate) fn prepare(&mut self, fine: &EfgModel<T>, kdiag: &[Vec3<T>], cm: T, ck: T) -> Result<bool> {
+        if self.set_for == Some((cm.to_f64(), ck.to_f64())) {
+            return Ok(false);
+        }
+        let op = Operator { model: fine, rot: None, cm, ck };
+        let mut dinv = vec![[T::ZERO; 3]; fine.node_count()];
+        super::set_preconditioner(fine, kdiag, &mut dinv, cm, ck);
+        let mut slots = vec![[T::ZERO; 3]; fine.point_nodes().rows() * fine.point_nodes().capacity()];
+        self.setup(&op, &dinv, &mut slots)?;
+        Ok(true)
+    }
+
+    /// The coarsest level's free DOFs (`3 node + axis`) and the inverse of its operator over them,
+    /// row-major (what the device's direct solve multiplies by), or `None` before the first
+    /// factor. O(dofs^3): called when the factor changed ([`Multigrid::factor_generation`]).
+    pub(crate) fn direct_inverse(&self) -> Option<(Vec<u32>, Vec<f32>)> {
+        let d = self.direct.as_ref()?;
+        let inv = d.chol.inverse();
+        let n = d.dofs.len();
+        let mut out = Vec::with_capacity(n * n);
+        for r in 0..n {
+            out.extend((0..n).map(|c| inv[(r, c)] as f32));
+        }
+        Some((d.dofs.iter().map(|&q| q as u32).collect(), out))
     }
 
     /// `z = B r`, one V-cycle: the preconditioner CG calls in place of Jacobi's `D^-1 r`.
