@@ -1,6 +1,9 @@
 //! GPU benchmark: the implicit step (20 PCG iterations, all on the device, one readback) and the
 //! matrix-free `K p`, on the GPU against the CPU f32 path in the same run, on the paper's torus
-//! from 1.5k to 80k cells, and the upload after a small cut, batched against full (bytes, ms). States the adapter: on a machine without a GPU it is a
+//! from 1.5k to 80k cells, and the upload after a small cut, batched against full (bytes, ms);
+//! then the converged step (to 1e-3 or 1e-5) on the device with Jacobi against the multigrid
+//! V-cycle, beside the CPU's multigrid step, on the torus and on rapier's stiff beam, and what a
+//! cut costs the device hierarchy. States the adapter: on a machine without a GPU it is a
 //! software one (lavapipe), and its figures say nothing about a real card. Writes
 //! `docs/GPU_BENCHMARK.md`.
 //!
@@ -11,13 +14,45 @@
 use std::fmt::Write as _;
 use std::time::Instant;
 
+#[path = "torus_common/mod.rs"]
+mod torus_common;
+
 use bevy_efg::gpu::{GpuContext, GpuSolver, GpuStiffness};
 use bevy_efg::prelude::*;
 use glam::DVec3;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
+use torus_common::{median, stiff_beam_material, stiff_beam_shape};
+
+/// A converged step's median iterations and ms (steps 5-14, after the device has learned its
+/// iteration budget) for `model` on the device with `pre`, and on the CPU (2 threads) with
+/// multigrid.
+struct Converged {
+    gpu_its: f64,
+    gpu_ms: f64,
+    cpu_its: f64,
+    cpu_ms: f64,
+}
+
+fn converged(ctx: &GpuContext, model: &EfgModel<f32>, pre: Preconditioner, tol: f64) -> Converged {
+    let settings =
+        SolverSettings::default().max_iterations(2000).relative_tolerance(tol).threads(2).preconditioner(pre);
+    let mut m = model.clone();
+    let mut gpu = GpuSolver::new(ctx, &mut m, settings).expect("gpu solver");
+    let mut cpu = EfgBody::new(model.clone(), settings.preconditioner(Preconditioner::Multigrid)).expect("cpu body");
+    cpu.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
+    let mut u = Vec::new();
+    let (mut gi, mut gm, mut ci, mut cm) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for k in 0..14 {
+        let a = gpu.step(ctx, &m, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).expect("gpu step");
+        let b = cpu.step(1.0 / 60.0).expect("cpu step");
+        if k >= 4 {
+            gi.push(a.iterations as f64);
+            gm.push(a.total_ms);
+            ci.push(b.iterations as f64);
+            cm.push(b.total_ms);
+        }
+    }
+    Converged { gpu_its: median(gi), gpu_ms: median(gm), cpu_its: median(ci), cpu_ms: median(cm) }
 }
 
 fn main() {
@@ -164,6 +199,129 @@ fn main() {
     for (cells, fixed, per, rb) in &overhead {
         let _ = writeln!(md, "| {cells} | {fixed:.2} | {per:.3} | {rb:.3} |");
         println!("{cells:>6} cells: fixed {fixed:.2} ms per step, {per:.3} ms per iteration, readback {rb:.3} ms");
+    }
+    // The converged step: Jacobi against the V-cycle on the device.
+    let _ = writeln!(
+        md,
+        "\n## The converged step: Jacobi against multigrid on the device\n\nThe step at 1/60 s solved to the tolerance (cap 2,000), f32, under gravity: on the device with Jacobi and with the multigrid V-cycle (`Preconditioner::Multigrid`: coarse levels, transfers and the coarsest inverse on the device, set up on the CPU), and the CPU's multigrid step on 2 threads beside them. Medians of steps 5-14 (after the device has learned its iteration budget). Core path (`GpuSolver`, `EfgBody`); the plugin's GPU backend runs the same `GpuSolver`.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| body | cells | tolerance | levels | GPU Jacobi its | ms | GPU multigrid its | ms | GPU multigrid / Jacobi (ms) | multigrid without the gate (ms) | CPU multigrid its | ms |"
+    );
+    let _ = writeln!(md, "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    // the same device without indirect dispatch: a converged step's remaining budget runs as no-ops
+    let ungated = GpuContext::headless().expect("a second context").with_indirect_dispatch(false);
+    let mut cases: Vec<(&str, EfgModel<f32>, f64)> = Vec::new();
+    for &h in sizes {
+        let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+        let mut m = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
+        m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+        cases.push(("soft torus", m, 1e-3));
+    }
+    for h in if quick { vec![0.05] } else { vec![0.05, 0.025] } {
+        let mut m =
+            EfgModel::<f32>::build(&stiff_beam_shape(), stiff_beam_material(), &BuildSettings::new(h)).expect("beam");
+        m.fix_nodes_where(|p| p[0] < 1e-9);
+        cases.push(("stiff beam", m, 1e-5));
+    }
+    for (name, m, tol) in &cases {
+        let j = converged(&ctx, m, Preconditioner::Jacobi, *tol);
+        let g = converged(&ctx, m, Preconditioner::Multigrid, *tol);
+        let g0 = converged(&ungated, m, Preconditioner::Multigrid, *tol);
+        let mut probe = m.clone();
+        let levels =
+            GpuSolver::new(&ctx, &mut probe, SolverSettings::default().preconditioner(Preconditioner::Multigrid))
+                .ok()
+                .and_then(|s| s.multigrid_levels())
+                .unwrap_or_default();
+        println!(
+            "{name} {} cells to {tol:e}: GPU Jacobi {:.0} its {:.2} ms, GPU multigrid {:.0} its {:.2} ms ({:.2}x; {:.2} ms without the gate), CPU multigrid {:.0} its {:.2} ms",
+            m.cell_count(),
+            j.gpu_its,
+            j.gpu_ms,
+            g.gpu_its,
+            g.gpu_ms,
+            g.gpu_ms / j.gpu_ms,
+            g0.gpu_ms,
+            g.cpu_its,
+            g.cpu_ms
+        );
+        let _ = writeln!(
+            md,
+            "| {name} | {} | {tol:e} | {levels:?} | {:.0} | {:.2} | {:.0} | {:.2} | {:.2} | {:.2} | {:.0} | {:.2} |",
+            m.cell_count(),
+            j.gpu_its,
+            j.gpu_ms,
+            g.gpu_its,
+            g.gpu_ms,
+            g.gpu_ms / j.gpu_ms,
+            g0.gpu_ms,
+            g.cpu_its,
+            g.cpu_ms
+        );
+    }
+    // A cut through the device hierarchy: the CPU's local level update plus the batches it uploads.
+    let _ = writeln!(
+        md,
+        "\nA cut with the V-cycle on the device: the soft torus severed over six frames (the stroke of `multigrid_benchmark`); per cutting frame the time of `GpuSolver::upload` (fine rows, the CPU hierarchy's local update, the levels' dirty batches), the bytes it moved, and the multigrid's share of them; then the next step's iterations against the uncut body's.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| cells | upload per cutting frame (ms, median) | bytes per frame (median) | of which multigrid | its uncut | its severed |"
+    );
+    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|");
+    for (_, m, _) in cases.iter().filter(|c| c.0 == "soft torus") {
+        let settings = SolverSettings::default()
+            .max_iterations(2000)
+            .relative_tolerance(1e-3)
+            .preconditioner(Preconditioner::Multigrid);
+        let mut model = m.clone();
+        let mut gpu = GpuSolver::new(&ctx, &mut model, settings).expect("gpu solver");
+        let mut u = Vec::new();
+        let mut uncut = 0;
+        for _ in 0..6 {
+            uncut = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).expect("step").iterations;
+        }
+        let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.2), DVec3::new(0.0, 0.0, 0.2)).expect("blade");
+        let (mut ms, mut bytes, mut mgb) = (Vec::new(), Vec::new(), Vec::new());
+        let mut severed = 0;
+        for f in 0..6 {
+            let y = |k: usize| 0.12 - 0.24 * k as f64 / 6.0;
+            let (a, b) = (
+                Pose::from_translation(DVec3::new(0.3, y(f), 0.0)),
+                Pose::from_translation(DVec3::new(0.3, y(f + 1), 0.0)),
+            );
+            let r = model.cut(&blade, &a, &b, &CutSettings::default()).expect("cut");
+            let before = gpu.multigrid_uploaded_bytes().unwrap_or(0);
+            let t = Instant::now();
+            let up = gpu.upload(&ctx, &mut model);
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            bytes.push(up as f64);
+            mgb.push((gpu.multigrid_uploaded_bytes().unwrap_or(0) - before) as f64);
+            if !r.dropped_nodes.is_empty() {
+                gpu.hold_nodes(&ctx, &r.dropped_nodes, &u).expect("hold");
+            }
+            severed = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).expect("step").iterations;
+        }
+        for _ in 0..4 {
+            severed = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).expect("step").iterations;
+        }
+        let _ = writeln!(
+            md,
+            "| {} | {:.2} | {:.0} | {:.0} | {uncut} | {severed} |",
+            model.cell_count(),
+            median(ms.clone()),
+            median(bytes.clone()),
+            median(mgb.clone())
+        );
+        println!(
+            "{} cells: cut upload {:.2} ms, {:.0} B a cutting frame ({:.0} B multigrid); iterations uncut {uncut}, severed {severed}",
+            model.cell_count(),
+            median(ms),
+            median(bytes),
+            median(mgb)
+        );
     }
     let _ = writeln!(md, "\nNot measured: any real GPU (none was lent to this task).");
     if !std::env::args().any(|a| a == "--no-write") {

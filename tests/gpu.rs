@@ -3,8 +3,8 @@
 //! and fails instead where `EFG_REQUIRE_GPU=1`.
 
 use bevy_efg::gpu::{
-    DIRECT_WGSL, GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, MULTIGRID_WGSL, PCG_WGSL, SURFACE_MAP_WGSL,
-    SURFACE_NORMALS_WGSL, TRANSFER_WGSL,
+    DIRECT_WGSL, GATE_WGSL, GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, MULTIGRID_WGSL, PCG_WGSL,
+    SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, TRANSFER_WGSL,
 };
 use bevy_efg::prelude::*;
 use glam::DVec3;
@@ -21,6 +21,7 @@ fn shaders_validate_without_a_gpu() {
         ("multigrid", MULTIGRID_WGSL),
         ("transfer", TRANSFER_WGSL),
         ("direct", DIRECT_WGSL),
+        ("gate", GATE_WGSL),
     ] {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())

@@ -43,6 +43,8 @@ pub const MULTIGRID_WGSL: &str = include_str!("../../shaders/multigrid.wgsl");
 pub const TRANSFER_WGSL: &str = include_str!("../../shaders/transfer.wgsl");
 /// The multigrid coarsest level's WGSL source (a dense inverse times the right-hand side).
 pub const DIRECT_WGSL: &str = include_str!("../../shaders/direct.wgsl");
+/// The CG loop's gate (indirect dispatch arguments, zero once converged) WGSL source.
+pub const GATE_WGSL: &str = include_str!("../../shaders/gate.wgsl");
 
 mod multigrid;
 mod step;
@@ -67,6 +69,34 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     /// Adapter name, backend and type (a software adapter says so here).
     pub adapter: wgpu::AdapterInfo,
+    /// Whether the device runs indirect dispatches (`DownlevelFlags::INDIRECT_EXECUTION`; all
+    /// but WebGL2, GLES 3.0 and the oldest Apple GPUs). With it, the CG iterations of a step's
+    /// budget left after convergence dispatch zero workgroups; without, they run as no-ops.
+    pub indirect_dispatch: bool,
+}
+
+/// How an encoder dispatches: directly, or (inside the CG loop, where the device runs indirect
+/// dispatches) through the gate's arguments, which the solve sets to zero workgroups once it
+/// has converged, so the rest of a step's iteration budget costs only its dispatch calls.
+#[derive(Clone, Copy, Default)]
+pub(crate) struct Dispatch<'a> {
+    /// The arguments buffer and the workgroup count each 12-byte entry stands for.
+    gate: Option<(&'a wgpu::Buffer, &'a [u32])>,
+}
+
+impl<'a> Dispatch<'a> {
+    /// Through the gate's arguments in `args`, entry `k` standing for `sizes[k]` workgroups.
+    pub(crate) fn gated(args: &'a wgpu::Buffer, sizes: &'a [u32]) -> Self {
+        Self { gate: Some((args, sizes)) }
+    }
+
+    /// Dispatches `groups` workgroups (gated where the gate has an entry for that count).
+    pub(crate) fn go(&self, cp: &mut wgpu::ComputePass<'_>, groups: u32) {
+        match self.gate.and_then(|(b, sizes)| sizes.iter().position(|&s| s == groups).map(|k| (b, k))) {
+            Some((b, k)) => cp.dispatch_workgroups_indirect(b, k as u64 * 12),
+            None => cp.dispatch_workgroups(groups, 1, 1),
+        }
+    }
 }
 
 impl GpuContext {
@@ -80,7 +110,14 @@ impl GpuContext {
                 adapter.name
             )));
         }
-        Ok(Self { device, queue, adapter })
+        Ok(Self { device, queue, adapter, indirect_dispatch: false })
+    }
+
+    /// Says whether the device runs indirect dispatches (from the adapter's downlevel
+    /// capabilities; [`GpuContext::from_device`] assumes not, as it has no adapter to ask).
+    pub fn with_indirect_dispatch(mut self, supported: bool) -> Self {
+        self.indirect_dispatch = supported;
+        self
     }
 
     /// A headless device on whatever adapter wgpu finds (a software one too). No adapter, or one
@@ -100,6 +137,8 @@ impl GpuContext {
         }))
         .map_err(|e| EfgError::NoGpu(format!("no adapter: {e}")))?;
         let info = adapter.get_info();
+        let indirect_dispatch =
+            adapter.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::INDIRECT_EXECUTION);
         let limits = adapter.limits();
         if limits.max_storage_buffers_per_shader_stage < 8 {
             return Err(EfgError::NoGpu(format!(
@@ -124,7 +163,7 @@ impl GpuContext {
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| EfgError::NoGpu(format!("device request failed on {}: {e}", info.name)))?;
-        Ok(Self { device, queue, adapter: info })
+        Ok(Self { device, queue, adapter: info, indirect_dispatch })
     }
 
     /// The context for a GPU test: `Some` with a device, or `None` after printing why there is

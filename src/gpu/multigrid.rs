@@ -14,7 +14,7 @@
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
 
-use super::{DIRECT_WGSL, GpuContext, GpuStiffness, MULTIGRID_WGSL, TRANSFER_WGSL};
+use super::{DIRECT_WGSL, Dispatch, GpuContext, GpuStiffness, MULTIGRID_WGSL, TRANSFER_WGSL};
 use crate::error::{EfgError, Result};
 use crate::math::Vec3;
 use crate::model::EfgModel;
@@ -571,82 +571,98 @@ impl GpuMultigrid {
         }
     }
 
+    /// The workgroup counts the V-cycle dispatches (the gate needs an entry for each).
+    pub(crate) fn dispatch_sizes(&self) -> Vec<u32> {
+        let mut v = Vec::new();
+        for g in &self.levels {
+            v.push(groups(g.n as usize));
+            v.push(g.stiffness.point_count.div_ceil(super::WORKGROUP).max(1));
+            v.push(g.restrict.groups);
+            v.push(g.prolong.groups);
+        }
+        if let Some(d) = &self.direct {
+            v.push(groups(d.count as usize));
+        }
+        v
+    }
+
     /// Encodes the coarse part of one V-cycle: restrict the fine residual (the fine side's
     /// `residual` vector) into level 0, cycle down and up, and add the prolonged correction to
     /// the fine side's `solution` vector (the smoothing before and after is the caller's).
-    pub(crate) fn encode_coarse(&self, enc: &mut wgpu::CommandEncoder) {
-        self.run(enc, |cp| {
+    pub(crate) fn encode_coarse(&self, enc: &mut wgpu::CommandEncoder, d: Dispatch<'_>) {
+        run(enc, |cp| {
             cp.set_pipeline(&self.pipes.restrict);
             cp.set_bind_group(0, &self.levels[0].restrict.group, &[]);
-            cp.dispatch_workgroups(self.levels[0].restrict.groups, 1, 1);
+            d.go(cp, self.levels[0].restrict.groups);
         });
-        self.cycle(enc, 0);
-        self.run(enc, |cp| {
+        self.cycle(enc, 0, d);
+        run(enc, |cp| {
             cp.set_pipeline(&self.pipes.prolong);
             cp.set_bind_group(0, &self.levels[0].prolong.group, &[]);
-            cp.dispatch_workgroups(self.levels[0].prolong.groups, 1, 1);
+            d.go(cp, self.levels[0].prolong.groups);
         });
-    }
-
-    fn run(&self, enc: &mut wgpu::CommandEncoder, f: impl FnOnce(&mut wgpu::ComputePass<'_>)) {
-        let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("mg"), timestamp_writes: None });
-        f(&mut cp);
     }
 
     /// `AX = A X` on level `k`: its point pass from X, then the level gather.
-    fn product(&self, enc: &mut wgpu::CommandEncoder, k: usize) {
+    fn product(&self, enc: &mut wgpu::CommandEncoder, k: usize, d: Dispatch<'_>) {
         let g = &self.levels[k];
         let s = &g.stiffness;
         let vec_bytes = g.n as u64 * 12;
         enc.copy_buffer_to_buffer(&g.state, X as u64 * vec_bytes, &s.u, 0, vec_bytes);
-        self.run(enc, |cp| {
+        run(enc, |cp| {
             cp.set_pipeline(&s.points_pipeline);
             cp.set_bind_group(0, &s.points_group, &[]);
-            cp.dispatch_workgroups(s.point_count.div_ceil(super::WORKGROUP).max(1), 1, 1);
+            d.go(cp, s.point_count.div_ceil(super::WORKGROUP).max(1));
             cp.set_pipeline(&self.pipes.ax);
             cp.set_bind_group(0, &g.group, &[]);
-            cp.dispatch_workgroups(groups(g.n as usize), 1, 1);
+            d.go(cp, groups(g.n as usize));
         });
     }
 
-    fn level_pass(&self, cp: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, k: usize) {
+    fn level_pass(&self, cp: &mut wgpu::ComputePass<'_>, pipe: &wgpu::ComputePipeline, k: usize, d: Dispatch<'_>) {
         let g = &self.levels[k];
         cp.set_pipeline(pipe);
         cp.set_bind_group(0, &g.group, &[]);
-        cp.dispatch_workgroups(groups(g.n as usize), 1, 1);
+        d.go(cp, groups(g.n as usize));
     }
 
-    fn cycle(&self, enc: &mut wgpu::CommandEncoder, k: usize) {
+    fn cycle(&self, enc: &mut wgpu::CommandEncoder, k: usize, d: Dispatch<'_>) {
         let last = self.levels.len() - 1;
         if k == last {
-            self.run(enc, |cp| {
-                self.level_pass(cp, &self.pipes.zero_x, k);
-                if let Some(d) = &self.direct {
+            run(enc, |cp| {
+                self.level_pass(cp, &self.pipes.zero_x, k, d);
+                if let Some(x) = &self.direct {
                     cp.set_pipeline(&self.pipes.direct);
-                    cp.set_bind_group(0, &d.group, &[]);
-                    cp.dispatch_workgroups(groups(d.count as usize), 1, 1);
+                    cp.set_bind_group(0, &x.group, &[]);
+                    d.go(cp, groups(x.count as usize));
                 }
             });
             return;
         }
-        self.run(enc, |cp| self.level_pass(cp, &self.pipes.smooth_first, k));
-        self.product(enc, k);
+        run(enc, |cp| self.level_pass(cp, &self.pipes.smooth_first, k, d));
+        self.product(enc, k, d);
         let next = &self.levels[k + 1];
-        self.run(enc, |cp| {
-            self.level_pass(cp, &self.pipes.residual, k);
+        run(enc, |cp| {
+            self.level_pass(cp, &self.pipes.residual, k, d);
             cp.set_pipeline(&self.pipes.restrict);
             cp.set_bind_group(0, &next.restrict.group, &[]);
-            cp.dispatch_workgroups(next.restrict.groups, 1, 1);
+            d.go(cp, next.restrict.groups);
         });
-        self.cycle(enc, k + 1);
-        self.run(enc, |cp| {
+        self.cycle(enc, k + 1, d);
+        run(enc, |cp| {
             cp.set_pipeline(&self.pipes.prolong);
             cp.set_bind_group(0, &next.prolong.group, &[]);
-            cp.dispatch_workgroups(next.prolong.groups, 1, 1);
+            d.go(cp, next.prolong.groups);
         });
-        self.product(enc, k);
-        self.run(enc, |cp| self.level_pass(cp, &self.pipes.smooth, k));
+        self.product(enc, k, d);
+        run(enc, |cp| self.level_pass(cp, &self.pipes.smooth, k, d));
     }
+}
+
+/// One compute pass on `enc`.
+fn run(enc: &mut wgpu::CommandEncoder, f: impl FnOnce(&mut wgpu::ComputePass<'_>)) {
+    let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("mg"), timestamp_writes: None });
+    f(&mut cp);
 }
 
 /// Level `l` as the finer side of the next level's transfers.

@@ -8,7 +8,7 @@ use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
 
 use super::multigrid::{FinerSide, GpuMultigrid};
-use super::{GpuContext, GpuStiffness, PCG_WGSL};
+use super::{Dispatch, GpuContext, GpuStiffness, PCG_WGSL};
 use crate::error::{EfgError, Result};
 use crate::math::Vec3;
 use crate::model::EfgModel;
@@ -184,6 +184,17 @@ pub struct GpuSolver {
     auto: AutoChoice,
     /// Auto asked for multigrid: built at the next submission (which has the model).
     auto_build: bool,
+    /// The CG loop's gate, where the device runs indirect dispatches.
+    gate: Option<Gate>,
+}
+
+/// The CG loop's indirect dispatch arguments and the pass that sets them (`shaders/gate.wgsl`).
+struct Gate {
+    pipeline: wgpu::ComputePipeline,
+    group: wgpu::BindGroup,
+    args: wgpu::Buffer,
+    /// The workgroup count each 12-byte entry of `args` stands for.
+    sizes: Vec<u32>,
 }
 
 /// The first steps' iteration budget when a tolerance is set.
@@ -356,6 +367,7 @@ impl GpuSolver {
             kdiag: Vec::new(),
             auto: AutoChoice::default(),
             auto_build: false,
+            gate: None,
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -626,27 +638,27 @@ impl GpuSolver {
 
     /// Encodes one V-cycle, `Z = B R` (the fine smoothing here, the coarse levels in
     /// `multigrid.rs`). AP and TMP are its scratch.
-    fn encode_vcycle(&self, enc: &mut wgpu::CommandEncoder, mg: &GpuMultigrid) {
+    fn encode_vcycle(&self, enc: &mut wgpu::CommandEncoder, mg: &GpuMultigrid, d: Dispatch<'_>) {
         let passes = self.passes.as_ref().expect("built in new");
-        self.encode_passes(enc, &[&passes.mg_smooth_first]);
-        self.encode_points(enc, Z, &self.points_kp);
-        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_residual]);
-        mg.encode_coarse(enc);
-        self.encode_points(enc, Z, &self.points_kp);
-        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_smooth]);
+        self.encode_passes(enc, &[&passes.mg_smooth_first], d);
+        self.encode_points(enc, Z, &self.points_kp, d);
+        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_residual], d);
+        mg.encode_coarse(enc, d);
+        self.encode_points(enc, Z, &self.points_kp, d);
+        self.encode_passes(enc, &[&passes.gather_az, &passes.mg_smooth], d);
     }
 
-    fn encode_passes(&self, enc: &mut wgpu::CommandEncoder, passes: &[&Pass]) {
+    fn encode_passes(&self, enc: &mut wgpu::CommandEncoder, passes: &[&Pass], d: Dispatch<'_>) {
         let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
         for p in passes {
             cp.set_pipeline(&p.pipeline);
             cp.set_bind_group(0, &p.group, &[]);
-            cp.dispatch_workgroups(p.groups, 1, 1);
+            d.go(&mut cp, p.groups);
         }
     }
 
     /// The point pass of `K` applied to state vector `src`.
-    fn encode_points(&self, enc: &mut wgpu::CommandEncoder, src: u32, group: &wgpu::BindGroup) {
+    fn encode_points(&self, enc: &mut wgpu::CommandEncoder, src: u32, group: &wgpu::BindGroup, d: Dispatch<'_>) {
         let s = &self.stiffness;
         let vec_bytes = self.n as u64 * 12;
         enc.copy_buffer_to_buffer(&self.state, src as u64 * vec_bytes, &s.u, 0, vec_bytes);
@@ -654,7 +666,51 @@ impl GpuSolver {
             enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("points"), timestamp_writes: None });
         cp.set_pipeline(&s.points_pipeline);
         cp.set_bind_group(0, group, &[]);
-        cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
+        d.go(&mut cp, s.point_count.div_ceil(64).max(1));
+    }
+
+    /// The workgroup counts the CG loop dispatches (fine passes and the V-cycle's).
+    fn loop_sizes(&self) -> Vec<u32> {
+        let mut v: Vec<u32> =
+            self.passes.as_ref().map(|p| p.all().iter().map(|p| p.groups).collect()).unwrap_or_default();
+        v.push(self.stiffness.point_count.div_ceil(64).max(1));
+        if let Some(mg) = &self.mg {
+            v.extend(mg.dispatch_sizes());
+        }
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The gate for the loop's current dispatch sizes (rebuilt when they changed: multigrid
+    /// turned on, or a new coarsest factor size), where the device runs indirect dispatches.
+    fn ensure_gate(&mut self, ctx: &GpuContext) {
+        if !ctx.indirect_dispatch {
+            return;
+        }
+        let sizes = self.loop_sizes();
+        if self.gate.as_ref().is_some_and(|g| g.sizes == sizes) {
+            return;
+        }
+        let d = &ctx.device;
+        let sizes_buf = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("gate_sizes"),
+            contents: bytemuck::cast_slice(&sizes),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        let args = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("gate_args"),
+            size: (sizes.len() as u64 * 12).max(16),
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::INDIRECT,
+            mapped_at_creation: false,
+        });
+        let pipeline = super::compute_pipeline(d, "gate", super::GATE_WGSL, "gate", None);
+        let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("gate"),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &super::entries(&[&self.scalars, &sizes_buf, &args]),
+        });
+        self.gate = Some(Gate { pipeline, group, args, sizes });
     }
 
     /// One V-cycle of the multigrid preconditioner on the device, `z = B r`, for the operator of
@@ -682,10 +738,10 @@ impl GpuSolver {
         let mut enc =
             ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("precondition") });
         let passes = self.passes.as_ref().expect("built in new");
-        self.encode_passes(&mut enc, &[&passes.dinv]);
+        self.encode_passes(&mut enc, &[&passes.dinv], Dispatch::default());
         let mg = self.mg.as_ref().expect("checked above");
         mg.encode_setup(&mut enc);
-        self.encode_vcycle(&mut enc, mg);
+        self.encode_vcycle(&mut enc, mg, Dispatch::default());
         let bytes = self.n as u64 * 12;
         enc.copy_buffer_to_buffer(&self.state, Z as u64 * bytes, &self.backup, 0, bytes);
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -715,6 +771,7 @@ impl GpuSolver {
             self.auto.refused(&e);
         }
         self.write_common(ctx, model, dt, gravity)?;
+        self.ensure_gate(ctx);
         let passes = self.passes.as_ref().expect("built in new");
         let Passes {
             prepare,
@@ -742,21 +799,10 @@ impl GpuSolver {
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("gpu_step") });
         // Keep u and v (vectors 0 and 1, contiguous) to restore them if the step fails.
         enc.copy_buffer_to_buffer(&self.state, 0, &self.backup, 0, 2 * vec_bytes);
-        let run = |enc: &mut wgpu::CommandEncoder, passes: &[&Pass]| {
-            let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
-            for p in passes {
-                cp.set_pipeline(&p.pipeline);
-                cp.set_bind_group(0, &p.group, &[]);
-                cp.dispatch_workgroups(p.groups, 1, 1);
-            }
-        };
+        let direct = Dispatch::default();
+        let run = |enc: &mut wgpu::CommandEncoder, passes: &[&Pass]| self.encode_passes(enc, passes, direct);
         let points = |enc: &mut wgpu::CommandEncoder, src: u32, group: &wgpu::BindGroup| {
-            enc.copy_buffer_to_buffer(&self.state, src as u64 * vec_bytes, &s.u, 0, vec_bytes);
-            let mut cp =
-                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("points"), timestamp_writes: None });
-            cp.set_pipeline(&s.points_pipeline);
-            cp.set_bind_group(0, group, &[]);
-            cp.dispatch_workgroups(s.point_count.div_ceil(64).max(1), 1, 1);
+            self.encode_points(enc, src, group, direct)
         };
         if let Some((pipeline, group)) = &self.rotations {
             // The corotational frames from u at the start of the step (as the CPU does).
@@ -774,17 +820,27 @@ impl GpuSolver {
         run(&mut enc, &[gather_ax, init_r]);
         if let Some(mg) = &self.mg {
             mg.encode_setup(&mut enc);
-            self.encode_vcycle(&mut enc, mg);
+            self.encode_vcycle(&mut enc, mg, direct);
             run(&mut enc, &[copy_zp]);
         }
         run(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, &dot_bb.0, &dot_bb.1, start]);
+        // inside the loop every dispatch goes through the gate, which turns a converged
+        // solve's remaining iterations into empty dispatches
+        let gated = self.gate.as_ref().map_or(direct, |g| Dispatch::gated(&g.args, &g.sizes));
         for _ in 0..self.budget {
-            points(&mut enc, P, &self.points_kp);
-            run(&mut enc, &[gather_ap, &dot_pap.0, &dot_pap.1, alpha, update_xr]);
-            if let Some(mg) = &self.mg {
-                self.encode_vcycle(&mut enc, mg);
+            if let Some(g) = &self.gate {
+                let mut cp = enc
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("gate"), timestamp_writes: None });
+                cp.set_pipeline(&g.pipeline);
+                cp.set_bind_group(0, &g.group, &[]);
+                cp.dispatch_workgroups((g.sizes.len() as u32).div_ceil(64).max(1), 1, 1);
             }
-            run(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, beta, update_p]);
+            self.encode_points(&mut enc, P, &self.points_kp, gated);
+            self.encode_passes(&mut enc, &[gather_ap, &dot_pap.0, &dot_pap.1, alpha, update_xr], gated);
+            if let Some(mg) = &self.mg {
+                self.encode_vcycle(&mut enc, mg, gated);
+            }
+            self.encode_passes(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, beta, update_p], gated);
         }
         run(&mut enc, &[finish]);
         // One readback: u, then the first 16 scalars.

@@ -14,7 +14,7 @@ use bevy::image::Image;
 use bevy::prelude::*;
 use bevy::render::error_handler::{RenderErrorHandler, RenderErrorPolicy};
 use bevy::render::render_resource::TextureFormat;
-use bevy::render::renderer::{RenderAdapterInfo, RenderDevice, RenderQueue};
+use bevy::render::renderer::{RenderAdapter, RenderAdapterInfo, RenderDevice, RenderQueue};
 use bevy::render::view::screenshot::{Screenshot, ScreenshotCaptured};
 
 use super::{Backend, EfgBodyState, EfgFragment, EfgGpu, EfgSettings};
@@ -37,7 +37,12 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
     };
     let info: wgpu::AdapterInfo = (*info.0).clone();
     let queue: wgpu::Queue = (**queue.0).clone();
-    match GpuContext::from_device(device.wgpu_device().clone(), queue, info) {
+    // the CG loop skips its converged iterations by indirect dispatch where the adapter runs it
+    let indirect = w
+        .get_resource::<RenderAdapter>()
+        .is_some_and(|a| a.0.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::INDIRECT_EXECUTION));
+    match GpuContext::from_device(device.wgpu_device().clone(), queue, info).map(|c| c.with_indirect_dispatch(indirect))
+    {
         Ok(ctx) => {
             let note = format!(
                 "{} ({:?}, {:?}), Bevy's RenderDevice",

@@ -61,13 +61,18 @@ pub(crate) struct Packed<T: Real> {
 
 impl<T: Real> Packed<T> {
     /// Packs `rows`, the capacity being the longest row plus a quarter (room for the rows a cut
-    /// rewrites in place; a row that outgrows it repacks the level, counted in `repacks`).
+    /// rewrites in place; a row that outgrows it repacks the level, counted in `repacks`), in
+    /// dirty batches of about 2 KB.
     fn new(rows: &Rows<T>, min_capacity: usize) -> Result<Self> {
         let cap = rows.iter().map(Vec::len).max().unwrap_or(0).max(1);
         let cap = (cap + cap / 4 + 2).max(min_capacity);
         let n = rows.len().max(1);
-        let mut nodes = PaddedRows::new(n, cap, 64, u32::MAX)?;
-        let mut weights = PaddedRows::new(n, cap, 64, T::ZERO)?;
+        // batches of about 2 KB of an array: restriction rows are long (a coarse node's finer
+        // nodes, ~150), and the nodes a cut touches lie spread over the index order, so 64-row
+        // batches would make a cut's upload nearly the whole array
+        let batch = (2048 / (4 * cap)).clamp(1, 64);
+        let mut nodes = PaddedRows::new(n, cap, batch, u32::MAX)?;
+        let mut weights = PaddedRows::new(n, cap, batch, T::ZERO)?;
         for (i, row) in rows.iter().enumerate() {
             let (a, b): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
             nodes.set_row(i, &a)?;
