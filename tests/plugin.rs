@@ -398,11 +398,11 @@ fn auto_backend_falls_back_to_the_cpu_and_says_why() {
 }
 
 /// Invariant: the GPU backend inside a Bevy app agrees with the CPU f32 one: 30 steps of a
-/// sagging beam, surface positions within 1% of the largest displacement. (The kernels agree to
-/// 5e-4 per step, see tests/gpu.rs; 30 steps of PCG to 1e-3 in f32 in two different summation
-/// orders drift further apart, so 1% is the stated bound. The CPU is held to Jacobi, the GPU's
-/// preconditioner: the automatic choice would take multigrid for this slow beam, a different
-/// answer at the same tolerance.) Halfway the
+/// sagging beam, surface positions within 1% of the largest displacement, with Jacobi and with
+/// the multigrid V-cycle on both. (The kernels agree to 5e-4 per step, see tests/gpu.rs; 30
+/// steps of PCG to 1e-3 in f32 in two different summation orders drift further apart, so 1% is
+/// the stated bound. Both backends are pinned to one preconditioner: the automatic choice is
+/// timed, and two choices give different answers at the same tolerance.) Halfway the
 /// solver settings change, which rebuilds the GPU body's solver. Runs on whatever
 /// adapter wgpu finds; with none it says so and returns, unless EFG_REQUIRE_GPU=1.
 #[test]
@@ -414,10 +414,10 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
         return;
     }
     drop(probe);
-    let run = |backend: Backend| {
+    let run = |backend: Backend, pre: Preconditioner| {
         let mut settings = EfgSettings { backend, allow_software_gpu: true, ..default() };
         settings.sleep.enabled = false;
-        settings.solver.preconditioner = Preconditioner::Jacobi;
+        settings.solver.preconditioner = pre;
         let mut app = app_with(EfgPlugins::default().with_settings(settings));
         let body = app
             .world_mut()
@@ -435,16 +435,22 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
             }
             app.update();
         }
+        let what = app.world_mut().get_mut::<EfgBodyState>(body).expect("built").preconditioner();
         let s = state(&mut app, body);
-        (s.backend(), s.surface_positions().to_vec())
+        (s.backend(), s.surface_positions().to_vec(), what)
     };
-    let (kg, xg) = run(Backend::Gpu);
-    let (kc, xc) = run(Backend::Cpu);
-    assert_eq!((kg, kc), (BackendKind::Gpu, BackendKind::CpuF32));
-    let diff = xg.iter().zip(&xc).map(|(a, b)| Vec3::from(*a).distance(Vec3::from(*b))).fold(0.0f32, f32::max);
-    let sag = xc.iter().map(|p| -p[1] - 0.02).fold(0.0f32, f32::max).max(1e-6);
-    println!("GPU vs CPU after 30 steps: max difference {diff:.2e} m, tip sag ~{sag:.2e} m");
-    assert!(diff < 0.01 * sag.max(1e-3), "difference {diff} m");
+    for pre in [Preconditioner::Jacobi, Preconditioner::Multigrid] {
+        let (kg, xg, wg) = run(Backend::Gpu, pre);
+        let (kc, xc, wc) = run(Backend::Cpu, pre);
+        assert_eq!((kg, kc), (BackendKind::Gpu, BackendKind::CpuF32));
+        let mg = pre == Preconditioner::Multigrid;
+        assert_eq!(wg.starts_with("multigrid (GPU)"), mg, "GPU: {wg}");
+        assert_eq!(wc.starts_with("multigrid"), mg, "CPU: {wc}");
+        let diff = xg.iter().zip(&xc).map(|(a, b)| Vec3::from(*a).distance(Vec3::from(*b))).fold(0.0f32, f32::max);
+        let sag = xc.iter().map(|p| -p[1] - 0.02).fold(0.0f32, f32::max).max(1e-6);
+        println!("{pre:?}: GPU ({wg}) vs CPU ({wc}) after 30 steps: max difference {diff:.2e} m, tip sag ~{sag:.2e} m");
+        assert!(diff < 0.01 * sag.max(1e-3), "{pre:?}: difference {diff} m");
+    }
 }
 
 /// Invariant: bad input at spawn time (an open mesh, a Poisson ratio of 0.5) gives each bad
