@@ -453,6 +453,54 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
     }
 }
 
+/// Invariant: one GPU round trip a frame. A block resting on a rapier table on the GPU backend:
+/// every frame reads back exactly one step's worth (displacements, velocities and the solve's
+/// scalars: 24 B a node + 64), the contact working from that same readback; and the contact's
+/// corrections go up node by node, so a frame uploads less than half of a whole state
+/// (24 B a node: what the correction used to upload), here the table's layer of nodes.
+#[test]
+fn the_gpu_frame_reads_back_once_and_uploads_only_corrected_nodes() {
+    let mut settings = EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, ..default() };
+    settings.sleep.enabled = false;
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    if app.world().resource::<EfgGpu>().context.is_none() {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+        return;
+    }
+    app.world_mut().spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed));
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.04, 0.001, -0.04], max: [0.04, 0.041, 0.04] })
+                .with_material(Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.01),
+        )
+        .id();
+    app.update();
+    assert_eq!(state(&mut app, body).backend(), BackendKind::Gpu);
+    let n = state(&mut app, body).stats().nodes as u64;
+    let (mut touching, mut log) = (0, Vec::new());
+    for k in 0..60 {
+        app.update();
+        let f = *app.world().resource::<EfgFrameStats>();
+        let contacts = state(&mut app, body).stats().contacts;
+        if k > 2 {
+            assert_eq!(f.downloaded_bytes, 24 * n + 64, "frame {k}: one readback of u, v and the scalars");
+        }
+        if contacts > 0 {
+            touching += 1;
+            log.push((contacts, f.uploaded_bytes));
+        }
+    }
+    println!("{n} nodes; frames touching {touching}; (contacts, bytes up the next frame): {log:?}");
+    assert!(touching > 20, "the block rests on the table");
+    // a frame's upload carries the corrections of the frame before
+    for w in log.windows(2).skip(1) {
+        assert!(w[1].1 < 12 * n, "uploaded {} B, a whole state is {} B", w[1].1, 24 * n);
+    }
+}
+
 /// Invariant: bad input at spawn time (an open mesh, a Poisson ratio of 0.5) gives each bad
 /// entity a `BodySpawnFailed` message with the reason and no simulation; a good body in the same
 /// app is built and keeps stepping.

@@ -186,6 +186,8 @@ pub struct GpuSolver {
     auto_build: bool,
     /// The CG loop's gate, where the device runs indirect dispatches.
     gate: Option<Gate>,
+    /// The velocities the last collected step read back (with its displacements).
+    velocities: NodalField,
 }
 
 /// The CG loop's indirect dispatch arguments and the pass that sets them (`shaders/gate.wgsl`).
@@ -248,7 +250,7 @@ impl GpuSolver {
         let scalars = super::storage(d, "pcg_scalars", (S_PARTIAL + chunks) * 4);
         let staging = d.create_buffer(&wgpu::BufferDescriptor {
             label: Some("pcg_staging"),
-            size: (n as u64 * 12).max(16) + 64,
+            size: (2 * n as u64 * 12).max(16) + 64,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -368,6 +370,7 @@ impl GpuSolver {
             auto: AutoChoice::default(),
             auto_build: false,
             gate: None,
+            velocities: Vec::new(),
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -843,9 +846,9 @@ impl GpuSolver {
             self.encode_passes(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, beta, update_p], gated);
         }
         run(&mut enc, &[finish]);
-        // One readback: u, then the first 16 scalars.
-        enc.copy_buffer_to_buffer(&self.state, U as u64 * vec_bytes, &self.staging, 0, vec_bytes);
-        let staging_scalars = vec_bytes.next_multiple_of(4);
+        // One readback: u and v (vectors 0 and 1, contiguous), then the first 16 scalars.
+        enc.copy_buffer_to_buffer(&self.state, U as u64 * vec_bytes, &self.staging, 0, 2 * vec_bytes);
+        let staging_scalars = 2 * vec_bytes;
         enc.copy_buffer_to_buffer(&self.scalars, 0, &self.staging, staging_scalars, 64);
         ctx.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -879,24 +882,26 @@ impl GpuSolver {
         let started = pending.started;
         self.pending = None;
         let vec_bytes = self.n as u64 * 12;
-        let staging_scalars = vec_bytes.next_multiple_of(4);
-        let (u, sc) = {
+        let staging_scalars = 2 * vec_bytes;
+        let (u, v, sc) = {
             let view = self.staging.slice(..).get_mapped_range();
             let u = bytemuck::cast_slice::<u8, [f32; 3]>(&view[..vec_bytes as usize]).to_vec();
+            let v = bytemuck::cast_slice::<u8, [f32; 3]>(&view[vec_bytes as usize..2 * vec_bytes as usize]).to_vec();
             let sc = bytemuck::cast_slice::<u8, f32>(&view[staging_scalars as usize..staging_scalars as usize + 64])
                 .to_vec();
-            (u, sc)
+            (u, v, sc)
         };
         self.staging.unmap();
         if sc[9] != 0.0 {
             self.restore(ctx);
             return Err(EfgError::NotPositiveDefinite { iteration: sc[8] as usize, curvature: sc[S_FAIL_D] as f64 });
         }
-        if !u.iter().flatten().all(|v| v.is_finite()) {
+        if !u.iter().chain(&v).flatten().all(|x| x.is_finite()) {
             self.restore(ctx);
             return Err(EfgError::Diverged);
         }
         *u_out = u;
+        self.velocities = v;
         let bb = sc[S_BB as usize] as f64;
         let rr = sc[S_RR as usize] as f64;
         let stats = GpuStepStats {
@@ -937,6 +942,52 @@ impl GpuSolver {
             ctx.queue.write_buffer(&self.state, at(V, i), bytemuck::cast_slice(&[[0.0f32; 3]]));
         }
         Ok(())
+    }
+
+    /// The velocities the last collected step read back: each step reads back its displacements
+    /// (into `u_out`) and velocities together, in one copy, so contact needs no second
+    /// readback. Empty before the first step; stale after [`GpuSolver::set_state`] or
+    /// [`GpuSolver::set_nodes`] (the caller then holds what it wrote).
+    pub fn velocities(&self) -> &[Vec3<f32>] {
+        &self.velocities
+    }
+
+    /// Bytes one step reads back: the displacements, the velocities and the solve's scalars.
+    pub fn readback_bytes(&self) -> u64 {
+        2 * self.n as u64 * 12 + 64
+    }
+
+    /// Writes the displacements and velocities of `nodes` only (ascending, no repeats; `u` and `v`
+    /// one per node of the body, the rest ignored), each run of consecutive nodes in one write
+    /// per vector: what a contact correction moving a few nodes uploads instead of the whole
+    /// state. Returns the bytes written.
+    pub fn set_nodes(&mut self, ctx: &GpuContext, nodes: &[u32], u: &[Vec3<f32>], v: &[Vec3<f32>]) -> Result<u64> {
+        let n = self.n as usize;
+        if u.len() != n || v.len() != n {
+            return Err(EfgError::InvalidSetting(format!("expected {n} nodal values")));
+        }
+        if nodes.windows(2).any(|w| w[0] >= w[1]) || nodes.last().is_some_and(|&i| i as usize >= n) {
+            return Err(EfgError::InvalidSetting("set_nodes: nodes must ascend and exist".into()));
+        }
+        if !nodes.iter().all(|&i| u[i as usize].iter().chain(&v[i as usize]).all(|x| x.is_finite())) {
+            return Err(EfgError::NonFiniteInput("set_nodes: displacements or velocities".into()));
+        }
+        let mut bytes = 0;
+        let mut k = 0;
+        while k < nodes.len() {
+            let s = nodes[k] as usize;
+            let mut e = s + 1;
+            k += 1;
+            while k < nodes.len() && nodes[k] as usize == e {
+                e += 1;
+                k += 1;
+            }
+            let at = |vec: u32| (vec as u64 * self.n as u64 + s as u64) * 12;
+            ctx.queue.write_buffer(&self.state, at(U), bytemuck::cast_slice(&u[s..e]));
+            ctx.queue.write_buffer(&self.state, at(V), bytemuck::cast_slice(&v[s..e]));
+            bytes += 2 * (e - s) as u64 * 12;
+        }
+        Ok(bytes)
     }
 
     /// Displacements and velocities as they are on the device, read back blocking: what a caller

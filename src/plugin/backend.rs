@@ -35,8 +35,12 @@ pub struct StepInfo {
     pub relative_residual: f64,
     /// Wall time of the step (ms), the GPU readback included.
     pub ms: f64,
-    /// Bytes uploaded to the GPU before the step (dirty row batches; 0 on the CPU).
+    /// Bytes uploaded to the GPU for the step (dirty row batches after a cut, constraints, and
+    /// the contact corrections and holds since the last step; 0 on the CPU).
     pub uploaded_bytes: u64,
+    /// Bytes read back from the GPU for the step (its one readback of displacements, velocities
+    /// and the solve's scalars, and any state read since the last step; 0 on the CPU).
+    pub downloaded_bytes: u64,
 }
 
 /// A body being simulated: model, solver and render-surface mapping.
@@ -152,6 +156,7 @@ impl<T: Real> Simulation for CpuSim<T> {
             relative_residual: s.relative_residual,
             ms: s.total_ms,
             uploaded_bytes: 0,
+            downloaded_bytes: 0,
         })
     }
     fn cut(
@@ -297,8 +302,13 @@ pub(crate) struct GpuSim {
     u: Vec<Vec3<f32>>,
     dust: Vec<u32>,
     constraints_dirty: bool,
-    /// u and v as `node_state` last read them back, for `correct` (no second readback).
+    /// u and v as the device holds them: the step's own readback, with the contact's corrections
+    /// applied (so contact needs no second readback and corrections go up node by node).
     state_cache: Option<(crate::gpu::NodalField, crate::gpu::NodalField)>,
+    /// Bytes uploaded since the last step (corrections, holds), reported with the next step.
+    pending_up: u64,
+    /// Bytes read back since the last step (a state read outside the step).
+    pending_down: u64,
 }
 
 impl GpuSim {
@@ -319,7 +329,20 @@ impl GpuSim {
             dust: Vec::new(),
             constraints_dirty: false,
             state_cache: None,
+            pending_up: 0,
+            pending_down: 0,
         })
+    }
+
+    /// u and v as the device holds them: the cache, or (after a rebuild) a blocking readback.
+    fn state(&mut self) -> Result<(crate::gpu::NodalField, crate::gpu::NodalField)> {
+        match self.state_cache.take() {
+            Some(state) => Ok(state),
+            None => {
+                self.pending_down += 2 * self.model.node_count() as u64 * 12;
+                self.solver.read_state(&self.ctx)
+            }
+        }
     }
 }
 
@@ -334,24 +357,30 @@ impl Simulation for GpuSim {
         self.model.total_mass()
     }
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo> {
-        let up = self.solver.upload(&self.ctx, &mut self.model);
+        let mut up = self.solver.upload(&self.ctx, &mut self.model) + std::mem::take(&mut self.pending_up);
         self.state_cache = None;
+        let n = self.model.node_count() as u64;
         if self.constraints_dirty {
             self.solver.sync_constraints(&self.ctx, &self.model);
             self.constraints_dirty = false;
+            up += 2 * n * 12; // fixed flags and prescribed displacements
         }
         if !self.dust.is_empty() {
             self.solver.hold_nodes(&self.ctx, &self.dust, &self.u)?;
+            up += self.dust.len() as u64 * 36;
             self.dust.clear();
         }
         let t = std::time::Instant::now();
         let s = self.solver.step(&self.ctx, &self.model, dt, gravity, &mut self.u)?;
+        // the step read back u and v together: the contact this frame works from them
+        self.state_cache = Some((self.u.clone(), self.solver.velocities().to_vec()));
         self.surface.clear_dirty();
         Ok(StepInfo {
             iterations: s.iterations,
             relative_residual: s.relative_residual,
             ms: t.elapsed().as_secs_f64() * 1e3,
             uploaded_bytes: up,
+            downloaded_bytes: self.solver.readback_bytes() + std::mem::take(&mut self.pending_down),
         })
     }
     fn cut(
@@ -398,11 +427,8 @@ impl Simulation for GpuSim {
         self.surface.cap_triangles()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
-        // one readback per step: the soft contact and the rapier contact share it
-        let (u, v) = match self.state_cache.take() {
-            Some(state) => state,
-            None => self.solver.read_state(&self.ctx)?,
-        };
+        // the step's own readback: the soft contact and the rapier contact share it
+        let (u, v) = self.state()?;
         self.u = u.clone();
         let x = self
             .model
@@ -416,14 +442,30 @@ impl Simulation for GpuSim {
         Ok((x, v64))
     }
     fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()> {
-        let (u, v) = match self.state_cache.take() {
-            Some(state) => state,
-            None => self.solver.read_state(&self.ctx)?,
-        };
-        let u: Vec<Vec3<f32>> = u.iter().zip(du).map(|(u, d)| std::array::from_fn(|a| u[a] + d[a] as f32)).collect();
-        let v: Vec<Vec3<f32>> = v.iter().zip(dv).map(|(v, d)| std::array::from_fn(|a| v[a] + d[a] as f32)).collect();
-        self.solver.set_state(&self.ctx, &u, &v)?;
-        self.u = u.clone();
+        let n = self.model.node_count();
+        if du.len() != n || dv.len() != n {
+            return Err(crate::error::EfgError::InvalidSetting(format!("correct: expected {n} nodal values")));
+        }
+        let (mut u, mut v) = self.state()?;
+        // only the nodes the correction moves go up (in runs of consecutive nodes)
+        let moved: Vec<u32> = (0..n).filter(|&i| du[i] != [0.0; 3] || dv[i] != [0.0; 3]).map(|i| i as u32).collect();
+        for &i in &moved {
+            let i = i as usize;
+            for a in 0..3 {
+                u[i][a] += du[i][a] as f32;
+                v[i][a] += dv[i][a] as f32;
+            }
+        }
+        match self.solver.set_nodes(&self.ctx, &moved, &u, &v) {
+            Ok(bytes) => self.pending_up += bytes,
+            Err(e) => {
+                self.state_cache = None;
+                return Err(e);
+            }
+        }
+        for &i in &moved {
+            self.u[i as usize] = u[i as usize];
+        }
         self.state_cache = Some((u, v));
         Ok(())
     }
@@ -455,13 +497,14 @@ impl Simulation for GpuSim {
     }
     fn set_solver(&mut self, s: SolverSettings) -> Result<()> {
         // The solver's settings are baked into its passes: build a new one and carry the state.
-        self.state_cache = None;
-        let (u, v) = self.solver.read_state(&self.ctx)?;
+        let (u, v) = self.state()?;
         let mut solver = GpuSolver::new(&self.ctx, &mut self.model, s)?;
         solver.set_state(&self.ctx, &u, &v)?;
         solver.hold_nodes(&self.ctx, &self.dust, &u)?;
+        self.pending_up += 2 * u.len() as u64 * 12 + self.dust.len() as u64 * 36;
         self.dust.clear();
         self.solver = solver;
+        self.state_cache = Some((u, v));
         Ok(())
     }
     fn held_forces(&mut self, _nodes: &[u32], _gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {

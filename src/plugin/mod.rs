@@ -670,8 +670,10 @@ pub struct EfgFrameStats {
     pub soft_contact_ms: f64,
     /// Most PCG iterations of any body.
     pub iterations: usize,
-    /// Bytes uploaded.
+    /// Bytes uploaded to the GPU (see [`StepInfo::uploaded_bytes`]).
     pub uploaded_bytes: u64,
+    /// Bytes read back from the GPU (see [`StepInfo::downloaded_bytes`]).
+    pub downloaded_bytes: u64,
 }
 
 /// A piece of a body separated by a cut (the body's entity keeps the largest piece).

@@ -226,6 +226,7 @@ pub(crate) fn step_bodies(
                 frame.cut_ms += b.stats.cut_ms;
                 frame.iterations = frame.iterations.max(s.iterations);
                 frame.uploaded_bytes += s.uploaded_bytes;
+                frame.downloaded_bytes += s.downloaded_bytes;
             }
             Err(err) => {
                 error!("EFG body {e}: step failed: {err}");

@@ -68,6 +68,7 @@ struct Sample {
     writeback_ms: f64,
     iterations: f64,
     uploaded: f64,
+    downloaded: f64,
 }
 
 #[derive(Resource, Default)]
@@ -84,6 +85,7 @@ fn record_history(frame: Res<EfgFrameStats>, bodies: Query<&EfgBodyState>, mut h
         writeback_ms: bodies.iter().map(|b| b.stats().writeback_ms + b.stats().surface_ms).sum(),
         iterations: frame.iterations as f64,
         uploaded: frame.uploaded_bytes as f64,
+        downloaded: frame.downloaded_bytes as f64,
     };
     history.frame += 1;
     history.samples.push_back(s);
@@ -226,8 +228,13 @@ fn panel(
         egui::CollapsingHeader::new("Timings").default_open(true).show(ui, |ui| {
             if let Some(last) = history.samples.back() {
                 ui.label(format!(
-                    "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms; {} B uploaded",
-                    last.step_ms, last.cut_ms, last.contact_ms, last.writeback_ms, last.uploaded as u64
+                    "step {:.2} ms, cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms; {} B up, {} B down",
+                    last.step_ms,
+                    last.cut_ms,
+                    last.contact_ms,
+                    last.writeback_ms,
+                    last.uploaded as u64,
+                    last.downloaded as u64
                 ));
             }
             Plot::new("efg_ms").height(140.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
@@ -241,6 +248,7 @@ fn panel(
             });
             Plot::new("efg_bytes").height(80.0).legend(Legend::default()).allow_scroll(false).show(ui, |p| {
                 p.line(Line::new("bytes uploaded", series(&history, |s| s.uploaded)));
+                p.line(Line::new("bytes read back", series(&history, |s| s.downloaded)));
             });
         });
 
