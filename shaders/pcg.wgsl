@@ -43,6 +43,7 @@ const DINV: u32 = 12u;
 const F: u32 = 13u;
 const MASS: u32 = 14u;   // (m, m, m)
 const FIXED: u32 = 15u;  // (1, 1, 1) where fixed
+const MGC: u32 = 16u;    // the multigrid's coarse correction before rotation (corotational)
 
 // scalars
 const S_RHO: u32 = 0u;
@@ -71,6 +72,10 @@ const TINY: f32 = 1e-31;
 @group(0) @binding(3) var<storage, read> slots: array<f32>;
 @group(0) @binding(4) var<storage, read_write> state: array<f32>;
 @group(0) @binding(5) var<storage, read_write> scalars: array<f32>;
+// per point: its corotational frame R, row-major (kp_points.wgsl writes it)
+@group(0) @binding(6) var<storage, read> rot: array<f32>;
+// per node: the point whose frame rotates the multigrid's coarse correction
+@group(0) @binding(7) var<storage, read> node_point: array<u32>;
 
 fn at(k: u32, i: u32) -> u32 {
     return (k * params.n + i) * 3u;
@@ -332,4 +337,44 @@ fn copy_zp(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     vput(P, i, vget(Z, i));
+}
+
+// Corotational: the node's frame (that of its nearest point), row-major.
+fn node_rot(i: u32) -> mat3x3<f32> {
+    let o = 9u * node_point[i];
+    // WGSL matrices are column-major: columns of R are its rows' transposes
+    return transpose(mat3x3<f32>(
+        vec3<f32>(rot[o], rot[o + 1u], rot[o + 2u]),
+        vec3<f32>(rot[o + 3u], rot[o + 4u], rot[o + 5u]),
+        vec3<f32>(rot[o + 6u], rot[o + 7u], rot[o + 8u]),
+    ));
+}
+
+// Corotational: the restricted residual in the node's unrotated frame, TMP = R^T TMP.
+@compute @workgroup_size(64)
+fn mg_rotate_in(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(TMP, i, transpose(node_rot(i)) * vget(TMP, i));
+}
+
+@compute @workgroup_size(64)
+fn mg_zero_c(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(MGC, i, vec3<f32>(0.0));
+}
+
+// Corotational: the prolonged correction rotated back and added, Z += R MGC.
+@compute @workgroup_size(64)
+fn mg_rotate_out(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x;
+    if (i >= params.n) {
+        return;
+    }
+    vput(Z, i, vget(Z, i) + node_rot(i) * vget(MGC, i));
 }

@@ -227,11 +227,20 @@ fn gpu_step_matches_cpu_step() {
 /// The corotational step on the GPU against the CPU one under large rotation: the fixed nodes of
 /// a block are turned rigidly by 60 degrees over 60 steps, dragging the body round. The GPU's
 /// polar decomposition runs in f32 (the CPU's in f64); displacements agree to 2e-3 of the
-/// largest. The linear model, run alongside on the CPU, differs by far more (its spurious strain
-/// under rotation), which shows the rotations matter here.
+/// largest, with Jacobi and with the multigrid V-cycle (whose coarse levels are linear: the
+/// coarse correction is made in each node's unrotated frame; the device takes the fine weight
+/// from the unrotated operator), and the V-cycle converges every step within the cap of 30. The linear model, run alongside
+/// on the CPU, differs by far more (its spurious strain under rotation), which shows the
+/// rotations matter here.
 #[test]
 fn gpu_corotational_step_matches_cpu() {
     let Some(ctx) = GpuContext::for_tests() else { return };
+    for pre in [Preconditioner::Jacobi, Preconditioner::Multigrid] {
+        corotational_case(&ctx, pre);
+    }
+}
+
+fn corotational_case(ctx: &GpuContext, pre: Preconditioner) {
     let shape = Shape::Cuboid { min: [0.0; 3], max: [0.12, 0.03, 0.03] };
     let mut model = EfgModel::<f32>::build(
         &shape,
@@ -243,14 +252,20 @@ fn gpu_corotational_step_matches_cpu() {
     for &i in &fixed {
         model.prescribe(i, [0.0; 3]).unwrap();
     }
-    let settings =
-        SolverSettings::default().max_iterations(30).relative_tolerance(1e-5).elastic_model(ElasticModel::Corotational);
+    let settings = SolverSettings::default()
+        .max_iterations(30)
+        .relative_tolerance(1e-5)
+        .elastic_model(ElasticModel::Corotational)
+        .preconditioner(pre);
     let mut cpu = EfgBody::new(model.clone(), settings).unwrap();
     let mut linear = EfgBody::new(model.clone(), settings.elastic_model(ElasticModel::Linear)).unwrap();
     let mut gpu_model = model.clone();
-    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut gpu_model, settings).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(ctx, &mut gpu_model, settings).unwrap();
+    assert_eq!(gpu.multigrid_levels().is_some(), pre == Preconditioner::Multigrid);
     let mut u_gpu = Vec::new();
     let (mut worst, mut linear_gap): (f64, f64) = (0.0, 0.0);
+    let mut its = Vec::new();
+    let mut gpu_converged = 0;
     for step in 1..=60 {
         let th = (60.0f64 * step as f64 / 60.0).to_radians();
         let (s, c) = th.sin_cos();
@@ -261,10 +276,19 @@ fn gpu_corotational_step_matches_cpu() {
             linear.model_mut().prescribe(i, d).unwrap();
             gpu_model.prescribe(i, d).unwrap();
         }
-        gpu.sync_constraints(&ctx, &gpu_model);
-        cpu.step(1.0 / 60.0).unwrap();
+        gpu.sync_constraints(ctx, &gpu_model);
+        let c = cpu.step(1.0 / 60.0).unwrap();
         linear.step(1.0 / 60.0).unwrap();
-        gpu.step(&ctx, &gpu_model, 1.0 / 60.0, [0.0; 3], &mut u_gpu).unwrap();
+        let g = gpu.step(ctx, &gpu_model, 1.0 / 60.0, [0.0; 3], &mut u_gpu).unwrap();
+        its.push((c.iterations, g.iterations));
+        if pre == Preconditioner::Multigrid {
+            // the coarse correction is rotated into each node's frame: every CPU step converges
+            // within the cap of 30 (with the unrotated coarse correction the steps past ~30
+            // degrees ran into it); a GPU step may run out of its learned budget (below the cap)
+            // when the count grows, and the next has twice the budget
+            assert!(c.converged, "{pre:?}, step {step}: cpu {c:?}");
+            gpu_converged += usize::from(g.relative_residual <= 1e-5);
+        }
         let u = cpu.displacements();
         let umax = u.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs() as f64));
         let gap = |w: &[[f32; 3]]| {
@@ -273,12 +297,16 @@ fn gpu_corotational_step_matches_cpu() {
         };
         worst = worst.max(gap(&u_gpu));
         linear_gap = linear_gap.max(gap(linear.displacements()));
-        assert!(worst < 2e-3, "step {step}: {worst:e}");
+        assert!(worst < 2e-3, "{pre:?}, step {step}: {worst:e}");
     }
     println!(
-        "corotational, 60 degrees: GPU vs CPU worst {worst:.2e} of max |u|; linear vs corotational {linear_gap:.2e}"
+        "{pre:?}: corotational, 60 degrees: GPU vs CPU worst {worst:.2e} of max |u|; linear vs corotational {linear_gap:.2e}; iterations (cpu, gpu) at steps 1, 30, 60: {:?} {:?} {:?}",
+        its[0], its[29], its[59]
     );
     assert!(linear_gap > 50.0 * worst.max(1e-6));
+    if pre == Preconditioner::Multigrid {
+        assert!(gpu_converged >= 55, "{gpu_converged} of 60 GPU steps converged");
+    }
 }
 
 /// The asynchronous path gives the same result as the blocking one (submit, poll until the

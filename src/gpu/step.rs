@@ -30,7 +30,9 @@ const KD: u32 = 11;
 const F: u32 = 13;
 const MASS: u32 = 14;
 const FIXED: u32 = 15;
-const VECTORS: u64 = 16;
+/// The multigrid's coarse correction before it is rotated into the fine frame (corotational).
+const MGC: u32 = 16;
+const VECTORS: u64 = 17;
 // Scalar slots.
 const S_D: u32 = 1;
 const S_RHO_NEW: u32 = 4;
@@ -104,6 +106,9 @@ struct Passes {
     mg_smooth: Pass,
     mg_residual: Pass,
     copy_zp: Pass,
+    mg_rotate_in: Pass,
+    mg_zero_c: Pass,
+    mg_rotate_out: Pass,
     gather_ax: Pass,
     init_r: Pass,
     dot_rz: (Pass, Pass),
@@ -131,6 +136,9 @@ impl Passes {
             &self.mg_smooth,
             &self.mg_residual,
             &self.copy_zp,
+            &self.mg_rotate_in,
+            &self.mg_zero_c,
+            &self.mg_rotate_out,
             &self.gather_ax,
             &self.init_r,
             &self.dot_rz.0,
@@ -188,6 +196,9 @@ pub struct GpuSolver {
     gate: Option<Gate>,
     /// The velocities the last collected step read back (with its displacements).
     velocities: NodalField,
+    /// Per node: the integration point whose corotational frame rotates the multigrid's coarse
+    /// correction (written when the V-cycle is built).
+    node_point: wgpu::Buffer,
 }
 
 /// The CG loop's indirect dispatch arguments and the pass that sets them (`shaders/gate.wgsl`).
@@ -282,6 +293,8 @@ impl GpuSolver {
                 storage_entry(3, true),
                 storage_entry(4, false),
                 storage_entry(5, false),
+                storage_entry(6, true),
+                storage_entry(7, true),
             ],
         });
         let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -371,6 +384,7 @@ impl GpuSolver {
             auto_build: false,
             gate: None,
             velocities: Vec::new(),
+            node_point: super::storage(d, "node_point", n as u64 * 4),
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -399,6 +413,7 @@ impl GpuSolver {
             .cloned()
             .ok_or_else(|| EfgError::InvalidSetting("multigrid needs the shape the model was built from".into()))?;
         let cpu = crate::solver::multigrid::Multigrid::new(model, &shape, COARSEST_NODES)?;
+        ctx.queue.write_buffer(&self.node_point, 0, bytemuck::cast_slice(&cpu.node_point));
         let mg = GpuMultigrid::new(ctx, cpu, model, self.fine_side())?;
         self.kdiag = crate::solver::kernels::stiffness_diagonal(model);
         self.mg = Some(mg);
@@ -416,7 +431,13 @@ impl GpuSolver {
     /// Where the multigrid's level 0 meets the fine level: the PCG state's residual copy (TMP),
     /// the preconditioned vector (Z) and the fixed flags.
     fn fine_side(&self) -> FinerSide<'_> {
-        FinerSide { state: &self.state, n: self.n, residual: TMP, solution: Z, fixed: FIXED }
+        // corotational: the correction is prolonged into MGC and rotated into Z (`encode_vcycle`)
+        let solution = if self.corotational() { MGC } else { Z };
+        FinerSide { state: &self.state, n: self.n, residual: TMP, solution, fixed: FIXED }
+    }
+
+    fn corotational(&self) -> bool {
+        self.settings.elastic_model == crate::solver::ElasticModel::Corotational
     }
 
     /// The multigrid's coarse levels' node counts, finest first, when the V-cycle runs.
@@ -530,7 +551,16 @@ impl GpuSolver {
         let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(entry),
             layout,
-            entries: &super::entries(&[&uniform, &s.node_slots, &s.node_lens, &s.slots, &self.state, &self.scalars]),
+            entries: &super::entries(&[
+                &uniform,
+                &s.node_slots,
+                &s.node_lens,
+                &s.slots,
+                &self.state,
+                &self.scalars,
+                &s.rot,
+                &self.node_point,
+            ]),
         });
         Pass { pipeline, group, groups, uniform, template }
     }
@@ -554,6 +584,9 @@ impl GpuSolver {
             mg_smooth: mk("mg_smooth", base, ng),
             mg_residual: mk("mg_residual", base, ng),
             copy_zp: mk("copy_zp", base, ng),
+            mg_rotate_in: mk("mg_rotate_in", base, ng),
+            mg_zero_c: mk("mg_zero_c", base, ng),
+            mg_rotate_out: mk("mg_rotate_out", base, ng),
             gather_ax: mk("gather", Params { mode: 0, src: X, dst: AP, ..base }, ng),
             init_r: mk("init_r", base, ng),
             dot_rz: dot(R, Z, S_RHO_NEW),
@@ -643,10 +676,18 @@ impl GpuSolver {
     /// `multigrid.rs`). AP and TMP are its scratch.
     fn encode_vcycle(&self, enc: &mut wgpu::CommandEncoder, mg: &GpuMultigrid, d: Dispatch<'_>) {
         let passes = self.passes.as_ref().expect("built in new");
+        let corot = self.corotational();
         self.encode_passes(enc, &[&passes.mg_smooth_first], d);
         self.encode_points(enc, Z, &self.points_kp, d);
         self.encode_passes(enc, &[&passes.gather_az, &passes.mg_residual], d);
+        if corot {
+            // the coarse correction in the nodes' unrotated frames (as `Multigrid::apply`)
+            self.encode_passes(enc, &[&passes.mg_rotate_in, &passes.mg_zero_c], d);
+        }
         mg.encode_coarse(enc, d);
+        if corot {
+            self.encode_passes(enc, &[&passes.mg_rotate_out], d);
+        }
         self.encode_points(enc, Z, &self.points_kp, d);
         self.encode_passes(enc, &[&passes.gather_az, &passes.mg_smooth], d);
     }

@@ -146,6 +146,9 @@ pub(crate) struct Multigrid<T: Real> {
     fine_eig: Vec<Vec3<T>>,
     /// The free pieces' rigid-body modes, deflated in the V-cycle's result.
     rigid: Rigid,
+    /// Per fine node: the nearest integration point, whose corotational frame the coarse
+    /// correction is rotated by (see [`Multigrid::apply`]).
+    pub(crate) node_point: Vec<u32>,
 }
 
 /// The rigid-body modes of the body's free pieces (those with no fixed node), added to the
@@ -535,6 +538,9 @@ impl<T: Real> Multigrid<T> {
             rows_updated: 0,
             fine_eig: Vec::new(),
             rigid: Rigid::default(),
+            node_point: (0..fine.node_count())
+                .map(|i| fine.nearest_point(cast3::<T, f64>(fine.node_rest[i])).unwrap_or(0) as u32)
+                .collect(),
         };
         mg.rebuild_transfers(fine)?;
         mg.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -870,6 +876,16 @@ impl<T: Real> Multigrid<T> {
         // pre-smooth from zero, residual
         jacobi(fine_op, fine_dinv, self.fine_omega, r, z, &mut self.ax, slots, sweeps, true);
         residual(fine_op, r, z, &mut self.ax, slots, &mut self.t);
+        // corotational: the coarse levels are linear, so the coarse correction is made in each
+        // fine node's unrotated frame, Q P A_c^-1 P^T Q^T with Q the nodes' rotations (those of
+        // their nearest points): SPD, and under a rigid rotation exactly the rotated operator's
+        let rot = fine_op.rot.filter(|_| self.node_point.len() == r.len());
+        if let Some(rot) = rot {
+            let np = &self.node_point;
+            self.t.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, t)| {
+                *t = crate::math::mat_t_vec(&rot[np[i] as usize], *t);
+            });
+        }
         // restrict into level 0
         {
             let l0 = &mut self.levels[0];
@@ -877,7 +893,21 @@ impl<T: Real> Multigrid<T> {
         }
         self.cycle(0, fine_op.cm, fine_op.ck);
         // prolong and add
-        prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, z);
+        match rot {
+            None => prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, z),
+            Some(rot) => {
+                zero(&mut self.t);
+                prolong_add(&self.levels[0].prol, &self.levels[0].x, &fine_op.model.fixed, &mut self.t);
+                let np = &self.node_point;
+                let t = &self.t;
+                z.par_iter_mut().with_min_len(NODE_GRAIN).enumerate().for_each(|(i, zi)| {
+                    let c = crate::math::mat_vec(&rot[np[i] as usize], t[i]);
+                    for a in 0..3 {
+                        zi[a] += c[a];
+                    }
+                });
+            }
+        }
         // post-smooth
         jacobi(fine_op, fine_dinv, self.fine_omega, r, z, &mut self.ax, slots, sweeps, false);
         // the free pieces' rigid modes
