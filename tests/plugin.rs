@@ -150,7 +150,23 @@ fn body_from_mesh_rests_on_a_rapier_table() {
 /// and its top ended 14 mm low, whatever its stiffness.
 #[test]
 fn a_block_resting_on_a_rapier_table_keeps_its_height() {
-    let mut app = app(Backend::Cpu);
+    block_on_a_table(Backend::Cpu);
+}
+
+/// The same on the GPU backend (its held nodes' forces measured on the CPU from the readback).
+#[test]
+fn a_block_resting_on_a_rapier_table_keeps_its_height_on_the_gpu() {
+    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+        return;
+    }
+    block_on_a_table(Backend::Gpu);
+}
+
+fn block_on_a_table(backend: Backend) {
+    let settings = EfgSettings { backend, allow_software_gpu: true, ..default() };
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
     let table = app
         .world_mut()
         .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
@@ -165,6 +181,7 @@ fn a_block_resting_on_a_rapier_table_keeps_its_height() {
         )
         .id();
     app.update();
+    assert_eq!(state(&mut app, body).backend() == BackendKind::Gpu, backend == Backend::Gpu);
     let mass = state(&mut app, body).total_mass() as f32;
     for _ in 0..150 {
         app.update();
@@ -175,7 +192,7 @@ fn a_block_resting_on_a_rapier_table_keeps_its_height() {
     let bottom = p.iter().map(|p| p[1]).fold(f32::MAX, f32::min);
     let sag = (rho * G as f64 * height * height / (2.0 * e)) as f32;
     println!(
-        "top {:.2} mm, bottom {:.2} mm (expected top {:.2} mm); table carries {force:.3} N of {:.3} N",
+        "{backend:?}: top {:.2} mm, bottom {:.2} mm (expected top {:.2} mm); table carries {force:.3} N of {:.3} N",
         top * 1e3,
         bottom * 1e3,
         (height as f32 - sag) * 1e3,

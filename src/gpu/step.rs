@@ -458,6 +458,36 @@ impl GpuSolver {
         self.write(ctx, PRESC, model.prescribed());
     }
 
+    /// Re-uploads the fixed flags and prescribed displacements of `nodes` only (ascending, no
+    /// repeats), a write per run of consecutive nodes per array: what a few new or released
+    /// holds need instead of [`GpuSolver::sync_constraints`]. Returns the bytes written.
+    pub fn sync_constraint_nodes(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, nodes: &[u32]) -> Result<u64> {
+        let n = self.n as usize;
+        if model.node_count() != n
+            || nodes.windows(2).any(|w| w[0] >= w[1])
+            || nodes.last().is_some_and(|&i| i as usize >= n)
+        {
+            return Err(EfgError::InvalidSetting("sync_constraint_nodes: nodes must ascend and exist".into()));
+        }
+        let mut bytes = 0;
+        let mut k = 0;
+        while k < nodes.len() {
+            let s = nodes[k] as usize;
+            let mut e = s + 1;
+            k += 1;
+            while k < nodes.len() && nodes[k] as usize == e {
+                e += 1;
+                k += 1;
+            }
+            let fixed: Vec<Vec3<f32>> = model.fixed()[s..e].iter().map(|&f| [if f { 1.0 } else { 0.0 }; 3]).collect();
+            let at = |vec: u32| (vec as u64 * self.n as u64 + s as u64) * 12;
+            ctx.queue.write_buffer(&self.state, at(FIXED), bytemuck::cast_slice(&fixed));
+            ctx.queue.write_buffer(&self.state, at(PRESC), bytemuck::cast_slice(&model.prescribed()[s..e]));
+            bytes += 2 * (e - s) as u64 * 12;
+        }
+        Ok(bytes)
+    }
+
     fn write(&self, ctx: &GpuContext, k: u32, data: &[Vec3<f32>]) {
         ctx.queue.write_buffer(&self.state, k as u64 * self.n as u64 * 12, bytemuck::cast_slice(data));
     }

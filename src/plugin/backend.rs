@@ -88,7 +88,7 @@ pub(crate) trait Simulation: Send {
     fn set_solver(&mut self, s: SolverSettings) -> Result<()>;
     /// The force the tissue puts on held nodes (a grasp), N: their weight minus the elastic force
     /// the rest of the body pulls them with, at the current state (quasi-static: inertia left
-    /// out). `None` where the backend cannot tell (the GPU backend).
+    /// out). `None` where the backend cannot tell.
     fn held_force(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<[f64; 3]> {
         let f = self.held_forces(nodes, gravity)?;
         let mut out = [0.0; 3];
@@ -301,7 +301,8 @@ pub(crate) struct GpuSim {
     surface: SurfaceMapping<f32>,
     u: Vec<Vec3<f32>>,
     dust: Vec<u32>,
-    constraints_dirty: bool,
+    /// Nodes whose hold changed since the last step (their constraints go up before it).
+    constraint_nodes: Vec<u32>,
     /// u and v as the device holds them: the step's own readback, with the contact's corrections
     /// applied (so contact needs no second readback and corrections go up node by node).
     state_cache: Option<(crate::gpu::NodalField, crate::gpu::NodalField)>,
@@ -327,7 +328,7 @@ impl GpuSim {
             surface,
             u,
             dust: Vec::new(),
-            constraints_dirty: false,
+            constraint_nodes: Vec::new(),
             state_cache: None,
             pending_up: 0,
             pending_down: 0,
@@ -360,10 +361,16 @@ impl Simulation for GpuSim {
         let mut up = self.solver.upload(&self.ctx, &mut self.model) + std::mem::take(&mut self.pending_up);
         self.state_cache = None;
         let n = self.model.node_count() as u64;
-        if self.constraints_dirty {
-            self.solver.sync_constraints(&self.ctx, &self.model);
-            self.constraints_dirty = false;
-            up += 2 * n * 12; // fixed flags and prescribed displacements
+        if !self.constraint_nodes.is_empty() {
+            let mut nodes = std::mem::take(&mut self.constraint_nodes);
+            nodes.sort_unstable();
+            nodes.dedup();
+            if nodes.len() as u64 > n / 4 {
+                self.solver.sync_constraints(&self.ctx, &self.model);
+                up += 2 * n * 12; // fixed flags and prescribed displacements
+            } else {
+                up += self.solver.sync_constraint_nodes(&self.ctx, &self.model, &nodes)?;
+            }
         }
         if !self.dust.is_empty() {
             self.solver.hold_nodes(&self.ctx, &self.dust, &self.u)?;
@@ -480,7 +487,7 @@ impl Simulation for GpuSim {
             Some(d) => self.model.prescribe(i, d)?,
             None => self.model.free(i)?,
         }
-        self.constraints_dirty = true;
+        self.constraint_nodes.push(i as u32);
         Ok(())
     }
     fn rest_node(&self, i: usize) -> [f64; 3] {
@@ -507,8 +514,38 @@ impl Simulation for GpuSim {
         self.state_cache = Some((u, v));
         Ok(())
     }
-    fn held_forces(&mut self, _nodes: &[u32], _gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {
-        None
+    fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {
+        // On the CPU from the model and the displacements the step read back: the force each
+        // point adjacent to a held node puts on it (linear stiffness: a corotational body's
+        // rotations live on the device; the release test only needs the force's direction and
+        // size at a support, where rotations are small), plus the node's weight. Only the
+        // points touching held nodes are evaluated.
+        let model = &self.model;
+        let n = model.node_count();
+        if self.u.len() != n || nodes.iter().any(|&k| k as usize >= n) {
+            return None;
+        }
+        let cap = model.point_nodes().capacity();
+        let mut out = vec![[0.0f32; 3]; cap];
+        let mut cache: std::collections::HashMap<u32, Vec<Vec3<f32>>> = std::collections::HashMap::new();
+        let masses = model.masses();
+        let mut forces = Vec::with_capacity(nodes.len());
+        for &k in nodes {
+            let mut f = [0.0f64; 3];
+            for &slot in model.node_slots().row(k as usize) {
+                let (p, s) = (slot as usize / cap, slot as usize % cap);
+                let pf = cache.entry(p as u32).or_insert_with(|| {
+                    crate::solver::kernels::point_forces_one(model, p, &self.u, &mut out);
+                    out.clone()
+                });
+                for a in 0..3 {
+                    f[a] += pf[s][a] as f64;
+                }
+            }
+            let m = masses[k as usize] as f64;
+            forces.push(std::array::from_fn(|a| m * gravity[a] + f[a]));
+        }
+        Some(forces)
     }
     fn preconditioner(&self) -> String {
         let what = match self.solver.multigrid_levels() {

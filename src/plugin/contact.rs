@@ -22,7 +22,7 @@
 //! resting body: the step does not see the collider, so the touching node layer is stopped after
 //! each step while the layers above go on falling, and the layers pile up at the collider one
 //! after another (a 4 cm block with 1 cm cells dropped 1 mm onto a rapier table ended with its
-//! top 14 mm low, for E = 30 kPa and 300 kPa alike). So on the CPU backends a node that touches a
+//! top 14 mm low, for E = 30 kPa and 300 kPa alike). So a node that touches a
 //! static collider (no rigid body, or `RigidBody::Fixed`) is also *held* where the correction put
 //! it through the next step: the implicit step then sees the support, and the tissue above rests
 //! on it as its stiffness says (the same block's top within 0.04 mm of its static sag; the table
@@ -30,8 +30,9 @@
 //! the collider (its weight and the tissue's elastic force, quasi-static) presses into the
 //! collider within the friction cone, and is released where the tissue pulls it off or drags it
 //! harder than friction allows; the force of the held nodes is what the collider's
-//! [`ContactForce`] reports for them. The GPU backend, which does not measure nodal forces on the
-//! CPU, keeps the correction alone (and settles low as above; #15).
+//! [`ContactForce`] reports for them. The GPU backend measures those forces on the CPU from the
+//! step's readback (linear stiffness, over the points touching held nodes only) and uploads
+//! only the holds that changed; both backends rest the block at the same height.
 
 use std::time::Instant;
 
@@ -175,9 +176,8 @@ fn contact(
         let mut dv = vec![[0.0f64; 3]; n];
         let mut touching = 0;
         let mu_body = b.friction as f64;
-        // nodes that touch a static collider are held there through the next step (on the CPU
-        // backends, which measure the force a held node puts on its holder)
-        let holds_here = b.kind != BackendKind::Gpu;
+        // nodes that touch a static collider are held there through the next step (every
+        // backend measures the force a held node puts on its holder: `held_forces`)
         let mut new_holds: Vec<ContactHold> = Vec::new();
         for &i in &near {
             let (_, c, t, fr, rb, vel, mp) = &list[i];
@@ -216,7 +216,7 @@ fn contact(
                 for a in 0..3 {
                     du[k][a] += normal[a] * excess;
                 }
-                if holds_here && still && !new_holds.iter().any(|h| h.node == k as u32) {
+                if still && !new_holds.iter().any(|h| h.node == k as u32) {
                     let point = p.point.as_dvec3();
                     new_holds.push(ContactHold {
                         node: k as u32,
