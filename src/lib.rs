@@ -47,6 +47,7 @@
 //! | [`cut`] | [`Blade`](cut::Blade), [`Pose`](cut::Pose), the swept cut surface, visibility update, refill, fragments |
 //! | [`surface`] | [`SurfaceMapping`](surface::SurfaceMapping): render mesh -> node weights in padded rows |
 //! | [`gpu`] | [`GpuSolver`](gpu::GpuSolver), [`GpuStiffness`](gpu::GpuStiffness), [`GpuSurface`](gpu::GpuSurface): WGSL kernels on any `wgpu::Device` |
+//! | [`sim`] | [`Simulation`](sim::Simulation): one simulated body (model, surface mapping, stepper) on the CPU ([`CpuSim`](sim::CpuSim)) or the GPU ([`GpuSim`](sim::GpuSim)), what the plugin drives |
 //! | [`math`] | the [`Real`] scalar trait (f32 / f64) and small vector helpers |
 //! | [`error`] | [`EfgError`] and [`Result`] |
 //! | `plugin` | (feature `plugin`) the Bevy plugin group, components, resources, messages; rapier contact, rendering and the panel behind their features |
@@ -61,6 +62,7 @@ pub mod model;
 #[cfg(feature = "plugin")]
 pub mod plugin;
 pub mod rows;
+pub mod sim;
 pub mod solver;
 pub mod surface;
 

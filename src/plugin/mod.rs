@@ -48,7 +48,6 @@
 //! [`FragmentSeparated`] when a piece came off: the piece is its own entity ([`EfgFragment`]) with
 //! its own mesh, still simulated by its body.
 
-mod backend;
 #[cfg(feature = "rapier")]
 mod contact;
 #[cfg(feature = "render")]
@@ -67,7 +66,7 @@ use bevy::ecs::schedule::ScheduleLabel;
 use bevy::math::DVec3;
 use bevy::prelude::*;
 
-pub use backend::{BackendKind, StepInfo};
+pub use crate::sim::{BackendKind, StepInfo};
 #[cfg(feature = "rapier")]
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
 #[cfg(feature = "render")]
@@ -687,7 +686,7 @@ pub struct EfgFragment {
 /// The simulation state of a built body (added by the plugin next to [`SoftBody`]).
 #[derive(Component)]
 pub struct EfgBodyState {
-    sim: bevy::platform::cell::SyncCell<Box<dyn backend::Simulation>>,
+    sim: bevy::platform::cell::SyncCell<Box<dyn crate::sim::Simulation>>,
     kind: BackendKind,
     total_mass: f64,
     mesh: Handle<Mesh>,

@@ -11,9 +11,9 @@ use std::time::Instant;
 
 use bevy::prelude::*;
 
-use super::backend::Simulation;
 use super::*;
 use crate::contact::{ContactNodes, ContactRows, ContactSurface, NO_PIECE, SoftContact};
+use crate::sim::Simulation;
 
 /// The force between two soft pieces in contact over the last step.
 #[derive(Debug, Clone, Copy, PartialEq, Reflect)]

@@ -9,12 +9,12 @@ use bevy::math::{DMat3, DMat4, DVec3};
 use bevy::mesh::{Indices, PrimitiveTopology, VertexAttributeValues};
 use bevy::prelude::*;
 
-use super::backend::{CpuSim, GpuSim, Simulation};
 use super::*;
 use crate::error::{EfgError, Result};
 use crate::gpu::GpuContext;
 use crate::math::Real;
 use crate::model::{BuildSettings, EfgModel, TriMesh};
+use crate::sim::{CpuSim, GpuSim, Simulation};
 use crate::solver::EfgBody;
 use crate::surface::SurfaceMapping;
 

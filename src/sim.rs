@@ -1,7 +1,9 @@
-//! One simulated body behind one interface, whatever runs it: the CPU in f32 or f64, or the GPU.
-//! The plugin's systems see only [`Simulation`]; nothing here imports Bevy.
+//! One simulated body behind one interface, whatever runs it: the CPU in f32 or f64
+//! ([`CpuSim`]), or the GPU ([`GpuSim`]). A body owns its model, its render surface's mapping and
+//! its stepper; dust, holds, byte counts and the per-node vectors exist once here. The plugin's
+//! systems see only [`Simulation`] (boxed in each body's state); nothing here needs Bevy, so the
+//! backends can be compared frame by frame without an App (`tests/sim.rs`).
 
-use bevy::reflect::Reflect;
 use std::sync::Arc;
 
 use crate::cut::{Blade, CutReport, CutSettings, Pose, RestEdge};
@@ -13,10 +15,11 @@ use crate::solver::{EfgBody, SolverSettings};
 use crate::surface::SurfaceMapping;
 
 /// Per-node vectors in f64.
-pub(crate) type Nodal64 = Vec<[f64; 3]>;
+pub type Nodal64 = Vec<[f64; 3]>;
 
 /// Which engine runs a body.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Reflect)]
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum BackendKind {
     /// The CPU, single precision.
     CpuF32,
@@ -27,7 +30,8 @@ pub enum BackendKind {
 }
 
 /// What one step did, whatever ran it.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Reflect)]
+#[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepInfo {
     /// PCG iterations.
     pub iterations: usize,
@@ -44,10 +48,14 @@ pub struct StepInfo {
 }
 
 /// A body being simulated: model, solver and render-surface mapping.
-pub(crate) trait Simulation: Send {
+pub trait Simulation: Send {
+    /// Which engine runs the body.
     fn kind(&self) -> BackendKind;
+    /// Nodes of the model (dust included).
     fn node_count(&self) -> usize;
+    /// The body's mass (kg).
     fn total_mass(&self) -> f64;
+    /// One implicit step of `dt` under `gravity` (uploads what changed first, on the GPU).
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo>;
     /// Cuts the body where it is now (world poses, deformed shape) and re-maps the surface
     /// vertices the cut touched.
@@ -63,10 +71,13 @@ pub(crate) trait Simulation: Send {
     fn upload_bytes(&self) -> UploadBytes;
     /// Surface vertex positions (surface numbering), world frame.
     fn vertex_positions(&self, out: &mut Vec<[f32; 3]>) -> Result<()>;
+    /// Unit vertex normals of the surface at positions `x` (surface numbering).
     fn vertex_normals(&self, x: &[[f32; 3]]) -> Result<Vec<[f32; 3]>>;
     /// The surface vertex's nodes and weights.
     fn vertex_row(&self, v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>);
+    /// Surface vertices (the split surface's, after cuts).
     fn vertex_count(&self) -> usize;
+    /// The render surface at rest (split and capped after cuts).
     fn rest_mesh(&self) -> &crate::model::TriMesh;
     /// The uncut surface's vertex whose attributes vertex `v` copies.
     fn vertex_origin(&self, v: usize) -> u32;
@@ -76,15 +87,21 @@ pub(crate) trait Simulation: Send {
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)>;
     /// Adds `du` to the displacements and `dv` to the velocities (contact projection).
     fn correct(&mut self, du: &[[f64; 3]], dv: &[[f64; 3]]) -> Result<()>;
+    /// Lumped nodal masses (kg).
     fn masses(&self) -> Vec<f64>;
+    /// Whether node `i` is fixed or held.
     fn is_fixed(&self, i: usize) -> bool;
     /// Holds node `i` at displacement `disp` (a grasp); `None` releases it.
     fn hold(&mut self, i: usize, disp: Option<[f64; 3]>) -> Result<()>;
+    /// Node `i`'s rest position.
     fn rest_node(&self, i: usize) -> [f64; 3];
+    /// Node `i`'s displacement (on the GPU: as the last step read it back).
     fn displacement(&self, i: usize) -> [f64; 3];
+    /// Nodes whose rest position lies within `r` of `x`.
     fn nodes_within(&self, x: [f64; 3], r: f64) -> Vec<u32>;
     /// The connected piece node `i` is in (a label; see [`EfgModel::fragment_label`]).
     fn node_piece(&self, i: usize) -> Option<u32>;
+    /// New solver settings (the GPU solver is rebuilt, carrying its state).
     fn set_solver(&mut self, s: SolverSettings) -> Result<()>;
     /// The force the tissue puts on held nodes (a grasp), N: their weight minus the elastic force
     /// the rest of the body pulls them with, at the current state (quasi-static: inertia left
@@ -121,13 +138,16 @@ fn cut_triangles_of<T: Real>(m: &EfgModel<T>) -> Vec<[[f32; 3]; 3]> {
 }
 
 /// A CPU body in `T` precision.
-pub(crate) struct CpuSim<T: Real> {
+pub struct CpuSim<T: Real> {
+    /// The body (model, state, solver).
     pub body: EfgBody<T>,
+    /// Its render surface's mapping.
     pub surface: SurfaceMapping<T>,
     gravity: Option<[f64; 3]>,
 }
 
 impl<T: Real> CpuSim<T> {
+    /// A CPU body with its surface mapping.
     pub fn new(body: EfgBody<T>, surface: SurfaceMapping<T>) -> Self {
         Self { body, surface, gravity: None }
     }
@@ -294,7 +314,7 @@ impl<T: Real> Simulation for CpuSim<T> {
 }
 
 /// A GPU body: the model stays on the CPU (cuts rewrite its rows), the state on the device.
-pub(crate) struct GpuSim {
+pub struct GpuSim {
     ctx: Arc<GpuContext>,
     model: EfgModel<f32>,
     solver: GpuSolver,
@@ -313,6 +333,7 @@ pub(crate) struct GpuSim {
 }
 
 impl GpuSim {
+    /// A GPU body for `model` (uploaded whole) with its surface mapping, on `ctx`.
     pub fn with_surface(
         ctx: Arc<GpuContext>,
         model: &mut EfgModel<f32>,

@@ -1,0 +1,150 @@
+//! The simulated body in the core (`bevy_efg::sim`): the CPU and GPU backends behind one
+//! interface, compared whole frame by whole frame without a Bevy App. Runs on whatever adapter
+//! wgpu finds (lavapipe in CI); with none it says so and returns, unless `EFG_REQUIRE_GPU=1`.
+
+use std::sync::Arc;
+
+use bevy_efg::cut::RestEdge;
+use bevy_efg::gpu::GpuContext;
+use bevy_efg::prelude::*;
+use bevy_efg::sim::{BackendKind, CpuSim, GpuSim, Simulation};
+use glam::DVec3;
+
+const DT: f64 = 1.0 / 60.0;
+const G: [f64; 3] = [0.0, -9.81, 0.0];
+
+/// A clamped soft cantilever (0.2 x 0.04 x 0.04 m, 1 cm cells) with a subdivided box as its
+/// render surface, on the CPU (f32) and on the GPU, the same settings.
+fn pair(ctx: GpuContext, pre: Preconditioner) -> (CpuSim<f32>, GpuSim) {
+    let (min, max) = ([0.0, -0.02, -0.02], [0.2, 0.02, 0.02]);
+    let shape = Shape::Cuboid { min, max };
+    let material = Material::soft_tissue().with_damping(4.0, 0.0);
+    let mut model = EfgModel::<f32>::build(&shape, material, &BuildSettings::new(0.01)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let mesh = TriMesh::cuboid_subdivided(min, max, 8);
+    let settings = SolverSettings::default().max_iterations(400).relative_tolerance(1e-5).preconditioner(pre);
+    let cpu =
+        CpuSim::new(EfgBody::new(model.clone(), settings).unwrap(), SurfaceMapping::new(&model, mesh.clone()).unwrap());
+    let mapping = SurfaceMapping::new(&model, mesh).unwrap();
+    let gpu = GpuSim::with_surface(Arc::new(ctx), &mut model, settings, mapping).unwrap();
+    (cpu, gpu)
+}
+
+/// Largest distance between the two surfaces, and the largest displacement of the first.
+fn gap(a: &dyn Simulation, b: &dyn Simulation) -> (f64, f64) {
+    let (mut xa, mut xb) = (Vec::new(), Vec::new());
+    a.vertex_positions(&mut xa).unwrap();
+    b.vertex_positions(&mut xb).unwrap();
+    assert_eq!(xa.len(), xb.len(), "the same split surface");
+    let rest = &a.rest_mesh().positions;
+    let d = xa.iter().zip(&xb).map(|(p, q)| (0..3).map(|k| (p[k] - q[k]) as f64).map(|v| v * v).sum::<f64>().sqrt());
+    let u = xa.iter().zip(rest).map(|(p, r)| (0..3).map(|k| p[k] as f64 - r[k]).map(|v| v * v).sum::<f64>().sqrt());
+    (d.fold(0.0, f64::max), u.fold(0.0, f64::max))
+}
+
+/// A contact correction as the plugin's rapier contact makes one: nodes below a floor at
+/// y = -0.03 are projected onto it and their downward velocity removed, from the body's own
+/// state (each backend from its own).
+fn floor(sim: &mut dyn Simulation) -> usize {
+    let (x, v) = sim.node_state().unwrap();
+    let n = x.len();
+    let (mut du, mut dv) = (vec![[0.0; 3]; n], vec![[0.0; 3]; n]);
+    let mut touching = 0;
+    for k in 0..n {
+        if x[k][1] < -0.03 && !sim.is_fixed(k) {
+            du[k][1] = -0.03 - x[k][1];
+            dv[k][1] = (-v[k][1]).max(0.0);
+            touching += 1;
+        }
+    }
+    sim.correct(&du, &dv).unwrap();
+    touching
+}
+
+/// Invariant: whole frames agree on the two backends through everything a frame does: steps,
+/// a grasp that lifts the tip and lets go (`hold`), contact corrections against a floor
+/// (`node_state` / `correct`: on the GPU from the step's own readback, uploaded node by node),
+/// and a cut across the bar with the tool where the body is now (`cut`, the surface split and
+/// re-mapped on both). Bound: the surfaces within 1% of the largest displacement over frames
+/// 8-89, the bound of the plugin's App-level parity test (f32 on both, different summation
+/// orders, each step solved to 1e-5). The GPU dispatches an iteration budget learned from the
+/// steps before, so its first steps and a step after a sudden change (the grasp taking hold or
+/// letting go) may run out of it (each says so; at most 6 of 90), and the bound holds through
+/// them. With Jacobi and with the multigrid V-cycle.
+#[test]
+fn cpu_and_gpu_bodies_agree_frame_by_frame() {
+    for pre in [Preconditioner::Jacobi, Preconditioner::Multigrid] {
+        let Some(ctx) = GpuContext::for_tests() else { return };
+        let (mut cpu, mut gpu) = pair(ctx, pre);
+        assert_eq!((cpu.kind(), gpu.kind()), (BackendKind::CpuF32, BackendKind::Gpu));
+        let tip: Vec<u32> = cpu.nodes_within([0.2, 0.0, 0.0], 0.025);
+        assert!(!tip.is_empty());
+        let blade = Blade::straight(DVec3::new(0.1, 0.0, -0.05), DVec3::new(0.1, 0.0, 0.05)).unwrap();
+        let (mut cpu_edge, mut gpu_edge) = (RestEdge::default(), RestEdge::default());
+        let (mut worst, mut touched, mut cut_pieces) = (0.0f64, 0, 0);
+        let mut unconverged = Vec::new();
+        for frame in 0..90 {
+            let sims: [&mut dyn Simulation; 2] = [&mut cpu, &mut gpu];
+            for sim in sims {
+                match frame {
+                    // the grasp: the tip held where it is, lifted 2 mm a frame, then let go
+                    10..=29 => {
+                        for &k in &tip {
+                            let d = sim.displacement(k as usize);
+                            sim.hold(k as usize, Some([d[0], d[1] + 0.002, d[2]])).unwrap();
+                        }
+                    }
+                    30 => {
+                        for &k in &tip {
+                            sim.hold(k as usize, None).unwrap();
+                        }
+                    }
+                    _ => {}
+                }
+                let s = sim.step(DT, G).unwrap();
+                if s.relative_residual > 1e-5 {
+                    // the GPU's first steps learn its iteration budget; one that runs out says so
+                    assert_eq!(sim.kind(), BackendKind::Gpu, "frame {frame}: the CPU step converges");
+                    unconverged.push(frame);
+                }
+                if (40..70).contains(&frame) {
+                    touched += floor(sim);
+                }
+            }
+            if (50..56).contains(&frame) {
+                // the blade down through the top half of the bar over six frames
+                let y = |k: i32| 0.05 - 0.011 * k as f64;
+                let k = frame - 50;
+                let (a, b) = (
+                    Pose::from_translation(DVec3::new(0.0, y(k), 0.0)),
+                    Pose::from_translation(DVec3::new(0.0, y(k + 1), 0.0)),
+                );
+                let rc = cpu.cut(&blade, &a, &b, &CutSettings::default(), &mut cpu_edge).unwrap();
+                let rg = gpu.cut(&blade, &a, &b, &CutSettings::default(), &mut gpu_edge).unwrap();
+                assert_eq!(rc.triangles_added, rg.triangles_added, "frame {frame}: the same cut");
+                cut_pieces = cut_pieces.max(rc.triangles_added);
+            }
+            if frame < 8 {
+                continue; // the budget is being learned
+            }
+            let (d, u) = gap(&cpu, &gpu);
+            worst = worst.max(d / u.max(1e-9));
+            assert!(
+                d <= 0.01 * u.max(1e-3),
+                "{pre:?}, frame {frame}: surfaces {d:.3e} m apart, largest displacement {u:.3e} m"
+            );
+        }
+        // the budget is learned from the steps before: a sudden change (the grasp taking hold
+        // or letting go) costs one step that runs out of it, and the next has twice as many
+        assert!(unconverged.len() <= 6, "{pre:?}: GPU steps that ran out of budget: {unconverged:?}");
+        assert!(touched > 0, "the floor was touched");
+        assert!(cut_pieces > 0, "the blade cut");
+        println!(
+            "{pre:?}: worst surface gap over frames 8-89 {:.2e} of the largest displacement; GPU steps out of budget {unconverged:?}; {} node contacts; preconditioners: cpu {}, gpu {}",
+            worst,
+            touched,
+            cpu.preconditioner(),
+            gpu.preconditioner()
+        );
+    }
+}
