@@ -4,7 +4,7 @@
 
 use bevy_efg::gpu::{
     DIRECT_WGSL, GATE_WGSL, GpuContext, GpuStiffness, KP_GATHER_WGSL, KP_POINTS_WGSL, MULTIGRID_WGSL, PCG_WGSL,
-    SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, TRANSFER_WGSL,
+    RIGID_WGSL, SURFACE_MAP_WGSL, SURFACE_NORMALS_WGSL, TRANSFER_WGSL,
 };
 use bevy_efg::prelude::*;
 use glam::DVec3;
@@ -22,6 +22,7 @@ fn shaders_validate_without_a_gpu() {
         ("transfer", TRANSFER_WGSL),
         ("direct", DIRECT_WGSL),
         ("gate", GATE_WGSL),
+        ("rigid", RIGID_WGSL),
     ] {
         let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
@@ -544,7 +545,8 @@ fn rel_diff(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
 
 /// Invariant: the device V-cycle equals the CPU one (`EfgBody::precondition`) applied to the
 /// same residual, before and after a cut that crosses the bar (the levels, their transfer rows
-/// and the coarsest inverse updated by the cut's batches). Both run the same f32 smoothing,
+/// and the coarsest inverse updated by the cut's batches), and after a second cut sets the
+/// bar's end free (the free piece's rigid-mode term, `shaders/rigid.wgsl`). Both run the same f32 smoothing,
 /// products and gathers in the same order; they differ in multiply-add fusion (about 1e-7 per
 /// operation, as the `K p` parity test) and in the coarsest solve, which the CPU does by a
 /// Cholesky solve in f64 and the device by the f32 rounding of the inverse times an f32 vector
@@ -584,6 +586,20 @@ fn gpu_vcycle_equals_cpu_vcycle() {
     assert!(gpu.take_multigrid_error().is_none());
     println!("the cut uploaded {up} bytes (fine rows and the levels' batches)");
     check(&mut cpu, &mut gpu, &gpu_model, "after a cut through 5/6 of the bar");
+    // sever the bar's end: a free piece, whose rigid modes both V-cycles add
+    let blade = Blade::straight(DVec3::new(0.2, 0.0, -0.05), DVec3::new(0.2, 0.0, 0.05)).unwrap();
+    let (a, b) =
+        (Pose::from_translation(DVec3::new(0.0, 0.05, 0.0)), Pose::from_translation(DVec3::new(0.0, -0.05, 0.0)));
+    let rc = cpu.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+    let rg = gpu_model.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+    assert!(
+        rc.fragments.len() >= 2 && rg.fragments.len() == rc.fragments.len(),
+        "a piece came off: {:?}",
+        rc.fragments
+    );
+    gpu.upload(&ctx, &mut gpu_model);
+    assert!(gpu.take_multigrid_error().is_none());
+    check(&mut cpu, &mut gpu, &gpu_model, "with a free piece (its rigid modes in the V-cycle)");
 }
 
 /// Invariant: the GPU step with the V-cycle converges as the CPU one does (iteration counts

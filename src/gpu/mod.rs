@@ -14,8 +14,8 @@
 //!
 //! The multigrid V-cycle runs on the device where `SolverSettings::preconditioner` is
 //! `Multigrid` (its set-up on the CPU, its levels, transfers and coarsest inverse uploaded in
-//! batches; `Auto` runs Jacobi on the GPU). Not on the GPU: the CPU V-cycle's rigid-mode term
-//! for free pieces, and `SolverSettings::exact_momentum` (ignored). The
+//! batches; `Auto` measures and chooses as on the CPU). Not on the GPU:
+//! `SolverSettings::exact_momentum` (ignored). The
 //! plugin uses neither [`GpuSurface`] (it maps the surface on the CPU from the displacements the
 //! step reads back) nor the asynchronous readback (it steps with the blocking
 //! [`GpuSolver::step`]).
@@ -43,6 +43,8 @@ pub const MULTIGRID_WGSL: &str = include_str!("../../shaders/multigrid.wgsl");
 pub const TRANSFER_WGSL: &str = include_str!("../../shaders/transfer.wgsl");
 /// The multigrid coarsest level's WGSL source (a dense inverse times the right-hand side).
 pub const DIRECT_WGSL: &str = include_str!("../../shaders/direct.wgsl");
+/// The multigrid's rigid-mode term for free pieces WGSL source.
+pub const RIGID_WGSL: &str = include_str!("../../shaders/rigid.wgsl");
 /// The CG loop's gate (indirect dispatch arguments, zero once converged) WGSL source.
 pub const GATE_WGSL: &str = include_str!("../../shaders/gate.wgsl");
 

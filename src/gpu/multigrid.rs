@@ -8,8 +8,8 @@
 //! level's rows and transfer rows, the runs of nodes whose diagonal, mass or held flag moved, and
 //! the inverse when the factor was refreshed. Nothing is read back.
 //!
-//! Not on the device: the free pieces' rigid-mode term of the CPU V-cycle (a second additive
-//! coarse space; without it the V-cycle is still SPD, a free fragment converges more slowly).
+//! The free pieces' rigid-mode term (the CPU V-cycle's second, additive coarse space) runs on the
+//! device too, from the fine level's state (`step.rs`, `shaders/rigid.wgsl`).
 
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;

@@ -199,6 +199,26 @@ pub struct GpuSolver {
     /// Per node: the integration point whose corotational frame rotates the multigrid's coarse
     /// correction (written when the V-cycle is built).
     node_point: wgpu::Buffer,
+    /// The V-cycle's rigid-mode term for free pieces.
+    rigid: Option<RigidTerm>,
+}
+
+/// The free pieces' rigid-mode term of the V-cycle on the device (`shaders/rigid.wgsl`), mirroring
+/// the CPU hierarchy's set-up of it.
+struct RigidTerm {
+    project: wgpu::ComputePipeline,
+    add: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    group: wgpu::BindGroup,
+    uniform: wgpu::Buffer,
+    order: wgpu::Buffer,
+    offsets: wgpu::Buffer,
+    data: wgpu::Buffer,
+    node_piece: wgpu::Buffer,
+    /// Pieces the buffers hold room for.
+    capacity: usize,
+    pieces: u32,
+    generation: u64,
 }
 
 /// The CG loop's indirect dispatch arguments and the pass that sets them (`shaders/gate.wgsl`).
@@ -385,6 +405,7 @@ impl GpuSolver {
             gate: None,
             velocities: Vec::new(),
             node_point: super::storage(d, "node_point", n as u64 * 4),
+            rigid: None,
         };
         me.passes = Some(me.build_passes(ctx, &layout, &module));
         // Masses, fixed flags, prescribed displacements, stiffness diagonal.
@@ -698,8 +719,119 @@ impl GpuSolver {
             if changed {
                 ctx.queue.write_buffer(&self.scalars, S_OMEGA * 4, bytemuck::bytes_of(&omega));
             }
+            if self.rigid.as_ref().map(|r| r.generation) != Some(mg.cpu.rigid_generation()) {
+                self.sync_rigid(ctx);
+            }
         }
         Ok(())
+    }
+
+    /// Uploads the free pieces' rigid-mode term the CPU set-up made (reallocating its per-piece
+    /// buffers only when the pieces outgrow them).
+    fn sync_rigid(&mut self, ctx: &GpuContext) {
+        let Some(mg) = self.mg.as_ref() else { return };
+        let (generation, (node_piece, order, offsets, data)) = mg.cpu.rigid_device_data();
+        let pieces = offsets.len() - 1;
+        let d = &ctx.device;
+        let n = self.n as u64;
+        if self.rigid.as_ref().is_none_or(|r| r.capacity < pieces.max(1)) {
+            let capacity = pieces.max(1).next_power_of_two();
+            let layout = self.rigid.take().map(|r| r.layout).unwrap_or_else(|| {
+                let e = |binding: u32, ty: wgpu::BufferBindingType| wgpu::BindGroupLayoutEntry {
+                    binding,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: None },
+                    count: None,
+                };
+                let ro = wgpu::BufferBindingType::Storage { read_only: true };
+                let rw = wgpu::BufferBindingType::Storage { read_only: false };
+                d.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                    label: Some("rigid"),
+                    entries: &[
+                        e(0, wgpu::BufferBindingType::Uniform),
+                        e(1, rw),
+                        e(2, ro),
+                        e(3, ro),
+                        e(4, ro),
+                        e(5, ro),
+                        e(6, rw),
+                        e(7, ro),
+                    ],
+                })
+            });
+            let pl = d.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some("rigid"),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+            let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("rigid"),
+                source: wgpu::ShaderSource::Wgsl(super::RIGID_WGSL.into()),
+            });
+            let pipe = |entry: &str| {
+                d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(entry),
+                    layout: Some(&pl),
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: wgpu::PipelineCompilationOptions::default(),
+                    cache: None,
+                })
+            };
+            let uniform = d.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("rigid_params"),
+                size: 16,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let order_buf = super::storage(d, "rigid_order", n * 4);
+            let offsets_buf = super::storage(d, "rigid_offsets", (capacity as u64 + 1) * 4);
+            let data_buf = super::storage(d, "rigid_data", capacity as u64 * 160);
+            // the coefficients live only on the device (the bind group keeps the buffer)
+            let coeffs = super::storage(d, "rigid_coeffs", capacity as u64 * 24);
+            let node_piece_buf = super::storage(d, "rigid_node_piece", n * 4);
+            let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("rigid"),
+                layout: &layout,
+                entries: &super::entries(&[
+                    &uniform,
+                    &self.state,
+                    &self.stiffness.node_rest,
+                    &order_buf,
+                    &offsets_buf,
+                    &data_buf,
+                    &coeffs,
+                    &node_piece_buf,
+                ]),
+            });
+            self.rigid = Some(RigidTerm {
+                project: pipe("rigid_project"),
+                add: pipe("rigid_add"),
+                layout,
+                group,
+                uniform,
+                order: order_buf,
+                offsets: offsets_buf,
+                data: data_buf,
+                node_piece: node_piece_buf,
+                capacity,
+                pieces: 0,
+                generation: 0,
+            });
+        }
+        let r = self.rigid.as_mut().expect("made above");
+        let q = &ctx.queue;
+        q.write_buffer(&r.uniform, 0, bytemuck::cast_slice(&[self.n, pieces as u32, 0, 0]));
+        if !order.is_empty() {
+            q.write_buffer(&r.order, 0, bytemuck::cast_slice(&order));
+        }
+        q.write_buffer(&r.offsets, 0, bytemuck::cast_slice(&offsets));
+        if !data.is_empty() {
+            q.write_buffer(&r.data, 0, bytemuck::cast_slice(&data));
+        }
+        q.write_buffer(&r.node_piece, 0, bytemuck::cast_slice(&node_piece));
+        r.pieces = pieces as u32;
+        r.generation = generation;
     }
 
     /// Encodes one V-cycle, `Z = B R` (the fine smoothing here, the coarse levels in
@@ -720,6 +852,16 @@ impl GpuSolver {
         }
         self.encode_points(enc, Z, &self.points_kp, d);
         self.encode_passes(enc, &[&passes.gather_az, &passes.mg_smooth], d);
+        if let Some(r) = self.rigid.as_ref().filter(|r| r.pieces > 0) {
+            // the free pieces' rigid modes (as `Rigid::apply` on the CPU)
+            let mut cp =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("rigid"), timestamp_writes: None });
+            cp.set_bind_group(0, &r.group, &[]);
+            cp.set_pipeline(&r.project);
+            d.go(&mut cp, r.pieces);
+            cp.set_pipeline(&r.add);
+            d.go(&mut cp, self.n.div_ceil(64).max(1));
+        }
     }
 
     fn encode_passes(&self, enc: &mut wgpu::CommandEncoder, passes: &[&Pass], d: Dispatch<'_>) {
@@ -750,6 +892,9 @@ impl GpuSolver {
         v.push(self.stiffness.point_count.div_ceil(64).max(1));
         if let Some(mg) = &self.mg {
             v.extend(mg.dispatch_sizes());
+        }
+        if let Some(r) = self.rigid.as_ref().filter(|r| r.pieces > 0) {
+            v.push(r.pieces);
         }
         v.sort_unstable();
         v.dedup();

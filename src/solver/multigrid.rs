@@ -160,6 +160,8 @@ pub(crate) struct Multigrid<T: Real> {
 /// sum stays a valid preconditioner.
 #[derive(Default)]
 struct Rigid {
+    /// Set-ups so far (a device mirror re-uploads when it moves).
+    generation: u64,
     /// Per node: its free piece, or `u32::MAX`.
     piece: Vec<u32>,
     /// Per free piece: its centroid (rest) and the factor of its 6x6 `Z^T A Z`.
@@ -221,6 +223,7 @@ impl Rigid {
             }
         }
         self.piece = piece;
+        self.generation += 1;
         let pieces = self.centre.len();
         self.factor = vec![None; pieces];
         if pieces == 0 {
@@ -249,6 +252,40 @@ impl Rigid {
             let m = nalgebra::Matrix6::<f64>::from_fn(|r, c| 0.5 * (gp[r][c] + gp[c][r]));
             self.factor[p] = nalgebra::Cholesky::new(m);
         }
+    }
+
+    /// The free pieces as the device reads them: per node its piece (`u32::MAX`: none), the
+    /// nodes ordered by piece with each piece's start (`pieces + 1` offsets), and per piece 40
+    /// floats: its centroid, a pad, and the inverse of its `Z^T A Z` (6 x 6, row-major; zero
+    /// where the factor failed, as [`Rigid::apply`] adds nothing there).
+    fn device_data(&self) -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<f32>) {
+        let pieces = self.centre.len();
+        let mut offsets = vec![0u32; pieces + 1];
+        for &p in &self.piece {
+            if p != u32::MAX {
+                offsets[p as usize + 1] += 1;
+            }
+        }
+        for k in 0..pieces {
+            offsets[k + 1] += offsets[k];
+        }
+        let mut fill = offsets.clone();
+        let mut order = vec![0u32; offsets[pieces] as usize];
+        for (i, &p) in self.piece.iter().enumerate() {
+            if p != u32::MAX {
+                order[fill[p as usize] as usize] = i as u32;
+                fill[p as usize] += 1;
+            }
+        }
+        let mut data = Vec::with_capacity(40 * pieces);
+        for (c, f) in self.centre.iter().zip(&self.factor) {
+            data.extend([c[0] as f32, c[1] as f32, c[2] as f32, 0.0]);
+            let inv = f.as_ref().map_or_else(nalgebra::Matrix6::zeros, |f| f.inverse());
+            for r in 0..6 {
+                data.extend((0..6).map(|k| inv[(r, k)] as f32));
+            }
+        }
+        (self.piece.clone(), order, offsets, data)
     }
 
     /// `z += Z (Z^T A Z)^-1 Z^T r` over the free pieces.
@@ -846,6 +883,17 @@ impl<T: Real> Multigrid<T> {
         let mut slots = vec![[T::ZERO; 3]; fine.point_nodes().rows() * fine.point_nodes().capacity()];
         self.setup(&op, &dinv, &mut slots)?;
         Ok(true)
+    }
+
+    /// The free pieces' rigid-mode term as the device reads it (see `Rigid::device_data`), with
+    /// its set-up generation.
+    pub(crate) fn rigid_device_data(&self) -> (u64, (Vec<u32>, Vec<u32>, Vec<u32>, Vec<f32>)) {
+        (self.rigid.generation, self.rigid.device_data())
+    }
+
+    /// The generation of the free pieces' set-up (it moves at each set-up).
+    pub(crate) fn rigid_generation(&self) -> u64 {
+        self.rigid.generation
     }
 
     /// The coarsest level's free DOFs (`3 node + axis`) and the inverse of its operator over them,
