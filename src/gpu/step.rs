@@ -730,7 +730,8 @@ impl GpuSolver {
     /// buffers only when the pieces outgrow them).
     fn sync_rigid(&mut self, ctx: &GpuContext) {
         let Some(mg) = self.mg.as_ref() else { return };
-        let (generation, (node_piece, order, offsets, data)) = mg.cpu.rigid_device_data();
+        let crate::solver::multigrid::RigidDeviceData { generation, node_piece, order, offsets, data } =
+            mg.cpu.rigid_device_data();
         let pieces = offsets.len() - 1;
         let d = &ctx.device;
         let n = self.n as u64;

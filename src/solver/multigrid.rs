@@ -169,6 +169,20 @@ struct Rigid {
     factor: Vec<Option<nalgebra::Cholesky<f64, nalgebra::U6>>>,
 }
 
+/// The free pieces' rigid-mode term as the device reads it.
+pub(crate) struct RigidDeviceData {
+    /// The set-up it comes from.
+    pub(crate) generation: u64,
+    /// Per node: its free piece, or `u32::MAX`.
+    pub(crate) node_piece: Vec<u32>,
+    /// The nodes ordered by piece.
+    pub(crate) order: Vec<u32>,
+    /// Each piece's start in `order` (`pieces + 1` entries).
+    pub(crate) offsets: Vec<u32>,
+    /// Per piece 40 floats: centroid, a pad, the inverse of its `Z^T A Z` (row-major).
+    pub(crate) data: Vec<f32>,
+}
+
 /// Mode `k` (0-2 translations, 3-5 rotations about `c`) at rest position `x`.
 fn rigid_mode(k: usize, x: [f64; 3], c: [f64; 3]) -> [f64; 3] {
     let d = [x[0] - c[0], x[1] - c[1], x[2] - c[2]];
@@ -258,7 +272,7 @@ impl Rigid {
     /// nodes ordered by piece with each piece's start (`pieces + 1` offsets), and per piece 40
     /// floats: its centroid, a pad, and the inverse of its `Z^T A Z` (6 x 6, row-major; zero
     /// where the factor failed, as [`Rigid::apply`] adds nothing there).
-    fn device_data(&self) -> (Vec<u32>, Vec<u32>, Vec<u32>, Vec<f32>) {
+    fn device_data(&self) -> RigidDeviceData {
         let pieces = self.centre.len();
         let mut offsets = vec![0u32; pieces + 1];
         for &p in &self.piece {
@@ -285,7 +299,7 @@ impl Rigid {
                 data.extend((0..6).map(|k| inv[(r, k)] as f32));
             }
         }
-        (self.piece.clone(), order, offsets, data)
+        RigidDeviceData { generation: self.generation, node_piece: self.piece.clone(), order, offsets, data }
     }
 
     /// `z += Z (Z^T A Z)^-1 Z^T r` over the free pieces.
@@ -885,10 +899,9 @@ impl<T: Real> Multigrid<T> {
         Ok(true)
     }
 
-    /// The free pieces' rigid-mode term as the device reads it (see `Rigid::device_data`), with
-    /// its set-up generation.
-    pub(crate) fn rigid_device_data(&self) -> (u64, (Vec<u32>, Vec<u32>, Vec<u32>, Vec<f32>)) {
-        (self.rigid.generation, self.rigid.device_data())
+    /// The free pieces' rigid-mode term as the device reads it (see `Rigid::device_data`).
+    pub(crate) fn rigid_device_data(&self) -> RigidDeviceData {
+        self.rigid.device_data()
     }
 
     /// The generation of the free pieces' set-up (it moves at each set-up).
