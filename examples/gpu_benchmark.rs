@@ -235,20 +235,7 @@ fn main() {
                 .ok()
                 .and_then(|s| s.multigrid_levels())
                 .unwrap_or_default();
-        println!(
-            "{name} {} cells to {tol:e}: GPU Jacobi {:.0} its {:.2} ms, GPU multigrid {:.0} its {:.2} ms ({:.2}x; {:.2} ms without the gate), CPU multigrid {:.0} its {:.2} ms",
-            m.cell_count(),
-            j.gpu_its,
-            j.gpu_ms,
-            g.gpu_its,
-            g.gpu_ms,
-            g.gpu_ms / j.gpu_ms,
-            g0.gpu_ms,
-            g.cpu_its,
-            g.cpu_ms
-        );
-        let _ = writeln!(
-            md,
+        let row = format!(
             "| {name} | {} | {tol:e} | {levels:?} | {:.0} | {:.2} | {:.0} | {:.2} | {:.2} | {:.2} | {:.0} | {:.2} |",
             m.cell_count(),
             j.gpu_its,
@@ -260,6 +247,8 @@ fn main() {
             g.cpu_its,
             g.cpu_ms
         );
+        println!("{row}");
+        let _ = writeln!(md, "{row}");
     }
     // A cut through the device hierarchy: the CPU's local level update plus the batches it uploads.
     let _ = writeln!(

@@ -484,22 +484,11 @@ impl GpuSolver {
     /// holds need instead of [`GpuSolver::sync_constraints`]. Returns the bytes written.
     pub fn sync_constraint_nodes(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, nodes: &[u32]) -> Result<u64> {
         let n = self.n as usize;
-        if model.node_count() != n
-            || nodes.windows(2).any(|w| w[0] >= w[1])
-            || nodes.last().is_some_and(|&i| i as usize >= n)
-        {
+        if model.node_count() != n || !ascending_within(nodes, n) {
             return Err(EfgError::InvalidSetting("sync_constraint_nodes: nodes must ascend and exist".into()));
         }
         let mut bytes = 0;
-        let mut k = 0;
-        while k < nodes.len() {
-            let s = nodes[k] as usize;
-            let mut e = s + 1;
-            k += 1;
-            while k < nodes.len() && nodes[k] as usize == e {
-                e += 1;
-                k += 1;
-            }
+        for (s, e) in runs(nodes) {
             let fixed: Vec<Vec3<f32>> = model.fixed()[s..e].iter().map(|&f| [if f { 1.0 } else { 0.0 }; 3]).collect();
             let at = |vec: u32| (vec as u64 * self.n as u64 + s as u64) * 12;
             ctx.queue.write_buffer(&self.state, at(FIXED), bytemuck::cast_slice(&fixed));
@@ -1183,22 +1172,14 @@ impl GpuSolver {
         if u.len() != n || v.len() != n {
             return Err(EfgError::InvalidSetting(format!("expected {n} nodal values")));
         }
-        if nodes.windows(2).any(|w| w[0] >= w[1]) || nodes.last().is_some_and(|&i| i as usize >= n) {
+        if !ascending_within(nodes, n) {
             return Err(EfgError::InvalidSetting("set_nodes: nodes must ascend and exist".into()));
         }
         if !nodes.iter().all(|&i| u[i as usize].iter().chain(&v[i as usize]).all(|x| x.is_finite())) {
             return Err(EfgError::NonFiniteInput("set_nodes: displacements or velocities".into()));
         }
         let mut bytes = 0;
-        let mut k = 0;
-        while k < nodes.len() {
-            let s = nodes[k] as usize;
-            let mut e = s + 1;
-            k += 1;
-            while k < nodes.len() && nodes[k] as usize == e {
-                e += 1;
-                k += 1;
-            }
+        for (s, e) in runs(nodes) {
             let at = |vec: u32| (vec as u64 * self.n as u64 + s as u64) * 12;
             ctx.queue.write_buffer(&self.state, at(U), bytemuck::cast_slice(&u[s..e]));
             ctx.queue.write_buffer(&self.state, at(V), bytemuck::cast_slice(&v[s..e]));
@@ -1225,4 +1206,24 @@ impl GpuSolver {
         let n = self.n as usize;
         Ok((all[..n].to_vec(), all[n..2 * n].to_vec()))
     }
+}
+
+/// Whether `nodes` ascend strictly and all lie below `n`.
+fn ascending_within(nodes: &[u32], n: usize) -> bool {
+    nodes.windows(2).all(|w| w[0] < w[1]) && nodes.last().is_none_or(|&i| (i as usize) < n)
+}
+
+/// The runs of consecutive indices in ascending `nodes`, as half-open ranges (one write each).
+fn runs(nodes: &[u32]) -> impl Iterator<Item = (usize, usize)> + '_ {
+    let mut k = 0;
+    std::iter::from_fn(move || {
+        let s = *nodes.get(k)? as usize;
+        let mut e = s + 1;
+        k += 1;
+        while k < nodes.len() && nodes[k] as usize == e {
+            e += 1;
+            k += 1;
+        }
+        Some((s, e))
+    })
 }
