@@ -65,13 +65,15 @@ fn main() {
         let c = n * (rnd() - 0.5) * 0.6 * radius;
         let blade = Blade::straight(c - 2.0 * radius * t1, c + 2.0 * radius * t1).expect("blade");
         let mut edge = RestEdge::default();
-        let (mut cut_ms, mut step_ms) = (Vec::new(), Vec::new());
+        let (mut cut_ms, mut step_ms, mut body_ms, mut mg_ms) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for f in 0..6 {
             let s = |f: usize| 1.6 * radius * (1.0 - f as f64 / 3.0);
             let (a, b) = (Pose::from_translation(s(f) * t2), Pose::from_translation(s(f + 1) * t2));
             let t = std::time::Instant::now();
-            sim.cut(&blade, &a, &b, &CutSettings::default(), &mut edge).expect("cut");
+            let r = sim.cut(&blade, &a, &b, &CutSettings::default(), &mut edge).expect("cut");
             let cut = t.elapsed().as_secs_f64() * 1e3;
+            body_ms.push(r.detect_ms + r.topology_ms);
+            mg_ms.push(sim.body.multigrid_stats().map_or(0.0, |m| m.setup_ms));
             let st = sim.step(1.0 / 60.0, g).expect("step");
             let t = std::time::Instant::now();
             sim.vertex_positions(&mut positions).expect("positions");
@@ -84,12 +86,14 @@ fn main() {
         if let Err(e) = sim.surface.mesh().validate() {
             panic!("stroke {k}: the split surface is not closed: {e}");
         }
-        per_stroke.push((median(cut_ms), median(step_ms)));
+        per_stroke.push((median(cut_ms), median(step_ms), median(body_ms), median(mg_ms)));
         if (k + 1) % 25 == 0 {
             println!(
-                "after {:>4} strokes: cut + surface {:.1} ms a cutting frame, step {:.1} ms (medians of strokes {}-{}); {} surface vertices, rows grown {} times",
+                "after {:>4} strokes: cut + surface {:.1} ms a cutting frame (the body's detection and topology {:.1} ms of it, its multigrid levels {:.1} ms), step {:.1} ms (medians of strokes {}-{}); {} surface vertices, rows grown {} times",
                 k + 1,
                 median(per_stroke[k + 1 - 25..].iter().map(|p| p.0).collect()),
+                median(per_stroke[k + 1 - 25..].iter().map(|p| p.2).collect()),
+                median(per_stroke[k + 1 - 25..].iter().map(|p| p.3).collect()),
                 median(per_stroke[k + 1 - 25..].iter().map(|p| p.1).collect()),
                 k + 2 - 25,
                 k + 1,

@@ -245,14 +245,18 @@ impl<T: Real> SurfaceMapping<T> {
         }
         let affected = self.vertices_near(model, tris, 3.0 * model.support_radius());
         // Only vertices that can no longer see one of their nodes through the new triangles are
-        // re-mapped (a cut only ever removes visibility).
+        // re-mapped (a cut only ever removes visibility). The new triangles hashed by cell, so
+        // each vertex-node segment meets only those near it (a frame of a deformed-body cut
+        // can sweep hundreds).
+        let mut new_sheet = crate::cut::CutSurface::default();
+        new_sheet.extend(tris, model.grid());
         let affected: Vec<u32> = affected
             .into_par_iter()
             .filter(|&v| {
                 let x = DVec3::from(self.mesh.positions[v as usize]);
                 self.vertex_nodes.row(v as usize).iter().any(|&n| {
                     let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
-                    model.is_dropped(n as usize) || tris.iter().any(|t| crate::cut::segment_crosses(x, xn, t))
+                    model.is_dropped(n as usize) || new_sheet.blocks(x, xn, model.grid())
                 })
             })
             .collect();

@@ -1,5 +1,9 @@
-//! The persistent cut surface: every swept triangle, hashed by the background cells its bounds
-//! overlap, so that "does this segment cross the cut?" looks at a few triangles only.
+//! The persistent cut surface: every swept triangle, hashed by the background cells it can
+//! touch (those of its bounds within half a cell diagonal of its plane), so that "does this
+//! segment cross the cut?" looks at a few triangles only, in the cells the segment can pass
+//! through (those of its bounds within half a cell diagonal of it). Both filters are
+//! conservative: a triangle that meets a cell is listed there, and a segment crossing a
+//! triangle crosses it in a cell on both lists.
 
 use std::collections::HashMap;
 
@@ -34,20 +38,56 @@ impl CutSurface {
         [clamp(c.x, 0), clamp(c.y, 1), clamp(c.z, 2)]
     }
 
+    /// Whether cell `c` is a clamped one (outside the grid: it stands for all space beyond).
+    fn clamped(c: [i64; 3], g: &BackgroundGrid) -> bool {
+        (0..3).any(|k| c[k] < 0 || c[k] >= g.dims[k] as i64)
+    }
+
+    /// The centre of (unclamped) cell `c` and half its diagonal, with a margin for round-off.
+    fn centre(c: [i64; 3], g: &BackgroundGrid) -> (DVec3, f64) {
+        let h = g.cell_size;
+        let x = DVec3::from(g.origin) + (DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) + 0.5) * h;
+        (x, 0.5 * 3f64.sqrt() * h * (1.0 + 1e-9) + 1e-12)
+    }
+
     pub(crate) fn extend(&mut self, tris: &[[DVec3; 3]], g: &BackgroundGrid) {
         for t in tris {
             let id = self.triangles.len() as u32;
             self.triangles.push(*t);
             let lo = Self::cell(t[0].min(t[1]).min(t[2]), g);
             let hi = Self::cell(t[0].max(t[1]).max(t[2]), g);
+            // the plane of the triangle (a degenerate one keeps all of its bounds' cells)
+            let n = (t[1] - t[0]).cross(t[2] - t[0]);
+            let plane = (n.length() > 0.0).then(|| n.normalize());
             for k in lo[2]..=hi[2] {
                 for j in lo[1]..=hi[1] {
                     for i in lo[0]..=hi[0] {
-                        self.cells.entry([i, j, k]).or_default().push(id);
+                        let c = [i, j, k];
+                        if let Some(n) = plane
+                            && !Self::clamped(c, g)
+                        {
+                            let (x, r) = Self::centre(c, g);
+                            if (x - t[0]).dot(n).abs() > r {
+                                continue; // the plane misses the cell, so does the triangle
+                            }
+                        }
+                        self.cells.entry(c).or_default().push(id);
                     }
                 }
             }
         }
+    }
+
+    /// Whether the segment `a`-`b` can pass through cell `c` (always, for a clamped cell).
+    fn near_segment(c: [i64; 3], a: DVec3, b: DVec3, g: &BackgroundGrid) -> bool {
+        if Self::clamped(c, g) {
+            return true;
+        }
+        let (x, r) = Self::centre(c, g);
+        let d = b - a;
+        let len2 = d.length_squared();
+        let s = if len2 > 0.0 { ((x - a).dot(d) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        (a + d * s).distance_squared(x) <= r * r
     }
 
     /// Whether the segment `a`-`b` crosses any cut triangle.
@@ -61,6 +101,7 @@ impl CutSurface {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     if let Some(ids) = self.cells.get(&[i, j, k])
+                        && Self::near_segment([i, j, k], a, b, g)
                         && ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
                     {
                         return true;
@@ -83,7 +124,9 @@ impl CutSurface {
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
-                    if let Some(c) = self.cells.get(&[i, j, k]) {
+                    if let Some(c) = self.cells.get(&[i, j, k])
+                        && Self::near_segment([i, j, k], a, b, g)
+                    {
                         ids.extend_from_slice(c);
                     }
                 }
@@ -96,5 +139,58 @@ impl CutSurface {
         ts.sort_by(f64::total_cmp);
         ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
         ts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Invariant: the cell index is exact. Its two filters (a triangle listed only in the cells
+    /// near its plane, a segment looking only in the cells near it) are conservative, so
+    /// `blocks` and `crossings` give what testing every triangle gives, on large slanted
+    /// triangles (each spanning many cells, as a blade's sweep does), triangles reaching outside
+    /// the grid, and segments of every length, in and outside it.
+    #[test]
+    fn the_cell_index_finds_every_crossing() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let mut cut = CutSurface::default();
+        let tris: Vec<[DVec3; 3]> = (0..60).map(|_| [p(0.3), p(0.3), p(0.3)]).collect();
+        cut.extend(&tris, &g);
+        let (mut hits, mut checked) = (0, 0);
+        for k in 0..20_000 {
+            let a = p(0.24);
+            let len = [0.005, 0.02, 0.08, 0.3][k % 4];
+            let b = a + p(2.0 * len);
+            let brute = tris.iter().any(|t| segment_crosses(a, b, t));
+            assert_eq!(cut.blocks(a, b, &g), brute, "segment {a} - {b}");
+            let mut want: Vec<f64> = tris.iter().filter_map(|t| crate::cut::segment_parameter(a, b, t)).collect();
+            want.sort_by(f64::total_cmp);
+            want.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
+            assert_eq!(cut.crossings(a, b, &g), want, "segment {a} - {b}");
+            hits += usize::from(brute);
+            checked += 1;
+        }
+        assert!(hits > checked / 10, "the test crosses often enough: {hits} of {checked}");
+        // and the index is smaller than the triangles' bounds: the plane filter drops cells
+        let listed: usize = cut.cells.values().map(Vec::len).sum();
+        let bounds: usize = tris
+            .iter()
+            .map(|t| {
+                let lo = CutSurface::cell(t[0].min(t[1]).min(t[2]), &g);
+                let hi = CutSurface::cell(t[0].max(t[1]).max(t[2]), &g);
+                (0..3).map(|k| (hi[k] - lo[k] + 1) as usize).product::<usize>()
+            })
+            .sum();
+        println!("cells listed {listed}, of {bounds} in the triangles' bounds; {hits} of {checked} segments cross");
+        assert!(listed * 2 < bounds);
     }
 }
