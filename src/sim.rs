@@ -330,6 +330,9 @@ pub struct GpuSim {
     pending_up: u64,
     /// Bytes read back since the last step (a state read outside the step).
     pending_down: u64,
+    /// Why the GPU's multigrid V-cycle was turned off after a cut, if it was (said in
+    /// [`Simulation::preconditioner`], so the panel shows it rather than Jacobi silently).
+    multigrid_lost: Option<String>,
 }
 
 impl GpuSim {
@@ -353,6 +356,7 @@ impl GpuSim {
             state_cache: None,
             pending_up: 0,
             pending_down: 0,
+            multigrid_lost: None,
         })
     }
 
@@ -380,6 +384,9 @@ impl Simulation for GpuSim {
     }
     fn step(&mut self, dt: f64, gravity: [f64; 3]) -> Result<StepInfo> {
         let mut up = self.solver.upload(&self.ctx, &mut self.model) + std::mem::take(&mut self.pending_up);
+        if let Some(e) = self.solver.take_multigrid_error() {
+            self.multigrid_lost = Some(e.to_string());
+        }
         self.state_cache = None;
         let n = self.model.node_count() as u64;
         if !self.constraint_nodes.is_empty() {
@@ -532,6 +539,7 @@ impl Simulation for GpuSim {
         self.pending_up += 2 * u.len() as u64 * 12 + self.dust.len() as u64 * 36;
         self.dust.clear();
         self.solver = solver;
+        self.multigrid_lost = None; // a fresh solver builds its levels again
         self.state_cache = Some((u, v));
         Ok(())
     }
@@ -573,7 +581,10 @@ impl Simulation for GpuSim {
             Some(levels) => format!("multigrid (GPU), coarse levels {levels:?}"),
             None => "Jacobi (GPU)".to_string(),
         };
-        let what = format!("{what}; {} iterations dispatched a step", self.solver.iteration_budget());
+        let mut what = format!("{what}; {} iterations dispatched a step", self.solver.iteration_budget());
+        if let Some(e) = &self.multigrid_lost {
+            what.push_str(&format!("; multigrid turned off after a cut: {e}"));
+        }
         match self.solver.preconditioner_note() {
             Some(note) => format!("{what} (automatic: {note})"),
             None => what,
