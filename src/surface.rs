@@ -9,17 +9,23 @@
 //! cut. Every piece's surface stays closed and consistently oriented by construction: each
 //! boundary edge gets exactly one cap triangle using it the other way round. A cut that ends
 //! inside a triangle opens it as far as its far vertex (the crack tip). The split is rebuilt from
-//! the uncut mesh after every cut (its first `base` vertices never change numbering); the new
-//! vertices live in rows reserved at creation (half the mesh plus 1,024). When a long session's
-//! cuts need more, the rows grow by half at once ([`SurfaceMapping::storage_grows`] counts it;
-//! the next upload is a full one): a split is never skipped for lack of room.
+//! the uncut mesh after every cut (its first `base` vertices never change numbering), but what
+//! costs is kept from the split before and redone only where the frame's new triangles reach:
+//! the base edges' crossings (looked at again only near the new triangles), the caps' ear
+//! clipping (a loop that is the same, with the same answers to its diagonal questions, takes its
+//! triangulation again) and the split vertices' rows (kept while the new triangles hide none of
+//! the nodes they see). So a cut's surface work follows what its blade touched, not the cuts
+//! before it; a unit test checks that the result is the from-scratch split's, bit for bit. The
+//! new vertices live in rows reserved at creation (half the mesh plus 1,024). When a long
+//! session's cuts need more, the rows grow by half at once ([`SurfaceMapping::storage_grows`]
+//! counts it; the next upload is a full one): a split is never skipped for lack of room.
 
-use std::collections::HashMap;
+use foldhash::{HashMap, HashMapExt, HashSet, HashSetExt};
 
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::cut::CutReport;
+use crate::cut::{CutReport, CutSurface};
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes};
@@ -43,6 +49,16 @@ pub struct SurfaceMapping<T: Real> {
     /// cut, but a vertex whose edge, crossing and neighbourhood the new cut did not change keeps
     /// its row, so a cut's surface work follows what it touched, not the cut so far.
     row_cache: HashMap<SplitKey, CachedRow<T>>,
+    /// The base edges the cut crosses an odd number of times, and where (the middle crossing's
+    /// parameter along the edge, from its lower vertex). Kept from split to split: a cut changes
+    /// the crossings of the edges its own triangles come near only.
+    crossings: HashMap<(u32, u32), f64>,
+    /// How many of the cut's triangles `crossings` accounts for.
+    crossings_upto: usize,
+    /// The longest base edge: an edge a triangle crosses has both ends within it of the triangle.
+    edge_reach: f64,
+    /// The last split's cap triangulations, by loop (see [`CapEntry`]).
+    cap_cache: HashMap<Vec<LoopVertex>, CapEntry>,
     /// Split vertices the last update mapped afresh, and reused from the cache.
     mapped_last: (usize, usize),
     /// The cap triangles of the split (the last ones of the mesh's triangles).
@@ -61,6 +77,20 @@ pub struct SurfaceMapping<T: Real> {
 /// end) it belongs to.
 type SplitKey = ((u32, u32), u32);
 
+/// A loop vertex's identity across splits: a base vertex `(v, NO_INDEX, v, 0)`, or a split
+/// vertex `(edge.0, edge.1, side, crossing parameter's bits)` (its rest position follows).
+type LoopVertex = (u32, u32, u32, u64);
+
+/// A cap loop's triangulation, as the last split made it: the answers the ear clipping got to
+/// "is this diagonal already an edge?", and its result (`None`: the loop took a fan). The same
+/// loop with the same answers triangulates the same way, so the entry is used only when every
+/// recorded question still gets its recorded answer.
+#[derive(Debug, Clone)]
+struct CapEntry {
+    asked: Vec<(u32, u32, bool)>,
+    triangles: Option<Vec<[usize; 3]>>,
+}
+
 /// A split vertex's mapping, as the last split made it.
 #[derive(Debug, Clone)]
 struct CachedRow<T> {
@@ -69,6 +99,9 @@ struct CachedRow<T> {
     weights: Vec<T>,
     /// The radius the row depends on.
     reach: f64,
+    /// The nodes whose visibility its mapping asked, and the answers (`None` for a cap
+    /// centre's row, set from its loop).
+    asked: Option<Vec<(u32, bool)>>,
 }
 
 /// Row capacity of a vertex (nodes it may be mapped to).
@@ -107,6 +140,12 @@ impl<T: Real> SurfaceMapping<T> {
             cells.entry([c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]).or_default().push(v as u32);
         }
         let rest = mesh.positions.iter().map(|p| cast3(*p)).collect();
+        let edge_reach = mesh
+            .triangles
+            .iter()
+            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
+            .map(|(a, b)| DVec3::from(mesh.positions[a as usize]).distance(DVec3::from(mesh.positions[b as usize])))
+            .fold(0.0, f64::max);
         let mut base_vertex_tris = vec![Vec::new(); n];
         for (t, tri) in mesh.triangles.iter().enumerate() {
             for &v in tri {
@@ -120,6 +159,10 @@ impl<T: Real> SurfaceMapping<T> {
             splits_skipped: 0,
             storage_grows: 0,
             row_cache: HashMap::new(),
+            crossings: HashMap::new(),
+            crossings_upto: 0,
+            edge_reach,
+            cap_cache: HashMap::new(),
             mapped_last: (0, 0),
             caps: 0..0,
             origin: Vec::new(),
@@ -248,7 +291,7 @@ impl<T: Real> SurfaceMapping<T> {
         // re-mapped (a cut only ever removes visibility). The new triangles hashed by cell, so
         // each vertex-node segment meets only those near it (a frame of a deformed-body cut
         // can sweep hundreds).
-        let mut new_sheet = crate::cut::CutSurface::default();
+        let mut new_sheet = CutSurface::default();
         new_sheet.extend(tris, model.grid());
         let affected: Vec<u32> = affected
             .into_par_iter()
@@ -267,7 +310,8 @@ impl<T: Real> SurfaceMapping<T> {
             .into_par_iter()
             .map(|v| {
                 let x = self.mesh.positions[v as usize];
-                let (nodes, w) = map_vertex(model, v as usize, x).unwrap_or_else(|_| nearest_visible(model, x));
+                let (nodes, w) =
+                    map_vertex(model, v as usize, x).unwrap_or_else(|_| nearest_visible(model, x, &mut HashMap::new()));
                 (v, nodes, w)
             })
             .collect();
@@ -279,8 +323,7 @@ impl<T: Real> SurfaceMapping<T> {
                 changed += 1;
             }
         }
-        let tris = tris.to_vec();
-        changed += self.split(model, &tris)?;
+        changed += self.split(model, &new_sheet)?;
         Ok(changed)
     }
 
@@ -311,8 +354,9 @@ impl<T: Real> SurfaceMapping<T> {
     }
 
     /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
-    /// (re)mapped.
-    fn split(&mut self, model: &EfgModel<T>, new_tris: &[[DVec3; 3]]) -> Result<usize> {
+    /// (re)mapped. `new_sheet` holds the triangles cut since the last split (the rows near them
+    /// are mapped afresh).
+    fn split(&mut self, model: &EfgModel<T>, new_sheet: &CutSurface) -> Result<usize> {
         let cut = model.cut_surface();
         if cut.is_empty() {
             return Ok(0);
@@ -320,8 +364,15 @@ impl<T: Real> SurfaceMapping<T> {
         let g = model.grid();
         let n0 = self.base.positions.len();
         let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
-        // 1. base edges near the cut, and where each crosses it (odd crossings only)
-        let near = self.vertices_near(model, cut.triangles(), g.cell_size);
+        // 1. the base edges the cut crosses (odd crossings only), and where: kept from the last
+        // split, the edges near the triangles cut since then looked at again (against the whole
+        // cut surface, so each answer is what a fresh look gives)
+        if cut.triangles().len() < self.crossings_upto {
+            self.crossings.clear();
+            self.crossings_upto = 0;
+        }
+        let fresh = &cut.triangles()[self.crossings_upto..];
+        let near = self.vertices_near(model, fresh, self.edge_reach.max(g.cell_size));
         let mut edges: Vec<(u32, u32)> = Vec::new();
         for &v in &near {
             for &t in &self.base_vertex_tris[v as usize] {
@@ -341,8 +392,14 @@ impl<T: Real> SurfaceMapping<T> {
                 (ts.len() % 2 == 1).then(|| ts[ts.len() / 2])
             })
             .collect();
-        let mut crossed: HashMap<(u32, u32), f64> =
-            edges.iter().zip(hits).filter_map(|(e, t)| t.map(|t| (*e, t))).collect();
+        for (e, t) in edges.iter().zip(hits) {
+            match t {
+                Some(t) => self.crossings.insert(*e, t),
+                None => self.crossings.remove(e),
+            };
+        }
+        self.crossings_upto = cut.triangles().len();
+        let mut crossed = self.crossings.clone();
         if crossed.is_empty() {
             self.origin.clear();
             self.caps = 0..0;
@@ -353,7 +410,7 @@ impl<T: Real> SurfaceMapping<T> {
                 Vec::new(),
                 &[],
                 self.base.triangles.clone(),
-                new_tris,
+                new_sheet,
             );
         }
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
@@ -473,7 +530,8 @@ impl<T: Real> SurfaceMapping<T> {
         let mut loops: Vec<Vec<(u32, u32)>> = Vec::new();
         for &(a0, _) in &boundary {
             let mut path: Vec<(u32, u32)> = Vec::new();
-            let mut seen: HashMap<u32, usize> = HashMap::from([(a0, 0)]);
+            let mut seen: HashMap<u32, usize> = HashMap::new();
+            seen.insert(a0, 0);
             let mut cur = a0;
             while let Some(next) = out_of.get_mut(&cur).and_then(|o| o.pop()) {
                 path.push((cur, next));
@@ -502,7 +560,7 @@ impl<T: Real> SurfaceMapping<T> {
             on_loop[e.0 as usize] = true;
             on_loop[e.1 as usize] = true;
         }
-        let mut edge_set: std::collections::HashSet<(u32, u32)> = std::collections::HashSet::new();
+        let mut edge_set: HashSet<(u32, u32)> = HashSet::new();
         for t in &triangles {
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
@@ -511,18 +569,55 @@ impl<T: Real> SurfaceMapping<T> {
                 }
             }
         }
+        // a loop's identity (what its rest positions follow from), for the triangulation cache
+        let identity = |v: u32| -> LoopVertex {
+            if (v as usize) < n0 {
+                return (v, NO_INDEX, v, 0);
+            }
+            match keys.get(v as usize - n0).copied().flatten() {
+                Some((e, side)) => (e.0, e.1, side, crossed.get(&e).map_or(0, |t| t.to_bits())),
+                None => (v, NO_INDEX, NO_INDEX, 0),
+            }
+        };
+        let mut old_caps = std::mem::take(&mut self.cap_cache);
+        let mut caps_cache: HashMap<Vec<LoopVertex>, CapEntry> = HashMap::new();
         for lp in loops {
             // the cap runs against its loop (each boundary edge once the other way round):
             // triangulated by ear clipping in the loop's plane, so that a non-convex cross-section
             // never folds; a loop whose projection is not a simple polygon gets a fan round its
-            // centre, as before
-            let ring: Vec<u32> = lp.iter().rev().map(|e| e.1).collect();
+            // centre, as before. The ring starts at its least identity, so that the same loop
+            // triangulates the same way in every split, and a loop the last split triangulated
+            // with the same answers to its diagonal questions takes that triangulation again.
+            let mut ring: Vec<u32> = lp.iter().rev().map(|e| e.1).collect();
+            let mut ids: Vec<LoopVertex> = ring.iter().map(|&v| identity(v)).collect();
+            let first = (0..ids.len()).min_by_key(|&i| ids[i]).unwrap_or(0);
+            ring.rotate_left(first);
+            ids.rotate_left(first);
             let points: Vec<DVec3> = ring.iter().map(|&v| all(v, &extra)).collect();
             let mut unique = ring.clone();
             unique.sort_unstable();
             unique.dedup();
-            let forbidden = |a: usize, b: usize| edge_set.contains(&(ring[a].min(ring[b]), ring[a].max(ring[b])));
-            if let Some(tris) = ear_clip(&points, forbidden).filter(|_| unique.len() == ring.len()) {
+            let ask = |a: usize, b: usize| edge_set.contains(&(ring[a].min(ring[b]), ring[a].max(ring[b])));
+            let clipped = if unique.len() != ring.len() {
+                None
+            } else {
+                let entry = match old_caps.remove(&ids) {
+                    Some(e) if e.asked.iter().all(|&(a, b, was)| ask(a as usize, b as usize) == was) => e,
+                    _ => {
+                        let mut asked = Vec::new();
+                        let triangles = ear_clip(&points, |a, b| {
+                            let is = ask(a, b);
+                            asked.push((a as u32, b as u32, is));
+                            is
+                        });
+                        CapEntry { asked, triangles }
+                    }
+                };
+                let t = entry.triangles.clone();
+                caps_cache.insert(ids, entry);
+                t
+            };
+            if let Some(tris) = clipped {
                 for t in &tris {
                     let t = t.map(|k| ring[k]);
                     for k in 0..3 {
@@ -544,10 +639,11 @@ impl<T: Real> SurfaceMapping<T> {
             }
             centres.push((c as usize, lp.iter().map(|e| e.0).collect()));
         }
+        self.cap_cache = caps_cache;
         let skipped = self.splits_skipped;
         keys.resize(extra.len(), None); // the cap centres
         let caps = cap_start..triangles.len();
-        self.commit_split(model, extra, at, keys, &centres, triangles, new_tris)?;
+        self.commit_split(model, extra, at, keys, &centres, triangles, new_sheet)?;
         if self.splits_skipped == skipped {
             self.origin = origin;
             self.caps = caps;
@@ -568,7 +664,7 @@ impl<T: Real> SurfaceMapping<T> {
         keys: Vec<Option<SplitKey>>,
         centres: &[(usize, Vec<u32>)],
         triangles: Vec<[u32; 3]>,
-        new_tris: &[[DVec3; 3]],
+        new_sheet: &CutSurface,
     ) -> Result<usize> {
         let n0 = self.base.positions.len();
         let needed = n0 + extra.len();
@@ -579,48 +675,61 @@ impl<T: Real> SurfaceMapping<T> {
             self.storage_grows += 1;
         }
         let old_total = self.mesh.positions.len();
-        // A vertex's row depends on the nodes, dropped nodes and cut triangles within three
-        // supports of where it is mapped: one with the same edge, side and position, no new
-        // triangle that near and none of its nodes dropped keeps its row (what a fresh mapping
-        // would give, bit for bit). Cap centres are set from their loops below.
-        let near_new = |x: DVec3, reach: f64| {
-            let r = reach * 1.001 + 1e-12;
-            new_tris.iter().any(|t| {
-                let (lo, hi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
-                (lo - x).max(x - hi).max(DVec3::ZERO).length() <= r && point_triangle_distance(x, t) <= r
-            })
+        // A vertex's row depends on the nodes, dropped nodes and cut triangles within the
+        // radius it was found at: one with the same edge, side and position keeps its row (what
+        // a fresh mapping would give, bit for bit) if no new triangle is that near, or if every
+        // node its mapping found visible is still visible and undropped (a cut only hides
+        // nodes; see `EfgModel::visible_shape_asking`). Cap centres are set from their loops
+        // below.
+        let g = model.grid();
+        // whether a node x saw before the new triangles still counts as seen
+        let sees = |x: DVec3, n: u32| {
+            let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+            !model.is_dropped(n as usize) && !new_sheet.blocks(x, xn, g)
         };
-        let is_centre: std::collections::HashSet<usize> = centres.iter().map(|(c, _)| *c - n0).collect();
+        let still = |x: DVec3, c: &CachedRow<T>| {
+            if !new_sheet.near(x, c.reach * 1.001 + 1e-12, g) {
+                return !c.nodes.iter().any(|&n| model.is_dropped(n as usize));
+            }
+            c.asked.as_ref().is_some_and(|asked| asked.iter().all(|&(n, was)| !was || sees(x, n)))
+        };
+        let is_centre: HashSet<usize> = centres.iter().map(|(c, _)| *c - n0).collect();
         let cache = std::mem::take(&mut self.row_cache);
-        let rows: Vec<(Vec<u32>, Vec<T>, f64, bool)> = at
+        // each row, and whether it was kept
+        let rows: Vec<(CachedRow<T>, bool)> = at
             .par_iter()
             .enumerate()
             .map(|(k, x)| {
                 if is_centre.contains(&k) {
-                    return (Vec::new(), Vec::new(), 0.0, true);
+                    let row = CachedRow { at: *x, nodes: Vec::new(), weights: Vec::new(), reach: 0.0, asked: None };
+                    return (row, true);
                 }
-                if let Some(c) = keys[k].and_then(|key| cache.get(&key))
-                    && c.at == *x
-                    && !near_new(DVec3::from(*x), c.reach)
-                    && !c.nodes.iter().any(|&n| model.is_dropped(n as usize))
+                let cached = keys[k].and_then(|key| cache.get(&key)).filter(|c| c.at == *x);
+                if let Some(c) = cached
+                    && still(DVec3::from(*x), c)
                 {
-                    return (c.nodes.clone(), c.weights.clone(), c.reach, true);
+                    return (c.clone(), true);
                 }
-                let (n, w, reach) = map_vertex_within(model, *x);
-                (n, w, reach, false)
+                // what the last mapping learnt, brought up to date by the new triangles
+                let seen: HashMap<u32, bool> = cached
+                    .and_then(|c| c.asked.as_ref())
+                    .map(|asked| asked.iter().map(|&(n, was)| (n, was && sees(DVec3::from(*x), n))).collect())
+                    .unwrap_or_default();
+                (map_vertex_within(model, *x, seen), false)
             })
             .collect();
-        let reused = rows.iter().filter(|r| r.3).count() - is_centre.len();
+        let reused = rows.iter().filter(|r| r.1).count() - is_centre.len();
         self.mapped_last = (extra.len() - is_centre.len() - reused, reused);
-        self.row_cache = keys
-            .iter()
-            .zip(&at)
-            .zip(&rows)
-            .filter_map(|((key, x), (n, w, reach, _))| {
-                key.map(|key| (key, CachedRow { at: *x, nodes: n.clone(), weights: w.clone(), reach: *reach }))
-            })
-            .collect();
-        let mut rows: Vec<(Vec<u32>, Vec<T>)> = rows.into_iter().map(|(n, w, ..)| (n, w)).collect();
+        let mut row_cache = HashMap::with_capacity(rows.len());
+        let mut out: Vec<(Vec<u32>, Vec<T>)> = Vec::with_capacity(rows.len());
+        for (key, (row, _)) in keys.iter().zip(rows) {
+            out.push((row.nodes.clone(), row.weights.clone()));
+            if let Some(key) = key {
+                row_cache.insert(*key, row);
+            }
+        }
+        self.row_cache = row_cache;
+        let mut rows = out;
         for (c, lp) in centres {
             let mut sum: HashMap<u32, f64> = HashMap::new();
             for &v in lp {
@@ -644,7 +753,7 @@ impl<T: Real> SurfaceMapping<T> {
                 (heavy.iter().map(|e| e.0).collect(), heavy.iter().map(|e| T::from_f64(e.1 / total)).collect())
             } else {
                 let x = at[*c - n0];
-                map_vertex(model, *c, x).unwrap_or_else(|_| nearest_visible(model, x))
+                map_vertex(model, *c, x).unwrap_or_else(|_| nearest_visible(model, x, &mut HashMap::new()))
             };
         }
         for (k, (nodes, w)) in rows.iter().enumerate() {
@@ -682,16 +791,23 @@ impl<T: Real> SurfaceMapping<T> {
 }
 
 /// The nearest node visible from `x` within 3 supports, with weight 1; none if there is none.
-fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3]) -> (Vec<u32>, Vec<T>) {
+/// Nodes are asked nearest first, so only those nearer than the answer are asked at all, and
+/// `seen` answers before the cut surface is asked (the answers asked are added to it).
+fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3], seen: &mut HashMap<u32, bool>) -> (Vec<u32>, Vec<T>) {
     let xv = DVec3::from(x);
-    model
+    let mut near: Vec<(f64, u32, DVec3)> = model
         .nodes_within(x, 3.0 * model.support_radius())
         .into_iter()
         .filter(|&n| !model.is_dropped(n as usize))
-        .map(|n| (DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])), n))
-        .filter(|(xn, _)| !model.cut_surface().blocks(xv, *xn, model.grid()))
-        .min_by(|a, b| a.0.distance(xv).total_cmp(&b.0.distance(xv)).then(a.1.cmp(&b.1)))
-        .map_or((Vec::new(), Vec::new()), |(_, n)| (vec![n], vec![T::ONE]))
+        .map(|n| {
+            let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+            (xn.distance(xv), n, xn)
+        })
+        .collect();
+    near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    near.into_iter()
+        .find(|&(_, n, xn)| *seen.entry(n).or_insert_with(|| !model.cut_surface().blocks(xv, xn, model.grid())))
+        .map_or((Vec::new(), Vec::new()), |(_, n, _)| (vec![n], vec![T::ONE]))
 }
 
 /// Interleaves the low 21 bits of three cell coordinates.
@@ -726,14 +842,12 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
     }
 }
 
-/// The nodes visible from vertex `x` within its support (widened up to 3x until the moment
-/// matrix is well posed), at most a row's capacity, and their MLS values.
 /// Triangulates the polygon `poly` (3D points in order, roughly planar) by ear clipping in the
 /// plane of its Newell normal: triangles of indices into `poly`, oriented as `poly` runs. Among
 /// up to six valid ears after the last one clipped, the best shaped (largest smallest angle) is
 /// taken; an ear whose new diagonal `forbidden` names is not. `None` when the projection is not
 /// a simple polygon (no ear left) or is degenerate.
-fn ear_clip(poly: &[DVec3], forbidden: impl Fn(usize, usize) -> bool) -> Option<Vec<[usize; 3]>> {
+fn ear_clip(poly: &[DVec3], mut forbidden: impl FnMut(usize, usize) -> bool) -> Option<Vec<[usize; 3]>> {
     use glam::DVec2;
     let n = poly.len();
     if n < 3 {
@@ -760,100 +874,100 @@ fn ear_clip(poly: &[DVec3], forbidden: impl Fn(usize, usize) -> bool) -> Option<
         let ang = |o: DVec2, x: DVec2, y: DVec2| (x - o).angle_to(y - o).abs();
         ang(a, b, c).min(ang(b, c, a)).min(ang(c, a, b))
     };
-    let mut ring: Vec<usize> = (0..n).collect();
+    // a simple polygon turns once round (exterior angles summing to 2 pi): one that does not
+    // cannot be clipped, and finding that out by clipping costs its size squared
+    let turning: f64 = (0..n)
+        .map(|i| {
+            let (a, b, c) = (p[(i + n - 1) % n], p[i], p[(i + 1) % n]);
+            (b - a).angle_to(c - b)
+        })
+        .sum();
+    if (turning - std::f64::consts::TAU).abs() > 1.0 {
+        return None;
+    }
+    // the ring as a linked list; only vertices that are not strictly convex can lie in an ear
+    // (the ear-clipping lemma for simple polygons), and clipping never makes one of those
+    let (mut prev, mut next): (Vec<usize>, Vec<usize>) =
+        ((0..n).map(|i| (i + n - 1) % n).collect(), (0..n).map(|i| (i + 1) % n).collect());
+    let convex = |prev: &[usize], next: &[usize], b: usize| cross(p[prev[b]], p[b], p[next[b]]) > eps;
+    let mut alive = vec![true; n];
+    let mut reflex: Vec<usize> = (0..n).filter(|&b| !convex(&prev, &next, b)).collect();
     let mut out = Vec::with_capacity(n - 2);
-    let mut start = 0;
-    while ring.len() > 3 {
-        let m = ring.len();
+    let (mut left, mut start) = (n, 0);
+    while left > 3 {
         let mut best: Option<(usize, f64)> = None;
         let mut found = 0;
-        for step in 0..m {
-            let k = (start + step) % m;
-            let (a, b, c) = (ring[(k + m - 1) % m], ring[k], ring[(k + 1) % m]);
-            if cross(p[a], p[b], p[c]) <= eps || forbidden(a, c) {
+        let mut b = start;
+        for _ in 0..left {
+            let (a, c) = (prev[b], next[b]);
+            let candidate = b;
+            b = c;
+            if !convex(&prev, &next, candidate) || forbidden(a, c) {
                 continue; // reflex or flat, or its diagonal is already an edge
             }
-            let blocked = ring.iter().any(|&j| {
-                j != a
-                    && j != b
+            let blocked = reflex.iter().any(|&j| {
+                alive[j]
+                    && j != a
+                    && j != candidate
                     && j != c
-                    && cross(p[a], p[b], p[j]) >= -eps
-                    && cross(p[b], p[c], p[j]) >= -eps
+                    && cross(p[a], p[candidate], p[j]) >= -eps
+                    && cross(p[candidate], p[c], p[j]) >= -eps
                     && cross(p[c], p[a], p[j]) >= -eps
             });
             if blocked {
                 continue;
             }
-            let q = min_angle(p[a], p[b], p[c]);
+            let q = min_angle(p[a], p[candidate], p[c]);
             if best.is_none_or(|(_, bq)| q > bq) {
-                best = Some((k, q));
+                best = Some((candidate, q));
             }
             found += 1;
             if found >= 6 {
                 break;
             }
         }
-        let (k, _) = best?;
-        out.push([ring[(k + m - 1) % m], ring[k], ring[(k + 1) % m]]);
-        ring.remove(k);
-        start = k % ring.len();
+        let (b, _) = best?;
+        let (a, c) = (prev[b], next[b]);
+        out.push([a, b, c]);
+        alive[b] = false;
+        next[a] = c;
+        prev[c] = a;
+        left -= 1;
+        start = c;
+        for v in [a, c] {
+            if !convex(&prev, &next, v) && !reflex.contains(&v) {
+                reflex.push(v);
+            }
+        }
+        reflex.retain(|&j| alive[j] && !convex(&prev, &next, j));
     }
-    if cross(p[ring[0]], p[ring[1]], p[ring[2]]) <= eps {
+    let a = start;
+    let (b, c) = (next[a], next[next[a]]);
+    if cross(p[a], p[b], p[c]) <= eps {
         return None;
     }
-    out.push([ring[0], ring[1], ring[2]]);
+    out.push([a, b, c]);
     Some(out)
 }
 
-/// The distance from `p` to the triangle `t` (closest point by Voronoi regions, Ericson's
-/// Real-Time Collision Detection 5.1.5).
-fn point_triangle_distance(p: DVec3, t: &[DVec3; 3]) -> f64 {
-    let (a, b, c) = (t[0], t[1], t[2]);
-    let (ab, ac, ap) = (b - a, c - a, p - a);
-    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
-    if d1 <= 0.0 && d2 <= 0.0 {
-        return p.distance(a);
-    }
-    let bp = p - b;
-    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
-    if d3 >= 0.0 && d4 <= d3 {
-        return p.distance(b);
-    }
-    let vc = d1 * d4 - d3 * d2;
-    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
-        return p.distance(a + ab * (d1 / (d1 - d3)));
-    }
-    let cp = p - c;
-    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
-    if d6 >= 0.0 && d5 <= d6 {
-        return p.distance(c);
-    }
-    let vb = d5 * d2 - d1 * d6;
-    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
-        return p.distance(a + ac * (d2 / (d2 - d6)));
-    }
-    let va = d3 * d6 - d5 * d4;
-    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
-        return p.distance(b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))));
-    }
-    let denom = va + vb + vc;
-    if !(denom.abs() > 0.0) {
-        return 0.0; // a degenerate (zero-area) triangle: counted as near, which is safe here
-    }
-    let (v, w) = (vb / denom, vc / denom);
-    p.distance(a + ab * v + ac * w)
-}
-
 /// [`map_vertex`], or where that fails [`nearest_visible`], with the radius the row depends on
-/// (nothing of the model farther from `x` can change it).
-fn map_vertex_within<T: Real>(model: &EfgModel<T>, x: [f64; 3]) -> (Vec<u32>, Vec<T>, f64) {
-    match model.visible_shape_within(x, VERTEX_CAPACITY) {
+/// (nothing of the model farther from `x` can change it) and, for a mapped row, the nodes whose
+/// visibility it asked and the answers (while every node it found visible stays visible and
+/// undropped the row stays what it is: see [`EfgModel::visible_shape_asking`]). `seen` holds
+/// answers already known to be true now (it saves asking the whole cut surface again).
+fn map_vertex_within<T: Real>(model: &EfgModel<T>, x: [f64; 3], mut seen: HashMap<u32, bool>) -> CachedRow<T> {
+    let (nodes, weights, reach) = match model.visible_shape_asking(x, VERTEX_CAPACITY, &mut seen) {
         Some(((nodes, phi, _), d)) => (nodes, phi, d),
         None => {
-            let (n, w) = nearest_visible(model, x);
+            // the fallback asks the same questions again (answered from `seen`) and maybe a
+            // few more: its answers decide the row as well
+            let (n, w) = nearest_visible(model, x, &mut seen);
             (n, w, 3.0 * model.support_radius())
         }
-    }
+    };
+    let mut asked: Vec<(u32, bool)> = seen.into_iter().collect();
+    asked.sort_unstable();
+    CachedRow { at: x, nodes, weights, reach, asked: Some(asked) }
 }
 
 fn map_vertex<T: Real>(model: &EfgModel<T>, v: usize, x: [f64; 3]) -> Result<(Vec<u32>, Vec<T>)> {
@@ -870,12 +984,15 @@ mod tests {
     use crate::cut::{Blade, CutSettings, Pose};
     use crate::model::{BuildSettings, Material, Shape};
 
-    /// Invariant: the rows a split keeps from the split before (edge, side and position
-    /// unchanged, no new cut triangle or dropped node within the radius the row depends on) are
-    /// exactly what mapping them afresh gives: after 12 strokes in random planes, re-splitting
-    /// with the cache emptied changes no row, bit for bit; and the cache did keep rows.
+    /// Invariant: a split kept up incrementally is the split made from scratch. The crossings
+    /// kept from split to split (only edges near a frame's new triangles looked at again), the
+    /// cap triangulations taken again for unchanged loops, and the rows kept for vertices whose
+    /// edge, side and position are unchanged and whose visible nodes the new triangles do not
+    /// hide, give exactly (bit for bit) the mesh and the rows that re-splitting with every cache
+    /// emptied gives: checked in the middle of strokes (crack tips open) and at the end of 12
+    /// strokes in random planes, each cut over three frames; and the caches did keep rows.
     #[test]
-    fn kept_split_rows_equal_fresh_ones() {
+    fn an_incremental_split_equals_a_fresh_one() {
         let shape = Shape::Sphere { center: [0.0; 3], radius: 0.05 };
         let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.008)).unwrap();
         let mut s = SurfaceMapping::new(&m, TriMesh::uv_sphere([0.0; 3], 0.0495, 48, 24)).unwrap();
@@ -886,35 +1003,50 @@ mod tests {
             seed ^= seed << 17;
             (seed >> 11) as f64 / (1u64 << 53) as f64
         };
+        let rows = |s: &SurfaceMapping<f64>| -> Vec<(Vec<u32>, Vec<f64>)> {
+            (0..s.mesh.positions.len()).map(|v| (s.vertex_nodes.row(v).to_vec(), s.weights.row(v).to_vec())).collect()
+        };
+        let check = |s: &SurfaceMapping<f64>, m: &EfgModel<f64>, when: &str| {
+            let mut fresh = s.clone();
+            fresh.row_cache.clear();
+            fresh.crossings.clear();
+            fresh.crossings_upto = 0;
+            fresh.cap_cache.clear();
+            fresh.split(m, &CutSurface::default()).unwrap();
+            assert_eq!(fresh.split_rows_mapped().1, 0, "nothing kept with the caches emptied");
+            assert_eq!(fresh.mesh.positions, s.mesh.positions, "{when}: the vertices differ from a fresh split's");
+            assert_eq!(fresh.mesh.triangles, s.mesh.triangles, "{when}: the triangles differ from a fresh split's");
+            let (a, b) = (rows(s), rows(&fresh));
+            assert_eq!(a.len(), b.len());
+            for (v, (a, b)) in a.iter().zip(&b).enumerate() {
+                assert!(a == b, "{when}: vertex {v}: kept row {a:?} differs from a fresh one {b:?}");
+            }
+        };
         let mut kept = 0;
-        for _ in 0..12 {
+        for k in 0..12 {
             let n = DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
             let (t1, t2) = (n.any_orthonormal_vector(), n.cross(n.any_orthonormal_vector()));
             let c = n * (rnd() - 0.5) * 0.06;
             let blade = Blade::straight(c - 0.1 * t1, c + 0.1 * t1).unwrap();
-            let r = m
-                .cut(
-                    &blade,
-                    &Pose::from_translation(0.08 * t2),
-                    &Pose::from_translation(-0.08 * t2),
-                    &CutSettings::default(),
-                )
-                .unwrap();
-            s.update_after_cut(&m, &r).unwrap();
-            kept += s.split_rows_mapped().1;
+            for f in 0..3 {
+                let at = |f: usize| (0.08 - 0.16 * f as f64 / 3.0) * t2;
+                let r = m
+                    .cut(
+                        &blade,
+                        &Pose::from_translation(at(f)),
+                        &Pose::from_translation(at(f + 1)),
+                        &CutSettings::default(),
+                    )
+                    .unwrap();
+                s.update_after_cut(&m, &r).unwrap();
+                kept += s.split_rows_mapped().1;
+                s.mesh.validate().unwrap_or_else(|e| panic!("stroke {k}, frame {f}: not closed: {e}"));
+                if k % 4 == 1 && f == 1 {
+                    check(&s, &m, &format!("stroke {k}, mid-stroke"));
+                }
+            }
         }
         assert!(kept > 0, "the cache kept no row");
-        let rows = |s: &SurfaceMapping<f64>| -> Vec<(Vec<u32>, Vec<f64>)> {
-            (0..s.mesh.positions.len()).map(|v| (s.vertex_nodes.row(v).to_vec(), s.weights.row(v).to_vec())).collect()
-        };
-        let before = rows(&s);
-        s.row_cache.clear();
-        s.split(&m, &[]).unwrap();
-        assert_eq!(s.split_rows_mapped().1, 0, "nothing kept with the cache emptied");
-        let after = rows(&s);
-        assert_eq!(before.len(), after.len());
-        for (v, (a, b)) in before.iter().zip(&after).enumerate() {
-            assert!(a == b, "vertex {v}: kept row {a:?} differs from a fresh one {b:?}");
-        }
+        check(&s, &m, "after 12 strokes");
     }
 }

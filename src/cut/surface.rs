@@ -5,7 +5,7 @@
 //! conservative: a triangle that meets a cell is listed there, and a segment crossing a
 //! triangle crosses it in a cell on both lists.
 
-use std::collections::HashMap;
+use foldhash::HashMap;
 
 use glam::DVec3;
 
@@ -17,6 +17,8 @@ use crate::model::BackgroundGrid;
 pub struct CutSurface {
     triangles: Vec<[DVec3; 3]>,
     cells: HashMap<[i64; 3], Vec<u32>>,
+    /// The triangles' bounds (low, high corner); `None` while there are none.
+    bounds: Option<(DVec3, DVec3)>,
 }
 
 impl CutSurface {
@@ -54,6 +56,8 @@ impl CutSurface {
         for t in tris {
             let id = self.triangles.len() as u32;
             self.triangles.push(*t);
+            let (tlo, thi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+            self.bounds = Some(self.bounds.map_or((tlo, thi), |(a, b)| (a.min(tlo), b.max(thi))));
             let lo = Self::cell(t[0].min(t[1]).min(t[2]), g);
             let hi = Self::cell(t[0].max(t[1]).max(t[2]), g);
             // the plane of the triangle (a degenerate one keeps all of its bounds' cells)
@@ -140,6 +144,76 @@ impl CutSurface {
         ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
         ts
     }
+    /// Whether any cut triangle lies within `r` of `x`. Conservative in the same way as
+    /// [`CutSurface::blocks`]: the triangle's nearest point to `x` lies in a cell of the ball's
+    /// bounds, and a triangle is listed in every cell it meets.
+    pub(crate) fn near(&self, x: DVec3, r: f64, g: &BackgroundGrid) -> bool {
+        let Some((blo, bhi)) = self.bounds else { return false };
+        if (blo - x).max(x - bhi).max(DVec3::ZERO).length() > r {
+            return false;
+        }
+        let close = |t: &[DVec3; 3]| {
+            let (a, b) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+            (a - x).max(x - b).max(DVec3::ZERO).length() <= r && point_triangle_distance(x, t) <= r
+        };
+        let lo = Self::cell(x - DVec3::splat(r), g);
+        let hi = Self::cell(x + DVec3::splat(r), g);
+        let cells: i64 = (0..3).map(|k| hi[k] - lo[k] + 1).product();
+        if cells as usize > self.triangles.len() {
+            return self.triangles.iter().any(close); // a wide ball about a small sheet
+        }
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    if let Some(ids) = self.cells.get(&[i, j, k])
+                        && ids.iter().any(|&t| close(&self.triangles[t as usize]))
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+}
+
+/// The distance from `p` to the triangle `t` (closest point by Voronoi regions, Ericson's
+/// Real-Time Collision Detection 5.1.5).
+pub(crate) fn point_triangle_distance(p: DVec3, t: &[DVec3; 3]) -> f64 {
+    let (a, b, c) = (t[0], t[1], t[2]);
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return p.distance(a);
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return p.distance(b);
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return p.distance(a + ab * (d1 / (d1 - d3)));
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return p.distance(c);
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return p.distance(a + ac * (d2 / (d2 - d6)));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return p.distance(b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))));
+    }
+    let denom = va + vb + vc;
+    if !(denom.abs() > 0.0) {
+        return 0.0; // a degenerate (zero-area) triangle: counted as near, which is safe here
+    }
+    let (v, w) = (vb / denom, vc / denom);
+    p.distance(a + ab * v + ac * w)
 }
 
 #[cfg(test)]

@@ -14,6 +14,8 @@ mod winding;
 pub use mls::WeightFunction;
 pub use shape::{MeshDefects, OpenMeshPolicy, Shape, TriMesh};
 
+use foldhash::{HashMap, HashMapExt};
+
 use glam::DVec3;
 
 use crate::error::{EfgError, Result};
@@ -545,19 +547,44 @@ impl<T: Real> EfgModel<T> {
     /// the nodes, cut triangles and dropped nodes within that radius of `x` only; `None` when
     /// no radius up to three supports gives a well-posed row).
     pub(crate) fn visible_shape_within(&self, x: [f64; 3], max_nodes: usize) -> Option<(Shape3<T>, f64)> {
+        self.visible_shape_asking(x, max_nodes, &mut HashMap::new())
+    }
+
+    /// [`EfgModel::visible_shape_within`], recording in `seen` the nodes whose visibility it
+    /// asked and the answers. The result is a function of those answers (and of which nodes are
+    /// dropped): while every node it found visible stays visible and undropped, it is the same
+    /// (a cut only ever hides nodes, and a hidden node it asked about was skipped anyway).
+    pub(crate) fn visible_shape_asking(
+        &self,
+        x: [f64; 3],
+        max_nodes: usize,
+        seen: &mut HashMap<u32, bool>,
+    ) -> Option<(Shape3<T>, f64)> {
         let xv = DVec3::from(x);
+        // Whether x sees a node, asked once per node over the widening radii: nodes are taken
+        // nearest first and asked only until `max_nodes` visible ones are found (the same
+        // nodes, in the same order, as asking all of them and keeping the nearest).
         for widen in [1.0, 1.5, 2.0, 3.0] {
             let d = self.support * widen;
-            let mut near: Vec<(f64, u32)> = self
+            let mut candidates: Vec<(f64, u32)> = self
                 .nodes_within(x, d)
                 .into_iter()
                 .filter(|&n| !self.node_dropped[n as usize])
-                .map(|n| (DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), n))
-                .filter(|(xn, _)| !self.cut.blocks(xv, *xn, &self.grid))
-                .map(|(xn, n)| (xn.distance(xv), n))
+                .map(|n| (DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])).distance(xv), n))
                 .collect();
-            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            near.truncate(max_nodes);
+            candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut near: Vec<(f64, u32)> = Vec::with_capacity(max_nodes.min(candidates.len()));
+            for (r, n) in candidates {
+                if near.len() == max_nodes {
+                    break;
+                }
+                let visible = *seen.entry(n).or_insert_with(|| {
+                    !self.cut.blocks(xv, DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])), &self.grid)
+                });
+                if visible {
+                    near.push((r, n));
+                }
+            }
             if near.len() < 4 {
                 continue;
             }
