@@ -8,7 +8,7 @@
 //! checks after every stroke that no split was skipped and the split surface is closed.
 //!
 //! ```text
-//! cargo run --release --no-default-features --example session_benchmark [-- --strokes N] [--cells N]
+//! cargo run --release --no-default-features --example session_benchmark [-- --strokes N] [--cells N] [--torus]
 //! ```
 
 use bevy_efg::cut::RestEdge;
@@ -32,18 +32,32 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let strokes = arg("--strokes", 200);
     let cells = arg("--cells", 5000);
+    let torus = std::env::args().any(|a| a == "--torus");
+    // the body spans about 2 * radius; a torus of major radius 0.035 m and tube 0.015 m lies
+    // round the y axis
     let radius = 0.05;
-    let shape = Shape::Sphere { center: [0.0; 3], radius };
-    let volume = 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3);
+    let (shape, volume, bottom) = if torus {
+        let (major, minor) = (0.035, 0.015);
+        let volume = 2.0 * std::f64::consts::PI.powi(2) * major * minor * minor;
+        (Shape::Torus { center: [0.0; 3], major, minor }, volume, -minor)
+    } else {
+        (Shape::Sphere { center: [0.0; 3], radius }, 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3), -radius)
+    };
     let h = (volume / cells as f64).cbrt();
     let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
-    model.fix_nodes_where(|p| p[1] < -radius + 0.6 * h);
-    let mesh = TriMesh::uv_sphere([0.0; 3], radius * 0.99, 96, 48);
+    model.fix_nodes_where(|p| p[1] < bottom + 0.6 * h);
+    let mass0 = model.total_mass();
+    let mesh = if torus {
+        TriMesh::torus([0.0; 3], 0.035, 0.015 * 0.99, 128, 32)
+    } else {
+        TriMesh::uv_sphere([0.0; 3], radius * 0.99, 96, 48)
+    };
     let settings = SolverSettings::default().threads(2).elastic_model(ElasticModel::Corotational);
     let surface = SurfaceMapping::new(&model, mesh).expect("surface");
     let mut sim = CpuSim::new(EfgBody::new(model, settings).expect("body"), surface);
     println!(
-        "sphere r = {radius} m, {} cells, {} nodes, {} surface vertices; {strokes} strokes of 6 frames",
+        "{}, {} cells, {} nodes, {} surface vertices; {strokes} strokes of 6 frames",
+        if torus { "torus R = 0.035 m, r = 0.015 m".to_string() } else { format!("sphere r = {radius} m") },
         sim.body.model().cell_count(),
         sim.node_count(),
         sim.vertex_count()
@@ -105,8 +119,12 @@ fn main() {
     let w = (strokes / 4).clamp(1, 50);
     let first = median(per_stroke[..w].iter().map(|p| p.0).collect());
     let last = median(per_stroke[strokes - w..].iter().map(|p| p.0).collect());
+    let mass = sim.body.model().total_mass();
     println!(
-        "cut + surface per cutting frame: first {w} strokes {first:.1} ms, last {w} {last:.1} ms ({:.2}x); splits skipped 0; surface closed after every stroke",
-        last / first
+        "cut + surface per cutting frame: first {w} strokes {first:.1} ms, last {w} {last:.1} ms ({:.2}x); splits skipped 0; surface closed after every stroke; total mass {:.6} kg -> {:.6} kg ({:+.2e} relative)",
+        last / first,
+        mass0,
+        mass,
+        mass / mass0 - 1.0
     );
 }

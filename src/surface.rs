@@ -388,7 +388,7 @@ impl<T: Real> SurfaceMapping<T> {
         let hits: Vec<Option<f64>> = edges
             .par_iter()
             .map(|&(a, b)| {
-                let ts = cut.crossings(pos(a), pos(b), g);
+                let ts = cut.sided_crossings(pos(a), pos(b), g);
                 (ts.len() % 2 == 1).then(|| ts[ts.len() / 2])
             })
             .collect();

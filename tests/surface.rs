@@ -192,6 +192,63 @@ fn a_cut_through_splits_the_surface_into_closed_pieces() {
     assert!(gap > 0.015, "the caps separate with their sides: gap {gap}");
 }
 
+/// Invariant: a render vertex lying exactly on a cut is split too. A box whose surface has a
+/// ring of vertices exactly on the plane x = 0 is cut clean through along that plane: its
+/// surface falls into two pieces, each closed and consistently oriented, and pulling the halves
+/// of the body 2 cm apart opens a gap of (nearly) 2 cm between them: every vertex follows its own
+/// side (before, the vertices on the cut were split from neither side, so the two sides stayed
+/// one surface joined at them).
+#[test]
+fn a_vertex_exactly_on_the_cut_is_split_too() {
+    let (min, max) = ([-0.04, -0.02, -0.02], [0.04, 0.02, 0.02]);
+    let mut m =
+        EfgModel::<f64>::build(&Shape::Cuboid { min, max }, Material::soft_tissue(), &BuildSettings::new(0.008))
+            .unwrap();
+    let mesh = TriMesh::cuboid_subdivided(min, max, 8);
+    let on_cut = mesh.positions.iter().filter(|p| p[0] == 0.0).count();
+    assert!(on_cut >= 8, "the mesh has vertices exactly on x = 0 ({on_cut})");
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.1), DVec3::new(0.0, 0.0, 0.1)).unwrap();
+    let r = m
+        .cut(
+            &blade,
+            &Pose::from_translation(DVec3::new(0.0, 0.08, 0.0)),
+            &Pose::from_translation(DVec3::new(0.0, -0.08, 0.0)),
+            &CutSettings::default(),
+        )
+        .unwrap();
+    s.update_after_cut(&m, &r).unwrap();
+    let split = s.mesh();
+    split.validate().expect("closed and oriented after the cut");
+    let p = pieces(split);
+    println!(
+        "{on_cut} vertices on the cut; {} fragments of the body, {} pieces of the surface",
+        r.fragments.len(),
+        p.len()
+    );
+    assert_eq!(p.len(), 2, "two pieces of surface");
+    for piece in &p {
+        piece.validate().expect("each piece closed");
+    }
+    // pull the halves apart, each node with its piece of the body (nodes on x = 0 belong to
+    // the side the sheet faces): no triangle may span the gap
+    let far =
+        (0..m.node_count()).max_by(|&a, &b| m.node_positions()[a][0].total_cmp(&m.node_positions()[b][0])).unwrap();
+    let plus = m.fragment_label(far);
+    let u: Vec<[f64; 3]> =
+        (0..m.node_count()).map(|i| [if m.fragment_label(i) == plus { 0.01 } else { -0.01 }, 0.0, 0.0]).collect();
+    let mut x = Vec::new();
+    s.positions_into(&u, &mut x).unwrap();
+    let span = |q: &TriMesh| {
+        let xs: Vec<f64> = q.triangles.iter().flatten().map(|&v| x[v as usize][0]).collect();
+        (xs.iter().cloned().fold(f64::INFINITY, f64::min), xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max))
+    };
+    let (a, b) = (span(&p[0]), span(&p[1]));
+    let gap = (a.0 - b.1).max(b.0 - a.1);
+    println!("pieces span x {a:?} and {b:?}: gap {gap:.4} m");
+    assert!(gap > 0.015, "the pieces separate with their sides: gap {gap} m");
+}
+
 /// Invariant: a cut that stops halfway (an incision) leaves the surface closed, oriented and in
 /// one piece.
 #[test]

@@ -256,6 +256,20 @@ pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f6
     segment_hit(a, b, t).filter(|&tt| tt > 1e-12 && tt < 1.0 - 1e-12)
 }
 
+/// `segment_parameter` with the ends included as `segment_crosses` includes them: 0 where
+/// `a` lies on `t` and `b` is behind it, 1 where `b` lies on `t` and `a` is behind it. A render
+/// vertex lying exactly on the cut thus splits off the side behind it (it stays with the side
+/// its own visibility gives it, the one the triangle faces).
+pub(crate) fn sided_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
+    let n = (t[1] - t[0]).cross(t[2] - t[0]);
+    match segment_hit(a, b, t) {
+        Some(tt) if tt > 1e-12 && tt < 1.0 - 1e-12 => Some(tt),
+        Some(tt) if (tt - 1.0).abs() <= 1e-9 => ((a - t[0]).dot(n) < 0.0).then_some(1.0),
+        Some(tt) if tt.abs() <= 1e-9 => ((b - t[0]).dot(n) < 0.0).then_some(0.0),
+        _ => None,
+    }
+}
+
 /// The parameter along the line through `a` and `b` where it meets triangle `t` (edges
 /// included), anywhere on the line; `None` if it misses or is parallel.
 fn segment_hit(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {

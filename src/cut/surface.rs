@@ -119,6 +119,23 @@ impl CutSurface {
     /// Where the segment `a`-`b` crosses the cut: the segment parameters in (0, 1), ascending,
     /// each crossing once (a segment through the shared edge of two cut triangles counts once).
     pub fn crossings(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Vec<f64> {
+        self.crossings_by(a, b, g, super::segment_parameter)
+    }
+
+    /// [`CutSurface::crossings`] with an end on the cut counted as `segment_crosses`
+    /// counts it (0 or 1 where the other end is behind the triangle): what splitting a render
+    /// edge needs, so that a vertex lying exactly on the cut is split too.
+    pub(crate) fn sided_crossings(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Vec<f64> {
+        self.crossings_by(a, b, g, super::sided_parameter)
+    }
+
+    fn crossings_by(
+        &self,
+        a: DVec3,
+        b: DVec3,
+        g: &BackgroundGrid,
+        parameter: fn(DVec3, DVec3, &[DVec3; 3]) -> Option<f64>,
+    ) -> Vec<f64> {
         let mut ids: Vec<u32> = Vec::new();
         if self.triangles.is_empty() {
             return Vec::new();
@@ -138,8 +155,7 @@ impl CutSurface {
         }
         ids.sort_unstable();
         ids.dedup();
-        let mut ts: Vec<f64> =
-            ids.iter().filter_map(|&t| super::segment_parameter(a, b, &self.triangles[t as usize])).collect();
+        let mut ts: Vec<f64> = ids.iter().filter_map(|&t| parameter(a, b, &self.triangles[t as usize])).collect();
         ts.sort_by(f64::total_cmp);
         ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
         ts
