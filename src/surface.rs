@@ -876,9 +876,24 @@ fn ear_clip(poly: &[DVec3], mut forbidden: impl FnMut(usize, usize) -> bool) -> 
     };
     // a simple polygon turns once round (exterior angles summing to 2 pi): one that does not
     // cannot be clipped, and finding that out by clipping costs its size squared
-    let turning: f64 = (0..n)
+    // (over consecutive distinct points: a zero-length edge, such as the two copies of a vertex
+    // lying on the cut, has no direction)
+    let mut q: Vec<DVec2> = Vec::with_capacity(n);
+    for x in &p {
+        if q.last().is_none_or(|l| (*x - *l).length_squared() > eps) {
+            q.push(*x);
+        }
+    }
+    while q.len() > 1 && (q[0] - q[q.len() - 1]).length_squared() <= eps {
+        q.pop();
+    }
+    let m = q.len();
+    if m < 3 {
+        return None;
+    }
+    let turning: f64 = (0..m)
         .map(|i| {
-            let (a, b, c) = (p[(i + n - 1) % n], p[i], p[(i + 1) % n]);
+            let (a, b, c) = (q[(i + m - 1) % m], q[i], q[(i + 1) % m]);
             (b - a).angle_to(c - b)
         })
         .sum();
