@@ -40,28 +40,37 @@ struct Row {
     fragments: usize,
 }
 
-fn run(h: f64) -> Row {
+/// Frames of the stroke.
+const FRAMES: usize = 60;
+
+/// The paper's torus at cell size `h` resting on its lowest nodes, its render surface, and the
+/// blade with its pose at frame `k` of the stroke (across the tube at x = 0.3, along z, 0.3 m
+/// long, moving down from above it).
+fn torus_and_stroke(h: f64) -> (EfgModel<f32>, TriMesh, Blade, impl Fn(usize) -> Pose) {
     let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
     let mut m = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
     m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let mesh = TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100);
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
+    let pose = |k: usize| Pose::from_translation(DVec3::new(0.3, 0.12 - 0.2 * k as f64 / FRAMES as f64, 0.0));
+    (m, mesh, blade, pose)
+}
+
+fn run(h: f64) -> Row {
+    let (m, mesh, blade, pose) = torus_and_stroke(h);
     let cells = m.cell_count();
     let settings = SolverSettings::default().max_iterations(20).relative_tolerance(0.0).threads(2);
     let mut body = EfgBody::new(m, settings).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
-    let mesh = TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100);
     let mut surface = SurfaceMapping::new(body.model(), mesh).expect("surface");
     let mut positions = Vec::new();
     body.model_mut().clear_dirty();
     surface.clear_dirty();
-    // A blade across the tube at x = 0.3 (along z, 0.3 m long), moving down from above it.
-    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
-    let frames = 60;
-    let pose = |k: usize| Pose::from_translation(DVec3::new(0.3, 0.12 - 0.2 * k as f64 / frames as f64, 0.0));
     let (mut detect, mut topology, mut step, mut surf, mut rows, mut batched) =
         (vec![], vec![], vec![], vec![], 0usize, 0usize);
     let mut full = 0;
     let mut fragments = 1;
-    for k in 1..=frames {
+    for k in 1..=FRAMES {
         let r = body.cut(&blade, &pose(k - 1), &pose(k), &CutSettings::default()).expect("cut");
         let s = body.step(1.0 / 60.0).expect("step");
         let t = std::time::Instant::now();
@@ -113,18 +122,13 @@ struct PathRow {
 }
 
 fn run_plugin_path(h: f64) -> PathRow {
-    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
-    let mut m = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(h)).expect("build");
-    m.fix_nodes_where(|p| p[1] < -0.1 + 0.6 * h);
+    let (m, mesh, blade, pose) = torus_and_stroke(h);
     let cells = m.cell_count();
-    let surface = SurfaceMapping::new(&m, TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100)).expect("surface");
+    let surface = SurfaceMapping::new(&m, mesh).expect("surface");
     let mut sim = CpuSim::new(EfgBody::new(m, SolverSettings::default().threads(2)).expect("body"), surface);
-    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
-    let frames = 60;
-    let pose = |k: usize| Pose::from_translation(DVec3::new(0.3, 0.12 - 0.2 * k as f64 / frames as f64, 0.0));
     let (mut edge, mut positions) = (RestEdge::default(), Vec::new());
     let (mut cut, mut body, mut frame, mut iterations) = (vec![], vec![], vec![], vec![]);
-    for k in 1..=frames {
+    for k in 1..=FRAMES {
         let t = std::time::Instant::now();
         let r = sim.cut(&blade, &pose(k - 1), &pose(k), &CutSettings::default(), &mut edge).expect("cut");
         let cut_ms = t.elapsed().as_secs_f64() * 1e3;

@@ -693,43 +693,50 @@ impl<T: Real> SurfaceMapping<T> {
             }
             c.asked.as_ref().is_some_and(|asked| asked.iter().all(|&(n, was)| !was || sees(x, n)))
         };
-        let is_centre: HashSet<usize> = centres.iter().map(|(c, _)| *c - n0).collect();
-        let cache = std::mem::take(&mut self.row_cache);
-        // each row, and whether it was kept
-        let rows: Vec<(CachedRow<T>, bool)> = at
+        let mut is_centre = vec![false; at.len()];
+        for (c, _) in centres {
+            is_centre[*c - n0] = true;
+        }
+        let mut cache = std::mem::take(&mut self.row_cache);
+        // each row mapped afresh, or `None` where the cached one is kept (moved out below, not
+        // copied) or a cap centre's (set from its loop below)
+        let fresh: Vec<Option<CachedRow<T>>> = at
             .par_iter()
             .enumerate()
             .map(|(k, x)| {
-                if is_centre.contains(&k) {
-                    let row = CachedRow { at: *x, nodes: Vec::new(), weights: Vec::new(), reach: 0.0, asked: None };
-                    return (row, true);
+                if is_centre[k] {
+                    return None;
                 }
                 let cached = keys[k].and_then(|key| cache.get(&key)).filter(|c| c.at == *x);
                 if let Some(c) = cached
                     && still(DVec3::from(*x), c)
                 {
-                    return (c.clone(), true);
+                    return None;
                 }
                 // what the last mapping learnt, brought up to date by the new triangles
                 let seen: HashMap<u32, bool> = cached
                     .and_then(|c| c.asked.as_ref())
                     .map(|asked| asked.iter().map(|&(n, was)| (n, was && sees(DVec3::from(*x), n))).collect())
                     .unwrap_or_default();
-                (map_vertex_within(model, *x, seen), false)
+                Some(map_vertex_within(model, *x, seen))
             })
             .collect();
-        let reused = rows.iter().filter(|r| r.1).count() - is_centre.len();
-        self.mapped_last = (extra.len() - is_centre.len() - reused, reused);
-        let mut row_cache = HashMap::with_capacity(rows.len());
-        let mut out: Vec<(Vec<u32>, Vec<T>)> = Vec::with_capacity(rows.len());
-        for (key, (row, _)) in keys.iter().zip(rows) {
-            out.push((row.nodes.clone(), row.weights.clone()));
-            if let Some(key) = key {
-                row_cache.insert(*key, row);
-            }
-        }
-        self.row_cache = row_cache;
-        let mut rows = out;
+        let centre_count = centres.len();
+        let reused = fresh.iter().filter(|r| r.is_none()).count() - centre_count;
+        self.mapped_last = (extra.len() - centre_count - reused, reused);
+        let mut rows: Vec<CachedRow<T>> = fresh
+            .into_iter()
+            .enumerate()
+            .map(|(k, r)| {
+                r.or_else(|| keys[k].and_then(|key| cache.remove(&key))).unwrap_or(CachedRow {
+                    at: at[k],
+                    nodes: Vec::new(),
+                    weights: Vec::new(),
+                    reach: 0.0,
+                    asked: None,
+                })
+            })
+            .collect();
         for (c, lp) in centres {
             let mut sum: HashMap<u32, f64> = HashMap::new();
             for &v in lp {
@@ -737,7 +744,7 @@ impl<T: Real> SurfaceMapping<T> {
                     (self.vertex_nodes.row(v as usize), self.weights.row(v as usize))
                 } else {
                     let r = &rows[v as usize - n0];
-                    (&r.0, &r.1)
+                    (&r.nodes, &r.weights)
                 };
                 for (&n, &wn) in nodes.iter().zip(w) {
                     *sum.entry(n).or_insert(0.0) += wn.to_f64() / lp.len() as f64;
@@ -749,19 +756,22 @@ impl<T: Real> SurfaceMapping<T> {
             heavy.truncate(VERTEX_CAPACITY);
             heavy.sort_by_key(|e| e.0);
             let total: f64 = heavy.iter().map(|e| e.1).sum();
-            rows[*c - n0] = if total.abs() > 1e-12 {
+            let row = &mut rows[*c - n0];
+            (row.nodes, row.weights) = if total.abs() > 1e-12 {
                 (heavy.iter().map(|e| e.0).collect(), heavy.iter().map(|e| T::from_f64(e.1 / total)).collect())
             } else {
                 let x = at[*c - n0];
                 map_vertex(model, *c, x).unwrap_or_else(|_| nearest_visible(model, x, &mut HashMap::new()))
             };
         }
-        for (k, (nodes, w)) in rows.iter().enumerate() {
-            if nodes.as_slice() != self.vertex_nodes.row(n0 + k) || w.as_slice() != self.weights.row(n0 + k) {
-                self.vertex_nodes.set_row(n0 + k, nodes)?;
-                self.weights.set_row(n0 + k, w)?;
+        for (k, r) in rows.iter().enumerate() {
+            if r.nodes.as_slice() != self.vertex_nodes.row(n0 + k) || r.weights.as_slice() != self.weights.row(n0 + k) {
+                self.vertex_nodes.set_row(n0 + k, &r.nodes)?;
+                self.weights.set_row(n0 + k, &r.weights)?;
             }
         }
+        // the rows of this split's edge vertices are the next split's cache
+        self.row_cache = keys.iter().zip(rows).filter_map(|(key, r)| key.map(|key| (key, r))).collect();
         for v in n0 + extra.len()..old_total {
             self.vertex_nodes.set_row(v, &[])?;
             self.weights.set_row(v, &[])?;
