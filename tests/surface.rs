@@ -426,7 +426,10 @@ fn c_prism() -> TriMesh {
 /// piece -z (the cut sheet's normal, outward), and the caps tile the C's area exactly on each
 /// side (0.0072 m^2, to 1e-9). A fan round the loop's centre, the caps before, folds here: the
 /// C's centroid (4.4, 5.0) cm lies in the notch, outside the section. The smallest angle of the
-/// cap triangles is printed.
+/// cap triangles is at least 2 degrees (measured 2.7): the loop itself has segments of 1-5 mm
+/// beside each wall's corner (where a wall's diagonal crosses the cut, 4.8% of the way along it)
+/// next to ones of centimetres, so the thin triangles there are the loop's own; the refined cap's
+/// interior is checked in `surface::cap`'s unit test (at least 25 degrees).
 #[test]
 fn a_c_shaped_cross_section_caps_without_folding() {
     let mesh = c_prism();
@@ -470,4 +473,5 @@ fn a_c_shaped_cross_section_caps_without_folding() {
         min_angle.to_degrees()
     );
     assert!((area_lo - 0.0072).abs() < 1e-9 && (area_hi - 0.0072).abs() < 1e-9, "{area_lo} {area_hi}");
+    assert!(min_angle.to_degrees() > 2.0, "smallest cap angle {} degrees", min_angle.to_degrees());
 }

@@ -5,8 +5,10 @@
 //!
 //! A cut splits the surface: every mesh edge the cut surface crosses (an odd number of times)
 //! gets a vertex on each side at the crossing, the triangles it crosses are split along the cut,
-//! and each loop of new boundary edges is closed by a fan of cap triangles around a centre on the
-//! cut. Every piece's surface stays closed and consistently oriented by construction: each
+//! and each loop of new boundary edges is closed by a cap: a constrained Delaunay triangulation
+//! of the loop and of points on the cut sheet inside it (see `cap`), so that the face follows
+//! the sheet in well-shaped triangles whose vertices know what is inside the body there.
+//! Every piece's surface stays closed and consistently oriented by construction: each
 //! boundary edge gets exactly one cap triangle using it the other way round. A cut that ends
 //! inside a triangle opens it as far as its far vertex (the crack tip). The split is rebuilt from
 //! the uncut mesh after every cut (its first `base` vertices never change numbering), but what
@@ -31,6 +33,9 @@ use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes};
 use crate::rows::PaddedRows;
 
+mod cap;
+use cap::{CapReach, cap_reach, ear_clip, newell, refine_cap};
+
 /// A closed render mesh embedded in an EFG body.
 #[derive(Debug, Clone)]
 pub struct SurfaceMapping<T: Real> {
@@ -48,7 +53,7 @@ pub struct SurfaceMapping<T: Real> {
     /// was mapped and its nodes and weights. The split is rebuilt from the base mesh after every
     /// cut, but a vertex whose edge, crossing and neighbourhood the new cut did not change keeps
     /// its row, so a cut's surface work follows what it touched, not the cut so far.
-    row_cache: HashMap<SplitKey, CachedRow<T>>,
+    row_cache: HashMap<RowKey, CachedRow<T>>,
     /// The base edges the cut crosses an odd number of times, and where (the middle crossing's
     /// parameter along the edge, from its lower vertex). Kept from split to split: a cut changes
     /// the crossings of the edges its own triangles come near only.
@@ -77,18 +82,29 @@ pub struct SurfaceMapping<T: Real> {
 /// end) it belongs to.
 type SplitKey = ((u32, u32), u32);
 
+/// A split vertex's row identity across splits: an edge vertex, or a cap's interior point by its
+/// rest position's bits (it lies on the cut sheet, which only grows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum RowKey {
+    Edge(SplitKey),
+    Inside([u64; 3]),
+}
+
 /// A loop vertex's identity across splits: a base vertex `(v, NO_INDEX, v, 0)`, or a split
 /// vertex `(edge.0, edge.1, side, crossing parameter's bits)` (its rest position follows).
 type LoopVertex = (u32, u32, u32, u64);
 
-/// A cap loop's triangulation, as the last split made it: the answers the ear clipping got to
-/// "is this diagonal already an edge?", and its result (`None`: the loop took a fan). The same
-/// loop with the same answers triangulates the same way, so the entry is used only when every
-/// recorded question still gets its recorded answer.
+/// A cap loop's triangulation, as the last split made it: the answers the triangulation got to
+/// "is this diagonal already an edge?", and its result (`None`: the loop took a fan; indices from
+/// the loop's length on are its interior points). The same loop with the same answers, and no
+/// cut triangle added within `reach` (where its interior points were looked for on the sheet),
+/// triangulates the same way, so only then is the entry used.
 #[derive(Debug, Clone)]
 struct CapEntry {
     asked: Vec<(u32, u32, bool)>,
     triangles: Option<Vec<[usize; 3]>>,
+    interior: Vec<DVec3>,
+    reach: Option<CapReach>,
 }
 
 /// A split vertex's mapping, as the last split made it.
@@ -441,7 +457,7 @@ impl<T: Real> SurfaceMapping<T> {
         let mut extra: Vec<[f64; 3]> = Vec::new(); // rest positions of new vertices
         let mut at: Vec<[f64; 3]> = Vec::new(); // where each is mapped (nudged to its side)
         let mut origin: Vec<u32> = Vec::new(); // the base vertex each copies
-        let mut keys: Vec<Option<SplitKey>> = Vec::new(); // each edge vertex's identity
+        let mut keys: Vec<Option<RowKey>> = Vec::new(); // each new vertex's row identity
         let mut copies: HashMap<SplitKey, u32> = HashMap::new();
         let mut copy = |e: (u32, u32), side: u32, extra: &mut Vec<[f64; 3]>, at: &mut Vec<[f64; 3]>| -> u32 {
             *copies.entry((e, side)).or_insert_with(|| {
@@ -450,7 +466,7 @@ impl<T: Real> SurfaceMapping<T> {
                 extra.push(p.to_array());
                 at.push(p.lerp(pos(side), 1e-3).to_array());
                 origin.push(side);
-                keys.push(Some((e, side)));
+                keys.push(Some(RowKey::Edge((e, side))));
                 (n0 + extra.len() - 1) as u32
             })
         };
@@ -570,24 +586,34 @@ impl<T: Real> SurfaceMapping<T> {
             }
         }
         // a loop's identity (what its rest positions follow from), for the triangulation cache
+        // (loop vertices are base or edge vertices, all made before the caps)
+        let edge_keys = keys.clone();
         let identity = |v: u32| -> LoopVertex {
             if (v as usize) < n0 {
                 return (v, NO_INDEX, v, 0);
             }
-            match keys.get(v as usize - n0).copied().flatten() {
-                Some((e, side)) => (e.0, e.1, side, crossed.get(&e).map_or(0, |t| t.to_bits())),
-                None => (v, NO_INDEX, NO_INDEX, 0),
+            match edge_keys.get(v as usize - n0).copied().flatten() {
+                Some(RowKey::Edge((e, side))) => (e.0, e.1, side, crossed.get(&e).map_or(0, |t| t.to_bits())),
+                _ => (v, NO_INDEX, NO_INDEX, 0),
             }
         };
         let mut old_caps = std::mem::take(&mut self.cap_cache);
         let mut caps_cache: HashMap<Vec<LoopVertex>, CapEntry> = HashMap::new();
+        // interior points of the caps: on a lattice of the cell size, anchored at the grid
+        let spacing = g.cell_size;
+        let anchor = DVec3::from(g.origin);
+        let lift = |a: DVec3, b: DVec3| {
+            cut.crossings(a, b, g).into_iter().min_by(|x, y| (x - 0.5).abs().total_cmp(&(y - 0.5).abs()))
+        };
         for lp in loops {
-            // the cap runs against its loop (each boundary edge once the other way round):
-            // triangulated by ear clipping in the loop's plane, so that a non-convex cross-section
-            // never folds; a loop whose projection is not a simple polygon gets a fan round its
-            // centre, as before. The ring starts at its least identity, so that the same loop
-            // triangulates the same way in every split, and a loop the last split triangulated
-            // with the same answers to its diagonal questions takes that triangulation again.
+            // the cap runs against its loop (each boundary edge once the other way round): a
+            // constrained Delaunay triangulation of the loop and of points on the cut sheet
+            // inside it (`cap::refine_cap`), else the loop ear-clipped in its plane, so that a
+            // non-convex cross-section never folds; a loop whose projection is not a simple
+            // polygon gets a fan round its centre. The ring starts at its least identity, so
+            // that the same loop triangulates the same way in every split, and a loop the last
+            // split triangulated with the same answers to its diagonal questions, with no new
+            // cut triangle near, takes that triangulation again.
             let mut ring: Vec<u32> = lp.iter().rev().map(|e| e.1).collect();
             let mut ids: Vec<LoopVertex> = ring.iter().map(|&v| identity(v)).collect();
             let first = (0..ids.len()).min_by_key(|&i| ids[i]).unwrap_or(0);
@@ -602,24 +628,57 @@ impl<T: Real> SurfaceMapping<T> {
                 None
             } else {
                 let entry = match old_caps.remove(&ids) {
-                    Some(e) if e.asked.iter().all(|&(a, b, was)| ask(a as usize, b as usize) == was) => e,
+                    Some(e)
+                        if e.asked.iter().all(|&(a, b, was)| ask(a as usize, b as usize) == was)
+                            && e.reach.is_none_or(|(c, r)| !new_sheet.near(c, r, g)) =>
+                    {
+                        e
+                    }
                     _ => {
                         let mut asked = Vec::new();
-                        let triangles = ear_clip(&points, |a, b| {
+                        let mut record = |a: usize, b: usize| {
                             let is = ask(a, b);
                             asked.push((a as u32, b as u32, is));
                             is
-                        });
-                        CapEntry { asked, triangles }
+                        };
+                        let clipped = ear_clip(&points, &mut record);
+                        // only a loop of split vertices bounds the part of the sheet inside the
+                        // body: an incision's loop passes through the crack tips' far vertices,
+                        // and the region it encloses reaches beyond the cut's front, where the
+                        // sheet is not inside the body
+                        let cross_section = ring.iter().all(|&v| v as usize >= n0);
+                        let refined = || refine_cap(&points, spacing, anchor, lift, &mut record);
+                        let (triangles, interior, reach) = match clipped {
+                            Some(t) => match cross_section.then(refined).flatten() {
+                                Some((r, inner)) => (Some(r), inner, Some(cap_reach(&points, spacing))),
+                                None => (Some(t), Vec::new(), Some(cap_reach(&points, spacing))),
+                            },
+                            None => (None, Vec::new(), None),
+                        };
+                        CapEntry { asked, triangles, interior, reach }
                     }
                 };
-                let t = entry.triangles.clone();
+                let t = entry.triangles.clone().map(|t| (t, entry.interior.clone()));
                 caps_cache.insert(ids, entry);
                 t
             };
-            if let Some(tris) = clipped {
+            if let Some((tris, inner)) = clipped {
+                // the interior points, each mapped just inside the piece this cap closes (the
+                // cap's normal points out of it)
+                let inward = -newell(&points).normalize_or_zero() * 1e-3 * spacing;
+                let from = ring[0] as usize;
+                let from = if from < n0 { from as u32 } else { origin[from - n0] };
+                let mut id: Vec<u32> = ring.clone();
+                for x in &inner {
+                    extra.push(x.to_array());
+                    at.push((*x + inward).to_array());
+                    origin.push(from);
+                    // by where it is mapped: the two faces of one cut lie on the same sheet
+                    keys.push(Some(RowKey::Inside((*x + inward).to_array().map(f64::to_bits))));
+                    id.push((n0 + extra.len() - 1) as u32);
+                }
                 for t in &tris {
-                    let t = t.map(|k| ring[k]);
+                    let t = t.map(|k| id[k]);
                     for k in 0..3 {
                         edge_set.insert((t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])));
                     }
@@ -631,6 +690,7 @@ impl<T: Real> SurfaceMapping<T> {
             let nudge = lp.iter().map(|e| mapped_at(e.0, &at) - all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
             extra.push(centre.to_array());
             at.push((centre + nudge).to_array());
+            keys.push(None);
             let first = lp[0].0 as usize;
             origin.push(if first < n0 { first as u32 } else { origin[first - n0] });
             let c = (n0 + extra.len() - 1) as u32;
@@ -641,7 +701,6 @@ impl<T: Real> SurfaceMapping<T> {
         }
         self.cap_cache = caps_cache;
         let skipped = self.splits_skipped;
-        keys.resize(extra.len(), None); // the cap centres
         let caps = cap_start..triangles.len();
         self.commit_split(model, extra, at, keys, &centres, triangles, new_sheet)?;
         if self.splits_skipped == skipped {
@@ -661,7 +720,7 @@ impl<T: Real> SurfaceMapping<T> {
         model: &EfgModel<T>,
         extra: Vec<[f64; 3]>,
         at: Vec<[f64; 3]>,
-        keys: Vec<Option<SplitKey>>,
+        keys: Vec<Option<RowKey>>,
         centres: &[(usize, Vec<u32>)],
         triangles: Vec<[u32; 3]>,
         new_sheet: &CutSurface,
@@ -728,12 +787,14 @@ impl<T: Real> SurfaceMapping<T> {
             .into_iter()
             .enumerate()
             .map(|(k, r)| {
-                r.or_else(|| keys[k].and_then(|key| cache.remove(&key))).unwrap_or(CachedRow {
-                    at: at[k],
-                    nodes: Vec::new(),
-                    weights: Vec::new(),
-                    reach: 0.0,
-                    asked: None,
+                r.or_else(|| keys[k].and_then(|key| cache.remove(&key))).unwrap_or_else(|| {
+                    if is_centre[k] {
+                        CachedRow { at: at[k], nodes: Vec::new(), weights: Vec::new(), reach: 0.0, asked: None }
+                    } else {
+                        // two vertices of this split with one key (two overlapping caps of one
+                        // side): the second is mapped afresh
+                        map_vertex_within(model, at[k], HashMap::new())
+                    }
                 })
             })
             .collect();
@@ -852,129 +913,6 @@ fn morton_order<T: Real>(mesh: TriMesh, model: &EfgModel<T>) -> TriMesh {
     }
 }
 
-/// Triangulates the polygon `poly` (3D points in order, roughly planar) by ear clipping in the
-/// plane of its Newell normal: triangles of indices into `poly`, oriented as `poly` runs. Among
-/// up to six valid ears after the last one clipped, the best shaped (largest smallest angle) is
-/// taken; an ear whose new diagonal `forbidden` names is not. `None` when the projection is not
-/// a simple polygon (no ear left) or is degenerate.
-fn ear_clip(poly: &[DVec3], mut forbidden: impl FnMut(usize, usize) -> bool) -> Option<Vec<[usize; 3]>> {
-    use glam::DVec2;
-    let n = poly.len();
-    if n < 3 {
-        return None;
-    }
-    let mut normal = DVec3::ZERO;
-    for i in 0..n {
-        let (a, b) = (poly[i], poly[(i + 1) % n]);
-        normal += DVec3::new((a.y - b.y) * (a.z + b.z), (a.z - b.z) * (a.x + b.x), (a.x - b.x) * (a.y + b.y));
-    }
-    let len = normal.length();
-    if !(len > 0.0 && len.is_finite()) {
-        return None;
-    }
-    let normal = normal / len;
-    let e1 = normal.any_orthonormal_vector();
-    let e2 = normal.cross(e1);
-    // counter-clockwise in (e1, e2): the Newell normal is the one the polygon turns about
-    let p: Vec<DVec2> = poly.iter().map(|q| DVec2::new(q.dot(e1), q.dot(e2))).collect();
-    let (lo, hi) = p.iter().fold((p[0], p[0]), |(lo, hi), q| (lo.min(*q), hi.max(*q)));
-    let eps = 1e-12 * (hi - lo).length_squared();
-    let cross = |o: DVec2, a: DVec2, b: DVec2| (a - o).perp_dot(b - o);
-    let min_angle = |a: DVec2, b: DVec2, c: DVec2| {
-        let ang = |o: DVec2, x: DVec2, y: DVec2| (x - o).angle_to(y - o).abs();
-        ang(a, b, c).min(ang(b, c, a)).min(ang(c, a, b))
-    };
-    // a simple polygon turns once round (exterior angles summing to 2 pi): one that does not
-    // cannot be clipped, and finding that out by clipping costs its size squared
-    // (over consecutive distinct points: a zero-length edge, such as the two copies of a vertex
-    // lying on the cut, has no direction)
-    let mut q: Vec<DVec2> = Vec::with_capacity(n);
-    for x in &p {
-        if q.last().is_none_or(|l| (*x - *l).length_squared() > eps) {
-            q.push(*x);
-        }
-    }
-    while q.len() > 1 && (q[0] - q[q.len() - 1]).length_squared() <= eps {
-        q.pop();
-    }
-    let m = q.len();
-    if m < 3 {
-        return None;
-    }
-    let turning: f64 = (0..m)
-        .map(|i| {
-            let (a, b, c) = (q[(i + m - 1) % m], q[i], q[(i + 1) % m]);
-            (b - a).angle_to(c - b)
-        })
-        .sum();
-    if (turning - std::f64::consts::TAU).abs() > 1.0 {
-        return None;
-    }
-    // the ring as a linked list; only vertices that are not strictly convex can lie in an ear
-    // (the ear-clipping lemma for simple polygons), and clipping never makes one of those
-    let (mut prev, mut next): (Vec<usize>, Vec<usize>) =
-        ((0..n).map(|i| (i + n - 1) % n).collect(), (0..n).map(|i| (i + 1) % n).collect());
-    let convex = |prev: &[usize], next: &[usize], b: usize| cross(p[prev[b]], p[b], p[next[b]]) > eps;
-    let mut alive = vec![true; n];
-    let mut reflex: Vec<usize> = (0..n).filter(|&b| !convex(&prev, &next, b)).collect();
-    let mut out = Vec::with_capacity(n - 2);
-    let (mut left, mut start) = (n, 0);
-    while left > 3 {
-        let mut best: Option<(usize, f64)> = None;
-        let mut found = 0;
-        let mut b = start;
-        for _ in 0..left {
-            let (a, c) = (prev[b], next[b]);
-            let candidate = b;
-            b = c;
-            if !convex(&prev, &next, candidate) || forbidden(a, c) {
-                continue; // reflex or flat, or its diagonal is already an edge
-            }
-            let blocked = reflex.iter().any(|&j| {
-                alive[j]
-                    && j != a
-                    && j != candidate
-                    && j != c
-                    && cross(p[a], p[candidate], p[j]) >= -eps
-                    && cross(p[candidate], p[c], p[j]) >= -eps
-                    && cross(p[c], p[a], p[j]) >= -eps
-            });
-            if blocked {
-                continue;
-            }
-            let q = min_angle(p[a], p[candidate], p[c]);
-            if best.is_none_or(|(_, bq)| q > bq) {
-                best = Some((candidate, q));
-            }
-            found += 1;
-            if found >= 6 {
-                break;
-            }
-        }
-        let (b, _) = best?;
-        let (a, c) = (prev[b], next[b]);
-        out.push([a, b, c]);
-        alive[b] = false;
-        next[a] = c;
-        prev[c] = a;
-        left -= 1;
-        start = c;
-        for v in [a, c] {
-            if !convex(&prev, &next, v) && !reflex.contains(&v) {
-                reflex.push(v);
-            }
-        }
-        reflex.retain(|&j| alive[j] && !convex(&prev, &next, j));
-    }
-    let a = start;
-    let (b, c) = (next[a], next[next[a]]);
-    if cross(p[a], p[b], p[c]) <= eps {
-        return None;
-    }
-    out.push([a, b, c]);
-    Some(out)
-}
-
 /// [`map_vertex`], or where that fails [`nearest_visible`], with the radius the row depends on
 /// (nothing of the model farther from `x` can change it) and, for a mapped row, the nodes whose
 /// visibility it asked and the answers (while every node it found visible stays visible and
@@ -1072,6 +1010,9 @@ mod tests {
             }
         }
         assert!(kept > 0, "the cache kept no row");
+        // the caps have interior points (on the sheet), so their rows and lifts were checked too
+        let inside = s.row_cache.keys().filter(|k| matches!(k, RowKey::Inside(_))).count();
+        assert!(inside > 0, "no cap has interior points");
         check(&s, &m, "after 12 strokes");
     }
 }
