@@ -1,6 +1,7 @@
 //! Removing a tumour: an organ (an ellipsoid from a Bevy mesh, soft tissue) lies on a rapier
 //! table; a tumour ten times stiffer than the tissue around it sits in one end (the dark patch).
-//! A scalpel cuts the end off, forceps grasp it by the tumour and lift it away.
+//! A scalpel cuts the end off through the tumour's edge (the firm, pale tumour shows in both cut
+//! faces), forceps grasp the piece by the tumour and lift it away.
 //!
 //! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
 //! table (where the cursor points at the organ's mid-height), `W`/`S` raise and lower it
@@ -34,6 +35,8 @@ const ORGAN_AXES: Vec3 = Vec3::new(0.16, 0.07, 0.11);
 /// The tumour (world, at spawn).
 const TUMOR_CENTER: Vec3 = Vec3::new(0.105, 0.095, 0.0);
 const TUMOR_RADIUS: f32 = 0.028;
+/// Where the script cuts (x, m): 1.5 cm short of the tumour's centre, through it.
+const CUT_X: f32 = 0.09;
 /// The height at which the cursor's ray places the active tool (m): the organ's mid-height.
 const WORK_HEIGHT: f32 = 0.05;
 
@@ -121,6 +124,8 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
             Region::Sphere { center: TUMOR_CENTER, radius: TUMOR_RADIUS },
             tissue_material.youngs_modulus * 10.0,
         )
+        // inside, the tumour is firm and pale: it shows where a cut passes through it
+        .with_region_color(Region::Sphere { center: TUMOR_CENTER, radius: TUMOR_RADIUS }, Color::srgb(0.93, 0.84, 0.52))
         .with_friction(0.6);
     commands.spawn((
         organ,
@@ -132,7 +137,7 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("a valid blade");
     let mut scalpel = CuttingTool::new(blade);
     scalpel.enabled = false;
-    commands.spawn((scalpel, Scalpel, Transform::from_xyz(0.07, 0.22, 0.0), Visibility::default())).with_children(
+    commands.spawn((scalpel, Scalpel, Transform::from_xyz(CUT_X, 0.22, 0.0), Visibility::default())).with_children(
         |c| {
             c.spawn((
                 Mesh3d(meshes.add(Cuboid::new(0.003, 0.05, 0.3))),
@@ -168,7 +173,7 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
         });
 }
 
-/// The scripted resection, one fixed step at a time: settle, cut the end off at x = 7 cm,
+/// The scripted resection, one fixed step at a time: settle, cut the end off at `CUT_X`,
 /// retract, grasp the tumour, lift it away.
 fn script(
     mut control: ResMut<Control>,
@@ -198,7 +203,7 @@ fn script(
         tool.enabled = (60.0..=150.0).contains(&k);
         let down = ramp(60.0, 150.0);
         let up = ramp(155.0, 180.0);
-        t.translation = Vec3::new(0.07, 0.22 - 0.235 * down + 0.235 * up, 0.0);
+        t.translation = Vec3::new(CUT_X, 0.22 - 0.235 * down + 0.235 * up, 0.0);
     }
     if let Ok((mut g, mut t)) = forceps.single_mut() {
         let approach = ramp(150.0, 185.0);

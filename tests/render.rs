@@ -160,3 +160,80 @@ fn a_body_rendered_headless_is_not_blank() {
     assert!(frames[1].is_blank(), "{:?}", frames[1]);
     assert!(frames[0].path.as_ref().is_some_and(|p| p.exists()));
 }
+
+/// Pixels of a saved frame that are clearly green (the green channel 60 levels above both others):
+/// the colour the cut-face test gives its region and nothing else in its scene has.
+fn green_fraction(path: &std::path::Path) -> f64 {
+    let bytes = std::fs::read(path).expect("the frame was written");
+    let img = Image::from_buffer(
+        &bytes,
+        bevy::image::ImageType::Extension("png"),
+        bevy::image::CompressedImageFormats::NONE,
+        true,
+        bevy::image::ImageSampler::Default,
+        bevy::asset::RenderAssetUsages::default(),
+    )
+    .expect("a PNG");
+    let rgb = img.try_into_dynamic().expect("an RGBA image").to_rgb8();
+    let px: Vec<[u8; 3]> = rgb.pixels().map(|p| p.0).collect();
+    let green = px.iter().filter(|p| p[1] as i32 > p[0] as i32 + 60 && p[1] as i32 > p[2] as i32 + 60).count();
+    green as f64 / px.len().max(1) as f64
+}
+
+/// Invariant: where a cut passes through a region given its own colour, the region shows in the
+/// rendered cut face. A block held on its left is cut through at x = 3 cm, through a ball
+/// (radius 3 cm, centred on the cut plane) coloured green; the piece on the right falls away and
+/// a camera looks at the face left behind. The ball's disc is about a quarter of the 10 x 10 cm
+/// face, which covers roughly a fifth of the frame from this camera: more than 1% of the
+/// pixels are green. The same scene without the region's colour (a control) has no green pixel
+/// above 0.05% (none measured), so the measure can fail.
+#[test]
+fn a_coloured_region_shows_in_the_rendered_cut_face() {
+    if !adapter() {
+        return;
+    }
+    let mut settings = EfgSettings { backend: Backend::Cpu, ..default() };
+    settings.sleep.enabled = false;
+    let mut fractions = Vec::new();
+    for coloured in [true, false] {
+        let dir = if coloured { "efg_render_region" } else { "efg_render_region_control" };
+        let mut app = render_app(settings.clone(), vec![70], dir);
+        let w = app.world_mut();
+        w.spawn((
+            Camera3d::default(),
+            Transform::from_xyz(0.3, 0.06, 0.12).looking_at(Vec3::new(0.03, 0.0, 0.0), Vec3::Y),
+            CaptureCamera,
+        ));
+        w.spawn((DirectionalLight::default(), Transform::from_xyz(1.0, 0.4, 0.3).looking_at(Vec3::ZERO, Vec3::Y)));
+        let m = w.resource_mut::<Assets<StandardMaterial>>().add(StandardMaterial::from(Color::WHITE));
+        let ball = Region::Sphere { center: Vec3::new(0.03, 0.0, 0.0), radius: 0.03 };
+        let mut body = SoftBody::from_shape(Shape::Cuboid { min: [-0.1, -0.05, -0.05], max: [0.1, 0.05, 0.05] })
+            .with_cell_size(0.0125)
+            .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.08, 0.2, 0.2))
+            .with_interior_color(Color::srgb(0.7, 0.2, 0.2));
+        if coloured {
+            body = body.with_region_color(ball, Color::srgb(0.0, 1.0, 0.0));
+        }
+        w.spawn((body, MeshMaterial3d(m)));
+        app.update();
+        let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+        let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.03, 0.1, 0.0))).id();
+        for k in 0..100 {
+            if k < 30 {
+                app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
+            }
+            app.update();
+            if !app.world().resource::<CapturedFrames>().frames.is_empty() {
+                break;
+            }
+        }
+        let got = app.world().resource::<CapturedFrames>().frames.clone();
+        assert_eq!(got.len(), 1, "the frame should have been captured (coloured: {coloured})");
+        let path = got[0].path.clone().expect("written");
+        let f = green_fraction(&path);
+        println!("region coloured: {coloured}: {:.2}% green pixels -> {}", f * 100.0, path.display());
+        fractions.push(f);
+    }
+    assert!(fractions[0] > 0.01, "the region should show in the cut face: {:.3}%", fractions[0] * 100.0);
+    assert!(fractions[1] < 0.0005, "the control has green: {:.3}%", fractions[1] * 100.0);
+}

@@ -482,6 +482,10 @@ pub struct SoftBody {
     /// vertex colours do): the tissue's inside. The faces are shaded apart from the skin, with
     /// the cut sheet's own normals.
     pub interior_color: [f32; 4],
+    /// Regions whose inside shows in their own colour where a cut passes through them (linear
+    /// RGBA, as [`SoftBody::interior_color`]; the last region containing a point wins): a
+    /// tumour shows in the cut face.
+    pub region_colors: Vec<(Region, [f32; 4])>,
     /// Whether distant parts of the body touch each other (a flap folded onto its own surface;
     /// off by default: it costs a query per surface vertex each step). Other bodies and the
     /// pieces a cut separates touch whatever this says.
@@ -502,6 +506,7 @@ impl SoftBody {
             surface_segments: 64,
             open_mesh: OpenMeshPolicy::default(),
             interior_color: DEFAULT_INTERIOR_COLOR,
+            region_colors: Vec::new(),
         }
     }
 
@@ -585,6 +590,14 @@ impl SoftBody {
     #[must_use]
     pub fn with_region(mut self, region: Region, youngs_modulus: f64) -> Self {
         self.regions.push((region, youngs_modulus));
+        self
+    }
+
+    /// The colour a region's inside shows in a cut face (see [`SoftBody::region_colors`]); its
+    /// stiffness is [`SoftBody::with_region`]'s.
+    #[must_use]
+    pub fn with_region_color(mut self, region: Region, color: Color) -> Self {
+        self.region_colors.push((region, color.to_linear().to_f32_array()));
         self
     }
 
@@ -717,6 +730,8 @@ pub struct EfgBodyState {
     cell_size: f64,
     /// The cut faces' colour.
     interior_color: [f32; 4],
+    /// Regions with their own colour in the cut faces (rest frame).
+    region_colors: Vec<(Region, [f32; 4])>,
     /// Bevy vertices from this index on are the cut faces' own copies of their surface
     /// vertices (shaded with the caps' normals); `usize::MAX` while there are none.
     cap_from: usize,

@@ -108,6 +108,7 @@ pub(crate) fn spawn_bodies(
                         friction: body.friction,
                         cell_size: built.cell_size,
                         interior_color: body.interior_color,
+                        region_colors: body.region_colors.clone(),
                         cap_from: usize::MAX,
                         node_offset: Vec::new(),
                         contact_holds: Vec::new(),

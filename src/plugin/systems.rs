@@ -457,7 +457,8 @@ fn split_normals(x: &[[f32; 3]], tris: &[[u32; 3]], caps: std::ops::Range<usize>
 /// Once a cut has split the surface, the body's mesh is generated from the surface itself (its
 /// vertices, the cut's new ones included, and its triangles); UVs follow each vertex's origin.
 /// The cut faces get their own copies of their vertices (after the surface's: `cap_from`), so
-/// they are shaded with their own normals and take the interior colour.
+/// they are shaded with their own normals and take the colour of what is inside the body there
+/// (a coloured region's, else the interior colour).
 fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     let sim = b.sim.get();
     let nv = sim.vertex_count();
@@ -501,7 +502,9 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
         .enumerate()
         .map(|(i, &v)| {
             if i >= nv {
-                b.interior_color
+                // what is inside the body there: a region's colour, or the tissue's
+                let x = sim.rest_mesh().positions.get(v as usize).copied().unwrap_or_default();
+                b.region_colors.iter().rev().find(|(r, _)| r.contains(x)).map_or(b.interior_color, |(_, c)| *c)
             } else {
                 b.colors
                     .as_ref()
