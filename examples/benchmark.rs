@@ -229,7 +229,8 @@ fn torus_h(cells: usize) -> f64 {
     (2.0 * std::f64::consts::PI.powi(2) * 0.3 * 0.01 / cells as f64).cbrt() * 1.05
 }
 
-/// Per-frame phase times (ms, medians over the cutting frames) of the torus being cut.
+/// Per-frame times (ms, medians over the cutting frames) of the torus being cut: each phase, and
+/// the whole frame timed as one span (not a sum of the phases' medians).
 #[derive(Default, Clone, Copy)]
 struct Frame {
     cells: usize,
@@ -238,11 +239,12 @@ struct Frame {
     upload: f64,
     step: f64,
     surface: f64,
+    whole: f64,
 }
 
 impl Frame {
     fn total(&self) -> f64 {
-        self.detect + self.topology + self.upload + self.step + self.surface
+        self.whole
     }
 }
 
@@ -261,9 +263,10 @@ fn frame_cpu<T: Real>(cells: usize, frames: usize, mesh: &TriMesh) -> Frame {
     let mut body = EfgBody::new(m, SolverSettings::default().max_iterations(20)).expect("body");
     body.set_gravity([0.0, -9.81, 0.0]).expect("gravity");
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).expect("blade");
-    let (mut d, mut t, mut st, mut sf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut d, mut t, mut st, mut sf, mut wh) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut x = Vec::new();
     for k in 0..frames {
+        let f0 = Instant::now();
         let r =
             body.cut(&blade, &blade_pose(k, frames), &blade_pose(k + 1, frames), &CutSettings::default()).expect("cut");
         let t0 = Instant::now();
@@ -276,13 +279,22 @@ fn frame_cpu<T: Real>(cells: usize, frames: usize, mesh: &TriMesh) -> Frame {
         surface.clear_dirty();
         let surf = (t1 - t0).as_secs_f64() * 1e3 - s.total_ms + t1.elapsed().as_secs_f64() * 1e3;
         if r.points_changed > 0 {
+            wh.push(f0.elapsed().as_secs_f64() * 1e3);
             d.push(r.detect_ms);
             t.push(r.topology_ms);
             sf.push(surf);
+            st.push(s.total_ms);
         }
-        st.push(s.total_ms);
     }
-    Frame { cells, detect: median(d), topology: median(t), upload: 0.0, step: median(st), surface: median(sf) }
+    Frame {
+        cells,
+        detect: median(d),
+        topology: median(t),
+        upload: 0.0,
+        step: median(st),
+        surface: median(sf),
+        whole: median(wh),
+    }
 }
 
 /// The same on the GPU (f32): the model is cut on the CPU, dirty rows uploaded, the step run on
@@ -296,8 +308,10 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
     let mut gpu = GpuSolver::new(ctx, &mut m, SolverSettings::default().max_iterations(20)).ok()?;
     let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.15), DVec3::new(0.0, 0.0, 0.15)).ok()?;
     let (mut d, mut t, mut up, mut st, mut sf) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut wh = Vec::new();
     let (mut u, mut x) = (Vec::new(), Vec::new());
     for k in 0..frames {
+        let f0 = Instant::now();
         let r = m.cut(&blade, &blade_pose(k, frames), &blade_pose(k + 1, frames), &CutSettings::default()).ok()?;
         let t0 = Instant::now();
         surface.update_after_cut(&m, &r).ok()?;
@@ -314,12 +328,13 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
         surface.clear_dirty();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         if r.points_changed > 0 {
+            wh.push(f0.elapsed().as_secs_f64() * 1e3);
             d.push(r.detect_ms);
             t.push(r.topology_ms);
             up.push(ms(t1, t2));
             sf.push(ms(t0, t1) + t3.elapsed().as_secs_f64() * 1e3);
+            st.push(ms(t2, t3));
         }
-        st.push(ms(t2, t3));
     }
     Some(Frame {
         cells,
@@ -328,6 +343,7 @@ fn frame_gpu(ctx: &GpuContext, cells: usize, frames: usize, mesh: &TriMesh) -> O
         upload: median(up),
         step: median(st),
         surface: median(sf),
+        whole: median(wh),
     })
 }
 
@@ -798,7 +814,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     writeln!(md, "## 1. Update time against cells\n")?;
     writeln!(
         md,
-        "The paper's torus resting on its lowest nodes, cut by a straight blade moving down through the tube over {frames} frames, one implicit step per frame (20 PCG iterations, 2 threads on the CPU), a 50k-triangle surface split, mapped and given normals every frame. As the paper's Fig. 5 and 7. Cut detection, topology, upload and surface are medians over the frames in which the cut changed rows (the split and re-mapping happen only then), the deformation step over all frames; the frame is their sum.\n"
+        "The paper's torus resting on its lowest nodes, cut by a straight blade moving down through the tube over {frames} frames, one implicit step per frame (20 PCG iterations, 2 threads on the CPU), a 50k-triangle surface split, mapped and given normals every frame. As the paper's Fig. 5 and 7. Every figure is a median over the frames in which the cut changed rows (the split and re-mapping happen only then): each phase, and the frame itself timed as one span from the cut to the normals (so it is not the sum of the phases' medians, which are taken over the same frames but need not come from one frame).\n"
     )?;
     writeln!(md, "![update time](bench/1_update_time.png)\n")?;
     writeln!(md, "| cells | backend | detect | topology | upload | deformation | surface | frame (ms) |")?;
