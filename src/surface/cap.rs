@@ -31,14 +31,6 @@ pub(super) fn newell(poly: &[DVec3]) -> DVec3 {
     normal
 }
 
-/// The ball [`refine_cap`] looks for interior points in (see [`CapReach`]).
-pub(super) fn cap_reach(poly: &[DVec3], spacing: f64) -> CapReach {
-    let (lo, hi) = poly.iter().fold((poly[0], poly[0]), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
-    let pad = DVec3::splat(2.0 * spacing);
-    let (lo, hi) = (lo - pad, hi + pad);
-    ((lo + hi) * 0.5, (hi - lo).length() * 0.5)
-}
-
 /// Triangulates the loop `poly` (3D points in order) with interior points: the points of a
 /// lattice of spacing `spacing` (anchored at `anchor`, so that the same sheet gives the same
 /// points in every split) in the plane across the axis the loop's normal is closest to, inside
@@ -51,12 +43,17 @@ pub(super) fn cap_reach(poly: &[DVec3], spacing: f64) -> CapReach {
 /// edge that another vertex lies on, a diagonal between loop points that `forbidden` names (it is
 /// already a mesh edge), or a projection that is not simple. Every loop edge is then used by
 /// exactly one triangle, the same way round as the loop runs.
+///
+/// `reach` is set to the ball every lifting segment lies in once the lattice is looked at (the
+/// result, `None` included, then depends on the sheet there); it stays `None` where the loop
+/// alone decides.
 pub(super) fn refine_cap(
     poly: &[DVec3],
     spacing: f64,
     anchor: DVec3,
     lift: impl Fn(DVec3, DVec3) -> Option<f64>,
     mut forbidden: impl FnMut(usize, usize) -> bool,
+    reach: &mut Option<CapReach>,
 ) -> Option<RefinedCap> {
     let n = poly.len();
     if n < 3 || !(spacing > 0.0 && spacing.is_finite()) {
@@ -100,7 +97,17 @@ pub(super) fn refine_cap(
     let nk = normal / normal[k];
     let height = |x: DVec2| centre[k] - nk[iu] * (x.x - centre[iu]) - nk[iv] * (x.y - centre[iv]);
     let spread = poly.iter().map(|q| (q[k] - height(flat(*q))).abs()).fold(0.0, f64::max);
-    let reach = spread + 2.0 * spacing;
+    let along = spread + 2.0 * spacing;
+    // the segments: over the lattice's box, along the axis within `along` of the plane, whose
+    // height over points inside the loop lies between its heights at the loop's points
+    let (hlo, hhi) = poly
+        .iter()
+        .map(|q| height(flat(*q)))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), h| (a.min(h), b.max(h)));
+    let (mut blo, mut bhi) = (DVec3::ZERO, DVec3::ZERO);
+    (blo[iu], blo[iv], blo[k]) = (lo.x, lo.y, hlo - along);
+    (bhi[iu], bhi[iv], bhi[k]) = (hi.x, hi.y, hhi + along);
+    *reach = Some(((blo + bhi) * 0.5, (bhi - blo).length() * 0.5 * (1.0 + 1e-9) + 1e-12));
     let a0 = flat(anchor);
     let first = ((lo - a0) / spacing).ceil();
     let last = ((hi - a0) / spacing).floor();
@@ -126,8 +133,8 @@ pub(super) fn refine_cap(
             a[iu] = x.x;
             a[iv] = x.y;
             let mut b = a;
-            a[k] = h - reach;
-            b[k] = h + reach;
+            a[k] = h - along;
+            b[k] = h + along;
             if let Some(t) = lift(a, b) {
                 interior.push((x, a.lerp(b, t)));
             }
@@ -376,7 +383,8 @@ mod tests {
         let poly = c_loop(0.05);
         let n = poly.len();
         let lift = |a: DVec3, b: DVec3| Some((0.05 - a.z) / (b.z - a.z));
-        let (tris, inner) = refine_cap(&poly, 0.01, DVec3::splat(-0.005), lift, |_, _| false).expect("refined");
+        let (tris, inner) =
+            refine_cap(&poly, 0.01, DVec3::splat(-0.005), lift, |_, _| false, &mut None).expect("refined");
         assert!(!inner.is_empty(), "interior points");
         assert!(inner.iter().all(|p| (p.z - 0.05).abs() < 1e-12));
         let all: Vec<DVec3> = poly.iter().chain(&inner).copied().collect();
@@ -414,9 +422,9 @@ mod tests {
     fn a_cap_that_cannot_close_exactly_is_refused() {
         let sq = [DVec3::ZERO, DVec3::X, DVec3::new(1.0, 1.0, 0.0), DVec3::Y];
         let none = |_: DVec3, _: DVec3| None;
-        assert!(refine_cap(&sq, 10.0, DVec3::ZERO, none, |_, _| false).is_some());
-        assert!(refine_cap(&sq, 10.0, DVec3::ZERO, none, |_, _| true).is_none());
+        assert!(refine_cap(&sq, 10.0, DVec3::ZERO, none, |_, _| false, &mut None).is_some());
+        assert!(refine_cap(&sq, 10.0, DVec3::ZERO, none, |_, _| true, &mut None).is_none());
         let dup = [DVec3::ZERO, DVec3::X, DVec3::X, DVec3::new(1.0, 1.0, 0.0), DVec3::Y];
-        assert!(refine_cap(&dup, 10.0, DVec3::ZERO, none, |_, _| false).is_none());
+        assert!(refine_cap(&dup, 10.0, DVec3::ZERO, none, |_, _| false, &mut None).is_none());
     }
 }

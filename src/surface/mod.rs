@@ -34,7 +34,7 @@ use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes};
 use crate::rows::PaddedRows;
 
 mod cap;
-use cap::{CapReach, cap_reach, ear_clip, newell, refine_cap};
+use cap::{CapReach, ear_clip, newell, refine_cap};
 
 /// A closed render mesh embedded in an EFG body.
 #[derive(Debug, Clone)]
@@ -82,8 +82,9 @@ pub struct SurfaceMapping<T: Real> {
 /// end) it belongs to.
 type SplitKey = ((u32, u32), u32);
 
-/// A split vertex's row identity across splits: an edge vertex, or a cap's interior point by its
-/// rest position's bits (it lies on the cut sheet, which only grows).
+/// A split vertex's row identity across splits: an edge vertex, or a cap's interior point by the
+/// bits of the point it is mapped from (its place on the cut sheet, nudged into its piece: the
+/// two faces of one cut share the sheet, not the nudge).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum RowKey {
     Edge(SplitKey),
@@ -624,7 +625,7 @@ impl<T: Real> SurfaceMapping<T> {
             unique.sort_unstable();
             unique.dedup();
             let ask = |a: usize, b: usize| edge_set.contains(&(ring[a].min(ring[b]), ring[a].max(ring[b])));
-            let clipped = if unique.len() != ring.len() {
+            let entry: Option<&CapEntry> = if unique.len() != ring.len() {
                 None
             } else {
                 let entry = match old_caps.remove(&ids) {
@@ -641,35 +642,34 @@ impl<T: Real> SurfaceMapping<T> {
                             asked.push((a as u32, b as u32, is));
                             is
                         };
-                        let clipped = ear_clip(&points, &mut record);
                         // only a loop of split vertices bounds the part of the sheet inside the
                         // body: an incision's loop passes through the crack tips' far vertices,
                         // and the region it encloses reaches beyond the cut's front, where the
-                        // sheet is not inside the body
+                        // sheet is not inside the body. The refinement is tried first; the ear
+                        // clipping only where it cannot close the loop.
                         let cross_section = ring.iter().all(|&v| v as usize >= n0);
-                        let refined = || refine_cap(&points, spacing, anchor, lift, &mut record);
-                        let (triangles, interior, reach) = match clipped {
-                            Some(t) => match cross_section.then(refined).flatten() {
-                                Some((r, inner)) => (Some(r), inner, Some(cap_reach(&points, spacing))),
-                                None => (Some(t), Vec::new(), Some(cap_reach(&points, spacing))),
-                            },
-                            None => (None, Vec::new(), None),
+                        // (a refinement that looked at the sheet depends on it there too: `reach`)
+                        let mut reach = None;
+                        let refined = cross_section
+                            .then(|| refine_cap(&points, spacing, anchor, lift, &mut record, &mut reach))
+                            .flatten();
+                        let (triangles, interior) = match refined {
+                            Some((t, inner)) => (Some(t), inner),
+                            None => (ear_clip(&points, &mut record), Vec::new()),
                         };
                         CapEntry { asked, triangles, interior, reach }
                     }
                 };
-                let t = entry.triangles.clone().map(|t| (t, entry.interior.clone()));
-                caps_cache.insert(ids, entry);
-                t
+                Some(caps_cache.entry(ids).insert_entry(entry).into_mut())
             };
-            if let Some((tris, inner)) = clipped {
+            if let Some(CapEntry { triangles: Some(tris), interior: inner, .. }) = entry {
                 // the interior points, each mapped just inside the piece this cap closes (the
                 // cap's normal points out of it)
                 let inward = -newell(&points).normalize_or_zero() * 1e-3 * spacing;
                 let from = ring[0] as usize;
                 let from = if from < n0 { from as u32 } else { origin[from - n0] };
                 let mut id: Vec<u32> = ring.clone();
-                for x in &inner {
+                for x in inner {
                     extra.push(x.to_array());
                     at.push((*x + inward).to_array());
                     origin.push(from);
@@ -677,7 +677,7 @@ impl<T: Real> SurfaceMapping<T> {
                     keys.push(Some(RowKey::Inside((*x + inward).to_array().map(f64::to_bits))));
                     id.push((n0 + extra.len() - 1) as u32);
                 }
-                for t in &tris {
+                for t in tris {
                     let t = t.map(|k| id[k]);
                     for k in 0..3 {
                         edge_set.insert((t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])));
