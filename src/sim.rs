@@ -118,6 +118,10 @@ pub trait Simulation: Send {
     }
     /// [`Simulation::held_force`] per node.
     fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>>;
+    /// Sets the external nodal forces (N, world frame, one per node) that every following step
+    /// applies until they are set again (zeros remove them). Non-finite forces or a wrong count
+    /// are refused and leave the forces as they were.
+    fn set_external_forces(&mut self, f: &[[f64; 3]]) -> Result<()>;
     /// Makes the body `factor` times as stiff (a live Young's modulus).
     fn scale_stiffness(&mut self, factor: f64) -> Result<()>;
     /// Node positions now (rest + displacement), f32, without a GPU readback (the GPU body's
@@ -131,6 +135,17 @@ pub trait Simulation: Send {
     fn preconditioner(&self) -> String {
         "Jacobi".into()
     }
+}
+
+/// A nodal force field for [`Simulation::set_external_forces`]: one finite value per node.
+fn check_external(f: &[[f64; 3]], nodes: usize) -> Result<()> {
+    if f.len() != nodes {
+        return Err(crate::EfgError::InvalidSetting(format!("expected {nodes} nodal forces, got {}", f.len())));
+    }
+    if !f.iter().flatten().all(|c| c.is_finite()) {
+        return Err(crate::EfgError::NonFiniteInput("external nodal forces".into()));
+    }
+    Ok(())
 }
 
 fn cut_triangles_of<T: Real>(m: &EfgModel<T>) -> Vec<[[f32; 3]; 3]> {
@@ -285,6 +300,13 @@ impl<T: Real> Simulation for CpuSim<T> {
             })
             .collect()
     }
+    fn set_external_forces(&mut self, f: &[[f64; 3]]) -> Result<()> {
+        check_external(f, self.body.model().node_count())?;
+        for (e, f) in self.body.external_forces_mut().iter_mut().zip(f) {
+            *e = cast3(*f);
+        }
+        Ok(())
+    }
     fn node_positions(&self, out: &mut Vec<[f32; 3]>) {
         out.clear();
         let m = self.body.model();
@@ -333,6 +355,8 @@ pub struct GpuSim {
     /// Why the GPU's multigrid V-cycle was turned off after a cut, if it was (said in
     /// [`Simulation::preconditioner`], so the panel shows it rather than Jacobi silently).
     multigrid_lost: Option<String>,
+    /// The external nodal forces set last, if any (a rebuilt solver gets them again).
+    external: Option<Vec<Vec3<f32>>>,
 }
 
 impl GpuSim {
@@ -357,6 +381,7 @@ impl GpuSim {
             pending_up: 0,
             pending_down: 0,
             multigrid_lost: None,
+            external: None,
         })
     }
 
@@ -536,6 +561,10 @@ impl Simulation for GpuSim {
         let mut solver = GpuSolver::new(&self.ctx, &mut self.model, s)?;
         solver.set_state(&self.ctx, &u, &v)?;
         solver.hold_nodes(&self.ctx, &self.dust, &u)?;
+        if let Some(f) = &self.external {
+            solver.set_external(&self.ctx, f)?;
+            self.pending_up += f.len() as u64 * 12;
+        }
         self.pending_up += 2 * u.len() as u64 * 12 + self.dust.len() as u64 * 36;
         self.dust.clear();
         self.solver = solver;
@@ -575,6 +604,14 @@ impl Simulation for GpuSim {
             forces.push(std::array::from_fn(|a| m * gravity[a] + f[a]));
         }
         Some(forces)
+    }
+    fn set_external_forces(&mut self, f: &[[f64; 3]]) -> Result<()> {
+        check_external(f, self.model.node_count())?;
+        let f: Vec<Vec3<f32>> = f.iter().map(|f| cast3(*f)).collect();
+        self.solver.set_external(&self.ctx, &f)?;
+        self.pending_up += f.len() as u64 * 12;
+        self.external = f.iter().any(|f| *f != [0.0; 3]).then_some(f);
+        Ok(())
     }
     fn preconditioner(&self) -> String {
         let what = match self.solver.multigrid_levels() {

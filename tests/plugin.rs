@@ -921,7 +921,7 @@ fn piece_vertices(app: &App, e: Entity) -> Vec<Vec3> {
 /// pieces, averaged over the last 30 of 120 steps, is the fragment's weight within 10% (it
 /// still rings slightly: Rayleigh damping only).
 #[test]
-#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
+#[ignore = "open (#15): a piece resting on its own body is left to the projection, which does not hold it; run with --ignored"]
 fn a_piece_cut_off_the_top_rests_on_its_block() {
     let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
     let body = app
@@ -978,11 +978,29 @@ fn a_piece_cut_off_the_top_rests_on_its_block() {
 /// Invariant: two soft blocks stacked on a fixed rapier table come to rest: the table carries
 /// both weights and the lower block the upper one's, each within 10% (averaged over the last 30
 /// of 180 steps; the stack still rings slightly), and the upper block never sinks into the lower
-/// one by more than one step's fall plus 1 mm.
+/// one by more than one step's fall plus 1 mm. Before the upper block's resting nodes were held
+/// on the lower one through the step (the projection after the step alone), it sank through.
 #[test]
-#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
 fn two_soft_blocks_stack_on_a_rapier_table() {
-    let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
+    stack_two_blocks(Backend::Cpu);
+}
+
+/// The same on the GPU backend (held nodes' forces measured on the CPU from the step's readback,
+/// the load on the lower block uploaded as its external nodal forces).
+#[test]
+fn two_soft_blocks_stack_on_a_rapier_table_on_the_gpu() {
+    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+        return;
+    }
+    stack_two_blocks(Backend::Gpu);
+}
+
+fn stack_two_blocks(backend: Backend) {
+    let mut settings = EfgSettings { backend, allow_software_gpu: true, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
+    settings.soft_contact.enabled = true;
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
     let table = app
         .world_mut()
         .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
@@ -1020,7 +1038,8 @@ fn two_soft_blocks_stack_on_a_rapier_table() {
         on_lower += -app.world().resource::<EfgSoftContacts>().force_on(lower).y / 30.0;
     }
     println!(
-        "table carries {on_table:.3} N of {:.3} N; the lower block {on_lower:.3} N of {:.3} N; deepest overlap {:.2} mm",
+        "{backend:?}: table carries {on_table:.3} N of {:.3} N; the lower block {on_lower:.3} N of {:.3} N; deepest \
+         overlap {:.2} mm",
         (m_low + m_up) * G,
         m_up * G,
         worst * 1e3
@@ -1107,7 +1126,7 @@ fn fold_strip(self_contact: bool) -> f32 {
 /// them); with self contact off the same fold sinks the end more than 3 mm in (the control: the
 /// test can fail).
 #[test]
-#[ignore = "open (#15): resting contact between soft bodies does not hold yet; run with --ignored"]
+#[ignore = "open (#15): the fold never reaches the strip (its control fails: the end stays 37 mm above), and self contact rests by the projection alone; run with --ignored"]
 fn a_strip_folded_onto_itself_does_not_pass_through_itself() {
     let with = fold_strip(true);
     let without = fold_strip(false);

@@ -148,3 +148,48 @@ fn cpu_and_gpu_bodies_agree_frame_by_frame() {
         );
     }
 }
+
+/// Invariant: external nodal forces (what soft contact puts on a body that another rests on)
+/// load both backends alike and stay until set again. The clamped cantilever, without gravity,
+/// gets 0.05 N down spread over its tip nodes for 60 steps: both tips sag, their surfaces within
+/// 1% of the largest displacement of each other (the frame-by-frame tolerance above: f32 with
+/// different reduction orders); zeros then take the load off and the tip springs back above
+/// half its sag within 60 steps (damped, so not all the way). A wrong count or a non-finite
+/// force is refused with an error.
+#[test]
+fn external_forces_load_both_backends_alike() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let (mut cpu, mut gpu) = pair(ctx, Preconditioner::Jacobi);
+    let tip = cpu.nodes_within([0.2, 0.0, 0.0], 0.025);
+    let n = cpu.node_count();
+    let mut f = vec![[0.0f64; 3]; n];
+    for &k in &tip {
+        f[k as usize][1] = -0.05 / tip.len() as f64;
+    }
+    let sag =
+        |sim: &dyn Simulation| tip.iter().map(|&k| sim.displacement(k as usize)[1]).sum::<f64>() / tip.len() as f64;
+    for sim in [&mut cpu as &mut dyn Simulation, &mut gpu] {
+        assert!(sim.set_external_forces(&f[..n - 1]).is_err(), "a wrong count is refused");
+        let mut bad = f.clone();
+        bad[tip[0] as usize][0] = f64::NAN;
+        assert!(sim.set_external_forces(&bad).is_err(), "a NaN force is refused");
+        sim.set_external_forces(&f).unwrap();
+        for _ in 0..60 {
+            sim.step(DT, [0.0; 3]).unwrap();
+        }
+    }
+    let (d, u) = gap(&cpu, &gpu);
+    let (sc, sg) = (sag(&cpu), sag(&gpu));
+    println!("tip sag: CPU {:.3} mm, GPU {:.3} mm; surfaces {d:.2e} m apart of {u:.2e} m", sc * 1e3, sg * 1e3);
+    assert!(sc < -1e-4 && sg < -1e-4, "the load bends both down: {sc} {sg}");
+    assert!(d <= 0.01 * u.max(1e-3), "surfaces {d:.3e} m apart, largest displacement {u:.3e} m");
+    for sim in [&mut cpu as &mut dyn Simulation, &mut gpu] {
+        sim.set_external_forces(&vec![[0.0; 3]; n]).unwrap();
+        for _ in 0..60 {
+            sim.step(DT, [0.0; 3]).unwrap();
+        }
+    }
+    let (rc, rg) = (sag(&cpu), sag(&gpu));
+    println!("after unloading: CPU {:.3} mm, GPU {:.3} mm", rc * 1e3, rg * 1e3);
+    assert!(rc > 0.5 * sc && rg > 0.5 * sg, "the tips spring back: {rc} of {sc}, {rg} of {sg}");
+}

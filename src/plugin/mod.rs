@@ -146,8 +146,10 @@ pub struct EfgSettings {
     pub sleep: SleepSettings,
     /// Contact between soft bodies (and between the pieces of a cut body). **Experimental and off
     /// by default**: bodies that collide are pushed apart with their momentum exchanged exactly,
-    /// but a body resting on another (a stack, a cut-off piece on its organ) still sinks through
-    /// it over a few steps; turn it on with `soft_contact.enabled = true`.
+    /// and a body resting on another (a stack) is held on it through the step, its weight
+    /// loading the body beneath; but a piece cut off resting on its own body, and self contact,
+    /// are left to the projection after the step, which does not hold them: they sink through
+    /// over a few steps. Turn it on with `soft_contact.enabled = true`.
     pub soft_contact: SoftContactSettings,
 }
 
@@ -162,7 +164,7 @@ impl Default for EfgSettings {
             max_dt: 1.0 / 30.0,
             paused: false,
             sleep: SleepSettings::default(),
-            // experimental and off: resting contact between soft bodies does not hold yet (#15)
+            // experimental and off: a piece resting on its own body does not hold yet (#15)
             soft_contact: SoftContactSettings { enabled: false, ..SoftContactSettings::default() },
         }
     }
@@ -739,6 +741,13 @@ pub struct EfgBodyState {
     node_offset: Vec<f32>,
     /// Nodes that rest on a static collider, held where they touch it through the next step.
     contact_holds: Vec<contact::ContactHold>,
+    /// Nodes resting on another soft surface, held where they touch it through the next step.
+    soft_holds: Vec<soft_contact::SoftHold>,
+    /// Whether soft holds put nodal forces on this body (the weight of what rests on it).
+    soft_loaded: bool,
+    /// Per piece holding on another surface: a held node of it and the piece's momentum entering
+    /// the step (kg m/s).
+    soft_momentum: Vec<(u32, bevy::math::DVec3)>,
     /// Young's modulus relative to the material the body was spawned with.
     stiffness_scale: f64,
     /// Distant parts of the body touch each other.

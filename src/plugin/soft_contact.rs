@@ -6,14 +6,29 @@
 //! bodies with a contact read their nodal state (one readback on the GPU backend, shared with the
 //! rapier contact that follows). Two sleeping bodies are not compared; a sleeping body that an
 //! awake one touches wakes. [`EfgSoftContacts`] reports the force per pair of pieces.
+//!
+//! **Resting.** A projection after the step stops the touching surface but not the body above
+//! it, which goes on falling through the step and sinks in (a block on a block sank through in
+//! a few steps). So where a vertex rests on another body's surface (shallow, the normal within
+//! 60 degrees of up), its heaviest free node is *held* where the projection put it through the
+//! next step, as a node on a static rapier collider is, following the point it rests on as that
+//! surface moves; it stays held while its force on the surface (quasi-static: weight and
+//! elastic force) presses in within the friction cone. That force loads the body beneath as
+//! nodal forces in its next step (a step late), bounded by the momentum the support really took
+//! out of the piece (a strained piece just after a fall would otherwise pass its strain on and
+//! blow up). Two blocks stacked on a table: the table carries both weights and the lower block
+//! the upper one's, each to 0.1% (CPU and GPU). Not yet for a piece resting on its own body (a
+//! fragment on the organ it came from) or self contact: those keep the projection alone.
 
+use std::collections::HashMap;
 use std::time::Instant;
 
+use bevy::math::DVec3;
 use bevy::prelude::*;
 
 use super::*;
 use crate::contact::{ContactNodes, ContactRows, ContactSurface, NO_PIECE, SoftContact};
-use crate::sim::Simulation;
+use crate::sim::{Nodal64, Simulation};
 
 /// The force between two soft pieces in contact over the last step.
 #[derive(Debug, Clone, Copy, PartialEq, Reflect)]
@@ -116,7 +131,76 @@ fn surfaces<'a>(
     (out, sims)
 }
 
+/// A node of one piece resting on another soft surface (above it, against gravity), held where
+/// it touches through the next step so that the implicit step sees the support, as a node on a
+/// static rapier collider is (a correction after the step alone stops the touching layer but
+/// not the body above it, which sinks through). The node follows the point it rests on as that
+/// surface moves, and the force it puts on the surface, measured after each step, loads the
+/// body beneath as nodal forces in its next step.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SoftHold {
+    node: u32,
+    /// The body whose surface the node rests on, and its topology generation then.
+    on: Entity,
+    topology: u64,
+    /// The surface vertices of the triangle it rests on, and the point on it (barycentric).
+    corners: [u32; 3],
+    barycentric: [f64; 3],
+    /// The node's position less that point when the hold was made: the node follows the point.
+    offset: DVec3,
+    /// The force the node put on the surface over the last step (N).
+    force: DVec3,
+}
+
+/// The point `bary` of the triangle `corners` and the triangle's outward unit normal, on a
+/// deformed surface; `None` where a corner is missing or the triangle is degenerate.
+fn point_on(positions: &[[f32; 3]], corners: [u32; 3], bary: [f64; 3]) -> Option<(DVec3, DVec3)> {
+    let mut q = [DVec3::ZERO; 3];
+    for (k, &v) in corners.iter().enumerate() {
+        q[k] = Vec3::from(*positions.get(v as usize)?).as_dvec3();
+    }
+    let n = (q[1] - q[0]).cross(q[2] - q[0]).normalize_or_zero();
+    let p = q[0] * bary[0] + q[1] * bary[1] + q[2] * bary[2];
+    (n != DVec3::ZERO && p.is_finite()).then_some((p, n))
+}
+
+/// Releases every soft hold of a body and removes the nodal forces soft holds put on it.
+fn release_all(e: Entity, b: &mut EfgBodyState) {
+    for h in std::mem::take(&mut b.soft_holds) {
+        if let Err(err) = b.sim.get().hold(h.node as usize, None) {
+            error!("EFG body {e}: soft contact release: {err}");
+        }
+    }
+    if b.soft_loaded {
+        let zero = vec![[0.0; 3]; b.sim.get().node_count()];
+        if let Err(err) = b.sim.get().set_external_forces(&zero) {
+            error!("EFG body {e}: soft contact: {err}");
+        }
+        b.soft_loaded = false;
+    }
+}
+
+/// A node's force on the surface beneath (N), at the point `barycentric` of the triangle of
+/// surface vertices `corners`.
+type Load = ([u32; 3], [f64; 3], DVec3);
+
+/// A new hold: body `holder`'s node `node` held at displacement `at`, resting on body `on`.
+struct NewHold {
+    holder: usize,
+    at: [f64; 3],
+    hold: SoftHold,
+}
+
 /// Detects and resolves contact between all soft bodies after the step.
+///
+/// In order: the soft holds of the last step are measured and kept or released (a held node
+/// stays held while the force it puts on the surface beneath presses into it within the
+/// friction cone); contact is detected on the surfaces as the step left them and resolved
+/// (projection and Coulomb impulses); vertices that rest on a surface beneath them (the
+/// contact's normal within 60 degrees of up) get their heaviest free node held there for the
+/// next step; kept holds follow the surface they rest on; and each held node's force loads the
+/// body beneath as nodal forces.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn soft_contact(
     time: Res<Time>,
     settings: Res<EfgSettings>,
@@ -132,11 +216,19 @@ pub(crate) fn soft_contact(
     let t0 = Instant::now();
     let mut list: Vec<(Entity, Mut<EfgBodyState>)> = bodies.iter_mut().collect();
     if !settings.soft_contact.enabled || list.is_empty() {
+        for (e, b) in list.iter_mut() {
+            if !b.soft_holds.is_empty() || b.soft_loaded {
+                release_all(*e, b);
+            }
+        }
         if !report.pairs.is_empty() {
             report.pairs.clear();
         }
         return;
     }
+    let gravity = settings.gravity.as_dvec3();
+    let up = (-gravity).normalize_or_zero();
+    let index: HashMap<Entity, usize> = list.iter().enumerate().map(|(i, (e, _))| (*e, i)).collect();
     // piece labels after cuts; how far each surface moved in the step
     let mut motion = Vec::with_capacity(list.len());
     let mut asleep = Vec::with_capacity(list.len());
@@ -158,7 +250,143 @@ pub(crate) fn soft_contact(
         motion.push(if m.is_finite() { m } else { 0.0 });
         asleep.push(b.stats.sleeping && !b.wake);
     }
-    // detection on the surfaces as the step left them
+    let friction: Vec<f64> = list.iter().map(|(_, b)| b.friction as f64).collect();
+    let mut state: Vec<Option<(Nodal64, Nodal64)>> = (0..list.len()).map(|_| None).collect();
+
+    // 1. the holds of the last step: each node's force on the surface beneath (quasi-static:
+    // its weight and the elastic force the tissue pulls it with, as the table's holds measure
+    // it; a version that added the node's inertia, the implicit step's exact reaction, fed back
+    // through the lagged load on the body beneath and blew up), kept while it presses in within
+    // the friction cone
+    let supports: Vec<Vec<Option<(usize, DVec3, DVec3)>>> = list
+        .iter()
+        .map(|(_, b)| {
+            b.soft_holds
+                .iter()
+                .map(|h| {
+                    let &j = index.get(&h.on)?;
+                    let s = &list[j].1;
+                    if s.topology_generation != h.topology {
+                        return None;
+                    }
+                    let (p, n) = point_on(&s.positions, h.corners, h.barycentric)?;
+                    Some((j, p, n))
+                })
+                .collect()
+        })
+        .collect();
+    // per body beneath: the nodes resting on it
+    let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
+    // (holder, node, body beneath, a corner) of each kept hold, for the report
+    let mut held_pairs: Vec<(usize, u32, usize, u32, DVec3)> = Vec::new();
+    for (i, (e, b)) in list.iter_mut().enumerate() {
+        if b.soft_holds.is_empty() {
+            continue;
+        }
+        let b = &mut **b;
+        let holds = std::mem::take(&mut b.soft_holds);
+        let measured = if asleep[i] {
+            None
+        } else {
+            let nodes: Vec<u32> = holds.iter().map(|h| h.node).collect();
+            let sim = b.sim.get();
+            let f = sim.held_forces(&nodes, gravity.to_array());
+            match (f, sim.node_state()) {
+                (Some(f), Ok(st)) => {
+                    state[i] = Some(st);
+                    Some(f)
+                }
+                (_, Err(err)) => {
+                    error!("EFG body {e}: soft contact: {err}");
+                    None
+                }
+                _ => None,
+            }
+        };
+        // Each hold is judged by its own force, as the table's holds are: kept while it presses
+        // into the surface within the friction cone. (Judging a piece's holds together, on
+        // their sum, kept nodes in tension glued on, and the stacked block blew up.)
+        let sim = b.sim.get();
+        let pieces: Vec<u32> = holds.iter().map(|h| sim.node_piece(h.node as usize).unwrap_or(NO_PIECE)).collect();
+        let mut measured_holds: Vec<(SoftHold, Option<(usize, DVec3)>)> = Vec::with_capacity(holds.len());
+        // per (piece, body beneath): total force, summed normals
+        let mut sums: HashMap<(u32, usize), (DVec3, DVec3)> = HashMap::new();
+        for (k, mut h) in holds.into_iter().enumerate() {
+            let on = match (supports[i][k], &measured) {
+                (Some((j, _, n)), Some(f)) => {
+                    let force = DVec3::from(f[k]);
+                    h.force = if force.is_finite() { force } else { DVec3::ZERO };
+                    let e = sums.entry((pieces[k], j)).or_insert((DVec3::ZERO, DVec3::ZERO));
+                    e.0 += h.force;
+                    e.1 += n;
+                    Some((j, n))
+                }
+                (Some((j, _, n)), None) if asleep[i] => Some((j, n)),
+                _ => None,
+            };
+            measured_holds.push((h, on));
+        }
+        // The quasi-static force overstates the support where the tissue is strained out of
+        // balance (just after a projection, or a hold made after a fall): its free nodes are
+        // accelerating, not resting on the held ones, and passing that strain on to the body
+        // beneath (which lags a step behind) blows up. The load on the body beneath is bounded
+        // by the momentum the support really took out of the piece in the step: the piece's
+        // change of momentum less gravity's impulse, along the mean normal.
+        let mut scale: HashMap<(u32, usize), f64> = HashMap::new();
+        if let Some(Some((_, v))) = state.get(i) {
+            let masses = sim.masses();
+            let mut momentum: HashMap<u32, (DVec3, f64)> = HashMap::new();
+            for &(piece, _) in sums.keys() {
+                momentum.insert(piece, (DVec3::ZERO, 0.0));
+            }
+            for (k, (&m, v)) in masses.iter().zip(v).enumerate() {
+                if let Some(p) = sim.node_piece(k).and_then(|p| momentum.get_mut(&p)) {
+                    p.0 += DVec3::from(*v) * m;
+                    p.1 += m;
+                }
+            }
+            for (&(piece, j), &(f, n)) in &sums {
+                let n = n.normalize_or_zero();
+                let (p1, mass) = momentum[&piece];
+                // entering the step, as recorded under a node of the piece (labels can change)
+                let p0 = b
+                    .soft_momentum
+                    .iter()
+                    .find(|(anchor, _)| sim.node_piece(*anchor as usize) == Some(piece))
+                    .map_or(p1, |(_, p)| *p);
+                let support = ((p1 - p0) / dt - gravity * mass).dot(n).max(0.0);
+                let pressing = -f.dot(n);
+                scale.insert((piece, j), if pressing > support { support / pressing } else { 1.0 });
+            }
+        }
+        for (k, (mut h, on)) in measured_holds.into_iter().enumerate() {
+            let keep = match on {
+                Some((j, n)) => {
+                    let p = h.force.dot(n);
+                    let slip = (h.force - n * p).length();
+                    let keep = asleep[i] || (p < 0.0 && slip <= (friction[i] + friction[j]) * 0.5 * -p);
+                    // the support it had through the step loads the body beneath whether or not
+                    // the hold is kept for the next one
+                    h.force *= scale.get(&(pieces[k], j)).copied().unwrap_or(1.0);
+                    loads[j].push((h.corners, h.barycentric, h.force));
+                    held_pairs.push((i, h.node, j, h.corners[0], h.force));
+                    keep
+                }
+                None => false,
+            };
+            if keep {
+                b.soft_holds.push(h);
+            } else {
+                if let Err(err) = b.sim.get().hold(h.node as usize, None) {
+                    error!("EFG body {e}: soft contact release: {err}");
+                }
+                b.wake = true;
+            }
+        }
+        b.stats.soft_contacts += b.soft_holds.len();
+    }
+
+    // 2. detection on the surfaces as the step left them
     let involved = {
         let (surf, sims) = surfaces(&mut list, &motion);
         let rows: Vec<SimRows> = sims.iter().map(|s| SimRows(*s)).collect();
@@ -178,90 +406,285 @@ pub(crate) fn soft_contact(
         }
         involved
     };
-    if !involved.contains(&true) {
-        if !report.pairs.is_empty() {
-            report.pairs.clear();
-        }
-        frame.soft_contact_ms = t0.elapsed().as_secs_f64() * 1e3;
-        return;
-    }
-    // the nodal state of the bodies in contact
-    let mut state: Vec<Option<NodalState>> = Vec::with_capacity(list.len());
-    for (i, (e, b)) in list.iter_mut().enumerate() {
-        if !involved[i] {
-            state.push(None);
-            continue;
-        }
-        let sim = b.sim.get();
-        match sim.node_state() {
-            Ok((_, v)) if v.iter().all(|v| v.iter().all(|c| c.is_finite())) => {
-                let im = sim
-                    .masses()
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &m)| if m > 0.0 && !sim.is_fixed(k) { 1.0 / m } else { 0.0 })
-                    .collect();
-                state.push(Some((v, im)));
+
+    // 3. the response, from the nodal state of the bodies in contact
+    let mut pairs: Vec<SoftContactPair> = Vec::new();
+    let mut new_holds: Vec<NewHold> = Vec::new();
+    // the response's velocity corrections, per body (empty where none)
+    let mut dvs: Vec<Vec<[f64; 3]>> = vec![Vec::new(); list.len()];
+    if involved.contains(&true) {
+        let mut nodal: Vec<Option<NodalState>> = Vec::with_capacity(list.len());
+        for (i, (e, b)) in list.iter_mut().enumerate() {
+            if !involved[i] {
+                nodal.push(None);
+                continue;
             }
-            Ok(_) => {
-                warn!("EFG body {e}: a non-finite velocity; left out of soft contact");
-                state.push(None);
+            let sim = b.sim.get();
+            if state[i].is_none() {
+                match sim.node_state() {
+                    Ok(st) => state[i] = Some(st),
+                    Err(err) => error!("EFG body {e}: soft contact: {err}"),
+                }
             }
-            Err(err) => {
+            match &state[i] {
+                Some((_, v)) if v.iter().all(|v| v.iter().all(|c| c.is_finite())) => {
+                    let im = sim
+                        .masses()
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &m)| if m > 0.0 && !sim.is_fixed(k) { 1.0 / m } else { 0.0 })
+                        .collect();
+                    nodal.push(Some((v.clone(), im)));
+                }
+                Some(_) => {
+                    warn!("EFG body {e}: a non-finite velocity; left out of soft contact");
+                    nodal.push(None);
+                }
+                None => nodal.push(None),
+            }
+        }
+        let resolution = {
+            let (surf, sims) = surfaces(&mut list, &motion);
+            let rows: Vec<SimRows> = sims.iter().map(|s| SimRows(*s)).collect();
+            let rows: Vec<&dyn ContactRows> = rows.iter().map(|r| r as &dyn ContactRows).collect();
+            let nodes: Vec<Option<ContactNodes>> = nodal
+                .iter()
+                .map(|s| s.as_ref().map(|(v, im)| ContactNodes { velocities: v, inverse_masses: im }))
+                .collect();
+            world.resolve(&surf, &rows, &nodes, &settings.soft_contact)
+        };
+        for c in world.contacts() {
+            if let Some((_, b)) = list.get_mut(c.probe_body as usize) {
+                b.stats.soft_contacts += 1;
+            }
+        }
+        // the corrections
+        for (i, (e, b)) in list.iter_mut().enumerate() {
+            if resolution.du[i].is_empty() {
+                continue;
+            }
+            let b = &mut **b;
+            if let Err(err) = b.sim.get().correct(&resolution.du[i], &resolution.dv[i]) {
                 error!("EFG body {e}: soft contact: {err}");
-                state.push(None);
+                continue;
+            }
+            if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
+                error!("EFG body {e}: {err}");
+            }
+            b.wake = true;
+            b.moved = true;
+        }
+        // 4. vertices resting on a surface beneath them: their heaviest free node is held where
+        // the correction left it, following the point it rests on
+        if up != DVec3::ZERO {
+            let (surf, sims) = surfaces(&mut list, &motion);
+            let (mut nodes, mut weights) = (Vec::new(), Vec::new());
+            let mut taken: std::collections::HashSet<(usize, u32)> = std::collections::HashSet::new();
+            for c in world.contacts() {
+                let (i, j) = (c.probe_body as usize, c.triangle_body as usize);
+                // resting: beneath (the normal within 60 degrees of up) and shallow (a deep
+                // contact is a fall or a false one, for the projection alone)
+                if DVec3::from(c.normal).dot(up) < 0.5 || c.depth > 0.5 * surf[i].band {
+                    continue;
+                }
+                // Between two bodies only, for now: a piece cut off resting on its own body (the
+                // same model on both sides of the hold) went unstable in the test that drops one
+                // (false deep contacts across the cut faces grew the capture radius step by
+                // step), and is left to the projection alone as before (#15).
+                if i == j {
+                    continue;
+                }
+                let (Some(Some((x, _))), Some(Some((_, im)))) = (state.get(i), nodal.get(i)) else { continue };
+                // the probe's heaviest free node
+                let mut best: Option<(u32, f64)> = None;
+                for (corner, &pv) in c.probe.iter().enumerate() {
+                    let wc = c.probe_barycentric[corner];
+                    if wc == 0.0 {
+                        continue;
+                    }
+                    sims[i].vertex_row(pv as usize, &mut nodes, &mut weights);
+                    for (&k, &w) in nodes.iter().zip(&weights) {
+                        let w = w * wc;
+                        let free = im.get(k as usize).is_some_and(|&m| m > 0.0);
+                        if free && best.is_none_or(|(_, bw)| w > bw) {
+                            best = Some((k, w));
+                        }
+                    }
+                }
+                let Some((k, _)) = best else { continue };
+                if !taken.insert((i, k)) {
+                    continue;
+                }
+                let corners = surf[j].triangles[c.triangle as usize];
+                let Some((p, _)) = point_on(surf[j].positions, corners, c.barycentric) else { continue };
+                let du = resolution.du[i].get(k as usize).copied().unwrap_or([0.0; 3]);
+                let xk = DVec3::from(x[k as usize]) + DVec3::from(du);
+                let at = xk - DVec3::from(sims[i].rest_node(k as usize));
+                if !at.is_finite() {
+                    continue;
+                }
+                new_holds.push(NewHold {
+                    holder: i,
+                    at: at.to_array(),
+                    hold: SoftHold {
+                        node: k,
+                        on: list_entity(&surf, j),
+                        topology: surf[j].topology,
+                        corners,
+                        barycentric: c.barycentric,
+                        offset: xk - p,
+                        force: DVec3::ZERO,
+                    },
+                });
             }
         }
+        // the force per pair of pieces, by entity
+        for p in &resolution.pairs {
+            let a = entity_of(p.a.0, p.a.1, &mut list);
+            let b = entity_of(p.b.0, p.b.1, &mut list);
+            add_pair(&mut pairs, a, b, Vec3::from(p.impulse_on_a.map(|c| c as f32)) / dt as f32, p.contacts);
+        }
+        dvs = resolution.dv;
     }
-    let resolution = {
-        let (surf, sims) = surfaces(&mut list, &motion);
-        let rows: Vec<SimRows> = sims.iter().map(|s| SimRows(*s)).collect();
-        let rows: Vec<&dyn ContactRows> = rows.iter().map(|r| r as &dyn ContactRows).collect();
-        let nodes: Vec<Option<ContactNodes>> = state
-            .iter()
-            .map(|s| s.as_ref().map(|(v, im)| ContactNodes { velocities: v, inverse_masses: im }))
-            .collect();
-        world.resolve(&surf, &rows, &nodes, &settings.soft_contact)
-    };
-    for c in world.contacts() {
-        if let Some((_, b)) = list.get_mut(c.probe_body as usize) {
-            b.stats.soft_contacts += 1;
-        }
-    }
-    // the corrections
-    for (i, (e, b)) in list.iter_mut().enumerate() {
-        if resolution.du[i].is_empty() {
-            continue;
-        }
-        let b = &mut **b;
-        if let Err(err) = b.sim.get().correct(&resolution.du[i], &resolution.dv[i]) {
-            error!("EFG body {e}: soft contact: {err}");
-            continue;
-        }
-        if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
-            error!("EFG body {e}: {err}");
-        }
-        b.wake = true;
-        b.moved = true;
-    }
-    // the force per pair of pieces, by entity
-    let entity_of = |body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]| -> Entity {
-        let (e, b) = &mut list[body as usize];
-        let b = &mut **b;
-        let anchors: Vec<(u32, Entity)> = b.pieces.iter().map(|p| (p.anchor, p.entity)).collect();
-        let sim = b.sim.get();
-        anchors.into_iter().find(|(a, _)| sim.node_piece(*a as usize) == Some(piece)).map(|(_, pe)| pe).unwrap_or(*e)
-    };
-    let pairs: Vec<SoftContactPair> = resolution
-        .pairs
+
+    // 5. kept holds follow the point they rest on (as the surfaces are now); new holds are made
+    let targets: Vec<Vec<Option<DVec3>>> = list
         .iter()
-        .map(|p| SoftContactPair {
-            a: entity_of(p.a.0, p.a.1, &mut list),
-            b: entity_of(p.b.0, p.b.1, &mut list),
-            force_on_a: (Vec3::from(p.impulse_on_a.map(|c| c as f32))) / dt as f32,
-            contacts: p.contacts,
+        .map(|(_, b)| {
+            b.soft_holds
+                .iter()
+                .map(|h| {
+                    let &j = index.get(&h.on)?;
+                    point_on(&list[j].1.positions, h.corners, h.barycentric).map(|(p, _)| p + h.offset)
+                })
+                .collect()
         })
         .collect();
+    for (i, (e, b)) in list.iter_mut().enumerate() {
+        let b = &mut **b;
+        for (k, h) in b.soft_holds.iter().enumerate() {
+            let Some(target) = targets[i][k] else { continue };
+            let sim = b.sim.get();
+            let at = target - DVec3::from(sim.rest_node(h.node as usize));
+            let now = DVec3::from(sim.displacement(h.node as usize));
+            if at.distance(now) < 1e-9 || !at.is_finite() {
+                continue;
+            }
+            if let Err(err) = sim.hold(h.node as usize, Some(at.to_array())) {
+                error!("EFG body {e}: soft contact: {err}");
+            }
+            if at.distance(now) > 1e-4 {
+                b.wake = true;
+            }
+        }
+    }
+    for h in new_holds {
+        let (e, b) = &mut list[h.holder];
+        let b = &mut **b;
+        if b.sim.get().is_fixed(h.hold.node as usize) {
+            continue;
+        }
+        match b.sim.get().hold(h.hold.node as usize, Some(h.at)) {
+            Ok(()) => b.soft_holds.push(h.hold),
+            Err(err) => error!("EFG body {e}: soft contact: {err}"),
+        }
+    }
+
+    // each holding piece's momentum entering the next step (the bound on its next load)
+    for (i, (_, b)) in list.iter_mut().enumerate() {
+        let b = &mut **b;
+        b.soft_momentum.clear();
+        let Some((_, v)) = &state[i] else { continue };
+        if b.soft_holds.is_empty() {
+            continue;
+        }
+        let sim = b.sim.get();
+        // (label, a held node of the piece, momentum)
+        let mut pieces: Vec<(u32, u32, DVec3)> =
+            b.soft_holds.iter().filter_map(|h| Some((sim.node_piece(h.node as usize)?, h.node, DVec3::ZERO))).collect();
+        pieces.sort_by_key(|p| p.0);
+        pieces.dedup_by_key(|p| p.0);
+        for (k, (m, v)) in sim.masses().iter().zip(v).enumerate() {
+            let Some(p) = sim.node_piece(k) else { continue };
+            if let Ok(slot) = pieces.binary_search_by_key(&p, |q| q.0) {
+                let dv = dvs[i].get(k).copied().unwrap_or([0.0; 3]);
+                pieces[slot].2 += (DVec3::from(*v) + DVec3::from(dv)) * *m;
+            }
+        }
+        b.soft_momentum = pieces.into_iter().map(|(_, anchor, p)| (anchor, p)).collect();
+    }
+
+    // 6. the held nodes' forces load the bodies beneath in their next step
+    for (j, (e, b)) in list.iter_mut().enumerate() {
+        let b = &mut **b;
+        if loads[j].is_empty() {
+            if b.soft_loaded {
+                let zero = vec![[0.0; 3]; b.sim.get().node_count()];
+                if let Err(err) = b.sim.get().set_external_forces(&zero) {
+                    error!("EFG body {e}: soft contact: {err}");
+                }
+                b.soft_loaded = false;
+            }
+            continue;
+        }
+        let sim = b.sim.get();
+        let mut f = vec![[0.0f64; 3]; sim.node_count()];
+        let (mut nodes, mut weights) = (Vec::new(), Vec::new());
+        for (corners, bary, force) in &loads[j] {
+            for (c, &v) in corners.iter().enumerate() {
+                sim.vertex_row(v as usize, &mut nodes, &mut weights);
+                for (&k, &w) in nodes.iter().zip(&weights) {
+                    if let Some(fk) = f.get_mut(k as usize) {
+                        for a in 0..3 {
+                            fk[a] += force[a] * bary[c] * w;
+                        }
+                    }
+                }
+            }
+        }
+        match sim.set_external_forces(&f) {
+            Ok(()) => b.soft_loaded = true,
+            Err(err) => error!("EFG body {e}: soft contact: {err}"),
+        }
+    }
+
+    // the report: the response's impulses and the held nodes' forces, per pair of pieces
+    for (i, node, j, corner, force) in held_pairs {
+        let pa = list[i].1.sim.get().node_piece(node as usize).unwrap_or(0);
+        let pb = list[j].1.vertex_piece.1.get(corner as usize).copied().unwrap_or(0);
+        let a = entity_of(i as u32, pa, &mut list);
+        let b = entity_of(j as u32, pb, &mut list);
+        // the surface beneath pushes the held node back: -force on the holder's piece
+        add_pair(&mut pairs, a, b, -force.as_vec3(), 1);
+    }
+    pairs.sort_by_key(|p| (p.a, p.b));
     report.pairs = pairs;
     frame.soft_contact_ms = t0.elapsed().as_secs_f64() * 1e3;
+}
+
+/// The entity of body `i` among the surfaces (their key is the entity's bits).
+fn list_entity(surf: &[ContactSurface], i: usize) -> Entity {
+    Entity::from_bits(surf[i].key)
+}
+
+/// Adds `force_on_a` (N) between pieces `a` and `b` to the report, merged with the pair's entry.
+fn add_pair(pairs: &mut Vec<SoftContactPair>, a: Entity, b: Entity, force_on_a: Vec3, contacts: usize) {
+    if let Some(p) = pairs.iter_mut().find(|p| p.a == a && p.b == b) {
+        p.force_on_a += force_on_a;
+        p.contacts += contacts;
+    } else if let Some(p) = pairs.iter_mut().find(|p| p.a == b && p.b == a) {
+        p.force_on_a -= force_on_a;
+        p.contacts += contacts;
+    } else {
+        pairs.push(SoftContactPair { a, b, force_on_a, contacts });
+    }
+}
+
+/// The entity that shows piece `piece` of body `body` (a fragment's, or the body's own).
+fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) -> Entity {
+    let (e, b) = &mut list[body as usize];
+    let b = &mut **b;
+    let anchors: Vec<(u32, Entity)> = b.pieces.iter().map(|p| (p.anchor, p.entity)).collect();
+    let sim = b.sim.get();
+    anchors.into_iter().find(|(a, _)| sim.node_piece(*a as usize) == Some(piece)).map(|(_, pe)| pe).unwrap_or(*e)
 }
