@@ -1032,14 +1032,23 @@ fn stack_two_blocks(backend: Backend) {
         worst = worst.max(top - bottom);
     }
     let (mut on_table, mut on_lower) = (0.0, 0.0);
+    let mut ms: Vec<(f64, f64)> = Vec::new();
     for _ in 0..30 {
         app.update();
         on_table += app.world().get::<ContactForce>(table).map(|f| -f.force.y).unwrap_or(0.0) / 30.0;
         on_lower += -app.world().resource::<EfgSoftContacts>().force_on(lower).y / 30.0;
+        let f = app.world().resource::<EfgFrameStats>();
+        ms.push((f.soft_contact_ms, f.step_ms));
     }
+    // what soft contact costs in the frame (a figure to read, not asserted: shared machines)
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (soft, step) = (median(ms.iter().map(|m| m.0).collect()), median(ms.iter().map(|m| m.1).collect()));
     println!(
         "{backend:?}: table carries {on_table:.3} N of {:.3} N; the lower block {on_lower:.3} N of {:.3} N; deepest \
-         overlap {:.2} mm",
+         overlap {:.2} mm; median soft contact {soft:.2} ms, steps {step:.2} ms",
         (m_low + m_up) * G,
         m_up * G,
         worst * 1e3

@@ -488,9 +488,10 @@ pub(crate) fn soft_contact(
                     continue;
                 }
                 // Between two bodies only, for now: a piece cut off resting on its own body (the
-                // same model on both sides of the hold) went unstable in the test that drops one
-                // (false deep contacts across the cut faces grew the capture radius step by
-                // step), and is left to the projection alone as before (#15).
+                // same model on both sides of the hold) went unstable in the test that cuts one
+                // off (false deep contacts grew the capture radius, which adds the body's largest
+                // vertex motion twice, step by step; with the radius clamped it still stretched
+                // the block), and is left to the projection alone as before (#15).
                 if i == j {
                     continue;
                 }
