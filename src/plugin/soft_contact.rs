@@ -164,6 +164,22 @@ fn point_on(positions: &[[f32; 3]], corners: [u32; 3], bary: [f64; 3]) -> Option
     (n != DVec3::ZERO && p.is_finite()).then_some((p, n))
 }
 
+/// The body a hold rests on (its index in `list`), and the point it rests on and the surface's
+/// normal there now; `None` where that body is gone or a cut changed its surface.
+fn support_of(
+    h: &SoftHold,
+    list: &[(Entity, Mut<EfgBodyState>)],
+    index: &HashMap<Entity, usize>,
+) -> Option<(usize, DVec3, DVec3)> {
+    let &j = index.get(&h.on)?;
+    let s = &list[j].1;
+    if s.topology_generation != h.topology {
+        return None;
+    }
+    let (p, n) = point_on(&s.positions, h.corners, h.barycentric)?;
+    Some((j, p, n))
+}
+
 /// Releases every soft hold of a body and removes the nodal forces soft holds put on it.
 fn release_all(e: Entity, b: &mut EfgBodyState) {
     for h in std::mem::take(&mut b.soft_holds) {
@@ -258,23 +274,8 @@ pub(crate) fn soft_contact(
     // it; a version that added the node's inertia, the implicit step's exact reaction, fed back
     // through the lagged load on the body beneath and blew up), kept while it presses in within
     // the friction cone
-    let supports: Vec<Vec<Option<(usize, DVec3, DVec3)>>> = list
-        .iter()
-        .map(|(_, b)| {
-            b.soft_holds
-                .iter()
-                .map(|h| {
-                    let &j = index.get(&h.on)?;
-                    let s = &list[j].1;
-                    if s.topology_generation != h.topology {
-                        return None;
-                    }
-                    let (p, n) = point_on(&s.positions, h.corners, h.barycentric)?;
-                    Some((j, p, n))
-                })
-                .collect()
-        })
-        .collect();
+    let supports: Vec<Vec<Option<(usize, DVec3, DVec3)>>> =
+        list.iter().map(|(_, b)| b.soft_holds.iter().map(|h| support_of(h, &list, &index)).collect()).collect();
     // per body beneath: the nodes resting on it
     let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
     // (holder, node, body beneath, a corner) of each kept hold, for the report
@@ -551,15 +552,7 @@ pub(crate) fn soft_contact(
     // 5. kept holds follow the point they rest on (as the surfaces are now); new holds are made
     let targets: Vec<Vec<Option<DVec3>>> = list
         .iter()
-        .map(|(_, b)| {
-            b.soft_holds
-                .iter()
-                .map(|h| {
-                    let &j = index.get(&h.on)?;
-                    point_on(&list[j].1.positions, h.corners, h.barycentric).map(|(p, _)| p + h.offset)
-                })
-                .collect()
-        })
+        .map(|(_, b)| b.soft_holds.iter().map(|h| support_of(h, &list, &index).map(|(_, p, _)| p + h.offset)).collect())
         .collect();
     for (i, (e, b)) in list.iter_mut().enumerate() {
         let b = &mut **b;
