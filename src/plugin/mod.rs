@@ -745,8 +745,8 @@ pub struct EfgBodyState {
     soft_holds: Vec<soft_contact::SoftHold>,
     /// Whether soft holds put nodal forces on this body (the weight of what rests on it).
     soft_loaded: bool,
-    /// Per piece holding on another surface: a held node of it and the piece's momentum entering
-    /// the step (kg m/s).
+    /// Per piece holding on another surface: a held node of it and the piece's momentum after
+    /// soft contact (before the rapier contact of the frame), kg m/s.
     soft_momentum: Vec<(u32, bevy::math::DVec3)>,
     /// Young's modulus relative to the material the body was spawned with.
     stiffness_scale: f64,

@@ -17,7 +17,9 @@
 //! nodal forces in its next step (a step late), bounded by the momentum the support really took
 //! out of the piece (a strained piece just after a fall would otherwise pass its strain on and
 //! blow up). Two blocks stacked on a table: the table carries both weights and the lower block
-//! the upper one's, each to 0.1% (CPU and GPU). Not yet for a piece resting on its own body (a
+//! the upper one's (0.1% off in the test, which allows 10%; CPU and GPU). The bound counts any
+//! impulse the piece took between the records, a rapier collider's or forceps' too (the momentum
+//! is recorded before the rapier contact of the frame runs). Not yet for a piece resting on its own body (a
 //! fragment on the organ it came from) or self contact: those keep the projection alone.
 
 use std::collections::HashMap;
@@ -193,6 +195,7 @@ fn release_all(e: Entity, b: &mut EfgBodyState) {
             error!("EFG body {e}: soft contact: {err}");
         }
         b.soft_loaded = false;
+        b.wake = true; // the weight it carried is gone: let it spring back
     }
 }
 
@@ -278,7 +281,8 @@ pub(crate) fn soft_contact(
         list.iter().map(|(_, b)| b.soft_holds.iter().map(|h| support_of(h, &list, &index)).collect()).collect();
     // per body beneath: the nodes resting on it
     let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
-    // (holder, node, body beneath, a corner) of each kept hold, for the report
+    // (holder, node, body beneath, a corner, force) of each hold that pressed on the surface
+    // beneath through the step (kept or not), for the report
     let mut held_pairs: Vec<(usize, u32, usize, u32, DVec3)> = Vec::new();
     for (i, (e, b)) in list.iter_mut().enumerate() {
         if b.soft_holds.is_empty() {
@@ -361,13 +365,20 @@ pub(crate) fn soft_contact(
             }
         }
         for (k, (mut h, on)) in measured_holds.into_iter().enumerate() {
+            // a node a cut turned into dust: the body holds it still itself (releasing it here
+            // would free it), and it rests on nothing
+            if pieces[k] == NO_PIECE {
+                continue;
+            }
             let keep = match on {
                 Some((j, n)) => {
                     let p = h.force.dot(n);
                     let slip = (h.force - n * p).length();
                     let keep = asleep[i] || (p < 0.0 && slip <= (friction[i] + friction[j]) * 0.5 * -p);
                     // the support it had through the step loads the body beneath whether or not
-                    // the hold is kept for the next one
+                    // the hold is kept for the next one, a node pulling away too: its hold pulled
+                    // it down through the step, and leaving that out overloads the body beneath
+                    // (the stacked organ then carried 4.6 N of a 2.1 N weight)
                     h.force *= scale.get(&(pieces[k], j)).copied().unwrap_or(1.0);
                     loads[j].push((h.corners, h.barycentric, h.force));
                     held_pairs.push((i, h.node, j, h.corners[0], h.force));
@@ -618,6 +629,7 @@ pub(crate) fn soft_contact(
                     error!("EFG body {e}: soft contact: {err}");
                 }
                 b.soft_loaded = false;
+                b.wake = true; // the weight it carried is gone: let it spring back
             }
             continue;
         }
