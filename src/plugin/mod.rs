@@ -743,8 +743,9 @@ pub struct EfgBodyState {
     contact_holds: Vec<contact::ContactHold>,
     /// Nodes resting on another soft surface, held where they touch it through the next step.
     soft_holds: Vec<soft_contact::SoftHold>,
-    /// Whether soft holds put nodal forces on this body (the weight of what rests on it).
-    soft_loaded: bool,
+    /// The nodal forces soft holds put on this body (the weight of what rests on it), as last
+    /// set; empty for none.
+    soft_load: Vec<[f64; 3]>,
     /// Per piece holding on another surface: a held node of it and the piece's momentum after
     /// soft contact (before the rapier contact of the frame), kg m/s.
     soft_momentum: Vec<(u32, bevy::math::DVec3)>,

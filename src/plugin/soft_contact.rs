@@ -189,13 +189,31 @@ fn release_all(e: Entity, b: &mut EfgBodyState) {
             error!("EFG body {e}: soft contact release: {err}");
         }
     }
-    if b.soft_loaded {
-        let zero = vec![[0.0; 3]; b.sim.get().node_count()];
-        if let Err(err) = b.sim.get().set_external_forces(&zero) {
-            error!("EFG body {e}: soft contact: {err}");
+    set_load(e, b, Vec::new());
+}
+
+/// Sets the nodal forces soft holds put on a body (empty: none), uploading them only when they
+/// changed (a sleeping stack keeps its loads frame after frame); a body whose load is taken off
+/// is woken to spring back.
+fn set_load(e: Entity, b: &mut EfgBodyState, f: Vec<[f64; 3]>) {
+    if f == b.soft_load {
+        return;
+    }
+    let zeros;
+    let up = if f.is_empty() {
+        zeros = vec![[0.0; 3]; b.sim.get().node_count()];
+        &zeros
+    } else {
+        &f
+    };
+    match b.sim.get().set_external_forces(up) {
+        Ok(()) => {
+            if f.is_empty() {
+                b.wake = true;
+            }
+            b.soft_load = f;
         }
-        b.soft_loaded = false;
-        b.wake = true; // the weight it carried is gone: let it spring back
+        Err(err) => error!("EFG body {e}: soft contact: {err}"),
     }
 }
 
@@ -236,7 +254,7 @@ pub(crate) fn soft_contact(
     let mut list: Vec<(Entity, Mut<EfgBodyState>)> = bodies.iter_mut().collect();
     if !settings.soft_contact.enabled || list.is_empty() {
         for (e, b) in list.iter_mut() {
-            if !b.soft_holds.is_empty() || b.soft_loaded {
+            if !b.soft_holds.is_empty() || !b.soft_load.is_empty() {
                 release_all(*e, b);
             }
         }
@@ -623,14 +641,7 @@ pub(crate) fn soft_contact(
     for (j, (e, b)) in list.iter_mut().enumerate() {
         let b = &mut **b;
         if loads[j].is_empty() {
-            if b.soft_loaded {
-                let zero = vec![[0.0; 3]; b.sim.get().node_count()];
-                if let Err(err) = b.sim.get().set_external_forces(&zero) {
-                    error!("EFG body {e}: soft contact: {err}");
-                }
-                b.soft_loaded = false;
-                b.wake = true; // the weight it carried is gone: let it spring back
-            }
+            set_load(*e, b, Vec::new());
             continue;
         }
         let sim = b.sim.get();
@@ -648,10 +659,7 @@ pub(crate) fn soft_contact(
                 }
             }
         }
-        match sim.set_external_forces(&f) {
-            Ok(()) => b.soft_loaded = true,
-            Err(err) => error!("EFG body {e}: soft contact: {err}"),
-        }
+        set_load(*e, b, f);
     }
 
     // the report: the response's impulses and the held nodes' forces, per pair of pieces

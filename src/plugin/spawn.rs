@@ -113,7 +113,7 @@ pub(crate) fn spawn_bodies(
                         node_offset: Vec::new(),
                         contact_holds: Vec::new(),
                         soft_holds: Vec::new(),
-                        soft_loaded: false,
+                        soft_load: Vec::new(),
                         soft_momentum: Vec::new(),
                         stiffness_scale: 1.0,
                         self_contact: body.self_contact,
