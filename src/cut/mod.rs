@@ -739,36 +739,54 @@ impl<T: Real> EfgModel<T> {
     }
 
     /// Whether, for every group, all its nodes are still connected to each other through active
-    /// points, found by a breadth-first search bounded to `LOCAL_SEARCH` nodes per group. If so,
-    /// no connected piece was split: every old path through a rewritten row can be rerouted.
-    /// `false` means "not shown", and the caller runs the full pass.
+    /// points. Shown by one breadth-first search from a group's node that meets every node of
+    /// every group (all of them in one piece: then each group is). If so, no connected piece
+    /// was split: every old path through a rewritten row can be rerouted. `false` means "not
+    /// shown" (a piece split, or the groups lie in pieces already apart), and the caller runs
+    /// the full pass.
+    ///
+    /// The search gives up once it has read half as many point rows as the full pass reads
+    /// (every point once), so a cut costs at most 1.5 full passes here; it expands each point
+    /// once and marks what it saw in flat arrays (a search per group with hash sets, as before,
+    /// cost 53 ms on the 90k-node torus where the full pass costs 2.7 ms).
     fn rows_still_connected(&mut self, groups: &[Vec<u32>]) -> bool {
-        const LOCAL_SEARCH: usize = 4096;
         if self.fragment_of.len() != self.node_count() {
             return false;
         }
+        let mut member = vec![false; self.node_count()];
+        let mut missing = 0usize;
+        for &n in groups.iter().flatten() {
+            if !member[n as usize] {
+                member[n as usize] = true;
+                missing += 1;
+            }
+        }
+        let Some(&start) = groups.iter().flatten().next() else { return true };
         let cap = self.point_nodes.capacity();
-        let mut seen: std::collections::HashSet<u32> = std::collections::HashSet::new();
+        let mut budget = self.point_count() / 2;
+        let mut node_seen = vec![false; self.node_count()];
+        let mut point_seen = vec![false; self.point_count()];
         let mut queue: std::collections::VecDeque<u32> = std::collections::VecDeque::new();
-        for group in groups {
-            let Some(&start) = group.first() else { continue };
-            seen.clear();
-            queue.clear();
-            let mut missing: std::collections::HashSet<u32> = group[1..].iter().copied().collect();
-            missing.remove(&start);
-            seen.insert(start);
-            queue.push_back(start);
-            while !missing.is_empty() {
-                let Some(n) = queue.pop_front() else { return false };
-                if seen.len() > LOCAL_SEARCH {
+        node_seen[start as usize] = true;
+        missing -= 1;
+        queue.push_back(start);
+        while missing > 0 {
+            let Some(n) = queue.pop_front() else { return false };
+            for &slot in self.node_slots.row(n as usize) {
+                let p = slot as usize / cap;
+                if point_seen[p] {
+                    continue;
+                }
+                point_seen[p] = true;
+                if budget == 0 {
                     return false;
                 }
-                for &slot in self.node_slots.row(n as usize) {
-                    for &m in self.point_nodes.row(slot as usize / cap) {
-                        if seen.insert(m) {
-                            missing.remove(&m);
-                            queue.push_back(m);
-                        }
+                budget -= 1;
+                for &m in self.point_nodes.row(p) {
+                    if !node_seen[m as usize] {
+                        node_seen[m as usize] = true;
+                        missing -= usize::from(member[m as usize]);
+                        queue.push_back(m);
                     }
                 }
             }
