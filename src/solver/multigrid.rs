@@ -454,8 +454,19 @@ type ProlRows<T> = (Rows<T>, Vec<f32>);
 /// skips them where it prolongs, and their residual is zero where it restricts), so a grasp
 /// does not stale the rows.
 fn prol_row<T: Real>(fine: &EfgModel<T>, coarse: &EfgModel<T>, i: usize, max_nodes: usize) -> Row<T> {
+    prol_row_asking(fine, coarse, i, max_nodes, foldhash::HashMap::default())
+}
+
+/// [`prol_row`] with `seen` holding visibility answers already known to be true now.
+fn prol_row_asking<T: Real>(
+    fine: &EfgModel<T>,
+    coarse: &EfgModel<T>,
+    i: usize,
+    max_nodes: usize,
+    mut seen: foldhash::HashMap<u32, bool>,
+) -> Row<T> {
     let x = cast3::<T, f64>(fine.node_rest[i]);
-    match coarse.visible_shape_within(x, max_nodes) {
+    match coarse.visible_shape_asking(x, max_nodes, &mut seen) {
         Some(((nodes, phi, _), d)) => (nodes.into_iter().zip(phi).collect(), d as f32),
         None => (Vec::new(), (3.0 * coarse.support) as f32),
     }
@@ -656,9 +667,44 @@ impl<T: Real> Multigrid<T> {
             .map(|j| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j])))
             .collect();
         let near = rows_near(finer, &level.reach, tris, &dropped);
+        // a row is a function of the visibility of the coarse nodes it asked about (see
+        // `EfgModel::visible_shape_asking`), and a cut only hides nodes: a row none of whose
+        // nodes the new triangles hide or the cut dropped is what recomputing it would give
+        let newly_dropped: Vec<bool> =
+            (0..c.node_count()).map(|j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false)).collect();
+        let prol = &level.prol;
+        let stale = |i: u32| -> bool {
+            let row = prol.nodes.row(i as usize);
+            if row.is_empty() {
+                return true; // no well-posed row: asked again
+            }
+            let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
+            row.iter().any(|&j| {
+                newly_dropped[j as usize] || {
+                    let b = glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
+                    tris.iter().any(|t| crate::cut::segment_crosses(x, b, t))
+                }
+            })
+        };
+        let near: Vec<u32> = near.into_par_iter().filter(|&i| stale(i)).collect();
+        // what each stale row's nodes answer now (they were visible: hidden now only by a new
+        // triangle, or dropped), so recomputing it asks the whole cut only about other nodes
+        let seen_now = |i: u32| -> foldhash::HashMap<u32, bool> {
+            let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
+            prol.nodes
+                .row(i as usize)
+                .iter()
+                .filter(|&&j| !newly_dropped[j as usize])
+                .map(|&j| {
+                    let b = glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
+                    (j, !tris.iter().any(|t| crate::cut::segment_crosses(x, b, t)))
+                })
+                .collect()
+        };
 
         let cap = level.row_cap;
-        let fresh: Vec<(u32, Row<T>)> = near.par_iter().map(|&i| (i, prol_row(finer, c, i as usize, cap))).collect();
+        let fresh: Vec<(u32, Row<T>)> =
+            near.par_iter().map(|&i| (i, prol_row_asking(finer, c, i as usize, cap, seen_now(i)))).collect();
         let mut changed: Vec<(u32, Vec<(u32, T)>)> = Vec::new();
         for (i, (row, reach)) in fresh {
             level.reach[i as usize] = reach;
