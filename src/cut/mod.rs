@@ -13,6 +13,7 @@ mod surface;
 use std::time::Instant;
 
 use glam::{DQuat, DVec3};
+use rayon::prelude::*;
 
 pub use surface::CutSurface;
 
@@ -477,26 +478,33 @@ impl<T: Real> EfgModel<T> {
                 }
             }
         }
-        // Visibility against the new triangles.
+        // Visibility against the new triangles, hashed by cell so that each point-node segment
+        // meets only those near it (a frame of a deformed-body cut can sweep hundreds: asking
+        // every one was half of the cut's time on the plugin's path).
         candidates.sort_unstable();
         candidates.dedup();
-        let mut changed: Vec<(usize, Vec<u32>)> = Vec::new();
-        for p in candidates.into_iter().map(|p| p as usize) {
-            let x = DVec3::from(cast3::<T, f64>(self.point_pos[p]));
-            let row = self.point_nodes.row(p);
-            let kept: Vec<u32> = row
-                .iter()
-                .copied()
-                .filter(|&n| {
-                    let xn = DVec3::from(cast3::<T, f64>(self.node_rest[n as usize]));
-                    !new.iter().any(|t| segment_crosses(x, xn, t))
-                })
-                .collect();
-            if kept.len() != row.len() {
-                report.connections_removed += row.len() - kept.len();
-                changed.push((p, kept));
-            }
-        }
+        let mut sheet = CutSurface::default();
+        sheet.extend(&new, &g);
+        let changed: Vec<(usize, Vec<u32>)> = candidates
+            .into_par_iter()
+            .with_min_len(64)
+            .filter_map(|p| {
+                let p = p as usize;
+                let x = DVec3::from(cast3::<T, f64>(self.point_pos[p]));
+                let row = self.point_nodes.row(p);
+                let node = |n: u32| DVec3::from(cast3::<T, f64>(self.node_rest[n as usize]));
+                let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
+                let mut near = Vec::new();
+                sheet.triangles_within(x, reach, &g, &mut near);
+                if near.is_empty() {
+                    return None;
+                }
+                let kept: Vec<u32> = row.iter().copied().filter(|&n| !sheet.blocks_among(&near, x, node(n))).collect();
+                (kept.len() != row.len()).then_some((p, kept))
+            })
+            .collect();
+        report.connections_removed +=
+            changed.iter().map(|(p, kept)| self.point_nodes.len(*p) - kept.len()).sum::<usize>();
         self.cut.extend(&new, &g);
         let t1 = Instant::now();
         report.detect_ms = (t1 - t0).as_secs_f64() * 1e3;

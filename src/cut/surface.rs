@@ -160,6 +160,45 @@ impl CutSurface {
         ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
         ts
     }
+    /// The cut triangles within `r` of `x` (ids into [`CutSurface::triangles`], ascending), in
+    /// `out`. Every triangle that crosses a segment from `x` no longer than `r` is among them
+    /// (its point on the segment is within `r`, so its nearest point to `x` lies in a cell of the
+    /// ball's bounds, and a triangle is listed in every cell it meets): asking a point's
+    /// segments to its nodes against these is [`CutSurface::blocks`] for each, with one walk of
+    /// the cells instead of one a segment.
+    pub(crate) fn triangles_within(&self, x: DVec3, r: f64, g: &BackgroundGrid, out: &mut Vec<u32>) {
+        out.clear();
+        let Some((blo, bhi)) = self.bounds else { return };
+        if (blo - x).max(x - bhi).max(DVec3::ZERO).length() > r {
+            return;
+        }
+        let lo = Self::cell(x - DVec3::splat(r), g);
+        let hi = Self::cell(x + DVec3::splat(r), g);
+        let cells: i64 = (0..3).map(|k| hi[k] - lo[k] + 1).product();
+        if cells as usize > self.triangles.len() {
+            out.extend(0..self.triangles.len() as u32);
+        } else {
+            for k in lo[2]..=hi[2] {
+                for j in lo[1]..=hi[1] {
+                    for i in lo[0]..=hi[0] {
+                        if let Some(ids) = self.cells.get(&[i, j, k]) {
+                            out.extend_from_slice(ids);
+                        }
+                    }
+                }
+            }
+            out.sort_unstable();
+            out.dedup();
+        }
+        out.retain(|&t| point_triangle_distance(x, &self.triangles[t as usize]) <= r);
+    }
+
+    /// Whether the segment `a`-`b` crosses one of the triangles `ids` (from
+    /// [`CutSurface::triangles_within`] about `a`).
+    pub(crate) fn blocks_among(&self, ids: &[u32], a: DVec3, b: DVec3) -> bool {
+        ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
+    }
+
     /// Whether any cut triangle lies within `r` of `x`. Conservative in the same way as
     /// [`CutSurface::blocks`]: the triangle's nearest point to `x` lies in a cell of the ball's
     /// bounds, and a triangle is listed in every cell it meets.
@@ -240,7 +279,8 @@ mod tests {
     /// near its plane, a segment looking only in the cells near it) are conservative, so
     /// `blocks` and `crossings` give what testing every triangle gives, on large slanted
     /// triangles (each spanning many cells, as a blade's sweep does), triangles reaching outside
-    /// the grid, and segments of every length, in and outside it.
+    /// the grid, and segments of every length, in and outside it; and the triangles gathered
+    /// within a segment's length of its end (`triangles_within`) include every one it crosses.
     #[test]
     fn the_cell_index_finds_every_crossing() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
@@ -266,6 +306,10 @@ mod tests {
             want.sort_by(f64::total_cmp);
             want.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
             assert_eq!(cut.crossings(a, b, &g), want, "segment {a} - {b}");
+            // the triangles gathered once about `a` (as a point's row asks them) answer alike
+            let mut near = Vec::new();
+            cut.triangles_within(a, a.distance(b) * (1.0 + 1e-9) + 1e-12, &g, &mut near);
+            assert_eq!(cut.blocks_among(&near, a, b), brute, "segment {a} - {b}, gathered about its end");
             hits += usize::from(brute);
             checked += 1;
         }

@@ -310,25 +310,40 @@ impl<T: Real> SurfaceMapping<T> {
         // can sweep hundreds).
         let mut new_sheet = CutSurface::default();
         new_sheet.extend(tris, model.grid());
-        let affected: Vec<u32> = affected
+        // What each of a vertex's nodes answers now: it was visible, so it is hidden now only by
+        // a new triangle or dropped (`None`: not a node of the row).
+        let answers = |v: u32| -> HashMap<u32, bool> {
+            let x = DVec3::from(self.mesh.positions[v as usize]);
+            let row = self.vertex_nodes.row(v as usize);
+            let node = |n: u32| DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+            let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
+            let mut near = Vec::new();
+            new_sheet.triangles_within(x, reach, model.grid(), &mut near);
+            row.iter()
+                .filter(|&&n| !model.is_dropped(n as usize))
+                .map(|&n| (n, near.is_empty() || !new_sheet.blocks_among(&near, x, node(n))))
+                .collect()
+        };
+        let affected: Vec<(u32, HashMap<u32, bool>)> = affected
             .into_par_iter()
-            .filter(|&v| {
-                let x = DVec3::from(self.mesh.positions[v as usize]);
-                self.vertex_nodes.row(v as usize).iter().any(|&n| {
-                    let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
-                    model.is_dropped(n as usize) || new_sheet.blocks(x, xn, model.grid())
-                })
+            .filter_map(|v| {
+                let seen = answers(v);
+                let stale = seen.len() < self.vertex_nodes.len(v as usize) || seen.values().any(|&visible| !visible);
+                stale.then_some((v, seen))
             })
             .collect();
         // Compute every new row first, then commit: a vertex the cut leaves without a
         // well-posed visible support follows its nearest visible node (or stays at rest if it
-        // sees none), so the update never stops halfway.
+        // sees none), so the update never stops halfway. Each starts from its nodes' answers
+        // (the whole cut is asked only about the others).
         let rows: Vec<(u32, Vec<u32>, Vec<T>)> = affected
             .into_par_iter()
-            .map(|v| {
+            .map(|(v, mut seen)| {
                 let x = self.mesh.positions[v as usize];
-                let (nodes, w) =
-                    map_vertex(model, v as usize, x).unwrap_or_else(|_| nearest_visible(model, x, &mut HashMap::new()));
+                let (nodes, w) = match model.visible_shape_asking(x, VERTEX_CAPACITY, &mut seen) {
+                    Some(((nodes, phi, _), _)) => (nodes, phi),
+                    None => nearest_visible(model, x, &mut seen),
+                };
                 (v, nodes, w)
             })
             .collect();
