@@ -311,27 +311,33 @@ impl<T: Real> SurfaceMapping<T> {
         let mut new_sheet = CutSurface::default();
         new_sheet.extend(tris, model.grid());
         // What each of a vertex's nodes answers now: it was visible, so it is hidden now only by
-        // a new triangle or dropped (`None`: not a node of the row).
-        let answers = |v: u32| -> HashMap<u32, bool> {
+        // a new triangle or dropped. `None` where none is (the row stands): most vertices near
+        // the new triangles, asked without building their answers.
+        let answers = |v: u32| -> Option<HashMap<u32, bool>> {
             let x = DVec3::from(self.mesh.positions[v as usize]);
             let row = self.vertex_nodes.row(v as usize);
             let node = |n: u32| DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+            let dropped = row.iter().any(|&n| model.is_dropped(n as usize));
             let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
             let mut near = Vec::new();
             new_sheet.triangles_within(x, reach, model.grid(), &mut near);
-            row.iter()
-                .filter(|&&n| !model.is_dropped(n as usize))
-                .map(|&n| (n, near.is_empty() || !new_sheet.blocks_among(&near, x, node(n))))
-                .collect()
+            if !dropped && near.is_empty() {
+                return None; // nothing near hides a node, none dropped: the row stands
+            }
+            let hidden: Vec<bool> = row.iter().map(|&n| new_sheet.blocks_among(&near, x, node(n))).collect();
+            if !dropped && !hidden.contains(&true) {
+                return None;
+            }
+            Some(
+                row.iter()
+                    .zip(hidden)
+                    .filter(|&(&n, _)| !model.is_dropped(n as usize))
+                    .map(|(&n, hidden)| (n, !hidden))
+                    .collect(),
+            )
         };
-        let affected: Vec<(u32, HashMap<u32, bool>)> = affected
-            .into_par_iter()
-            .filter_map(|v| {
-                let seen = answers(v);
-                let stale = seen.len() < self.vertex_nodes.len(v as usize) || seen.values().any(|&visible| !visible);
-                stale.then_some((v, seen))
-            })
-            .collect();
+        let affected: Vec<(u32, HashMap<u32, bool>)> =
+            affected.into_par_iter().filter_map(|v| answers(v).map(|seen| (v, seen))).collect();
         // Compute every new row first, then commit: a vertex the cut leaves without a
         // well-posed visible support follows its nearest visible node (or stays at rest if it
         // sees none), so the update never stops halfway. Each starts from its nodes' answers
