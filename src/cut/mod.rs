@@ -494,12 +494,11 @@ impl<T: Real> EfgModel<T> {
                 let row = self.point_nodes.row(p);
                 let node = |n: u32| DVec3::from(cast3::<T, f64>(self.node_rest[n as usize]));
                 let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-                let mut near = Vec::new();
-                sheet.triangles_within(x, reach, &g, &mut near);
+                let near = sheet.near(x, reach, &g);
                 if near.is_empty() {
                     return None;
                 }
-                let kept: Vec<u32> = row.iter().copied().filter(|&n| !sheet.blocks_among(&near, x, node(n))).collect();
+                let kept: Vec<u32> = row.iter().copied().filter(|&n| !near.blocks(node(n))).collect();
                 (kept.len() != row.len()).then_some((p, kept))
             })
             .collect();

@@ -160,49 +160,53 @@ impl CutSurface {
         ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
         ts
     }
-    /// The cut triangles within `r` of `x` (ids into [`CutSurface::triangles`], ascending), in
-    /// `out`. Every triangle that crosses a segment from `x` no longer than `r` is among them
-    /// (its point on the segment is within `r`, so its nearest point to `x` lies in a cell of the
-    /// ball's bounds, and a triangle is listed in every cell it meets): asking a point's
-    /// segments to its nodes against these is [`CutSurface::blocks`] for each, with one walk of
-    /// the cells instead of one a segment.
-    pub(crate) fn triangles_within(&self, x: DVec3, r: f64, g: &BackgroundGrid, out: &mut Vec<u32>) {
-        out.clear();
-        let Some((blo, bhi)) = self.bounds else { return };
+    /// The cut triangles within `r` of `x`, with their planes, for asking many segments from
+    /// `x` (a point's or a render vertex's to its nodes) in place of [`CutSurface::blocks`] for
+    /// each: one walk of the cells instead of one a segment, and most triangles turned away by
+    /// the side of their plane the segment's far end lies on. Every triangle that crosses a
+    /// segment from `x` no longer than `r` is among them (its point on the segment is within `r`,
+    /// so its nearest point to `x` lies in a cell of the ball's bounds, and a triangle is listed
+    /// in every cell it meets).
+    pub(crate) fn near(&self, x: DVec3, r: f64, g: &BackgroundGrid) -> NearTriangles {
+        let mut out = NearTriangles { from: x, triangles: Vec::new() };
+        let Some((blo, bhi)) = self.bounds else { return out };
         if (blo - x).max(x - bhi).max(DVec3::ZERO).length() > r {
-            return;
+            return out;
         }
         let lo = Self::cell(x - DVec3::splat(r), g);
         let hi = Self::cell(x + DVec3::splat(r), g);
         let cells: i64 = (0..3).map(|k| hi[k] - lo[k] + 1).product();
+        let mut ids: Vec<u32> = Vec::new();
         if cells as usize > self.triangles.len() {
-            out.extend(0..self.triangles.len() as u32);
+            ids.extend(0..self.triangles.len() as u32);
         } else {
             for k in lo[2]..=hi[2] {
                 for j in lo[1]..=hi[1] {
                     for i in lo[0]..=hi[0] {
-                        if let Some(ids) = self.cells.get(&[i, j, k]) {
-                            out.extend_from_slice(ids);
+                        if let Some(list) = self.cells.get(&[i, j, k]) {
+                            ids.extend_from_slice(list);
                         }
                     }
                 }
             }
-            out.sort_unstable();
-            out.dedup();
+            ids.sort_unstable();
+            ids.dedup();
         }
-        out.retain(|&t| point_triangle_distance(x, &self.triangles[t as usize]) <= r);
-    }
-
-    /// Whether the segment `a`-`b` crosses one of the triangles `ids` (from
-    /// [`CutSurface::triangles_within`] about `a`).
-    pub(crate) fn blocks_among(&self, ids: &[u32], a: DVec3, b: DVec3) -> bool {
-        ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
+        for t in ids {
+            let tri = self.triangles[t as usize];
+            if point_triangle_distance(x, &tri) <= r {
+                let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
+                let offset = n.dot(tri[0]);
+                out.triangles.push(NearTriangle { triangle: tri, normal: n, offset, from_side: n.dot(x) - offset });
+            }
+        }
+        out
     }
 
     /// Whether any cut triangle lies within `r` of `x`. Conservative in the same way as
     /// [`CutSurface::blocks`]: the triangle's nearest point to `x` lies in a cell of the ball's
     /// bounds, and a triangle is listed in every cell it meets.
-    pub(crate) fn near(&self, x: DVec3, r: f64, g: &BackgroundGrid) -> bool {
+    pub(crate) fn any_within(&self, x: DVec3, r: f64, g: &BackgroundGrid) -> bool {
         let Some((blo, bhi)) = self.bounds else { return false };
         if (blo - x).max(x - bhi).max(DVec3::ZERO).length() > r {
             return false;
@@ -229,6 +233,45 @@ impl CutSurface {
             }
         }
         false
+    }
+}
+
+/// One cut triangle near a point, with its plane (`normal . y = offset`) and the side of it the
+/// point lies on (`normal . point - offset`).
+#[derive(Debug, Clone, Copy)]
+struct NearTriangle {
+    triangle: [DVec3; 3],
+    normal: DVec3,
+    offset: f64,
+    from_side: f64,
+}
+
+/// The cut triangles near a point (see [`CutSurface::near`]).
+#[derive(Debug, Clone)]
+pub(crate) struct NearTriangles {
+    from: DVec3,
+    triangles: Vec<NearTriangle>,
+}
+
+impl NearTriangles {
+    /// Whether no cut triangle is near.
+    pub(crate) fn is_empty(&self) -> bool {
+        self.triangles.is_empty()
+    }
+
+    /// Whether the segment from the point to `b` crosses a cut triangle: what
+    /// [`CutSurface::blocks`] answers for it. A triangle whose plane has both ends strictly on
+    /// one side (neither within 2e-9 of the other's distance from it, where `segment_crosses`
+    /// counts an end lying on the triangle) cannot be crossed and is not asked.
+    pub(crate) fn blocks(&self, b: DVec3) -> bool {
+        self.triangles.iter().any(|t| {
+            let to_side = t.normal.dot(b) - t.offset;
+            let (near, far) = (t.from_side.abs().min(to_side.abs()), t.from_side.abs().max(to_side.abs()));
+            if t.from_side * to_side > 0.0 && near > 2e-9 * far {
+                return false;
+            }
+            segment_crosses(self.from, b, &t.triangle)
+        })
     }
 }
 
@@ -280,7 +323,7 @@ mod tests {
     /// `blocks` and `crossings` give what testing every triangle gives, on large slanted
     /// triangles (each spanning many cells, as a blade's sweep does), triangles reaching outside
     /// the grid, and segments of every length, in and outside it; and the triangles gathered
-    /// within a segment's length of its end (`triangles_within`) include every one it crosses.
+    /// within a segment's length of its end (`near`) include every one it crosses.
     #[test]
     fn the_cell_index_finds_every_crossing() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
@@ -307,9 +350,8 @@ mod tests {
             want.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
             assert_eq!(cut.crossings(a, b, &g), want, "segment {a} - {b}");
             // the triangles gathered once about `a` (as a point's row asks them) answer alike
-            let mut near = Vec::new();
-            cut.triangles_within(a, a.distance(b) * (1.0 + 1e-9) + 1e-12, &g, &mut near);
-            assert_eq!(cut.blocks_among(&near, a, b), brute, "segment {a} - {b}, gathered about its end");
+            let near = cut.near(a, a.distance(b) * (1.0 + 1e-9) + 1e-12, &g);
+            assert_eq!(near.blocks(b), brute, "segment {a} - {b}, gathered about its end");
             hits += usize::from(brute);
             checked += 1;
         }

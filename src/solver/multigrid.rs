@@ -34,7 +34,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::{NODE_GRAIN, Operator, kernels};
-use crate::cut::CutSettings;
+use crate::cut::{CutSettings, CutSurface};
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, Shape};
@@ -656,6 +656,7 @@ impl<T: Real> Multigrid<T> {
         fine: &EfgModel<T>,
         k: usize,
         tris: &[[glam::DVec3; 3]],
+        sheet: &CutSurface,
         was_dropped: &[bool],
     ) -> Result<(usize, bool)> {
         let (head, tail) = self.levels.split_at_mut(k);
@@ -673,38 +674,42 @@ impl<T: Real> Multigrid<T> {
         let newly_dropped: Vec<bool> =
             (0..c.node_count()).map(|j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false)).collect();
         let prol = &level.prol;
-        let stale = |i: u32| -> bool {
+        // what each near row's nodes answer now (they were visible: hidden now only by a new
+        // triangle, or dropped), asked against the new triangles within the row's reach (a
+        // frame of a deformed-body cut sweeps hundreds); `None` where none is hidden or
+        // dropped: the row stands. A stale row starts from these answers, so recomputing it
+        // asks the whole cut only about other nodes.
+        let answers = |i: u32| -> Option<foldhash::HashMap<u32, bool>> {
             let row = prol.nodes.row(i as usize);
             if row.is_empty() {
-                return true; // no well-posed row: asked again
+                return Some(foldhash::HashMap::default()); // no well-posed row: asked again
             }
             let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
-            row.iter().any(|&j| {
-                newly_dropped[j as usize] || {
-                    let b = glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
-                    tris.iter().any(|t| crate::cut::segment_crosses(x, b, t))
-                }
-            })
+            let node = |j: u32| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
+            let dropped = row.iter().any(|&j| newly_dropped[j as usize]);
+            let reach = row.iter().map(|&j| node(j).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
+            let near_tris = sheet.near(x, reach, finer.grid());
+            if !dropped && near_tris.is_empty() {
+                return None;
+            }
+            let hidden: Vec<bool> = row.iter().map(|&j| near_tris.blocks(node(j))).collect();
+            if !dropped && !hidden.contains(&true) {
+                return None;
+            }
+            Some(
+                row.iter()
+                    .zip(hidden)
+                    .filter(|&(&j, _)| !newly_dropped[j as usize])
+                    .map(|(&j, hidden)| (j, !hidden))
+                    .collect(),
+            )
         };
-        let near: Vec<u32> = near.into_par_iter().filter(|&i| stale(i)).collect();
-        // what each stale row's nodes answer now (they were visible: hidden now only by a new
-        // triangle, or dropped), so recomputing it asks the whole cut only about other nodes
-        let seen_now = |i: u32| -> foldhash::HashMap<u32, bool> {
-            let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
-            prol.nodes
-                .row(i as usize)
-                .iter()
-                .filter(|&&j| !newly_dropped[j as usize])
-                .map(|&j| {
-                    let b = glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
-                    (j, !tris.iter().any(|t| crate::cut::segment_crosses(x, b, t)))
-                })
-                .collect()
-        };
+        let near: Vec<(u32, foldhash::HashMap<u32, bool>)> =
+            near.into_par_iter().filter_map(|i| answers(i).map(|seen| (i, seen))).collect();
 
         let cap = level.row_cap;
         let fresh: Vec<(u32, Row<T>)> =
-            near.par_iter().map(|&i| (i, prol_row_asking(finer, c, i as usize, cap, seen_now(i)))).collect();
+            near.into_par_iter().map(|(i, seen)| (i, prol_row_asking(finer, c, i as usize, cap, seen))).collect();
         let mut changed: Vec<(u32, Vec<(u32, T)>)> = Vec::new();
         for (i, (row, reach)) in fresh {
             level.reach[i as usize] = reach;
@@ -782,6 +787,9 @@ impl<T: Real> Multigrid<T> {
         if tris.is_empty() {
             return Ok(());
         }
+        // the new triangles indexed by cell, for the transfer rows' visibility questions
+        let mut sheet = CutSurface::default();
+        sheet.extend(&tris, fine.grid());
         let mut was_dropped = Vec::with_capacity(self.levels.len());
         let mut touched = Vec::with_capacity(self.levels.len());
         for level in &mut self.levels {
@@ -791,7 +799,7 @@ impl<T: Real> Multigrid<T> {
         }
         self.rows_updated = 0;
         for k in 0..self.levels.len() {
-            let (rows, repacked) = self.update_level(fine, k, &tris, &was_dropped[k])?;
+            let (rows, repacked) = self.update_level(fine, k, &tris, &sheet, &was_dropped[k])?;
             self.rows_updated += rows;
             self.repacks += usize::from(repacked);
             let level = &mut self.levels[k];

@@ -319,12 +319,11 @@ impl<T: Real> SurfaceMapping<T> {
             let node = |n: u32| DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
             let dropped = row.iter().any(|&n| model.is_dropped(n as usize));
             let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-            let mut near = Vec::new();
-            new_sheet.triangles_within(x, reach, model.grid(), &mut near);
+            let near = new_sheet.near(x, reach, model.grid());
             if !dropped && near.is_empty() {
                 return None; // nothing near hides a node, none dropped: the row stands
             }
-            let hidden: Vec<bool> = row.iter().map(|&n| new_sheet.blocks_among(&near, x, node(n))).collect();
+            let hidden: Vec<bool> = row.iter().map(|&n| near.blocks(node(n))).collect();
             if !dropped && !hidden.contains(&true) {
                 return None;
             }
@@ -652,7 +651,7 @@ impl<T: Real> SurfaceMapping<T> {
                 let entry = match old_caps.remove(&ids) {
                     Some(e)
                         if e.asked.iter().all(|&(a, b, was)| ask(a as usize, b as usize) == was)
-                            && e.reach.is_none_or(|(c, r)| !new_sheet.near(c, r, g)) =>
+                            && e.reach.is_none_or(|(c, r)| !new_sheet.any_within(c, r, g)) =>
                     {
                         e
                     }
@@ -768,7 +767,7 @@ impl<T: Real> SurfaceMapping<T> {
             !model.is_dropped(n as usize) && !new_sheet.blocks(x, xn, g)
         };
         let still = |x: DVec3, c: &CachedRow<T>| {
-            if !new_sheet.near(x, c.reach * 1.001 + 1e-12, g) {
+            if !new_sheet.any_within(x, c.reach * 1.001 + 1e-12, g) {
                 return !c.nodes.iter().any(|&n| model.is_dropped(n as usize));
             }
             c.asked.as_ref().is_some_and(|asked| asked.iter().all(|&(n, was)| !was || sees(x, n)))
