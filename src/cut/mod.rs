@@ -746,54 +746,71 @@ impl<T: Real> EfgModel<T> {
     }
 
     /// Whether, for every group, all its nodes are still connected to each other through active
-    /// points. Shown by one breadth-first search from a group's node that meets every node of
-    /// every group (all of them in one piece: then each group is). If so, no connected piece
-    /// was split: every old path through a rewritten row can be rerouted. `false` means "not
-    /// shown" (a piece split, or the groups lie in pieces already apart), and the caller runs
+    /// points, found by a breadth-first search from each group's first node, bounded to
+    /// `LOCAL_SEARCH` nodes a group. If so, no connected piece was split: every old path
+    /// through a rewritten row can be rerouted. `false` means "not shown", and the caller runs
     /// the full pass.
     ///
-    /// The search gives up once it has read half as many point rows as the full pass reads
-    /// (every point once), so a cut costs at most 1.5 full passes here; it expands each point
-    /// once and marks what it saw in flat arrays (a search per group with hash sets, as before,
-    /// cost 53 ms on the 90k-node torus where the full pass costs 2.7 ms).
+    /// The searches also stop once, together, they have read half as many point rows as the
+    /// full pass reads (every point once), so a cut costs at most 1.5 full passes here. Each
+    /// search expands a point once (all its nodes are seen from it at once) and marks what it
+    /// saw in stamp arrays, not hash sets: with a hash set per group and every point expanded
+    /// from each of its nodes, this check cost 53 ms on a stroke through the 90k-node torus
+    /// where the full pass costs 2.7 ms.
     fn rows_still_connected(&mut self, groups: &[Vec<u32>]) -> bool {
+        const LOCAL_SEARCH: usize = 4096;
         if self.fragment_of.len() != self.node_count() {
             return false;
         }
-        let mut member = vec![false; self.node_count()];
-        let mut missing = 0usize;
-        for &n in groups.iter().flatten() {
-            if !member[n as usize] {
-                member[n as usize] = true;
-                missing += 1;
-            }
+        let groups: Vec<&Vec<u32>> = groups.iter().filter(|g| g.len() > 1).collect();
+        if groups.is_empty() {
+            return true;
         }
-        let Some(&start) = groups.iter().flatten().next() else { return true };
         let cap = self.point_nodes.capacity();
         let mut budget = self.point_count() / 2;
-        let mut node_seen = vec![false; self.node_count()];
-        let mut point_seen = vec![false; self.point_count()];
+        // stamps: `node_seen[n] == s` / `point_seen[p] == s` while searching for group s - 1;
+        // `member[n] == s` marks that group's nodes
+        let mut node_seen = vec![0u32; self.node_count()];
+        let mut member = vec![0u32; self.node_count()];
+        let mut point_seen = vec![0u32; self.point_count()];
         let mut queue: std::collections::VecDeque<u32> = std::collections::VecDeque::new();
-        node_seen[start as usize] = true;
-        missing -= 1;
-        queue.push_back(start);
-        while missing > 0 {
-            let Some(n) = queue.pop_front() else { return false };
-            for &slot in self.node_slots.row(n as usize) {
-                let p = slot as usize / cap;
-                if point_seen[p] {
-                    continue;
+        for (g, group) in groups.iter().enumerate() {
+            let stamp = g as u32 + 1;
+            let start = group[0];
+            member[start as usize] = stamp;
+            let mut missing = 0usize;
+            for &n in group.iter() {
+                if member[n as usize] != stamp {
+                    member[n as usize] = stamp;
+                    missing += 1;
                 }
-                point_seen[p] = true;
-                if budget == 0 {
+            }
+            queue.clear();
+            node_seen[start as usize] = stamp;
+            queue.push_back(start);
+            let mut seen = 1usize;
+            while missing > 0 {
+                let Some(n) = queue.pop_front() else { return false };
+                if seen > LOCAL_SEARCH {
                     return false;
                 }
-                budget -= 1;
-                for &m in self.point_nodes.row(p) {
-                    if !node_seen[m as usize] {
-                        node_seen[m as usize] = true;
-                        missing -= usize::from(member[m as usize]);
-                        queue.push_back(m);
+                for &slot in self.node_slots.row(n as usize) {
+                    let p = slot as usize / cap;
+                    if point_seen[p] == stamp {
+                        continue;
+                    }
+                    point_seen[p] = stamp;
+                    if budget == 0 {
+                        return false;
+                    }
+                    budget -= 1;
+                    for &m in self.point_nodes.row(p) {
+                        if node_seen[m as usize] != stamp {
+                            node_seen[m as usize] = stamp;
+                            seen += 1;
+                            missing -= usize::from(member[m as usize] == stamp);
+                            queue.push_back(m);
+                        }
                     }
                 }
             }
