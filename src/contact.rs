@@ -651,52 +651,66 @@ fn collide(
                 own.sort_unstable();
                 own.dedup();
             }
-            let best = b.bvh.find_best(
-                radius as f32,
-                |node, _| node.aabb().distance_to_local_point(x, true),
-                |leaf, _| {
-                    let ti = b.triangles[leaf as usize];
-                    let tri = sb.triangles[ti as usize];
-                    if let Some(rows) = within {
-                        // One piece: the two faces of a slit (cut faces that faced each other at
-                        // rest), or with self contact parts that share no node; never what lay
-                        // behind the triangle at rest (the far side of the body).
-                        let on_cap = cap_range.contains(&(ti as usize));
-                        if (caps_only && !on_cap) || tri.iter().any(|u| pv.contains(u)) {
-                            return None;
-                        }
-                        let r =
-                            tri.map(|u| DVec3::from(sb.rest_positions.get(u as usize).copied().unwrap_or([0.0; 3])));
-                        let rn = (r[1] - r[0]).cross(r[2] - r[0]).normalize_or_zero();
-                        if (rest - r[0]).dot(rn) < -0.5 * sa.band {
-                            return None;
-                        }
-                        let slit = is_cap && on_cap && rest_face.dot(rn) < -0.9;
-                        if !slit {
-                            if caps_only {
+            let nearest = |reach: f32, facing_only: bool| {
+                b.bvh.find_best(
+                    reach,
+                    |node, _| node.aabb().distance_to_local_point(x, true),
+                    |leaf, _| {
+                        let ti = b.triangles[leaf as usize];
+                        let tri = sb.triangles[ti as usize];
+                        if let Some(rows) = within {
+                            // One piece: the two faces of a slit (cut faces that faced each other at
+                            // rest), or with self contact parts that share no node; never what lay
+                            // behind the triangle at rest (the far side of the body).
+                            let on_cap = cap_range.contains(&(ti as usize));
+                            if (caps_only && !on_cap) || tri.iter().any(|u| pv.contains(u)) {
                                 return None;
                             }
-                            let mut buf = buffer.borrow_mut();
-                            let (nodes, weights) = &mut *buf;
-                            for &u in &tri {
-                                rows.vertex_row(u as usize, nodes, weights);
-                                if nodes.iter().any(|n| own.binary_search(n).is_ok()) {
+                            let r = tri
+                                .map(|u| DVec3::from(sb.rest_positions.get(u as usize).copied().unwrap_or([0.0; 3])));
+                            let rn = (r[1] - r[0]).cross(r[2] - r[0]).normalize_or_zero();
+                            if (rest - r[0]).dot(rn) < -0.5 * sa.band {
+                                return None;
+                            }
+                            let slit = is_cap && on_cap && rest_face.dot(rn) < -0.9;
+                            if !slit {
+                                if caps_only {
                                     return None;
+                                }
+                                let mut buf = buffer.borrow_mut();
+                                let (nodes, weights) = &mut *buf;
+                                for &u in &tri {
+                                    rows.vertex_row(u as usize, nodes, weights);
+                                    if nodes.iter().any(|n| own.binary_search(n).is_ok()) {
+                                        return None;
+                                    }
                                 }
                             }
                         }
-                    }
-                    let q3 = tri.map(|u| vec(sb.positions[u as usize]));
-                    let (q, bary) = closest_on_triangle(xd, &q3);
-                    let nrm = (q3[1] - q3[0]).cross(q3[2] - q3[0]);
-                    let len = nrm.length();
-                    if !(len > 0.0) || nv.dot(nrm / len) > -facing {
-                        return None;
-                    }
-                    Some((q.distance(xd) as f32, (ti, bary, nrm / len, (xd - q).dot(nrm / len))))
-                },
-            );
-            let Some((_, (_, (ti, bary, nrm, signed)))) = best else { continue };
+                        let q3 = tri.map(|u| vec(sb.positions[u as usize]));
+                        let (q, bary) = closest_on_triangle(xd, &q3);
+                        let nrm = (q3[1] - q3[0]).cross(q3[2] - q3[0]);
+                        let len = nrm.length();
+                        if !(len > 0.0) || (facing_only && nv.dot(nrm / len) > -facing) {
+                            return None;
+                        }
+                        Some((q.distance(xd) as f32, (ti, bary, nrm / len, (xd - q).dot(nrm / len))))
+                    },
+                )
+            };
+            let Some((_, (d_facing, (ti, bary, nrm, signed)))) = nearest(radius as f32, true) else { continue };
+            // The nearest facing triangle can be the far side of a thin piece the probe lies
+            // outside of (its near side faces away from the probe): a probe nearer to another
+            // of the piece's triangles than to this one by more than half a band is not inside.
+            // (Found so after a cut freed a 2 cm piece: thousands of false contacts tens of mm
+            // deep. Picking the nearest triangle of all and asking it to face let block edges
+            // through instead: the colliding blocks' test overlapped 3.2 mm.)
+            if signed < 0.0 && d_facing > 0.5 * sa.band as f32 {
+                let closer = d_facing - 0.5 * sa.band as f32;
+                if nearest(closer, false).is_some_and(|(_, (d, _))| d < closer) {
+                    continue;
+                }
+            }
             if signed < 0.0 {
                 out.push(Contact {
                     probe_body: ia as u32,

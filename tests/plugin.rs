@@ -921,7 +921,7 @@ fn piece_vertices(app: &App, e: Entity) -> Vec<Vec3> {
 /// pieces, averaged over the last 30 of 120 steps, is the fragment's weight within 10% (it
 /// still rings slightly: Rayleigh damping only).
 #[test]
-#[ignore = "open (#15): a piece resting on its own body is left to the projection, which does not hold it; run with --ignored"]
+#[ignore = "open (#15): a piece resting on its own body is left to the projection, which does not hold it: already while the stroke runs, the slit's two faces sink into each other (the top layer 29 mm into the block by the last cutting frame), and the freed piece falls through; run with --ignored"]
 fn a_piece_cut_off_the_top_rests_on_its_block() {
     let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
     let body = app

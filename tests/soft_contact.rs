@@ -243,3 +243,36 @@ fn a_non_finite_body_and_a_degenerate_triangle_are_skipped_not_fatal() {
     assert_eq!(skipped.degenerate_triangles, 1);
     assert!(!found.is_empty() && found.iter().all(|c| c.probe_body != 2 && c.triangle_body != 2));
 }
+
+/// Invariant: a vertex outside a thin piece is not inside it, however wide the capture radius.
+/// A 1 cm slab rests 3 mm above a 4 cm block, not touching; with a capture radius of 5 cm (a
+/// body that moved fast, or a frame after a cut) the block's bottom vertices, whose normals point
+/// away from the slab, find the slab's top as the nearest triangle facing them, behind which they
+/// lie: before detection asked whether a nearer triangle of the slab (its bottom) was there, each
+/// was a contact 4-5 cm deep (what a piece cut off a block met, thousands a frame). No vertex of
+/// either body is inside the other here, so the count must be zero; and the same pair overlapping
+/// by 2 mm is found (the check does not hide real contact).
+#[test]
+fn a_wide_capture_radius_finds_no_contact_behind_a_thin_piece() {
+    let h = 0.01;
+    let material = Material::new(5.0e4, 0.3, 1000.0);
+    for (gap, expect_contact) in [(0.003, false), (-0.002, true)] {
+        let world = [
+            block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
+            block([0.0, 0.04 + gap, 0.0], [0.04, 0.05 + gap, 0.04], h, material),
+        ];
+        let surfaces: Vec<ContactSurface> =
+            world.iter().enumerate().map(|(i, p)| p.contact_surface(i, h, 0.025, 0.5)).collect();
+        let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+        let mut contact = SoftContact::new();
+        let found = contact.detect(&surfaces, &rows, &[], &SoftContactSettings::default());
+        let deepest = found.iter().map(|c| c.depth).fold(0.0, f64::max);
+        println!("gap {gap} m: {} contacts, deepest {deepest:.4} m", found.len());
+        if expect_contact {
+            assert!(!found.is_empty(), "a 2 mm overlap was not found");
+            assert!(deepest < 0.005, "a contact {deepest} m deep where the pieces overlap 2 mm");
+        } else {
+            assert!(found.is_empty(), "{} false contacts, the deepest {deepest} m", found.len());
+        }
+    }
+}

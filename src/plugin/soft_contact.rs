@@ -271,11 +271,17 @@ pub(crate) fn soft_contact(
     let mut asleep = Vec::with_capacity(list.len());
     for (_, b) in list.iter_mut() {
         let b = &mut **b;
-        if b.topology_generation > 0 && b.vertex_piece.0 != b.topology_generation {
+        let cut = b.topology_generation > 0 && b.vertex_piece.0 != b.topology_generation;
+        if cut {
             b.vertex_piece = (b.topology_generation, vertex_pieces(&**b.sim.get()));
         }
         b.stats.soft_contacts = 0;
-        let m = if b.positions.len() == b.previous.len() {
+        // A cut since the last frame re-laid the surface's vertices (a split vertex's row can
+        // hold another vertex than before), so comparing them by index measures no motion: the
+        // capture radius takes one cell then. (It took the jumps: after the cut that freed a
+        // piece, the radius grew past the piece's thickness, and vertices outside it found its
+        // far side as the nearest facing triangle, thousands of false contacts tens of mm deep.)
+        let m = if !cut && b.positions.len() == b.previous.len() {
             b.positions
                 .iter()
                 .zip(&b.previous)
