@@ -74,23 +74,28 @@ pub(super) fn refine_cap(
         return None;
     }
     let sign = area2.signum();
-    let inside = |x: DVec2| {
-        let mut c = false;
-        for i in 0..n {
-            let (a, b) = (p[i], p[(i + 1) % n]);
-            if (a.y > x.y) != (b.y > x.y) && x.x < a.x + (x.y - a.y) / (b.y - a.y) * (b.x - a.x) {
-                c = !c;
-            }
-        }
-        c
+    // Which lattice points lie inside the loop and half a spacing clear of it. Asked of every
+    // edge for every point, this was most of a long session's cap time (loops of 1-2.7k points,
+    // thousands of lattice points): the crossings of each lattice row are found once (the same
+    // even-odd rule and intercepts as a point-by-point test, so the same answers), and the edges
+    // are bucketed by lattice cell, each in every cell its bounds grown by the clearance touch.
+    let crossings_at = |y: f64| -> Vec<f64> {
+        let mut xs: Vec<f64> = (0..n)
+            .filter_map(|i| {
+                let (a, b) = (p[i], p[(i + 1) % n]);
+                ((a.y > y) != (b.y > y)).then(|| a.x + (y - a.y) / (b.y - a.y) * (b.x - a.x))
+            })
+            .collect();
+        xs.sort_by(f64::total_cmp);
+        xs
     };
-    let near_edge = |x: DVec2, r: f64| {
-        (0..n).any(|i| {
-            let (a, b) = (p[i], p[(i + 1) % n]);
-            let d = b - a;
-            let s = if d.length_squared() > 0.0 { ((x - a).dot(d) / d.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
-            (a + d * s).distance_squared(x) < r * r
-        })
+    // inside: an odd number of the row's intercepts lie to the right of x
+    let inside = |x: DVec2, row: &[f64]| (row.len() - row.partition_point(|&v| v <= x.x)) % 2 == 1;
+    let edge_near = |i: usize, x: DVec2, r: f64| {
+        let (a, b) = (p[i], p[(i + 1) % n]);
+        let d = b - a;
+        let s = if d.length_squared() > 0.0 { ((x - a).dot(d) / d.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+        (a + d * s).distance_squared(x) < r * r
     };
     // the loop's plane, along the axis: where to look for the sheet, and how far
     let centre = poly.iter().sum::<DVec3>() / n as f64;
@@ -118,14 +123,39 @@ pub(super) fn refine_cap(
     if count > 16.0 * MAX_INTERIOR as f64 {
         return None;
     }
+    let clear = 0.5 * spacing;
+    let bucket = |x: DVec2| {
+        let c = ((x - a0) / spacing).floor();
+        (c.x as i64, c.y as i64)
+    };
+    let mut edges: foldhash::HashMap<(i64, i64), Vec<usize>> = foldhash::HashMap::default();
+    let mut long_edges: Vec<usize> = Vec::new();
+    for i in 0..n {
+        let (a, b) = (p[i], p[(i + 1) % n]);
+        let (c0, c1) = (bucket(a.min(b) - DVec2::splat(clear)), bucket(a.max(b) + DVec2::splat(clear)));
+        if (c1.0 - c0.0 + 1) * (c1.1 - c0.1 + 1) > 64 {
+            long_edges.push(i); // asked of every point
+            continue;
+        }
+        for cy in c0.1..=c1.1 {
+            for cx in c0.0..=c1.0 {
+                edges.entry((cx, cy)).or_default().push(i);
+            }
+        }
+    }
+    let near_edge = |x: DVec2| {
+        long_edges.iter().any(|&i| edge_near(i, x, clear))
+            || edges.get(&bucket(x)).is_some_and(|list| list.iter().any(|&i| edge_near(i, x, clear)))
+    };
     let mut interior: Vec<(DVec2, DVec3)> = Vec::new();
     let mut j = first.y;
     while j <= last.y && interior.len() < MAX_INTERIOR {
+        let row = crossings_at(a0.y + j * spacing);
         let mut i = first.x;
         while i <= last.x && interior.len() < MAX_INTERIOR {
             let x = a0 + DVec2::new(i, j) * spacing;
             i += 1.0;
-            if !inside(x) || near_edge(x, 0.5 * spacing) {
+            if !inside(x, &row) || near_edge(x) {
                 continue;
             }
             let h = height(x);
