@@ -196,11 +196,37 @@ impl CutSurface {
             let tri = self.triangles[t as usize];
             if point_triangle_distance(x, &tri) <= r {
                 let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
-                let offset = n.dot(tri[0]);
-                out.triangles.push(NearTriangle { triangle: tri, normal: n, offset, from_side: n.dot(x) - offset });
+                out.triangles.push(NearTriangle { triangle: tri, normal: n, from_side: n.dot(x - tri[0]) });
             }
         }
         out
+    }
+
+    /// What the nodes of a row seen from `x` (a point's, a render vertex's, a finer node's)
+    /// answer now, when every one of them was visible before this sheet of new triangles was
+    /// cut: a node is hidden now only by one of these triangles (a cut only hides), or dropped.
+    /// `None` where none is hidden or dropped (the row stands, and nothing is built); else each
+    /// undropped node's answer (`true`: still seen), for `EfgModel::visible_shape_asking` to
+    /// start from, so that recomputing the row asks the whole cut only about other nodes.
+    pub(crate) fn row_answers(
+        &self,
+        x: DVec3,
+        row: &[u32],
+        node: impl Fn(u32) -> DVec3,
+        dropped: impl Fn(u32) -> bool,
+        g: &BackgroundGrid,
+    ) -> Option<HashMap<u32, bool>> {
+        let any_dropped = row.iter().any(|&n| dropped(n));
+        let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
+        let near = self.near(x, reach, g);
+        if !any_dropped && near.is_empty() {
+            return None;
+        }
+        let hidden: Vec<bool> = row.iter().map(|&n| near.blocks(node(n))).collect();
+        if !any_dropped && !hidden.contains(&true) {
+            return None;
+        }
+        Some(row.iter().zip(hidden).filter(|&(&n, _)| !dropped(n)).map(|(&n, hidden)| (n, !hidden)).collect())
     }
 
     /// Whether any cut triangle lies within `r` of `x`. Conservative in the same way as
@@ -236,13 +262,13 @@ impl CutSurface {
     }
 }
 
-/// One cut triangle near a point, with its plane (`normal . y = offset`) and the side of it the
-/// point lies on (`normal . point - offset`).
+/// One cut triangle near a point, with its plane's normal (unnormalised) and the side of it the
+/// point lies on (`normal . (point - corner)`, relative to a corner as `segment_hit` computes, so
+/// a body far from the origin loses no digits to it).
 #[derive(Debug, Clone, Copy)]
 struct NearTriangle {
     triangle: [DVec3; 3],
     normal: DVec3,
-    offset: f64,
     from_side: f64,
 }
 
@@ -265,7 +291,7 @@ impl NearTriangles {
     /// counts an end lying on the triangle) cannot be crossed and is not asked.
     pub(crate) fn blocks(&self, b: DVec3) -> bool {
         self.triangles.iter().any(|t| {
-            let to_side = t.normal.dot(b) - t.offset;
+            let to_side = t.normal.dot(b - t.triangle[0]);
             let (near, far) = (t.from_side.abs().min(to_side.abs()), t.from_side.abs().max(to_side.abs()));
             if t.from_side * to_side > 0.0 && near > 2e-9 * far {
                 return false;

@@ -686,23 +686,7 @@ impl<T: Real> Multigrid<T> {
             }
             let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
             let node = |j: u32| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
-            let dropped = row.iter().any(|&j| newly_dropped[j as usize]);
-            let reach = row.iter().map(|&j| node(j).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-            let near_tris = sheet.near(x, reach, finer.grid());
-            if !dropped && near_tris.is_empty() {
-                return None;
-            }
-            let hidden: Vec<bool> = row.iter().map(|&j| near_tris.blocks(node(j))).collect();
-            if !dropped && !hidden.contains(&true) {
-                return None;
-            }
-            Some(
-                row.iter()
-                    .zip(hidden)
-                    .filter(|&(&j, _)| !newly_dropped[j as usize])
-                    .map(|(&j, hidden)| (j, !hidden))
-                    .collect(),
-            )
+            sheet.row_answers(x, row, node, |j| newly_dropped[j as usize], fine.grid())
         };
         let near: Vec<(u32, foldhash::HashMap<u32, bool>)> =
             near.into_par_iter().filter_map(|i| answers(i).map(|seen| (i, seen))).collect();
@@ -787,7 +771,9 @@ impl<T: Real> Multigrid<T> {
         if tris.is_empty() {
             return Ok(());
         }
-        // the new triangles indexed by cell, for the transfer rows' visibility questions
+        // the new triangles indexed by the fine grid's cells, for the transfer rows' visibility
+        // questions on every level (looked up with the same grid: a coarse level's cells are
+        // other cells)
         let mut sheet = CutSurface::default();
         sheet.extend(&tris, fine.grid());
         let mut was_dropped = Vec::with_capacity(self.levels.len());
@@ -1162,12 +1148,23 @@ mod tests {
             (DVec3::new(0.1, 0.0, 0.05), DVec3::new(0.3, 0.0, 0.05), 0.12, 0.03),
             (DVec3::new(0.31, 0.0, -0.1), DVec3::new(0.31, 0.0, 0.2), 0.12, -0.02),
         ];
-        for (a, b, y0, y1) in strokes {
+        // the first two cut at rest (one swept quad a stroke: two triangles, which every row's
+        // lookup of the new triangles lists whatever its grid); the last as a body cut where it
+        // is (here at rest) is: the blade's edge sampled along the body, hundreds of small
+        // triangles a frame, found by their cells (a lookup on a coarse level's grid missed them)
+        for (s, (a, b, y0, y1)) in strokes.into_iter().enumerate() {
             let blade = Blade::straight(a, b).unwrap();
             let from = Pose::from_translation(DVec3::new(0.0, y0, 0.0));
             let to = Pose::from_translation(DVec3::new(0.0, y1, 0.0));
-            let report = model.cut(&blade, &from, &to, &CutSettings::default()).unwrap();
+            let report = if s < 2 {
+                model.cut(&blade, &from, &to, &CutSettings::default()).unwrap()
+            } else {
+                let u = vec![[0.0; 3]; model.node_count()];
+                let mut edge = crate::cut::RestEdge::default();
+                model.cut_deformed(&blade, &from, &to, &CutSettings::default(), &u, &mut edge).unwrap()
+            };
             assert!(report.triangles_added > 0);
+            println!("stroke {s}: {} triangles", report.triangles_added);
             mg.after_cut(&model, report.triangle_range.clone()).unwrap();
             assert!(mg.rows_updated > 0, "the cut rewrote some rows");
             let local = mg.rows_snapshot();

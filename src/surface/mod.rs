@@ -315,24 +315,13 @@ impl<T: Real> SurfaceMapping<T> {
         // the new triangles, asked without building their answers.
         let answers = |v: u32| -> Option<HashMap<u32, bool>> {
             let x = DVec3::from(self.mesh.positions[v as usize]);
-            let row = self.vertex_nodes.row(v as usize);
             let node = |n: u32| DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
-            let dropped = row.iter().any(|&n| model.is_dropped(n as usize));
-            let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-            let near = new_sheet.near(x, reach, model.grid());
-            if !dropped && near.is_empty() {
-                return None; // nothing near hides a node, none dropped: the row stands
-            }
-            let hidden: Vec<bool> = row.iter().map(|&n| near.blocks(node(n))).collect();
-            if !dropped && !hidden.contains(&true) {
-                return None;
-            }
-            Some(
-                row.iter()
-                    .zip(hidden)
-                    .filter(|&(&n, _)| !model.is_dropped(n as usize))
-                    .map(|(&n, hidden)| (n, !hidden))
-                    .collect(),
+            new_sheet.row_answers(
+                x,
+                self.vertex_nodes.row(v as usize),
+                node,
+                |n| model.is_dropped(n as usize),
+                model.grid(),
             )
         };
         let affected: Vec<(u32, HashMap<u32, bool>)> =
