@@ -651,7 +651,7 @@ fn collide(
                 own.sort_unstable();
                 own.dedup();
             }
-            let nearest = |reach: f32, facing_only: bool| {
+            let nearest = |reach: f32, facing_only: bool, off_plane: f64| {
                 b.bvh.find_best(
                     reach,
                     |node, _| node.aabb().distance_to_local_point(x, true),
@@ -694,20 +694,32 @@ fn collide(
                         if !(len > 0.0) || (facing_only && nv.dot(nrm / len) > -facing) {
                             return None;
                         }
-                        Some((q.distance(xd) as f32, (ti, bary, nrm / len, (xd - q).dot(nrm / len))))
+                        let signed = (xd - q).dot(nrm / len);
+                        if !(signed.abs() > off_plane) {
+                            return None;
+                        }
+                        Some((q.distance(xd) as f32, (ti, bary, nrm / len, signed)))
                     },
                 )
             };
-            let Some((_, (d_facing, (ti, bary, nrm, signed)))) = nearest(radius as f32, true) else { continue };
-            // The nearest facing triangle can be the far side of a thin piece the probe lies
-            // outside of (its near side faces away from the probe): a probe nearer to another
-            // of the piece's triangles than to this one by more than half a band is not inside.
-            // (Found so after a cut freed a 2 cm piece: thousands of false contacts tens of mm
-            // deep. Picking the nearest triangle of all and asking it to face let block edges
-            // through instead: the colliding blocks' test overlapped 3.2 mm.)
-            if signed < 0.0 && d_facing > 0.5 * sa.band as f32 {
-                let closer = d_facing - 0.5 * sa.band as f32;
-                if nearest(closer, false).is_some_and(|(_, (d, _))| d < closer) {
+            let Some((_, (d_facing, (ti, bary, nrm, signed)))) = nearest(radius as f32, true, f64::NEG_INFINITY) else {
+                continue;
+            };
+            // The nearest facing triangle can be the far side of a thin piece: a probe outside
+            // it whose near side faces away, or a probe at its edge inside it by a little through
+            // a side that does not face the probe, came out "inside" by the piece's thickness.
+            // So a contact stands only if no triangle of the piece nearer than the facing one by
+            // half a band has the probe off its plane (in front of it: outside; behind it: the
+            // penetration is through that one). (Found so after a cut freed a 2 cm piece:
+            // thousands of false contacts tens of mm deep. Picking the nearest triangle of all
+            // and asking it to face let block edges through instead: the colliding blocks' test
+            // overlapped 3.2 mm. A probe on the plane of a nearer side, such as the rim of a
+            // block deep in the block below, stays a contact: "off" means by a thousandth of a
+            // band.)
+            let half = 0.5 * sa.band;
+            if signed < 0.0 && d_facing as f64 > half {
+                let closer = d_facing - half as f32;
+                if nearest(closer, false, 1e-3 * sa.band).is_some_and(|(_, (d, _))| d < closer) {
                     continue;
                 }
             }

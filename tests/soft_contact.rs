@@ -276,3 +276,40 @@ fn a_wide_capture_radius_finds_no_contact_behind_a_thin_piece() {
         }
     }
 }
+
+/// Invariant: the check above does not drop a deep contact at another body's edge. A block sunk
+/// 7 mm (more than half the 1 cm band) into a block of the same width: every vertex of its
+/// bottom face is inside the lower block, its rim vertices on the lower block's side planes
+/// (nearer to those sides than to the top they entered through). All of them must be found,
+/// none deeper than the overlap plus round-off.
+#[test]
+fn a_deep_contact_at_the_edge_of_the_body_beneath_is_kept() {
+    let h = 0.01;
+    let material = Material::new(5.0e4, 0.3, 1000.0);
+    let sink = 0.007;
+    let world = [
+        block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, material),
+        block([0.0, 0.04 - sink, 0.0], [0.04, 0.08 - sink, 0.04], h, material),
+    ];
+    let surfaces: Vec<ContactSurface> =
+        world.iter().enumerate().map(|(i, p)| p.contact_surface(i, h, 0.0, 0.5)).collect();
+    let rows: Vec<&dyn ContactRows> = world.iter().map(|p| &p.surface as &dyn ContactRows).collect();
+    let mut contact = SoftContact::new();
+    let found = contact.detect(&surfaces, &rows, &[], &SoftContactSettings::default());
+    let bottom: Vec<usize> = (0..world[1].positions.len())
+        .filter(|&v| (world[1].positions[v][1] as f64 - (0.04 - sink)).abs() < 1e-6)
+        .collect();
+    let mut hit: Vec<usize> = found
+        .iter()
+        .filter(|c| c.probe_body == 1 && c.probe_barycentric[0] == 1.0)
+        .map(|c| c.probe[0] as usize)
+        .collect();
+    hit.sort_unstable();
+    hit.dedup();
+    let missing: Vec<usize> = bottom.iter().copied().filter(|v| hit.binary_search(v).is_err()).collect();
+    let deepest = found.iter().map(|c| c.depth).fold(0.0, f64::max);
+    println!("{} of {} bottom vertices in contact, deepest {deepest:.4} m", bottom.len() - missing.len(), bottom.len());
+    assert!(!bottom.is_empty());
+    assert!(missing.is_empty(), "bottom vertices not found in contact: {missing:?}");
+    assert!(deepest < sink + 1e-4, "a contact {deepest} m deep where the blocks overlap {sink} m");
+}

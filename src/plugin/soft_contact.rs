@@ -267,9 +267,10 @@ pub(crate) fn soft_contact(
     let up = (-gravity).normalize_or_zero();
     let index: HashMap<Entity, usize> = list.iter().enumerate().map(|(i, (e, _))| (*e, i)).collect();
     // piece labels after cuts; how far each surface moved in the step
+    let mut state: Vec<Option<(Nodal64, Nodal64)>> = (0..list.len()).map(|_| None).collect();
     let mut motion = Vec::with_capacity(list.len());
     let mut asleep = Vec::with_capacity(list.len());
-    for (_, b) in list.iter_mut() {
+    for (i, (e, b)) in list.iter_mut().enumerate() {
         let b = &mut **b;
         let cut = b.topology_generation > 0 && b.vertex_piece.0 != b.topology_generation;
         if cut {
@@ -277,11 +278,25 @@ pub(crate) fn soft_contact(
         }
         b.stats.soft_contacts = 0;
         // A cut since the last frame re-laid the surface's vertices (a split vertex's row can
-        // hold another vertex than before), so comparing them by index measures no motion: the
-        // capture radius takes one cell then. (It took the jumps: after the cut that freed a
-        // piece, the radius grew past the piece's thickness, and vertices outside it found its
-        // far side as the nearest facing triangle, thousands of false contacts tens of mm deep.)
-        let m = if !cut && b.positions.len() == b.previous.len() {
+        // hold another vertex than before), so comparing them by index measures jumps, not
+        // motion (after the cut that freed a piece, the radius grew past the piece's thickness,
+        // and vertices outside it found its far side as the nearest facing triangle: thousands
+        // of false contacts tens of mm deep). Then the nodes' speeds give it: a vertex moves by
+        // a blend of its nodes' steps (u' = u + dt v' in the implicit step), with a margin for
+        // the MLS weights' overshoot; the state read is the one contact uses below.
+        let m = if cut {
+            match b.sim.get().node_state() {
+                Ok(st) => {
+                    let fastest = st.1.iter().map(|v| DVec3::from(*v).length()).fold(0.0, f64::max);
+                    state[i] = Some(st);
+                    1.25 * fastest * dt
+                }
+                Err(err) => {
+                    error!("EFG body {e}: soft contact: {err}");
+                    b.cell_size
+                }
+            }
+        } else if b.positions.len() == b.previous.len() {
             b.positions
                 .iter()
                 .zip(&b.previous)
@@ -294,7 +309,6 @@ pub(crate) fn soft_contact(
         asleep.push(b.stats.sleeping && !b.wake);
     }
     let friction: Vec<f64> = list.iter().map(|(_, b)| b.friction as f64).collect();
-    let mut state: Vec<Option<(Nodal64, Nodal64)>> = (0..list.len()).map(|_| None).collect();
 
     // 1. the holds of the last step: each node's force on the surface beneath (quasi-static:
     // its weight and the elastic force the tissue pulls it with, as the table's holds measure
