@@ -493,8 +493,7 @@ impl<T: Real> EfgModel<T> {
                 let x = DVec3::from(cast3::<T, f64>(self.point_pos[p]));
                 let row = self.point_nodes.row(p);
                 let node = |n: u32| DVec3::from(cast3::<T, f64>(self.node_rest[n as usize]));
-                let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-                let near = sheet.near(x, reach, &g);
+                let near = sheet.near_row(x, row, node, &g);
                 if near.is_empty() {
                     return None;
                 }

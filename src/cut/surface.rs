@@ -202,6 +202,19 @@ impl CutSurface {
         out
     }
 
+    /// The triangles that can stand between `x` and a node of `row`: those within the row's
+    /// farthest node (a segment meets only triangles within its length of its start).
+    pub(crate) fn near_row(
+        &self,
+        x: DVec3,
+        row: &[u32],
+        node: impl Fn(u32) -> DVec3,
+        g: &BackgroundGrid,
+    ) -> NearTriangles {
+        let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
+        self.near(x, reach, g)
+    }
+
     /// What the nodes of a row seen from `x` (a point's, a render vertex's, a finer node's)
     /// answer now, when every one of them was visible before this sheet of new triangles was
     /// cut: a node is hidden now only by one of these triangles (a cut only hides), or dropped.
@@ -217,8 +230,7 @@ impl CutSurface {
         g: &BackgroundGrid,
     ) -> Option<HashMap<u32, bool>> {
         let any_dropped = row.iter().any(|&n| dropped(n));
-        let reach = row.iter().map(|&n| node(n).distance(x)).fold(0.0, f64::max) * (1.0 + 1e-9) + 1e-12;
-        let near = self.near(x, reach, g);
+        let near = self.near_row(x, row, &node, g);
         if !any_dropped && near.is_empty() {
             return None;
         }

@@ -334,16 +334,25 @@ pub(crate) fn soft_contact(
             let nodes: Vec<u32> = holds.iter().map(|h| h.node).collect();
             let sim = b.sim.get();
             let f = sim.held_forces(&nodes, gravity.to_array());
-            match (f, sim.node_state()) {
+            // a cut body's state was read above for its motion: one read a frame (on the GPU
+            // each is a readback)
+            let st = match state[i].take() {
+                Some(st) => Ok(st),
+                None => sim.node_state(),
+            };
+            match (f, st) {
                 (Some(f), Ok(st)) => {
                     state[i] = Some(st);
                     Some(f)
+                }
+                (None, Ok(st)) => {
+                    state[i] = Some(st);
+                    None
                 }
                 (_, Err(err)) => {
                     error!("EFG body {e}: soft contact: {err}");
                     None
                 }
-                _ => None,
             }
         };
         // Each hold is judged by its own force, as the table's holds are: kept while it presses
