@@ -229,7 +229,7 @@ pub(super) fn build<T: Real>(shape: &Shape, material: Material, settings: &Build
         cell_points: Vec::new(),
         point_support: vec![support; np],
         node_dropped: Vec::new(),
-        cut: crate::cut::CutSurface::default(),
+        cut: super::CutSurface::default(),
         fragment_of: Vec::new(),
         fragment_cache: Vec::new(),
         max_point_support: support,

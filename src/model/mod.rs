@@ -5,6 +5,7 @@
 //! [`Material`] and [`BuildSettings`]. Nothing here imports Bevy.
 
 mod build;
+mod sheet;
 pub(crate) use build::stabilisation;
 pub(crate) use build::{stabilisation as build_stabilisation, symmetric_row as build_symmetric};
 pub mod mls;
@@ -13,6 +14,7 @@ mod winding;
 
 pub use mls::WeightFunction;
 pub use shape::{MeshDefects, OpenMeshPolicy, Shape, TriMesh};
+pub use sheet::CutSurface;
 
 use foldhash::{HashMap, HashMapExt};
 
@@ -265,6 +267,20 @@ impl BackgroundGrid {
     }
 }
 
+/// A piece of the body that is connected through integration points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fragment {
+    /// Its nodes, ascending (shared: reports of later cuts reuse the list while the piece is
+    /// unchanged).
+    pub nodes: std::sync::Arc<[u32]>,
+    /// Its active integration points.
+    pub points: usize,
+    /// Its mass (kg).
+    pub mass: f64,
+    /// Its integrated volume (m^3).
+    pub volume: f64,
+}
+
 /// An EFG body's discretisation (see the module docs). `T` is the precision the simulation runs
 /// in; the build itself always computes in f64 and rounds once.
 #[derive(Debug, Clone)]
@@ -307,11 +323,11 @@ pub struct EfgModel<T: Real> {
     /// Nodes no longer attached to any point (cut off as dust): held still, reported.
     pub(crate) node_dropped: Vec<bool>,
     /// The persistent cut surface.
-    pub(crate) cut: crate::cut::CutSurface,
+    pub(crate) cut: CutSurface,
     /// Node -> fragment index from the last full connectivity pass (empty before the first).
     pub(crate) fragment_of: Vec<u32>,
     /// The pieces as of the last cut.
-    pub(crate) fragment_cache: Vec<crate::cut::Fragment>,
+    pub(crate) fragment_cache: Vec<Fragment>,
     /// Largest point support radius (m).
     pub(crate) max_point_support: f64,
     /// The shape the body was built from (prepared: a mesh welded and repaired), shared by the
@@ -449,7 +465,7 @@ impl<T: Real> EfgModel<T> {
     }
 
     /// The cut surface accumulated so far.
-    pub fn cut_surface(&self) -> &crate::cut::CutSurface {
+    pub fn cut_surface(&self) -> &CutSurface {
         &self.cut
     }
 

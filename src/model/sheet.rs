@@ -9,8 +9,7 @@ use foldhash::HashMap;
 
 use glam::DVec3;
 
-use super::segment_crosses;
-use crate::model::BackgroundGrid;
+use super::BackgroundGrid;
 
 /// All triangles a blade has swept inside the body, with a cell hash.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -119,14 +118,14 @@ impl CutSurface {
     /// Where the segment `a`-`b` crosses the cut: the segment parameters in (0, 1), ascending,
     /// each crossing once (a segment through the shared edge of two cut triangles counts once).
     pub fn crossings(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Vec<f64> {
-        self.crossings_by(a, b, g, super::segment_parameter)
+        self.crossings_by(a, b, g, segment_parameter)
     }
 
     /// [`CutSurface::crossings`] with an end on the cut counted as `segment_crosses`
     /// counts it (0 or 1 where the other end is behind the triangle): what splitting a render
     /// edge needs, so that a vertex lying exactly on the cut is split too.
     pub(crate) fn sided_crossings(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Vec<f64> {
-        self.crossings_by(a, b, g, super::sided_parameter)
+        self.crossings_by(a, b, g, sided_parameter)
     }
 
     fn crossings_by(
@@ -352,6 +351,66 @@ pub(crate) fn point_triangle_distance(p: DVec3, t: &[DVec3; 3]) -> f64 {
     p.distance(a + ab * v + ac * w)
 }
 
+/// Whether a cut triangle `t` hides node `b` from viewer `a` (an integration point or a surface
+/// vertex): the segment crosses `t` strictly inside (edges of the triangle included), or one end
+/// lies on `t` and the other is behind it. A node (or viewer) on the cut thus belongs to the side
+/// the triangle's normal faces (consistent along a sweep), so a cut passing exactly through nodes
+/// still separates (were such a node visible from both sides, it would hold the pieces together).
+pub(crate) fn segment_crosses(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> bool {
+    match segment_hit(a, b, t) {
+        Some(tt) if tt > 1e-12 && tt < 1.0 - 1e-12 => true,
+        Some(tt) if (tt - 1.0).abs() <= 1e-9 => (a - t[0]).dot((t[1] - t[0]).cross(t[2] - t[0])) < 0.0,
+        Some(tt) if tt.abs() <= 1e-9 => (b - t[0]).dot((t[1] - t[0]).cross(t[2] - t[0])) < 0.0,
+        _ => false,
+    }
+}
+
+/// Where segment `a`-`b` crosses triangle `t` strictly inside the segment, edges of the triangle
+/// included: the parameter along the segment.
+pub(crate) fn segment_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
+    segment_hit(a, b, t).filter(|&tt| tt > 1e-12 && tt < 1.0 - 1e-12)
+}
+
+/// `segment_parameter` with the ends included as `segment_crosses` includes them: 0 where
+/// `a` lies on `t` and `b` is behind it, 1 where `b` lies on `t` and `a` is behind it. A render
+/// vertex lying exactly on the cut thus splits off the side behind it (it stays with the side
+/// its own visibility gives it, the one the triangle faces).
+pub(crate) fn sided_parameter(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
+    let n = (t[1] - t[0]).cross(t[2] - t[0]);
+    match segment_hit(a, b, t) {
+        Some(tt) if tt > 1e-12 && tt < 1.0 - 1e-12 => Some(tt),
+        Some(tt) if (tt - 1.0).abs() <= 1e-9 => ((a - t[0]).dot(n) < 0.0).then_some(1.0),
+        Some(tt) if tt.abs() <= 1e-9 => ((b - t[0]).dot(n) < 0.0).then_some(0.0),
+        _ => None,
+    }
+}
+
+/// The parameter along the line through `a` and `b` where it meets triangle `t` (edges
+/// included), anywhere on the line; `None` if it misses or is parallel.
+fn segment_hit(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
+    let d = b - a;
+    let e1 = t[1] - t[0];
+    let e2 = t[2] - t[0];
+    let p = d.cross(e2);
+    let det = e1.dot(p);
+    let scale = e1.length() * e2.length() * d.length();
+    if det.abs() <= 1e-14 * scale {
+        return None; // parallel (or degenerate): a coplanar segment does not cross
+    }
+    let inv = 1.0 / det;
+    let s = a - t[0];
+    let u = s.dot(p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return None;
+    }
+    let q = s.cross(e1);
+    let v = d.dot(q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return None;
+    }
+    Some(e2.dot(q) * inv)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -383,7 +442,7 @@ mod tests {
             let b = a + p(2.0 * len);
             let brute = tris.iter().any(|t| segment_crosses(a, b, t));
             assert_eq!(cut.blocks(a, b, &g), brute, "segment {a} - {b}");
-            let mut want: Vec<f64> = tris.iter().filter_map(|t| crate::cut::segment_parameter(a, b, t)).collect();
+            let mut want: Vec<f64> = tris.iter().filter_map(|t| segment_parameter(a, b, t)).collect();
             want.sort_by(f64::total_cmp);
             want.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
             assert_eq!(cut.crossings(a, b, &g), want, "segment {a} - {b}");
