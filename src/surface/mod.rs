@@ -63,7 +63,7 @@ pub struct SurfaceMapping<T: Real> {
     /// The longest base edge: an edge a triangle crosses has both ends within it of the triangle.
     edge_reach: f64,
     /// The last split's cap triangulations, by loop (see [`CapEntry`]).
-    cap_cache: HashMap<Vec<LoopVertex>, CapEntry>,
+    cap_cache: CapCache,
     /// Split vertices the last update mapped afresh, and reused from the cache.
     mapped_last: (usize, usize),
     /// The cap triangles of the split (the last ones of the mesh's triangles).
@@ -94,6 +94,9 @@ enum RowKey {
 /// A loop vertex's identity across splits: a base vertex `(v, NO_INDEX, v, 0)`, or a split
 /// vertex `(edge.0, edge.1, side, crossing parameter's bits)` (its rest position follows).
 type LoopVertex = (u32, u32, u32, u64);
+
+/// The caps' triangulations by loop, kept from one split to the next.
+type CapCache = HashMap<Vec<LoopVertex>, CapEntry>;
 
 /// A cap loop's triangulation, as the last split made it: the answers the triangulation got to
 /// "is this diagonal already an edge?", and its result (`None`: the loop took a fan; indices from
@@ -381,18 +384,55 @@ impl<T: Real> SurfaceMapping<T> {
 
     /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
     /// (re)mapped. `new_sheet` holds the triangles cut since the last split (the rows near them
-    /// are mapped afresh).
+    /// are mapped afresh). The phases: the crossed edges ([`SurfaceMapping::update_crossings`]),
+    /// the consistent ones ([`SurfaceMapping::drop_fully_crossed`]), the split triangles
+    /// ([`SurfaceMapping::split_triangles`]), their boundary loops ([`boundary_loops`]) and the
+    /// caps closing them ([`SurfaceMapping::cap_loops`]).
     fn split(&mut self, model: &EfgModel<T>, new_sheet: &CutSurface) -> Result<usize> {
-        let cut = model.cut_surface();
-        if cut.is_empty() {
+        if model.cut_surface().is_empty() {
             return Ok(0);
         }
-        let g = model.grid();
         let n0 = self.base.positions.len();
+        self.update_crossings(model);
+        let mut crossed = self.crossings.clone();
+        if crossed.is_empty() {
+            self.origin.clear();
+            self.caps = 0..0;
+            return self.commit_split(
+                model,
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                &[],
+                self.base.triangles.clone(),
+                new_sheet,
+            );
+        }
+        self.drop_fully_crossed(&mut crossed);
+        let (mut verts, subs) = self.split_triangles(&crossed);
+        let loops = boundary_loops(&subs, n0);
+        let cap_start = verts.triangles.len();
+        let old_caps = std::mem::take(&mut self.cap_cache);
+        let (centres, caps_cache) = self.cap_loops(model, new_sheet, &crossed, loops, old_caps, &mut verts);
+        self.cap_cache = caps_cache;
+        let skipped = self.splits_skipped;
+        let caps = cap_start..verts.triangles.len();
+        let Split { extra, at, origin, keys, triangles } = verts;
+        self.commit_split(model, extra, at, keys, &centres, triangles, new_sheet)?;
+        if self.splits_skipped == skipped {
+            self.origin = origin;
+            self.caps = caps;
+        }
+        Ok(self.mesh.positions.len() - n0)
+    }
+
+    /// The base edges the cut crosses (odd crossings only), and where: kept from the last split,
+    /// the edges near the triangles cut since then looked at again (against the whole cut
+    /// surface, so each answer is what a fresh look gives).
+    fn update_crossings(&mut self, model: &EfgModel<T>) {
+        let cut = model.cut_surface();
+        let g = model.grid();
         let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
-        // 1. the base edges the cut crosses (odd crossings only), and where: kept from the last
-        // split, the edges near the triangles cut since then looked at again (against the whole
-        // cut surface, so each answer is what a fresh look gives)
         if cut.triangles().len() < self.crossings_upto {
             self.crossings.clear();
             self.crossings_upto = 0;
@@ -425,23 +465,12 @@ impl<T: Real> SurfaceMapping<T> {
             };
         }
         self.crossings_upto = cut.triangles().len();
-        let mut crossed = self.crossings.clone();
-        if crossed.is_empty() {
-            self.origin.clear();
-            self.caps = 0..0;
-            return self.commit_split(
-                model,
-                Vec::new(),
-                Vec::new(),
-                Vec::new(),
-                &[],
-                self.base.triangles.clone(),
-                new_sheet,
-            );
-        }
+    }
+
+    /// A triangle with all three edges crossed has no consistent sides: its edges stay whole
+    /// (and their other triangles see them uncrossed), until none is left.
+    fn drop_fully_crossed(&self, crossed: &mut HashMap<(u32, u32), f64>) {
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
-        // 2. a triangle with all three edges crossed has no consistent sides: its edges stay
-        // whole (and their other triangles see them uncrossed), until none is left
         let mut tris: Vec<u32> = Vec::new();
         for e in crossed.keys() {
             tris.extend_from_slice(&self.base_vertex_tris[e.0 as usize]);
@@ -463,21 +492,26 @@ impl<T: Real> SurfaceMapping<T> {
                 break;
             }
         }
-        // 3. split: a vertex per crossed edge and side, shared by the edge's two triangles
-        let mut extra: Vec<[f64; 3]> = Vec::new(); // rest positions of new vertices
-        let mut at: Vec<[f64; 3]> = Vec::new(); // where each is mapped (nudged to its side)
-        let mut origin: Vec<u32> = Vec::new(); // the base vertex each copies
-        let mut keys: Vec<Option<RowKey>> = Vec::new(); // each new vertex's row identity
+    }
+
+    /// The split: a vertex per crossed edge and side, shared by the edge's two triangles. Returns
+    /// the new vertices with the mesh's triangles (the untouched ones and the split ones) and,
+    /// of those, the triangles the split made.
+    fn split_triangles(&self, crossed: &HashMap<(u32, u32), f64>) -> (Split, Vec<[u32; 3]>) {
+        let n0 = self.base.positions.len();
+        let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
+        let key = |a: u32, b: u32| (a.min(b), a.max(b));
+        let mut verts = Split::default();
         let mut copies: HashMap<SplitKey, u32> = HashMap::new();
-        let mut copy = |e: (u32, u32), side: u32, extra: &mut Vec<[f64; 3]>, at: &mut Vec<[f64; 3]>| -> u32 {
+        let mut copy = |e: (u32, u32), side: u32, verts: &mut Split| -> u32 {
             *copies.entry((e, side)).or_insert_with(|| {
                 let t = crossed[&e];
                 let p = pos(e.0).lerp(pos(e.1), t);
-                extra.push(p.to_array());
-                at.push(p.lerp(pos(side), 1e-3).to_array());
-                origin.push(side);
-                keys.push(Some(RowKey::Edge((e, side))));
-                (n0 + extra.len() - 1) as u32
+                verts.extra.push(p.to_array());
+                verts.at.push(p.lerp(pos(side), 1e-3).to_array());
+                verts.origin.push(side);
+                verts.keys.push(Some(RowKey::Edge((e, side))));
+                (n0 + verts.extra.len() - 1) as u32
             })
         };
         // only the triangles around crossed edges can change
@@ -502,8 +536,8 @@ impl<T: Real> SurfaceMapping<T> {
                     let r = c.iter().position(|&x| x).unwrap_or(0);
                     let [v0, v1, v2] = [tri[r], tri[(r + 1) % 3], tri[(r + 2) % 3]];
                     let e = key(v0, v1);
-                    let p0 = copy(e, v0, &mut extra, &mut at);
-                    let p1 = copy(e, v1, &mut extra, &mut at);
+                    let p0 = copy(e, v0, &mut verts);
+                    let p1 = copy(e, v1, &mut verts);
                     triangles.push([v0, p0, v2]);
                     triangles.push([p1, v1, v2]);
                 }
@@ -512,10 +546,10 @@ impl<T: Real> SurfaceMapping<T> {
                     let r = (0..3).find(|&k| c[k] && c[(k + 2) % 3]).unwrap_or(0);
                     let [v0, v1, v2] = [tri[r], tri[(r + 1) % 3], tri[(r + 2) % 3]];
                     let (e0, e2) = (key(v0, v1), key(v2, v0));
-                    let a0 = copy(e0, v0, &mut extra, &mut at);
-                    let a2 = copy(e2, v0, &mut extra, &mut at);
-                    let b0 = copy(e0, v1, &mut extra, &mut at);
-                    let b2 = copy(e2, v2, &mut extra, &mut at);
+                    let a0 = copy(e0, v0, &mut verts);
+                    let a2 = copy(e2, v0, &mut verts);
+                    let b0 = copy(e0, v1, &mut verts);
+                    let b2 = copy(e2, v2, &mut verts);
                     triangles.push([v0, a0, a2]);
                     triangles.push([b0, v1, v2]);
                     triangles.push([b0, v2, b2]);
@@ -526,68 +560,44 @@ impl<T: Real> SurfaceMapping<T> {
                 subs.extend_from_slice(&triangles[before..]);
             }
         }
-        // 4. caps: the new boundary edges form loops; each loop gets a fan around its centre.
-        // A boundary edge has a new vertex and no reverse among the split's triangles (an edge
-        // between base vertices is shared with an unsplit neighbour).
-        let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
-        for t in &subs {
-            for k in 0..3 {
-                *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
-            }
-        }
-        let n0u = n0 as u32;
-        let mut boundary: Vec<(u32, u32)> = directed
-            .keys()
-            .filter(|&&(a, b)| (a >= n0u || b >= n0u) && !directed.contains_key(&(b, a)))
-            .copied()
-            .collect();
-        boundary.sort_unstable();
-        let mut out_of: HashMap<u32, Vec<u32>> = HashMap::new();
-        for &(a, b) in &boundary {
-            out_of.entry(a).or_default().push(b);
-        }
-        let all = |v: u32, extra: &Vec<[f64; 3]>| -> DVec3 {
+        verts.triangles = triangles;
+        (verts, subs)
+    }
+
+    /// The caps: each boundary loop of the split is closed (see the loop's comment below), its
+    /// triangles and interior points appended to `verts`. Returns the fan
+    /// centres made (with their loops) and the triangulation cache for the next split.
+    fn cap_loops(
+        &self,
+        model: &EfgModel<T>,
+        new_sheet: &CutSurface,
+        crossed: &HashMap<(u32, u32), f64>,
+        loops: Vec<Vec<(u32, u32)>>,
+        mut old_caps: CapCache,
+        verts: &mut Split,
+    ) -> (Vec<(usize, Vec<u32>)>, CapCache) {
+        let cut = model.cut_surface();
+        let g = model.grid();
+        let n0 = self.base.positions.len();
+        let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
+        let all = |v: u32, extra: &[[f64; 3]]| -> DVec3 {
             if (v as usize) < n0 { pos(v) } else { DVec3::from(extra[v as usize - n0]) }
         };
-        let mapped_at = |v: u32, at: &Vec<[f64; 3]>| -> DVec3 {
+        let mapped_at = |v: u32, at: &[[f64; 3]]| -> DVec3 {
             if (v as usize) < n0 { pos(v) } else { DVec3::from(at[v as usize - n0]) }
         };
-        // walk the boundary into simple cycles (a vertex where two loops touch is cut there)
-        let mut loops: Vec<Vec<(u32, u32)>> = Vec::new();
-        for &(a0, _) in &boundary {
-            let mut path: Vec<(u32, u32)> = Vec::new();
-            let mut seen: HashMap<u32, usize> = HashMap::new();
-            seen.insert(a0, 0);
-            let mut cur = a0;
-            while let Some(next) = out_of.get_mut(&cur).and_then(|o| o.pop()) {
-                path.push((cur, next));
-                if let Some(&i) = seen.get(&next) {
-                    let cycle: Vec<(u32, u32)> = path.drain(i..).collect();
-                    for e in &cycle {
-                        seen.remove(&e.0);
-                    }
-                    loops.push(cycle);
-                }
-                seen.insert(next, path.len());
-                cur = next;
-            }
-            if !path.is_empty() {
-                loops.push(path); // cannot happen on a split closed mesh (in = out everywhere)
-            }
-        }
         let mut centres: Vec<(usize, Vec<u32>)> = Vec::new();
-        let cap_start = triangles.len();
         // a cap's diagonal must not be an edge the mesh already has (a loop that passes twice
         // by the same skin edge's ends): it would be used four times
         // (only edges between two loop vertices can be such a diagonal: a mask, not a hash of
         // every edge of the mesh, on this per-cut path)
-        let mut on_loop = vec![false; n0 + extra.len()];
+        let mut on_loop = vec![false; n0 + verts.extra.len()];
         for e in loops.iter().flatten() {
             on_loop[e.0 as usize] = true;
             on_loop[e.1 as usize] = true;
         }
         let mut edge_set: HashSet<(u32, u32)> = HashSet::new();
-        for t in &triangles {
+        for t in verts.triangles.iter() {
             for k in 0..3 {
                 let (a, b) = (t[k], t[(k + 1) % 3]);
                 if on_loop[a as usize] && on_loop[b as usize] {
@@ -597,7 +607,7 @@ impl<T: Real> SurfaceMapping<T> {
         }
         // a loop's identity (what its rest positions follow from), for the triangulation cache
         // (loop vertices are base or edge vertices, all made before the caps)
-        let edge_keys = keys.clone();
+        let edge_keys = verts.keys.clone();
         let identity = |v: u32| -> LoopVertex {
             if (v as usize) < n0 {
                 return (v, NO_INDEX, v, 0);
@@ -607,8 +617,7 @@ impl<T: Real> SurfaceMapping<T> {
                 _ => (v, NO_INDEX, NO_INDEX, 0),
             }
         };
-        let mut old_caps = std::mem::take(&mut self.cap_cache);
-        let mut caps_cache: HashMap<Vec<LoopVertex>, CapEntry> = HashMap::new();
+        let mut caps_cache: CapCache = HashMap::new();
         // interior points of the caps: on a lattice of the cell size, anchored at the grid
         let spacing = g.cell_size;
         let anchor = DVec3::from(g.origin);
@@ -629,7 +638,7 @@ impl<T: Real> SurfaceMapping<T> {
             let first = (0..ids.len()).min_by_key(|&i| ids[i]).unwrap_or(0);
             ring.rotate_left(first);
             ids.rotate_left(first);
-            let points: Vec<DVec3> = ring.iter().map(|&v| all(v, &extra)).collect();
+            let points: Vec<DVec3> = ring.iter().map(|&v| all(v, &verts.extra)).collect();
             let mut unique = ring.clone();
             unique.sort_unstable();
             unique.dedup();
@@ -676,47 +685,41 @@ impl<T: Real> SurfaceMapping<T> {
                 // cap's normal points out of it)
                 let inward = -newell(&points).normalize_or_zero() * 1e-3 * spacing;
                 let from = ring[0] as usize;
-                let from = if from < n0 { from as u32 } else { origin[from - n0] };
+                let from = if from < n0 { from as u32 } else { verts.origin[from - n0] };
                 let mut id: Vec<u32> = ring.clone();
                 for x in inner {
-                    extra.push(x.to_array());
-                    at.push((*x + inward).to_array());
-                    origin.push(from);
+                    verts.extra.push(x.to_array());
+                    verts.at.push((*x + inward).to_array());
+                    verts.origin.push(from);
                     // by where it is mapped: the two faces of one cut lie on the same sheet
-                    keys.push(Some(RowKey::Inside((*x + inward).to_array().map(f64::to_bits))));
-                    id.push((n0 + extra.len() - 1) as u32);
+                    verts.keys.push(Some(RowKey::Inside((*x + inward).to_array().map(f64::to_bits))));
+                    id.push((n0 + verts.extra.len() - 1) as u32);
                 }
                 for t in tris {
                     let t = t.map(|k| id[k]);
                     for k in 0..3 {
                         edge_set.insert((t[k].min(t[(k + 1) % 3]), t[k].max(t[(k + 1) % 3])));
                     }
-                    triangles.push(t);
+                    verts.triangles.push(t);
                 }
                 continue;
             }
-            let centre = lp.iter().map(|e| all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
-            let nudge = lp.iter().map(|e| mapped_at(e.0, &at) - all(e.0, &extra)).sum::<DVec3>() / lp.len() as f64;
-            extra.push(centre.to_array());
-            at.push((centre + nudge).to_array());
-            keys.push(None);
+            let centre = lp.iter().map(|e| all(e.0, &verts.extra)).sum::<DVec3>() / lp.len() as f64;
+            let nudge =
+                lp.iter().map(|e| mapped_at(e.0, &verts.at) - all(e.0, &verts.extra)).sum::<DVec3>() / lp.len() as f64;
+            verts.extra.push(centre.to_array());
+            verts.at.push((centre + nudge).to_array());
+            verts.keys.push(None);
             let first = lp[0].0 as usize;
-            origin.push(if first < n0 { first as u32 } else { origin[first - n0] });
-            let c = (n0 + extra.len() - 1) as u32;
+            let from = if first < n0 { first as u32 } else { verts.origin[first - n0] };
+            verts.origin.push(from);
+            let c = (n0 + verts.extra.len() - 1) as u32;
             for &(u, v) in &lp {
-                triangles.push([v, u, c]);
+                verts.triangles.push([v, u, c]);
             }
             centres.push((c as usize, lp.iter().map(|e| e.0).collect()));
         }
-        self.cap_cache = caps_cache;
-        let skipped = self.splits_skipped;
-        let caps = cap_start..triangles.len();
-        self.commit_split(model, extra, at, keys, &centres, triangles, new_sheet)?;
-        if self.splits_skipped == skipped {
-            self.origin = origin;
-            self.caps = caps;
-        }
-        Ok(self.mesh.positions.len() - n0)
+        (centres, caps_cache)
     }
 
     /// Installs a split: new vertices (rest positions and where to map them) and triangles. A cap's
@@ -946,6 +949,66 @@ fn map_vertex<T: Real>(model: &EfgModel<T>, v: usize, x: [f64; 3]) -> Result<(Ve
     model.visible_shape(x, VERTEX_CAPACITY).map(|(nodes, phi, _)| (nodes, phi)).ok_or_else(|| {
         EfgError::SingularMoment { point: v, reason: "surface vertex: too few visible nodes within 3 supports".into() }
     })
+}
+
+/// The new boundary edges of a split (`subs`: the triangles it made; vertices from `n0` on are
+/// new), walked into simple cycles (a vertex where two loops touch is cut there). A boundary
+/// edge has a new vertex and no reverse among the split's triangles (an edge between base
+/// vertices is shared with an unsplit neighbour).
+fn boundary_loops(subs: &[[u32; 3]], n0: usize) -> Vec<Vec<(u32, u32)>> {
+    let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
+    for t in subs {
+        for k in 0..3 {
+            *directed.entry((t[k], t[(k + 1) % 3])).or_insert(0) += 1;
+        }
+    }
+    let n0u = n0 as u32;
+    let mut boundary: Vec<(u32, u32)> =
+        directed.keys().filter(|&&(a, b)| (a >= n0u || b >= n0u) && !directed.contains_key(&(b, a))).copied().collect();
+    boundary.sort_unstable();
+    let mut out_of: HashMap<u32, Vec<u32>> = HashMap::new();
+    for &(a, b) in &boundary {
+        out_of.entry(a).or_default().push(b);
+    }
+    // walk the boundary into simple cycles (a vertex where two loops touch is cut there)
+    let mut loops: Vec<Vec<(u32, u32)>> = Vec::new();
+    for &(a0, _) in &boundary {
+        let mut path: Vec<(u32, u32)> = Vec::new();
+        let mut seen: HashMap<u32, usize> = HashMap::new();
+        seen.insert(a0, 0);
+        let mut cur = a0;
+        while let Some(next) = out_of.get_mut(&cur).and_then(|o| o.pop()) {
+            path.push((cur, next));
+            if let Some(&i) = seen.get(&next) {
+                let cycle: Vec<(u32, u32)> = path.drain(i..).collect();
+                for e in &cycle {
+                    seen.remove(&e.0);
+                }
+                loops.push(cycle);
+            }
+            seen.insert(next, path.len());
+            cur = next;
+        }
+        if !path.is_empty() {
+            loops.push(path); // cannot happen on a split closed mesh (in = out everywhere)
+        }
+    }
+    loops
+}
+
+/// What a split adds to the base mesh: its new vertices, and the triangles.
+#[derive(Default)]
+struct Split {
+    /// Rest positions.
+    extra: Vec<[f64; 3]>,
+    /// Where each is mapped (nudged to its side).
+    at: Vec<[f64; 3]>,
+    /// The base vertex each copies.
+    origin: Vec<u32>,
+    /// Each one's row identity (`None`: a fan centre).
+    keys: Vec<Option<RowKey>>,
+    /// The mesh's triangles (the base's, split, then the caps).
+    triangles: Vec<[u32; 3]>,
 }
 
 #[cfg(test)]
