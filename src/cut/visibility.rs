@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use super::{CutReport, CutSettings, CutSurface, tri_bounds};
 use crate::error::Result;
 use crate::math::{Real, cast3};
-use crate::model::{EfgModel, NO_INDEX};
+use crate::model::{EfgModel, NO_INDEX, union_of_cell_boxes};
 
 /// What rewriting a cut's rows left for the pieces' update.
 #[derive(Default)]
@@ -62,26 +62,24 @@ impl<T: Real> EfgModel<T> {
         let reach = self.max_point_support.max(self.support);
         let margin = DVec3::splat(reach);
         // Candidate points: those in cells within `reach` of a new triangle.
+        let boxes: Vec<([i64; 3], [i64; 3])> = new
+            .iter()
+            .map(|t| {
+                let (tl, th) = tri_bounds(t);
+                (self.cell_range(tl - margin).map(|c| c as i64), self.cell_range(th + margin).map(|c| c as i64))
+            })
+            .collect();
         let mut candidates: Vec<u32> = Vec::new();
-        for t in new {
-            let (tl, th) = tri_bounds(t);
-            let (a, b) = (self.cell_range(tl - margin), self.cell_range(th + margin));
-            for k in a[2]..=b[2] {
-                for j in a[1]..=b[1] {
-                    for i in a[0]..=b[0] {
-                        let c = self.cell_of_grid[(k * g.dims[1] + j) * g.dims[0] + i];
-                        if c != NO_INDEX {
-                            candidates.extend(self.cell_points[c as usize]..self.cell_points[c as usize + 1]);
-                        }
-                    }
-                }
+        for [i, j, k] in union_of_cell_boxes(&boxes).into_iter().map(|c| c.map(|c| c as usize)) {
+            let c = self.cell_of_grid[(k * g.dims[1] + j) * g.dims[0] + i];
+            if c != NO_INDEX {
+                candidates.extend(self.cell_points[c as usize]..self.cell_points[c as usize + 1]);
             }
         }
         // Visibility against the new triangles, hashed by cell so that each point-node segment
         // meets only those near it (a frame of a deformed-body cut can sweep hundreds: asking
         // every one was half of the cut's time on the plugin's path).
         candidates.sort_unstable();
-        candidates.dedup();
         let mut sheet = CutSurface::default();
         sheet.extend(new, &g);
         candidates

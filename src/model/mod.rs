@@ -254,6 +254,53 @@ pub struct BackgroundGrid {
     pub dims: [usize; 3],
 }
 
+/// The cells of a union of cell boxes (each `[lo, hi]`, inclusive), once each, in (k, j, i)
+/// order. A cut's new triangles come as hundreds of small boxes, each grown by a margin of
+/// several cells, which overlap almost entirely: visiting each box's cells would ask each
+/// cell of their union tens of times. The boxes are marked on a dense local grid instead
+/// (where their bounds are not too large for one; else listed and deduplicated).
+pub(crate) fn union_of_cell_boxes(boxes: &[([i64; 3], [i64; 3])]) -> Vec<[i64; 3]> {
+    let boxes: Vec<([i64; 3], [i64; 3])> =
+        boxes.iter().copied().filter(|(a, b)| (0..3).all(|k| a[k] <= b[k])).collect();
+    let Some(first) = boxes.first() else { return Vec::new() };
+    let (mut lo, mut hi) = *first;
+    for (a, b) in &boxes {
+        for k in 0..3 {
+            lo[k] = lo[k].min(a[k]);
+            hi[k] = hi[k].max(b[k]);
+        }
+    }
+    let n = [0, 1, 2].map(|k| (hi[k] - lo[k] + 1) as usize);
+    let total = n[0].saturating_mul(n[1]).saturating_mul(n[2]);
+    let mut out = Vec::new();
+    if total > 1 << 23 {
+        for (a, b) in &boxes {
+            for k in a[2]..=b[2] {
+                for j in a[1]..=b[1] {
+                    out.extend((a[0]..=b[0]).map(|i| [i, j, k]));
+                }
+            }
+        }
+        out.sort_unstable_by_key(|c| [c[2], c[1], c[0]]);
+        out.dedup();
+        return out;
+    }
+    let mut mark = vec![false; total];
+    for (a, b) in &boxes {
+        for k in a[2]..=b[2] {
+            for j in a[1]..=b[1] {
+                let row = ((k - lo[2]) as usize * n[1] + (j - lo[1]) as usize) * n[0];
+                mark[row + (a[0] - lo[0]) as usize..=row + (b[0] - lo[0]) as usize].fill(true);
+            }
+        }
+    }
+    for (c, _) in mark.iter().enumerate().filter(|m| *m.1) {
+        let (i, j, k) = (c % n[0], (c / n[0]) % n[1], c / (n[0] * n[1]));
+        out.push([lo[0] + i as i64, lo[1] + j as i64, lo[2] + k as i64]);
+    }
+    out
+}
+
 impl BackgroundGrid {
     /// Linear index of grid vertex `(i, j, k)`.
     #[inline]
@@ -809,5 +856,49 @@ impl<T: Real> EfgModel<T> {
         }
         out.sort_unstable();
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::union_of_cell_boxes;
+
+    /// Invariant: the union is every cell of every box, once each, in (k, j, i) order, on the
+    /// dense path and the listing one alike (exact: integer cells, no tolerance).
+    #[test]
+    fn the_union_of_cell_boxes_is_every_cell_once() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move |n: i64| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed % n as u64) as i64
+        };
+        for case in 0..200 {
+            let boxes: Vec<([i64; 3], [i64; 3])> = (0..1 + case % 9)
+                .map(|_| {
+                    let a = [rnd(12) - 3, rnd(12) - 3, rnd(12) - 3];
+                    // some empty boxes (lo > hi) among them: they hold no cell
+                    (a, [a[0] + rnd(6) - 1, a[1] + rnd(6) - 1, a[2] + rnd(6) - 1])
+                })
+                .collect();
+            let mut want: Vec<[i64; 3]> = Vec::new();
+            for (a, b) in &boxes {
+                for k in a[2]..=b[2] {
+                    for j in a[1]..=b[1] {
+                        want.extend((a[0]..=b[0]).map(|i| [i, j, k]));
+                    }
+                }
+            }
+            want.sort_unstable_by_key(|c| [c[2], c[1], c[0]]);
+            want.dedup();
+            assert_eq!(union_of_cell_boxes(&boxes), want, "boxes {boxes:?}");
+        }
+        // two far-apart boxes span more than the dense grid takes: listed instead
+        let far = [([0, 0, 0], [1, 1, 1]), ([300, 300, 300], [300, 301, 300])];
+        let got = union_of_cell_boxes(&far);
+        assert_eq!(got.len(), 8 + 2);
+        assert_eq!(got[0], [0, 0, 0]);
+        assert_eq!(got[9], [300, 301, 300]);
     }
 }

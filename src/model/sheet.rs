@@ -195,7 +195,16 @@ impl CutSurface {
             let tri = self.triangles[t as usize];
             if point_triangle_distance(x, &tri) <= r {
                 let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
-                out.triangles.push(NearTriangle { triangle: tri, normal: n, from_side: n.dot(x - tri[0]) });
+                let (lo, hi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
+                // a margin far above the rounding of `segment_hit`'s barycentric coordinates
+                let pad = DVec3::splat(1e-7 * ((hi - lo).length() + x.distance(lo)));
+                out.triangles.push(NearTriangle {
+                    triangle: tri,
+                    normal: n,
+                    from_side: n.dot(x - tri[0]),
+                    lo: lo - pad,
+                    hi: hi + pad,
+                });
             }
         }
         out
@@ -281,6 +290,9 @@ struct NearTriangle {
     triangle: [DVec3; 3],
     normal: DVec3,
     from_side: f64,
+    /// The triangle's bounds, padded: a segment whose bounds miss them cannot cross it.
+    lo: DVec3,
+    hi: DVec3,
 }
 
 /// The cut triangles near a point (see [`CutSurface::near`]).
@@ -299,9 +311,14 @@ impl NearTriangles {
     /// Whether the segment from the point to `b` crosses a cut triangle: what
     /// [`CutSurface::blocks`] answers for it. A triangle whose plane has both ends strictly on
     /// one side (neither within 2e-9 of the other's distance from it, where `segment_crosses`
-    /// counts an end lying on the triangle) cannot be crossed and is not asked.
+    /// counts an end lying on the triangle) cannot be crossed and is not asked, nor one whose
+    /// (padded) bounds the segment's bounds miss.
     pub(crate) fn blocks(&self, b: DVec3) -> bool {
+        let (lo, hi) = (self.from.min(b), self.from.max(b));
         self.triangles.iter().any(|t| {
+            if hi.cmplt(t.lo).any() || lo.cmpgt(t.hi).any() {
+                return false;
+            }
             let to_side = t.normal.dot(b - t.triangle[0]);
             let (near, far) = (t.from_side.abs().min(to_side.abs()), t.from_side.abs().max(to_side.abs()));
             if t.from_side * to_side > 0.0 && near > 2e-9 * far {

@@ -30,7 +30,7 @@ use rayon::prelude::*;
 use crate::cut::{CutReport, CutSurface};
 use crate::error::{EfgError, Result};
 use crate::math::{Real, Vec3, cast3};
-use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes};
+use crate::model::{EfgModel, NO_INDEX, TriMesh, UploadBytes, union_of_cell_boxes};
 use crate::rows::PaddedRows;
 
 mod cap;
@@ -74,7 +74,8 @@ pub struct SurfaceMapping<T: Real> {
     rest: Vec<Vec3<T>>,
     vertex_nodes: PaddedRows<u32>,
     weights: PaddedRows<T>,
-    cells: HashMap<[i64; 3], Vec<u32>>,
+    /// The base vertices by background cell.
+    cells: VertexCells,
     node_count: usize,
 }
 
@@ -154,11 +155,7 @@ impl<T: Real> SurfaceMapping<T> {
         }
         let h = model.grid().cell_size;
         let origin = DVec3::from(model.grid().origin);
-        let mut cells: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
-        for (v, x) in mesh.positions.iter().enumerate() {
-            let c = (DVec3::from(*x) - origin) / h;
-            cells.entry([c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]).or_default().push(v as u32);
-        }
+        let cells = VertexCells::new(&mesh.positions, origin, h, model.grid().dims);
         let rest = mesh.positions.iter().map(|p| cast3(*p)).collect();
         let edge_reach = mesh
             .triangles
@@ -362,23 +359,22 @@ impl<T: Real> SurfaceMapping<T> {
         let g = model.grid();
         let (h, origin) = (g.cell_size, DVec3::from(g.origin));
         let dims = DVec3::new(g.dims[0] as f64, g.dims[1] as f64, g.dims[2] as f64);
+        let cell = |p: DVec3| ((p - origin) / h).floor().clamp(DVec3::splat(-1.0), dims).as_i64vec3().to_array();
+        let boxes: Vec<([i64; 3], [i64; 3])> = tris
+            .iter()
+            .map(|t| {
+                (
+                    cell(t[0].min(t[1]).min(t[2]) - DVec3::splat(margin)),
+                    cell(t[0].max(t[1]).max(t[2]) + DVec3::splat(margin)),
+                )
+            })
+            .collect();
+        // each vertex is hashed in one cell, and each cell is visited once
         let mut out: Vec<u32> = Vec::new();
-        for t in tris {
-            let cell = |p: DVec3| ((p - origin) / h).floor().clamp(DVec3::splat(-1.0), dims);
-            let lo = cell(t[0].min(t[1]).min(t[2]) - DVec3::splat(margin));
-            let hi = cell(t[0].max(t[1]).max(t[2]) + DVec3::splat(margin));
-            for k in lo.z as i64..=hi.z as i64 {
-                for j in lo.y as i64..=hi.y as i64 {
-                    for i in lo.x as i64..=hi.x as i64 {
-                        if let Some(vs) = self.cells.get(&[i, j, k]) {
-                            out.extend_from_slice(vs);
-                        }
-                    }
-                }
-            }
+        for c in union_of_cell_boxes(&boxes) {
+            out.extend_from_slice(self.cells.get(c));
         }
         out.sort_unstable();
-        out.dedup();
         out
     }
 
@@ -514,20 +510,19 @@ impl<T: Real> SurfaceMapping<T> {
                 (n0 + verts.extra.len() - 1) as u32
             })
         };
-        // only the triangles around crossed edges can change
-        let mut touched = vec![false; self.base.triangles.len()];
-        for e in crossed.keys() {
-            for &t in &self.base_vertex_tris[e.0 as usize] {
-                touched[t as usize] = true;
-            }
-        }
+        // only the triangles around crossed edges can change: the runs between them are copied
+        // whole
+        let mut touched: Vec<u32> =
+            crossed.keys().flat_map(|e| self.base_vertex_tris[e.0 as usize].iter().copied()).collect();
+        touched.sort_unstable();
+        touched.dedup();
         let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(self.base.triangles.len() + 64);
         let mut subs: Vec<[u32; 3]> = Vec::new(); // the triangles the split made
-        for (t, tri) in self.base.triangles.iter().enumerate() {
-            if !touched[t] {
-                triangles.push(*tri);
-                continue;
-            }
+        let mut next = 0;
+        for &t in &touched {
+            triangles.extend_from_slice(&self.base.triangles[next..t as usize]);
+            next = t as usize + 1;
+            let tri = &self.base.triangles[t as usize];
             let c = [0, 1, 2].map(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3])));
             let before = triangles.len();
             match c.iter().filter(|&&x| x).count() {
@@ -560,6 +555,7 @@ impl<T: Real> SurfaceMapping<T> {
                 subs.extend_from_slice(&triangles[before..]);
             }
         }
+        triangles.extend_from_slice(&self.base.triangles[next..]);
         verts.triangles = triangles;
         (verts, subs)
     }
@@ -994,6 +990,54 @@ fn boundary_loops(subs: &[[u32; 3]], n0: usize) -> Vec<Vec<(u32, u32)>> {
         }
     }
     loops
+}
+
+/// Vertices by background cell, in compressed rows over the grid's cells and one more layer
+/// round it (a vertex farther out is listed in the outer layer's cell nearest to it).
+#[derive(Debug, Clone)]
+struct VertexCells {
+    /// Cells along each axis (the grid's plus two).
+    n: [usize; 3],
+    /// Per cell, where its vertices start in `vertices` (one more entry at the end).
+    start: Vec<u32>,
+    vertices: Vec<u32>,
+}
+
+impl VertexCells {
+    fn new(positions: &[[f64; 3]], origin: DVec3, h: f64, dims: [usize; 3]) -> Self {
+        let n = dims.map(|d| d + 2);
+        let cell_of = |x: &[f64; 3]| {
+            let c = ((DVec3::from(*x) - origin) / h).floor();
+            let c = [0, 1, 2]
+                .map(|k| if c[k].is_finite() { (c[k] + 1.0).clamp(0.0, (n[k] - 1) as f64) as usize } else { 0 });
+            (c[2] * n[1] + c[1]) * n[0] + c[0]
+        };
+        let cells: Vec<usize> = positions.iter().map(cell_of).collect();
+        let mut start = vec![0u32; n[0] * n[1] * n[2] + 1];
+        for &c in &cells {
+            start[c + 1] += 1;
+        }
+        for c in 0..start.len() - 1 {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut vertices = vec![0u32; positions.len()];
+        for (v, &c) in cells.iter().enumerate() {
+            vertices[fill[c] as usize] = v as u32;
+            fill[c] += 1;
+        }
+        Self { n, start, vertices }
+    }
+
+    /// The vertices in cell `[i, j, k]` (grid cell indices, -1 ..= dims).
+    fn get(&self, c: [i64; 3]) -> &[u32] {
+        let c = [0, 1, 2].map(|k| c[k] + 1);
+        if (0..3).any(|k| c[k] < 0 || c[k] >= self.n[k] as i64) {
+            return &[];
+        }
+        let c = (c[2] as usize * self.n[1] + c[1] as usize) * self.n[0] + c[0] as usize;
+        &self.vertices[self.start[c] as usize..self.start[c + 1] as usize]
+    }
 }
 
 /// What a split adds to the base mesh: its new vertices, and the triangles.
