@@ -272,8 +272,11 @@ pub(crate) fn union_of_cell_boxes(boxes: &[([i64; 3], [i64; 3])]) -> Vec<[i64; 3
     }
     let n = [0, 1, 2].map(|k| (hi[k] - lo[k] + 1) as usize);
     let total = n[0].saturating_mul(n[1]).saturating_mul(n[2]);
+    let volumes: usize = boxes.iter().map(|(a, b)| (0..3).map(|k| (b[k] - a[k] + 1) as usize).product::<usize>()).sum();
     let mut out = Vec::new();
-    if total > 1 << 23 {
+    // the dense grid where it is not much larger than the boxes themselves (a few small boxes
+    // far apart are listed)
+    if total > 1 << 23 || total > 8 * volumes + 4096 {
         for (a, b) in &boxes {
             for k in a[2]..=b[2] {
                 for j in a[1]..=b[1] {

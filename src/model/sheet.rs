@@ -82,7 +82,9 @@ impl CutSurface {
     }
 
     /// Whether the segment `a`-`b` can pass through cell `c` (always, for a clamped cell).
-    fn near_segment(c: [i64; 3], a: DVec3, b: DVec3, g: &BackgroundGrid) -> bool {
+    /// `e`: how far outside the segment a hit may lie (an end on a triangle, see
+    /// [`CutSurface::end_margin`]).
+    fn near_segment(c: [i64; 3], a: DVec3, b: DVec3, e: f64, g: &BackgroundGrid) -> bool {
         if Self::clamped(c, g) {
             return true;
         }
@@ -90,7 +92,14 @@ impl CutSurface {
         let d = b - a;
         let len2 = d.length_squared();
         let s = if len2 > 0.0 { ((x - a).dot(d) / len2).clamp(0.0, 1.0) } else { 0.0 };
-        (a + d * s).distance_squared(x) <= r * r
+        (a + d * s).distance_squared(x) <= (r + e) * (r + e)
+    }
+
+    /// How far from the segment `a`-`b` a crossing `segment_crosses` counts may lie: it counts an
+    /// end within 1e-9 of the segment's length of a triangle as lying on it (the viewer on the
+    /// cut belongs to the side the triangle faces), and that point can lie in the next cell.
+    fn end_margin(a: DVec3, b: DVec3) -> f64 {
+        2e-9 * a.distance(b) + 1e-15
     }
 
     /// Whether the segment `a`-`b` crosses any cut triangle.
@@ -98,13 +107,14 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return false;
         }
-        let lo = Self::cell(a.min(b), g);
-        let hi = Self::cell(a.max(b), g);
+        let e = Self::end_margin(a, b);
+        let lo = Self::cell(a.min(b) - DVec3::splat(e), g);
+        let hi = Self::cell(a.max(b) + DVec3::splat(e), g);
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     if let Some(ids) = self.cells.get(&[i, j, k])
-                        && Self::near_segment([i, j, k], a, b, g)
+                        && Self::near_segment([i, j, k], a, b, e, g)
                         && ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
                     {
                         return true;
@@ -139,13 +149,14 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return Vec::new();
         }
-        let lo = Self::cell(a.min(b), g);
-        let hi = Self::cell(a.max(b), g);
+        let e = Self::end_margin(a, b);
+        let lo = Self::cell(a.min(b) - DVec3::splat(e), g);
+        let hi = Self::cell(a.max(b) + DVec3::splat(e), g);
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     if let Some(c) = self.cells.get(&[i, j, k])
-                        && Self::near_segment([i, j, k], a, b, g)
+                        && Self::near_segment([i, j, k], a, b, e, g)
                     {
                         ids.extend_from_slice(c);
                     }
@@ -196,8 +207,10 @@ impl CutSurface {
             if point_triangle_distance(x, &tri) <= r {
                 let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
                 let (lo, hi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
-                // a margin far above the rounding of `segment_hit`'s barycentric coordinates
-                let pad = DVec3::splat(1e-7 * ((hi - lo).length() + x.distance(lo)));
+                // a margin above the rounding of `segment_hit`'s coordinates even for a segment
+                // grazing the plane at its parallel threshold (1e-14 of the scale: errors up to
+                // ~1% of the triangle and of the distance to it)
+                let pad = DVec3::splat(0.02 * ((hi - lo).length() + x.distance(lo)));
                 out.triangles.push(NearTriangle {
                     triangle: tri,
                     normal: n,
@@ -314,7 +327,10 @@ impl NearTriangles {
     /// counts an end lying on the triangle) cannot be crossed and is not asked, nor one whose
     /// (padded) bounds the segment's bounds miss.
     pub(crate) fn blocks(&self, b: DVec3) -> bool {
-        let (lo, hi) = (self.from.min(b), self.from.max(b));
+        // the segment's bounds, grown by the 1e-9 of its length within which `segment_crosses`
+        // counts an end lying on the triangle (such a hit can lie just outside the segment)
+        let e = DVec3::splat(CutSurface::end_margin(self.from, b));
+        let (lo, hi) = (self.from.min(b) - e, self.from.max(b) + e);
         self.triangles.iter().any(|t| {
             if hi.cmplt(t.lo).any() || lo.cmpgt(t.hi).any() {
                 return false;
@@ -482,5 +498,31 @@ mod tests {
             .sum();
         println!("cells listed {listed}, of {bounds} in the triangles' bounds; {hits} of {checked} segments cross");
         assert!(listed * 2 < bounds);
+    }
+
+    /// Invariant: the triangles gathered about a point answer as `segment_crosses` does where
+    /// the point lies on a small triangle (within its 1e-9 end tolerance) and the other end is
+    /// far behind it: the hit then lies just outside the segment, which the bounds test must not
+    /// reject (a viewer on the cut belongs to the side the triangle faces). The sheet's own
+    /// lookup missed the first case before its cells were grown by that tolerance: the viewer
+    /// lies 5e-12 m below a cell face and the triangle on it, listed in the cell above only.
+    #[test]
+    fn a_viewer_on_a_small_triangle_is_cut_off_from_what_lies_behind_it() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let t = [DVec3::ZERO, DVec3::new(1e-5, 0.0, 0.0), DVec3::new(0.0, 1e-5, 0.0)];
+        let mut cut = CutSurface::default();
+        cut.extend(&[t], &g);
+        for (x, b) in [
+            (DVec3::new(2e-6, 2e-6, -5e-12), DVec3::new(2e-6, 2e-6, -0.01)),
+            (DVec3::new(2e-6, 2e-6, 0.0), DVec3::new(2e-6, 2e-6, -0.01)),
+            (DVec3::new(2e-6, 2e-6, 0.01), DVec3::new(2e-6, 2e-6, 5e-12)),
+        ] {
+            let want = segment_crosses(x, b, &t);
+            let near = cut.near(x, x.distance(b) * (1.0 + 1e-9) + 1e-12, &g);
+            assert_eq!(near.blocks(b), want, "{x} - {b}");
+            assert_eq!(cut.blocks(x, b, &g), want, "{x} - {b}");
+        }
+        // the first viewer lies on the triangle (within the tolerance) and sees past its back
+        assert!(segment_crosses(DVec3::new(2e-6, 2e-6, -5e-12), DVec3::new(2e-6, 2e-6, -0.01), &t));
     }
 }

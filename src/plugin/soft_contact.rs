@@ -385,7 +385,9 @@ pub(crate) fn soft_contact(
         // by the momentum the support really took out of the piece in the step: the piece's
         // change of momentum less gravity's impulse, along the mean normal.
         let mut scale: HashMap<(u32, usize), f64> = HashMap::new();
-        if let Some(Some((_, v))) = state.get(i) {
+        if let Some(Some((_, v))) = state.get(i)
+            && !sums.is_empty()
+        {
             let masses = sim.masses();
             let mut momentum: HashMap<u32, (DVec3, f64)> = HashMap::new();
             for &(piece, _) in sums.keys() {

@@ -445,6 +445,41 @@ mod tests {
         assert!(refined >= ear - 1e-9 && refined > 25.0, "{refined} against {ear}");
     }
 
+    /// Invariant: every segment the refinement lifts along lies in the ball it reports as
+    /// `reach` (what the split's cap cache relies on: a cap is taken again only while no new cut
+    /// triangle lies within that ball, so every answer the lift gave is still the sheet's).
+    /// Checked on a tilted, warped C (its points up to 4 mm off their plane, so the segments
+    /// reach beyond the loop's own bounds along the axis), to round-off (1e-12 m).
+    #[test]
+    fn every_lifting_segment_lies_in_the_reported_reach() {
+        let sheet = |x: f64, y: f64| 0.05 + 0.2 * x + 0.1 * y;
+        let poly: Vec<DVec3> = c_loop(0.0)
+            .into_iter()
+            .map(|p| DVec3::new(p.x, p.y, sheet(p.x, p.y) + 0.004 * (40.0 * p.x).sin()))
+            .collect();
+        let asked = std::cell::RefCell::new(Vec::new());
+        let lift = |a: DVec3, b: DVec3| {
+            asked.borrow_mut().push((a, b));
+            Some((sheet(a.x, a.y) - a.z) / (b.z - a.z))
+        };
+        let mut reach = None;
+        let (_, inner) =
+            refine_cap(&poly, 0.01, DVec3::splat(-0.005), lift, |_, _| false, &mut reach).expect("refined");
+        let (c, r) = reach.expect("the lattice was looked at: a reach");
+        let asked = asked.into_inner();
+        assert!(asked.len() >= inner.len() && !inner.is_empty(), "{} segments, {} points", asked.len(), inner.len());
+        let worst = asked.iter().flat_map(|(a, b)| [a.distance(c), b.distance(c)]).fold(0.0, f64::max);
+        println!("{} lifting segments, farthest end {worst:.5} m from the centre, reach {r:.5} m", asked.len());
+        assert!(worst <= r + 1e-12, "a segment end {worst} m out, reach {r} m");
+        // and the test tells: a reach that were the ball round the loop's own bounds (the
+        // lifting segments' length along the axis left out) would miss segment ends
+        let (lo, hi) = poly.iter().fold((poly[0], poly[0]), |(lo, hi), q| (lo.min(*q), hi.max(*q)));
+        let (bc, br) = ((lo + hi) * 0.5, (hi - lo).length() * 0.5);
+        let outside = asked.iter().flat_map(|(a, b)| [*a, *b]).filter(|p| p.distance(bc) > br).count();
+        println!("{outside} segment ends outside the ball round the loop's bounds (radius {br:.5} m)");
+        assert!(outside > 0, "every segment end lies in the loop's bounding ball: the test could not tell");
+    }
+
     /// Invariant: a loop the refinement cannot close exactly is refused, not patched: two loop
     /// points on one spot, and a diagonal the caller forbids (one a fresh triangulation of the
     /// square needs: both of a square's diagonals forbidden leaves none).

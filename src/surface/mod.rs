@@ -354,7 +354,8 @@ impl<T: Real> SurfaceMapping<T> {
     }
 
     /// The vertices hashed in the cells within `margin` of any of `tris` (ascending, once each).
-    /// Clamped to the grid: vertices outside it were never hashed.
+    /// Clamped to the grid and one layer round it, where a vertex farther out is hashed (see
+    /// [`VertexCells`]): such a vertex is listed whenever the cells reach that layer.
     fn vertices_near(&self, model: &EfgModel<T>, tris: &[[DVec3; 3]], margin: f64) -> Vec<u32> {
         let g = model.grid();
         let (h, origin) = (g.cell_size, DVec3::from(g.origin));
