@@ -262,6 +262,75 @@ impl CutSurface {
         Some(row.iter().zip(hidden).filter(|&(&n, _)| !dropped(n)).map(|(&n, hidden)| (n, !hidden)).collect())
     }
 
+    /// Whether any cut triangle may meet the axis-aligned box `[lo, hi]`: its bounds overlap the
+    /// box and its plane passes through it (conservative: a triangle that meets the box is
+    /// reported; one that passes beside a corner may be too).
+    pub(crate) fn any_in_box(&self, lo: DVec3, hi: DVec3, g: &BackgroundGrid) -> bool {
+        let Some((blo, bhi)) = self.bounds else { return false };
+        if blo.cmpgt(hi).any() || bhi.cmplt(lo).any() {
+            return false;
+        }
+        let meets = |t: &[DVec3; 3]| meets_box(t, lo, hi);
+        let (clo, chi) = (Self::cell(lo, g), Self::cell(hi, g));
+        let cells: i64 = (0..3).map(|k| chi[k] - clo[k] + 1).product();
+        if cells as usize > self.triangles.len() {
+            return self.triangles.iter().any(meets);
+        }
+        for k in clo[2]..=chi[2] {
+            for j in clo[1]..=chi[1] {
+                for i in clo[0]..=chi[0] {
+                    if let Some(ids) = self.cells.get(&[i, j, k])
+                        && ids.iter().any(|&t| meets(&self.triangles[t as usize]))
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// A summed-volume table of the cells that list a triangle, for [`Occupancy::any_near`]: a
+    /// frame's new triangles asked about by every split vertex (most far from them) answer in
+    /// constant time where none is near. `None` where the cells' bounds hold more than 2^24
+    /// cells (the caller asks [`CutSurface::any_within`] alone).
+    pub(crate) fn occupancy(&self, g: &BackgroundGrid) -> Option<Occupancy> {
+        let mut keys = self.cells.keys();
+        let first = *keys.next()?;
+        let (mut lo, mut hi) = (first, first);
+        for c in keys {
+            for k in 0..3 {
+                lo[k] = lo[k].min(c[k]);
+                hi[k] = hi[k].max(c[k]);
+            }
+        }
+        let n = [0, 1, 2].map(|k| (hi[k] - lo[k] + 2) as usize);
+        if n[0].saturating_mul(n[1]).saturating_mul(n[2]) > 1 << 24 {
+            return None;
+        }
+        // sums[i, j, k] = occupied cells in [lo, lo + (i, j, k) - 1]
+        let mut sums = vec![0u32; n[0] * n[1] * n[2]];
+        let at = |i: usize, j: usize, k: usize| (k * n[1] + j) * n[0] + i;
+        for (c, list) in &self.cells {
+            if !list.is_empty() {
+                sums[at((c[0] - lo[0]) as usize + 1, (c[1] - lo[1]) as usize + 1, (c[2] - lo[2]) as usize + 1)] = 1;
+            }
+        }
+        for k in 1..n[2] {
+            for j in 1..n[1] {
+                for i in 1..n[0] {
+                    sums[at(i, j, k)] =
+                        sums[at(i, j, k)] + sums[at(i - 1, j, k)] + sums[at(i, j - 1, k)] + sums[at(i, j, k - 1)]
+                            - sums[at(i - 1, j - 1, k)]
+                            - sums[at(i - 1, j, k - 1)]
+                            - sums[at(i, j - 1, k - 1)]
+                            + sums[at(i - 1, j - 1, k - 1)];
+                }
+            }
+        }
+        Some(Occupancy { lo, n, sums, grid: *g })
+    }
+
     /// Whether any cut triangle lies within `r` of `x`. Conservative in the same way as
     /// [`CutSurface::blocks`]: the triangle's nearest point to `x` lies in a cell of the ball's
     /// bounds, and a triangle is listed in every cell it meets.
@@ -342,6 +411,54 @@ impl NearTriangles {
             }
             segment_crosses(self.from, b, &t.triangle)
         })
+    }
+}
+
+/// Whether triangle `t` may meet the axis-aligned box `[lo, hi]`: its bounds overlap the box and
+/// its plane passes through it (conservative).
+fn meets_box(t: &[DVec3; 3], lo: DVec3, hi: DVec3) -> bool {
+    let (a, b) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+    if a.cmpgt(hi).any() || b.cmplt(lo).any() {
+        return false;
+    }
+    let n = (t[1] - t[0]).cross(t[2] - t[0]);
+    // the box's extent along the normal about its centre, against the plane's offset
+    let (c, half) = ((lo + hi) * 0.5, (hi - lo) * 0.5);
+    n.dot(c - t[0]).abs() <= n.abs().dot(half) * (1.0 + 1e-9) + 1e-300
+}
+
+/// Which cells of a cut sheet list a triangle, as a summed-volume table (see
+/// [`CutSurface::occupancy`]).
+pub(crate) struct Occupancy {
+    lo: [i64; 3],
+    n: [usize; 3],
+    sums: Vec<u32>,
+    grid: BackgroundGrid,
+}
+
+impl Occupancy {
+    /// Whether some cell [`CutSurface::any_within`] would look in for `x` and `r` lists a
+    /// triangle: where not, no triangle lies within `r` of `x` (a triangle's nearest point to
+    /// `x` lies in one of those cells, and a triangle is listed in every cell it meets).
+    pub(crate) fn any_near(&self, x: DVec3, r: f64) -> bool {
+        let (a, b) =
+            (CutSurface::cell(x - DVec3::splat(r), &self.grid), CutSurface::cell(x + DVec3::splat(r), &self.grid));
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for k in 0..3 {
+            let (l, h) = ((a[k] - self.lo[k]).max(0), (b[k] - self.lo[k] + 1).min(self.n[k] as i64 - 1));
+            if l >= h {
+                return false;
+            }
+            (lo[k], hi[k]) = (l as usize, h as usize);
+        }
+        let s = |i: usize, j: usize, k: usize| self.sums[(k * self.n[1] + j) * self.n[0] + i] as i64;
+        let total = s(hi[0], hi[1], hi[2]) - s(lo[0], hi[1], hi[2]) - s(hi[0], lo[1], hi[2]) - s(hi[0], hi[1], lo[2])
+            + s(lo[0], lo[1], hi[2])
+            + s(lo[0], hi[1], lo[2])
+            + s(hi[0], lo[1], lo[2])
+            - s(lo[0], lo[1], lo[2]);
+        total > 0
     }
 }
 
@@ -524,5 +641,86 @@ mod tests {
         }
         // the first viewer lies on the triangle (within the tolerance) and sees past its back
         assert!(segment_crosses(DVec3::new(2e-6, 2e-6, -5e-12), DVec3::new(2e-6, 2e-6, -0.01), &t));
+    }
+
+    /// Invariant: the occupancy table never says "none near" where a triangle lies within the
+    /// radius (what the split's row cache relies on to skip `any_within`), and it does say so
+    /// for most balls away from a small sheet (else it saves nothing).
+    #[test]
+    fn the_occupancy_table_misses_no_near_triangle() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let mut seed = 0x0dd_ba11_cafe_f00du64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let tris: Vec<[DVec3; 3]> = (0..30)
+            .map(|_| {
+                let c = p(0.1);
+                [c, c + p(0.03), c + p(0.03)]
+            })
+            .collect();
+        let mut cut = CutSurface::default();
+        cut.extend(&tris, &g);
+        let occ = cut.occupancy(&g).expect("a small table");
+        let (mut near, mut skipped) = (0, 0);
+        for k in 0..20_000 {
+            let x = p(0.3);
+            let r = [0.002, 0.01, 0.03][k % 3];
+            let within = cut.any_within(x, r, &g);
+            if within {
+                assert!(occ.any_near(x, r), "{x} r {r}: a triangle within, the table says none near");
+                near += 1;
+            } else if !occ.any_near(x, r) {
+                skipped += 1;
+            }
+        }
+        println!("{near} balls with a triangle within; {skipped} of the rest answered by the table");
+        assert!(near > 100 && skipped > 10_000, "{near} near, {skipped} skipped");
+    }
+
+    /// Invariant: a box that some segment inside it crosses the cut in is reported as met by a
+    /// triangle (what the cap cache relies on: a cap's lifts lie in its box), for boxes thin and
+    /// thick, across the triangles of one random sheet.
+    #[test]
+    fn a_box_a_crossing_lies_in_is_met() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let mut seed = 0xfeed_5eed_dead_beefu64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let tris: Vec<[DVec3; 3]> = (0..40)
+            .map(|_| {
+                let c = p(0.12);
+                [c, c + p(0.04), c + p(0.04)]
+            })
+            .collect();
+        let mut cut = CutSurface::default();
+        cut.extend(&tris, &g);
+        let (mut crossed, mut empty) = (0, 0);
+        for k in 0..3000 {
+            let c = p(0.15);
+            let half = DVec3::new(0.02, 0.02, [0.001, 0.005, 0.02][k % 3]);
+            let (lo, hi) = (c - half, c + half);
+            let met = cut.any_in_box(lo, hi, &g);
+            for _ in 0..20 {
+                let mut a = lo + (hi - lo) * (p(1.0) + DVec3::splat(0.5));
+                let mut b = a;
+                (a.z, b.z) = (lo.z, hi.z);
+                if !cut.crossings(a, b, &g).is_empty() {
+                    assert!(met, "a segment in {lo} - {hi} crosses the cut, the box is not met");
+                    crossed += 1;
+                }
+            }
+            empty += usize::from(!met);
+        }
+        assert!(crossed > 100 && empty > 100, "{crossed} crossing segments, {empty} boxes met by none");
     }
 }

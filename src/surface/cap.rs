@@ -13,9 +13,11 @@ use spade::{ConstrainedDelaunayTriangulation, Point2, Triangulation};
 pub(super) type RefinedCap = (Vec<[usize; 3]>, Vec<DVec3>);
 
 /// The region a refined cap depends on besides its loop: the interior points are found on the
-/// cut sheet within this ball (centre, radius), so a cap whose loop did not change and near which
-/// no cut triangle was added is what it was.
-pub(super) type CapReach = (DVec3, f64);
+/// cut sheet within this box (its corners; axis-aligned, the lifting segments run along an axis),
+/// so a cap whose loop did not change and that no new cut triangle meets in it is what it was.
+/// (A ball round the box, as it was, holds a flat cap's thin slab many times over: in a long
+/// session, strokes passing near a large cap, not through it, re-triangulated it each frame.)
+pub(super) type CapReach = (DVec3, DVec3);
 
 /// Most interior points one cap takes (a blade far larger than the body makes no more).
 const MAX_INTERIOR: usize = 4096;
@@ -44,7 +46,7 @@ pub(super) fn newell(poly: &[DVec3]) -> DVec3 {
 /// already a mesh edge), or a projection that is not simple. Every loop edge is then used by
 /// exactly one triangle, the same way round as the loop runs.
 ///
-/// `reach` is set to the ball every lifting segment lies in once the lattice is looked at (the
+/// `reach` is set to the box every lifting segment lies in once the lattice is looked at (the
 /// result, `None` included, then depends on the sheet there); it stays `None` where the loop
 /// alone decides.
 pub(super) fn refine_cap(
@@ -112,7 +114,8 @@ pub(super) fn refine_cap(
     let (mut blo, mut bhi) = (DVec3::ZERO, DVec3::ZERO);
     (blo[iu], blo[iv], blo[k]) = (lo.x, lo.y, hlo - along);
     (bhi[iu], bhi[iv], bhi[k]) = (hi.x, hi.y, hhi + along);
-    *reach = Some(((blo + bhi) * 0.5, (bhi - blo).length() * 0.5 * (1.0 + 1e-9) + 1e-12));
+    let pad = DVec3::splat((bhi - blo).length() * 1e-9 + 1e-12);
+    *reach = Some((blo - pad, bhi + pad));
     let a0 = flat(anchor);
     let first = ((lo - a0) / spacing).ceil();
     let last = ((hi - a0) / spacing).floor();
@@ -445,11 +448,11 @@ mod tests {
         assert!(refined >= ear - 1e-9 && refined > 25.0, "{refined} against {ear}");
     }
 
-    /// Invariant: every segment the refinement lifts along lies in the ball it reports as
+    /// Invariant: every segment the refinement lifts along lies in the box it reports as
     /// `reach` (what the split's cap cache relies on: a cap is taken again only while no new cut
-    /// triangle lies within that ball, so every answer the lift gave is still the sheet's).
-    /// Checked on a tilted, warped C (its points up to 4 mm off their plane, so the segments
-    /// reach beyond the loop's own bounds along the axis), to round-off (1e-12 m).
+    /// triangle meets that box, so every answer the lift gave is still the sheet's). Checked on
+    /// a tilted, warped C (its points up to 4 mm off their plane, so the segments reach beyond
+    /// the loop's own bounds along the axis); exact (the box is padded by 1e-9 of its size).
     #[test]
     fn every_lifting_segment_lies_in_the_reported_reach() {
         let sheet = |x: f64, y: f64| 0.05 + 0.2 * x + 0.1 * y;
@@ -465,19 +468,19 @@ mod tests {
         let mut reach = None;
         let (_, inner) =
             refine_cap(&poly, 0.01, DVec3::splat(-0.005), lift, |_, _| false, &mut reach).expect("refined");
-        let (c, r) = reach.expect("the lattice was looked at: a reach");
+        let (blo, bhi) = reach.expect("the lattice was looked at: a reach");
         let asked = asked.into_inner();
         assert!(asked.len() >= inner.len() && !inner.is_empty(), "{} segments, {} points", asked.len(), inner.len());
-        let worst = asked.iter().flat_map(|(a, b)| [a.distance(c), b.distance(c)]).fold(0.0, f64::max);
-        println!("{} lifting segments, farthest end {worst:.5} m from the centre, reach {r:.5} m", asked.len());
-        assert!(worst <= r + 1e-12, "a segment end {worst} m out, reach {r} m");
-        // and the test tells: a reach that were the ball round the loop's own bounds (the
-        // lifting segments' length along the axis left out) would miss segment ends
+        let ends: Vec<DVec3> = asked.iter().flat_map(|(a, b)| [*a, *b]).collect();
+        let out = ends.iter().filter(|p| p.cmplt(blo).any() || p.cmpgt(bhi).any()).count();
+        println!("{} lifting segments; {out} ends outside the reach {blo} - {bhi}", asked.len());
+        assert_eq!(out, 0, "segment ends outside the reach");
+        // and the test tells: a reach that were the loop's own bounds (the lifting segments'
+        // length along the axis left out) would miss segment ends
         let (lo, hi) = poly.iter().fold((poly[0], poly[0]), |(lo, hi), q| (lo.min(*q), hi.max(*q)));
-        let (bc, br) = ((lo + hi) * 0.5, (hi - lo).length() * 0.5);
-        let outside = asked.iter().flat_map(|(a, b)| [*a, *b]).filter(|p| p.distance(bc) > br).count();
-        println!("{outside} segment ends outside the ball round the loop's bounds (radius {br:.5} m)");
-        assert!(outside > 0, "every segment end lies in the loop's bounding ball: the test could not tell");
+        let outside = ends.iter().filter(|p| p.cmplt(lo).any() || p.cmpgt(hi).any()).count();
+        println!("{outside} segment ends outside the loop's bounds");
+        assert!(outside > 0, "every segment end lies in the loop's bounds: the test could not tell");
     }
 
     /// Invariant: a loop the refinement cannot close exactly is refused, not patched: two loop

@@ -646,7 +646,7 @@ impl<T: Real> SurfaceMapping<T> {
                 let entry = match old_caps.remove(&ids) {
                     Some(e)
                         if e.asked.iter().all(|&(a, b, was)| ask(a as usize, b as usize) == was)
-                            && e.reach.is_none_or(|(c, r)| !new_sheet.any_within(c, r, g)) =>
+                            && e.reach.is_none_or(|(lo, hi)| !new_sheet.any_in_box(lo, hi, g)) =>
                     {
                         e
                     }
@@ -755,8 +755,12 @@ impl<T: Real> SurfaceMapping<T> {
             let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
             !model.is_dropped(n as usize) && !new_sheet.blocks(x, xn, g)
         };
+        // (most split vertices lie far from a frame's new triangles: the occupancy table tells
+        // them so without asking the cells round each)
+        let occupied = new_sheet.occupancy(g);
         let still = |x: DVec3, c: &CachedRow<T>| {
-            if !new_sheet.any_within(x, c.reach * 1.001 + 1e-12, g) {
+            let r = c.reach * 1.001 + 1e-12;
+            if !occupied.as_ref().is_none_or(|o| o.any_near(x, r)) || !new_sheet.any_within(x, r, g) {
                 return !c.nodes.iter().any(|&n| model.is_dropped(n as usize));
             }
             c.asked.as_ref().is_some_and(|asked| asked.iter().all(|&(n, was)| !was || sees(x, n)))
