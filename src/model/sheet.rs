@@ -57,8 +57,14 @@ impl CutSurface {
             self.triangles.push(*t);
             let (tlo, thi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
             self.bounds = Some(self.bounds.map_or((tlo, thi), |(a, b)| (a.min(tlo), b.max(thi))));
-            let lo = Self::cell(t[0].min(t[1]).min(t[2]), g);
-            let hi = Self::cell(t[0].max(t[1]).max(t[2]), g);
+            // Listed in the cells its bounds grown by 1e-6 of a cell touch: `segment_crosses`
+            // counts a segment's end within 1e-9 of its length of a triangle as lying on it, and
+            // that end (a viewer on the cut, cut off from what lies behind) can lie just across
+            // a cell face from the triangle; the segment's own cells then list it (for segments
+            // up to 500 cells long). A lookup grown instead would ask more cells at every query.
+            let delta = 1e-6 * g.cell_size;
+            let lo = Self::cell(tlo - DVec3::splat(delta), g);
+            let hi = Self::cell(thi + DVec3::splat(delta), g);
             // the plane of the triangle (a degenerate one keeps all of its bounds' cells)
             let n = (t[1] - t[0]).cross(t[2] - t[0]);
             let plane = (n.length() > 0.0).then(|| n.normalize());
@@ -70,7 +76,7 @@ impl CutSurface {
                             && !Self::clamped(c, g)
                         {
                             let (x, r) = Self::centre(c, g);
-                            if (x - t[0]).dot(n).abs() > r {
+                            if (x - t[0]).dot(n).abs() > r + delta {
                                 continue; // the plane misses the cell, so does the triangle
                             }
                         }
@@ -82,9 +88,7 @@ impl CutSurface {
     }
 
     /// Whether the segment `a`-`b` can pass through cell `c` (always, for a clamped cell).
-    /// `e`: how far outside the segment a hit may lie (an end on a triangle, see
-    /// [`CutSurface::end_margin`]).
-    fn near_segment(c: [i64; 3], a: DVec3, b: DVec3, e: f64, g: &BackgroundGrid) -> bool {
+    fn near_segment(c: [i64; 3], a: DVec3, b: DVec3, g: &BackgroundGrid) -> bool {
         if Self::clamped(c, g) {
             return true;
         }
@@ -92,12 +96,13 @@ impl CutSurface {
         let d = b - a;
         let len2 = d.length_squared();
         let s = if len2 > 0.0 { ((x - a).dot(d) / len2).clamp(0.0, 1.0) } else { 0.0 };
-        (a + d * s).distance_squared(x) <= (r + e) * (r + e)
+        (a + d * s).distance_squared(x) <= r * r
     }
 
     /// How far from the segment `a`-`b` a crossing `segment_crosses` counts may lie: it counts an
     /// end within 1e-9 of the segment's length of a triangle as lying on it (the viewer on the
-    /// cut belongs to the side the triangle faces), and that point can lie in the next cell.
+    /// cut belongs to the side the triangle faces), so that point can lie outside the segment's
+    /// bounds.
     fn end_margin(a: DVec3, b: DVec3) -> f64 {
         2e-9 * a.distance(b) + 1e-15
     }
@@ -107,14 +112,13 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return false;
         }
-        let e = Self::end_margin(a, b);
-        let lo = Self::cell(a.min(b) - DVec3::splat(e), g);
-        let hi = Self::cell(a.max(b) + DVec3::splat(e), g);
+        let lo = Self::cell(a.min(b), g);
+        let hi = Self::cell(a.max(b), g);
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     if let Some(ids) = self.cells.get(&[i, j, k])
-                        && Self::near_segment([i, j, k], a, b, e, g)
+                        && Self::near_segment([i, j, k], a, b, g)
                         && ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
                     {
                         return true;
@@ -149,14 +153,13 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return Vec::new();
         }
-        let e = Self::end_margin(a, b);
-        let lo = Self::cell(a.min(b) - DVec3::splat(e), g);
-        let hi = Self::cell(a.max(b) + DVec3::splat(e), g);
+        let lo = Self::cell(a.min(b), g);
+        let hi = Self::cell(a.max(b), g);
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     if let Some(c) = self.cells.get(&[i, j, k])
-                        && Self::near_segment([i, j, k], a, b, e, g)
+                        && Self::near_segment([i, j, k], a, b, g)
                     {
                         ids.extend_from_slice(c);
                     }
@@ -621,8 +624,9 @@ mod tests {
     /// the point lies on a small triangle (within its 1e-9 end tolerance) and the other end is
     /// far behind it: the hit then lies just outside the segment, which the bounds test must not
     /// reject (a viewer on the cut belongs to the side the triangle faces). The sheet's own
-    /// lookup missed the first case before its cells were grown by that tolerance: the viewer
-    /// lies 5e-12 m below a cell face and the triangle on it, listed in the cell above only.
+    /// lookup missed the first case before a triangle was listed in the cells within 1e-6 of a
+    /// cell of it: the viewer lies 5e-12 m below a cell face and the triangle on it, listed in
+    /// the cell above only.
     #[test]
     fn a_viewer_on_a_small_triangle_is_cut_off_from_what_lies_behind_it() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
