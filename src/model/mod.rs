@@ -638,7 +638,9 @@ impl<T: Real> EfgModel<T> {
                 .filter(|&n| !self.node_dropped[n as usize])
                 .map(|n| (DVec3::from(cast3::<T, f64>(self.node_rest[n as usize])).distance(xv), n))
                 .collect();
-            candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            // a total order (ties by index): unstable is the same order
+            candidates.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            seen.reserve(candidates.len().min(max_nodes.saturating_mul(2)));
             let mut near: Vec<(f64, u32)> = Vec::with_capacity(max_nodes.min(candidates.len()));
             for (r, n) in candidates {
                 if near.len() == max_nodes {
@@ -823,6 +825,44 @@ impl<T: Real> EfgModel<T> {
         best.map(|(_, p)| p)
     }
 
+    /// Nodes whose grid vertex lies within `margin` (plus the jitter) of one of the boxes
+    /// `[lo, hi]` along every axis, once each, ascending: a superset of the nodes within
+    /// `margin` of a box. The grid vertices of the boxes' union are visited once
+    /// ([`union_of_cell_boxes`]), however much the boxes overlap.
+    pub(crate) fn nodes_near_boxes(&self, boxes: &[(DVec3, DVec3)], margin: f64) -> Vec<u32> {
+        let g = &self.grid;
+        let h = g.cell_size;
+        let m = margin + self.settings.jitter * h;
+        let vertex = |v: f64, k: usize, up: bool| -> Option<i64> {
+            let c = (v - g.origin[k]) / h;
+            let c = if up { c.ceil() } else { c.floor() };
+            c.is_finite().then(|| (c as i64).clamp(-1, g.dims[k] as i64 + 1))
+        };
+        let mut cells = Vec::with_capacity(boxes.len());
+        for (lo, hi) in boxes {
+            let (lo, hi) = ((*lo - DVec3::splat(m)).to_array(), (*hi + DVec3::splat(m)).to_array());
+            let mut a = [0i64; 3];
+            let mut b = [0i64; 3];
+            let mut ok = true;
+            for k in 0..3 {
+                match (vertex(lo[k], k, false), vertex(hi[k], k, true)) {
+                    (Some(l), Some(u)) => (a[k], b[k]) = (l.max(0), u.min(g.dims[k] as i64)),
+                    _ => ok = false,
+                }
+            }
+            if ok {
+                cells.push((a, b));
+            }
+        }
+        let mut out: Vec<u32> = union_of_cell_boxes(&cells)
+            .into_iter()
+            .map(|c| self.vertex_node[g.vertex_index(c[0] as usize, c[1] as usize, c[2] as usize)])
+            .filter(|&n| n != NO_INDEX)
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
     /// Nodes (at their actual, possibly jittered, positions) strictly within `radius` of `x`,
     /// ascending; none if `x` is off the grid by more than `radius`.
     pub(crate) fn nodes_within(&self, x: [f64; 3], radius: f64) -> Vec<u32> {
@@ -841,7 +881,10 @@ impl<T: Real> EfgModel<T> {
             hi[k] = (b as usize).min(g.dims[k]);
         }
         let r2 = radius * radius;
-        let mut out = Vec::new();
+        // the grid vertices of the ball, about (4/3) pi r^3 / h^3 of them
+        let ball = 4.2 * (radius / h).powi(3) + 8.0;
+        let mut out =
+            Vec::with_capacity((ball as usize).min((hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)));
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
@@ -864,7 +907,48 @@ impl<T: Real> EfgModel<T> {
 
 #[cfg(test)]
 mod tests {
-    use super::union_of_cell_boxes;
+    use glam::DVec3;
+
+    use super::{BuildSettings, EfgModel, Material, Shape, union_of_cell_boxes};
+
+    /// Invariant: `nodes_near_boxes` returns every node (at its jittered position) within the
+    /// margin of a box, once each, ascending, for boxes overlapping, far apart, reaching off the
+    /// grid and wholly off it (exact for the superset: each node is tested by its distance).
+    #[test]
+    fn the_nodes_near_boxes_hold_every_node_within_the_margin() {
+        let shape = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [0.2, 0.1, 0.1] };
+        let settings = BuildSettings::new(0.02).jitter(0.2, 7);
+        let model = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &settings).unwrap();
+        let cases: [(Vec<(DVec3, DVec3)>, f64); 4] = [
+            (vec![(DVec3::new(0.05, 0.05, 0.05), DVec3::new(0.06, 0.05, 0.07)); 3], 0.03),
+            (
+                vec![
+                    (DVec3::new(0.01, 0.0, 0.0), DVec3::new(0.02, 0.01, 0.0)),
+                    (DVec3::new(0.15, 0.08, 0.09), DVec3::new(0.15, 0.08, 0.09)),
+                    (DVec3::new(0.1, 0.04, 0.02), DVec3::new(0.13, 0.05, 0.03)),
+                ],
+                0.025,
+            ),
+            (vec![(DVec3::new(-0.1, 0.02, 0.02), DVec3::new(0.03, 0.3, 0.04))], 0.01),
+            (vec![(DVec3::new(1.0, 1.0, 1.0), DVec3::new(1.1, 1.0, 1.0))], 0.05),
+        ];
+        for (k, (boxes, margin)) in cases.iter().enumerate() {
+            let got = model.nodes_near_boxes(boxes, *margin);
+            assert!(got.windows(2).all(|w| w[0] < w[1]), "case {k}: ascending, once each");
+            for n in 0..model.node_count() {
+                let x = DVec3::from(model.node_rest[n]);
+                let d = boxes
+                    .iter()
+                    .map(|(lo, hi)| (*lo - x).max(x - *hi).max(DVec3::ZERO).length())
+                    .fold(f64::MAX, f64::min);
+                if d <= *margin {
+                    assert!(got.binary_search(&(n as u32)).is_ok(), "case {k}: node {n} at {d} of a box missing");
+                }
+            }
+            println!("case {k}: {} nodes", got.len());
+        }
+        assert!(model.nodes_near_boxes(&cases[3].0, cases[3].1).is_empty(), "boxes off the grid hold no node");
+    }
 
     /// Invariant: the union is every cell of every box, once each, in (k, j, i) order, on the
     /// dense path and the listing one alike (exact: integer cells, no tolerance).

@@ -18,6 +18,18 @@ pub struct CutSurface {
     cells: HashMap<[i64; 3], Vec<u32>>,
     /// The triangles' bounds (low, high corner); `None` while there are none.
     bounds: Option<(DVec3, DVec3)>,
+    /// The bounds of each run of [`RUN`] consecutive triangles (a swept blade's triangles come
+    /// as strips): a wide ball about a small sheet, which asks every triangle, passes over the
+    /// runs it misses.
+    runs: Vec<(DVec3, DVec3)>,
+}
+
+/// Triangles a run of [`CutSurface`]'s bounds covers.
+const RUN: usize = 8;
+
+/// The squared distance from `x` to the box `[lo, hi]`.
+fn box_distance2(x: DVec3, (lo, hi): (DVec3, DVec3)) -> f64 {
+    (lo - x).max(x - hi).max(DVec3::ZERO).length_squared()
 }
 
 impl CutSurface {
@@ -57,6 +69,11 @@ impl CutSurface {
             self.triangles.push(*t);
             let (tlo, thi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
             self.bounds = Some(self.bounds.map_or((tlo, thi), |(a, b)| (a.min(tlo), b.max(thi))));
+            if (id as usize).is_multiple_of(RUN) {
+                self.runs.push((tlo, thi));
+            } else if let Some(run) = self.runs.last_mut() {
+                *run = (run.0.min(tlo), run.1.max(thi));
+            }
             // Listed in the cells its bounds grown by 1e-6 of a cell touch: `segment_crosses`
             // counts a segment's end within 1e-9 of its length of a triangle as lying on it, and
             // that end (a viewer on the cut, cut off from what lies behind) can lie just across
@@ -83,6 +100,18 @@ impl CutSurface {
                         self.cells.entry(c).or_default().push(id);
                     }
                 }
+            }
+        }
+    }
+
+    /// The ids of the triangles whose run's bounds lie within `r` of `x` (a superset of those
+    /// within `r`), ascending.
+    fn ids_by_runs(&self, x: DVec3, r: f64, ids: &mut Vec<u32>) {
+        let r2 = r * r;
+        for (k, run) in self.runs.iter().enumerate() {
+            if box_distance2(x, *run) <= r2 {
+                let a = k * RUN;
+                ids.extend(a as u32..(a + RUN).min(self.triangles.len()) as u32);
             }
         }
     }
@@ -189,9 +218,9 @@ impl CutSurface {
         let lo = Self::cell(x - DVec3::splat(r), g);
         let hi = Self::cell(x + DVec3::splat(r), g);
         let cells: i64 = (0..3).map(|k| hi[k] - lo[k] + 1).product();
-        let mut ids: Vec<u32> = Vec::new();
+        let mut ids: Vec<u32> = Vec::with_capacity(self.triangles.len().min(256));
         if cells as usize > self.triangles.len() {
-            ids.extend(0..self.triangles.len() as u32);
+            self.ids_by_runs(x, r, &mut ids);
         } else {
             for k in lo[2]..=hi[2] {
                 for j in lo[1]..=hi[1] {
@@ -205,11 +234,13 @@ impl CutSurface {
             ids.sort_unstable();
             ids.dedup();
         }
+        out.triangles.reserve(ids.len());
         for t in ids {
             let tri = self.triangles[t as usize];
-            if point_triangle_distance(x, &tri) <= r {
+            let (lo, hi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
+            // the bounds first: no nearer than the triangle, and cheap
+            if box_distance2(x, (lo, hi)) <= r * r && point_triangle_distance(x, &tri) <= r {
                 let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
-                let (lo, hi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
                 // a margin above the rounding of `segment_hit`'s coordinates even for a segment
                 // grazing the plane at its parallel threshold (1e-14 of the scale: errors up to
                 // ~1% of the triangle and of the distance to it)
@@ -350,7 +381,10 @@ impl CutSurface {
         let hi = Self::cell(x + DVec3::splat(r), g);
         let cells: i64 = (0..3).map(|k| hi[k] - lo[k] + 1).product();
         if cells as usize > self.triangles.len() {
-            return self.triangles.iter().any(close); // a wide ball about a small sheet
+            // a wide ball about a small sheet
+            let mut ids = Vec::new();
+            self.ids_by_runs(x, r, &mut ids);
+            return ids.into_iter().any(|t| close(&self.triangles[t as usize]));
         }
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
@@ -568,6 +602,58 @@ fn segment_hit(a: DVec3, b: DVec3, t: &[DVec3; 3]) -> Option<f64> {
 mod tests {
     use super::*;
 
+    /// Random points in the cube of side `scale` about the origin, from a xorshift generator
+    /// seeded with `seed` (the same points every run).
+    fn random_points(mut seed: u64) -> impl FnMut(f64) -> DVec3 {
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        move |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale
+    }
+
+    /// Invariant: the triangles gathered about a point (`near`) are exactly those within the
+    /// radius, and `any_within` says whether there is one, for balls small beside the cells
+    /// (looked up by cell) and wide beside a small sheet (looked up by the runs' bounds); exact:
+    /// both filters are conservative and the last test is the distance itself.
+    #[test]
+    fn the_triangles_near_a_point_are_those_within_its_radius() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let mut p = random_points(0x5eed_0fa1_17e5_7000u64);
+        // a strip, as a blade sweeps, then scattered triangles (runs of unrelated bounds)
+        let mut tris: Vec<[DVec3; 3]> = (0..24)
+            .map(|k| {
+                let x = -0.08 + 0.007 * k as f64;
+                [DVec3::new(x, 0.0, -0.05), DVec3::new(x + 0.007, 0.0, -0.05), DVec3::new(x, 0.003, 0.05)]
+            })
+            .collect();
+        tris.extend((0..21).map(|_| {
+            let c = p(0.12);
+            [c, c + p(0.03), c + p(0.03)]
+        }));
+        let mut cut = CutSurface::default();
+        cut.extend(&tris, &g);
+        let (mut found, mut wide) = (0, 0);
+        for k in 0..20_000 {
+            let x = p(0.3);
+            let r = [0.004, 0.02, 0.06, 0.15][k % 4];
+            let want: Vec<[DVec3; 3]> = tris.iter().copied().filter(|t| point_triangle_distance(x, t) <= r).collect();
+            let got: Vec<[DVec3; 3]> = cut.near(x, r, &g).triangles.iter().map(|t| t.triangle).collect();
+            assert_eq!(got, want, "{x} r {r}");
+            assert_eq!(cut.any_within(x, r, &g), !want.is_empty(), "{x} r {r}");
+            found += usize::from(!want.is_empty());
+            let cells: i64 = {
+                let (lo, hi) = (CutSurface::cell(x - DVec3::splat(r), &g), CutSurface::cell(x + DVec3::splat(r), &g));
+                (0..3).map(|k| hi[k] - lo[k] + 1).product()
+            };
+            wide += usize::from(cells as usize > tris.len() && !want.is_empty());
+        }
+        println!("{found} balls with a triangle within, {wide} of them looked up by runs");
+        assert!(found > 2000 && wide > 500, "{found} found, {wide} wide");
+    }
+
     /// Invariant: the cell index is exact. Its two filters (a triangle listed only in the cells
     /// near its plane, a segment looking only in the cells near it) are conservative, so
     /// `blocks` and `crossings` give what testing every triangle gives, on large slanted
@@ -577,14 +663,7 @@ mod tests {
     #[test]
     fn the_cell_index_finds_every_crossing() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
-        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let mut p = random_points(0x9e37_79b9_7f4a_7c15u64);
         let mut cut = CutSurface::default();
         let tris: Vec<[DVec3; 3]> = (0..60).map(|_| [p(0.3), p(0.3), p(0.3)]).collect();
         cut.extend(&tris, &g);
@@ -653,14 +732,7 @@ mod tests {
     #[test]
     fn the_occupancy_table_misses_no_near_triangle() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
-        let mut seed = 0x0dd_ba11_cafe_f00du64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
-        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let mut p = random_points(0x0dd_ba11_cafe_f00du64);
         let tris: Vec<[DVec3; 3]> = (0..30)
             .map(|_| {
                 let c = p(0.1);
@@ -692,14 +764,7 @@ mod tests {
     #[test]
     fn a_box_a_crossing_lies_in_is_met() {
         let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
-        let mut seed = 0xfeed_5eed_dead_beefu64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
-        let mut p = |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale;
+        let mut p = random_points(0xfeed_5eed_dead_beefu64);
         let tris: Vec<[DVec3; 3]> = (0..40)
             .map(|_| {
                 let c = p(0.12);

@@ -508,37 +508,91 @@ fn coarse_held<T: Real>(restr: &Packed<T>, finer_fixed: &[bool], j: usize) -> bo
     total == 0.0 || (total - free) / total > 0.5
 }
 
-/// Distance from `x` to the box `[lo, hi]`.
-fn box_distance(x: glam::DVec3, lo: glam::DVec3, hi: glam::DVec3) -> f64 {
-    (lo - x).max(x - hi).max(glam::DVec3::ZERO).length()
-}
-
-/// Finer nodes whose prolongation rows a cut can change: those with one of the new triangles,
-/// or a coarse node the cut dropped, within the radius their row depends on (`reach`).
+/// Finer nodes whose prolongation rows a cut can change, ascending: those with one of the new
+/// triangles (`sheet`), or a coarse node the cut dropped, within the radius their row depends
+/// on (`reach`). The grid vertices within the largest reach of the new triangles are visited
+/// once ([`EfgModel::nodes_near_boxes`]; where each triangle asked the nodes in a ball round
+/// it, a frame's hundreds of overlapping balls asked each node tens of times), and each asks a
+/// summed-volume table of the triangles' cells first (`occupied`: constant time).
 fn rows_near<T: Real>(
     model: &EfgModel<T>,
     reach: &[f32],
-    tris: &[[glam::DVec3; 3]],
+    sheet: &CutSurface,
+    grid: &crate::model::BackgroundGrid,
     dropped: &[glam::DVec3],
+    occupied: &(dyn Fn(glam::DVec3, f64) -> bool + Sync),
 ) -> Vec<u32> {
-    let margin = reach.iter().copied().fold(0.0f32, f32::max) as f64;
-    let mut mark = vec![false; model.node_count()];
-    let mut visit = |lo: glam::DVec3, hi: glam::DVec3| {
-        let c = (lo + hi) * 0.5;
-        for n in model.nodes_within(c.to_array(), (hi - lo).length() * 0.5 + margin) {
-            let x = glam::DVec3::from(cast3::<T, f64>(model.node_rest[n as usize]));
-            if box_distance(x, lo, hi) <= reach[n as usize] as f64 * 1.001 + 1e-9 {
-                mark[n as usize] = true;
-            }
-        }
+    let margin = reach.iter().copied().fold(0.0f32, f32::max) as f64 * 1.001 + 1e-9;
+    let boxes: Vec<(glam::DVec3, glam::DVec3)> = sheet
+        .triangles()
+        .iter()
+        .map(|t| (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2])))
+        .chain(dropped.iter().map(|&x| (x, x)))
+        .collect();
+    let candidates = model.nodes_near_boxes(&boxes, margin);
+    let near = |n: &u32| {
+        let x = glam::DVec3::from(cast3::<T, f64>(model.node_rest[*n as usize]));
+        let r = reach[*n as usize] as f64 * 1.001 + 1e-9;
+        dropped.iter().any(|d| d.distance(x) <= r) || (occupied(x, r) && sheet.any_within(x, r, grid))
     };
-    for t in tris {
-        visit(t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+    if candidates.len() < NODE_GRAIN {
+        candidates.into_iter().filter(near).collect()
+    } else {
+        candidates.into_par_iter().filter(near).collect()
     }
-    for &x in dropped {
-        visit(x, x);
-    }
-    (0..model.node_count() as u32).filter(|&n| mark[n as usize]).collect()
+}
+
+/// What a cut changes in one level's transfer rows, found without changing anything (so the
+/// levels are planned in parallel): per finer node whose row was recomputed, the radius it
+/// depends on now, and its new row where that differs from the old one.
+type Plan<T> = Vec<Planned<T>>;
+
+/// One finer node's entry of a [`Plan`]: the node, its new row if it changed, its reach.
+type Planned<T> = (u32, Option<Vec<(u32, T)>>, f32);
+
+/// Level `level`'s transfer rows a cut changes (below `finer`, already cut): a finer node's
+/// coarse shape functions depend on the coarse nodes within its `reach`, and a row none of
+/// whose nodes the new triangles hide or the cut dropped is what recomputing it would give
+/// (see `EfgModel::visible_shape_asking`).
+fn plan_level<T: Real>(
+    finer: &EfgModel<T>,
+    level: &Level<T>,
+    sheet: &CutSurface,
+    occupied: &(dyn Fn(glam::DVec3, f64) -> bool + Sync),
+    grid: &crate::model::BackgroundGrid,
+    was_dropped: &[bool],
+) -> Plan<T> {
+    let c = &level.model;
+    let newly_dropped: Vec<bool> =
+        (0..c.node_count()).map(|j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false)).collect();
+    let dropped: Vec<glam::DVec3> = (0..c.node_count())
+        .filter(|&j| newly_dropped[j])
+        .map(|j| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j])))
+        .collect();
+    let near = rows_near(finer, &level.reach, sheet, grid, &dropped, occupied);
+    let prol = &level.prol;
+    // what each near row's nodes answer now (they were visible: hidden now only by a new
+    // triangle, or dropped), asked against the new triangles within the row's reach (a frame
+    // of a deformed-body cut sweeps hundreds); `None` where none is hidden or dropped: the row
+    // stands. A stale row starts from these answers, so recomputing it asks the whole cut only
+    // about other nodes.
+    let cap = level.row_cap;
+    let fresh = |i: u32| -> Option<Planned<T>> {
+        let row = prol.nodes.row(i as usize);
+        let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
+        let node = |j: u32| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
+        let seen = if row.is_empty() {
+            foldhash::HashMap::default() // no well-posed row: asked again
+        } else {
+            sheet.row_answers(x, row, node, |j| newly_dropped[j as usize], grid)?
+        };
+        let (new, reach) = prol_row_asking(finer, c, i as usize, cap, seen);
+        let w = prol.weights.row(i as usize);
+        let same =
+            new.len() == row.len() && new.iter().zip(row.iter().zip(w)).all(|(a, (n, w))| a.0 == *n && a.1 == *w);
+        Some((i, (!same).then_some(new), reach))
+    };
+    near.into_par_iter().filter_map(fresh).collect()
 }
 
 impl<T: Real> Multigrid<T> {
@@ -646,92 +700,71 @@ impl<T: Real> Multigrid<T> {
         Ok(())
     }
 
-    /// Level `k`'s transfer rows rewritten for the finer nodes near `tris` only (the rows a cut
-    /// can change: a finer node's coarse shape functions reach at most three coarse support
-    /// radii, and a coarse node dropped by the cut lies within two point reaches of it). Returns
-    /// the number of prolongation rows that changed and whether the restriction rows outgrew
-    /// their capacity and were repacked.
-    fn update_level(
-        &mut self,
-        fine: &EfgModel<T>,
-        k: usize,
-        tris: &[[glam::DVec3; 3]],
-        sheet: &CutSurface,
-        was_dropped: &[bool],
-    ) -> Result<(usize, bool)> {
+    /// Level `k`'s planned rows written in place: the prolongation rows that changed, the
+    /// restriction rows naming their nodes (a level whose restriction rows outgrow their
+    /// capacity is repacked from the prolongation rows) and the held coarse nodes. Returns the
+    /// number of prolongation rows that changed and whether the level was repacked.
+    fn commit_level(&mut self, fine: &EfgModel<T>, k: usize, plan: Plan<T>) -> Result<(usize, bool)> {
         let (head, tail) = self.levels.split_at_mut(k);
         let finer = head.last().map(|l| &l.model).unwrap_or(fine);
         let level = &mut tail[0];
-        let c = &level.model;
-        let dropped: Vec<glam::DVec3> = (0..c.node_count())
-            .filter(|&j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false))
-            .map(|j| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j])))
-            .collect();
-        let near = rows_near(finer, &level.reach, tris, &dropped);
-        // a row is a function of the visibility of the coarse nodes it asked about (see
-        // `EfgModel::visible_shape_asking`), and a cut only hides nodes: a row none of whose
-        // nodes the new triangles hide or the cut dropped is what recomputing it would give
-        let newly_dropped: Vec<bool> =
-            (0..c.node_count()).map(|j| c.node_dropped[j] && !was_dropped.get(j).copied().unwrap_or(false)).collect();
-        let prol = &level.prol;
-        // what each near row's nodes answer now (they were visible: hidden now only by a new
-        // triangle, or dropped), asked against the new triangles within the row's reach (a
-        // frame of a deformed-body cut sweeps hundreds); `None` where none is hidden or
-        // dropped: the row stands. A stale row starts from these answers, so recomputing it
-        // asks the whole cut only about other nodes.
-        let answers = |i: u32| -> Option<foldhash::HashMap<u32, bool>> {
-            let row = prol.nodes.row(i as usize);
-            if row.is_empty() {
-                return Some(foldhash::HashMap::default()); // no well-posed row: asked again
-            }
-            let x = glam::DVec3::from(cast3::<T, f64>(finer.node_rest[i as usize]));
-            let node = |j: u32| glam::DVec3::from(cast3::<T, f64>(c.node_rest[j as usize]));
-            sheet.row_answers(x, row, node, |j| newly_dropped[j as usize], fine.grid())
-        };
-        let near: Vec<(u32, foldhash::HashMap<u32, bool>)> =
-            near.into_par_iter().filter_map(|i| answers(i).map(|seen| (i, seen))).collect();
-
-        let cap = level.row_cap;
-        let fresh: Vec<(u32, Row<T>)> =
-            near.into_par_iter().map(|(i, seen)| (i, prol_row_asking(finer, c, i as usize, cap, seen))).collect();
         let mut changed: Vec<(u32, Vec<(u32, T)>)> = Vec::new();
-        for (i, (row, reach)) in fresh {
+        for (i, row, reach) in plan {
             level.reach[i as usize] = reach;
-            changed.push((i, row));
+            if let Some(row) = row {
+                changed.push((i, row));
+            }
         }
-        let changed: Vec<(u32, Vec<(u32, T)>)> = changed
-            .into_iter()
-            .filter(|(i, row)| {
-                let i = *i as usize;
-                let (n, w) = (level.prol.nodes.row(i), level.prol.weights.row(i));
-                n.len() != row.len() || row.iter().zip(n.iter().zip(w)).any(|(a, (bn, bw))| a.0 != *bn || a.1 != *bw)
-            })
-            .collect();
         if changed.is_empty() {
             return Ok((0, false));
         }
+        // the restriction rows of the coarse nodes a changed row named before or names now:
+        // the old entries of unchanged finer nodes merged with the new ones (both ascending)
         let mut is_changed = vec![false; finer.node_count()];
-        let mut adds: std::collections::BTreeMap<u32, Vec<(u32, T)>> = std::collections::BTreeMap::new();
+        let mut adds: Vec<(u32, u32, T)> = Vec::new();
+        let mut touched: Vec<u32> = Vec::new();
         for (i, row) in &changed {
             is_changed[*i as usize] = true;
-            for &j in level.prol.nodes.row(*i as usize) {
-                adds.entry(j).or_default();
-            }
-            for &(j, w) in row {
-                adds.entry(j).or_default().push((*i, w));
-            }
+            touched.extend_from_slice(level.prol.nodes.row(*i as usize));
+            adds.extend(row.iter().map(|&(j, w)| (j, *i, w)));
         }
+        touched.extend(adds.iter().map(|a| a.0));
+        touched.sort_unstable();
+        touched.dedup();
+        adds.sort_unstable_by_key(|a| (a.0, a.1));
         let rcap = level.restr.nodes.capacity();
-        let mut new_restr = Vec::with_capacity(adds.len());
+        let mut new_restr: Vec<(u32, Vec<u32>, Vec<T>)> = Vec::with_capacity(touched.len());
         let mut overflow = false;
-        for (j, add) in adds {
-            let old = level.restr.nodes.row(j as usize).iter().zip(level.restr.weights.row(j as usize));
-            let mut row: Vec<(u32, T)> =
-                old.filter(|(i, _)| !is_changed[**i as usize]).map(|(i, w)| (*i, *w)).collect();
-            row.extend(add);
-            row.sort_unstable_by_key(|e| e.0);
-            overflow |= row.len() > rcap;
-            new_restr.push((j, row));
+        let mut at = 0;
+        for j in touched {
+            let start = at;
+            while at < adds.len() && adds[at].0 == j {
+                at += 1;
+            }
+            let add = &adds[start..at];
+            let (on, ow) = (level.restr.nodes.row(j as usize), level.restr.weights.row(j as usize));
+            let mut old = on.iter().zip(ow).filter(|(i, _)| !is_changed[**i as usize]).peekable();
+            let mut add = add.iter().peekable();
+            let (mut n, mut w) = (Vec::with_capacity(on.len() + 4), Vec::with_capacity(on.len() + 4));
+            loop {
+                let take_old = match (old.peek(), add.peek()) {
+                    (Some(o), Some(a)) => *o.0 < a.1,
+                    (Some(_), None) => true,
+                    (None, Some(_)) => false,
+                    (None, None) => break,
+                };
+                if take_old {
+                    let (i, x) = old.next().expect("peeked");
+                    n.push(*i);
+                    w.push(*x);
+                } else {
+                    let a = add.next().expect("peeked");
+                    n.push(a.1);
+                    w.push(a.2);
+                }
+            }
+            overflow |= n.len() > rcap;
+            new_restr.push((j, n, w));
         }
         for (i, row) in &changed {
             let (n, w): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
@@ -754,17 +787,18 @@ impl<T: Real> Multigrid<T> {
             level.kdiag = kernels::stiffness_diagonal(&level.model);
             return Ok((changed.len(), true));
         }
-        for (j, row) in &new_restr {
-            let (n, w): (Vec<u32>, Vec<T>) = row.iter().copied().unzip();
-            level.restr.nodes.set_row(*j as usize, &n)?;
-            level.restr.weights.set_row(*j as usize, &w)?;
+        for (j, n, w) in &new_restr {
+            level.restr.nodes.set_row(*j as usize, n)?;
+            level.restr.weights.set_row(*j as usize, w)?;
             level.model.fixed[*j as usize] = coarse_held(&level.restr, &finer.fixed, *j as usize);
         }
         Ok((changed.len(), false))
     }
 
     /// Applies the fine level's new cut triangles to every level and rewrites the transfer rows
-    /// the cut can change (a level whose rows outgrow their capacity is repacked).
+    /// the cut can change. The levels are cut in parallel, and their rows planned in parallel
+    /// (a level's plan reads the cut finer model and its own rows only); the plans are written
+    /// finest first (a level's held nodes follow the finer level's).
     pub(crate) fn after_cut(&mut self, fine: &EfgModel<T>, range: std::ops::Range<usize>) -> Result<()> {
         let t0 = Instant::now();
         let tris = fine.cut_surface().triangles()[range].to_vec();
@@ -773,25 +807,43 @@ impl<T: Real> Multigrid<T> {
         }
         // the new triangles indexed by the fine grid's cells, for the transfer rows' visibility
         // questions on every level (looked up with the same grid: a coarse level's cells are
-        // other cells)
+        // other cells), and the table of those cells
         let mut sheet = CutSurface::default();
         sheet.extend(&tris, fine.grid());
-        let mut was_dropped = Vec::with_capacity(self.levels.len());
-        let mut touched = Vec::with_capacity(self.levels.len());
-        for level in &mut self.levels {
-            was_dropped.push(level.model.node_dropped.clone());
-            let report = level.model.cut_with_triangles(tris.clone(), &CutSettings::default(), Instant::now())?;
-            touched.push(report.touched_nodes);
-        }
+        let table = sheet.occupancy(fine.grid());
+        let grid = *fine.grid();
+        let occupied = |x: glam::DVec3, r: f64| match &table {
+            Some(t) => t.any_near(x, r),
+            None => sheet.any_within(x, r, &grid),
+        };
+        let was_dropped: Vec<Vec<bool>> = self.levels.iter().map(|l| l.model.node_dropped.clone()).collect();
+        let touched: Vec<Vec<u32>> = self
+            .levels
+            .par_iter_mut()
+            .map(|l| l.model.cut_with_triangles(tris.clone(), &CutSettings::default(), Instant::now()))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .map(|r| r.touched_nodes)
+            .collect();
+        let plans: Vec<Plan<T>> = (0..self.levels.len())
+            .into_par_iter()
+            .map(|k| {
+                let finer = if k == 0 { fine } else { &self.levels[k - 1].model };
+                plan_level(finer, &self.levels[k], &sheet, &occupied, &grid, &was_dropped[k])
+            })
+            .collect();
         self.rows_updated = 0;
-        for k in 0..self.levels.len() {
-            let (rows, repacked) = self.update_level(fine, k, &tris, &sheet, &was_dropped[k])?;
+        for (k, plan) in plans.into_iter().enumerate() {
+            let (rows, repacked) = self.commit_level(fine, k, plan)?;
             self.rows_updated += rows;
             self.repacks += usize::from(repacked);
             let level = &mut self.levels[k];
             if !repacked {
-                for &n in &touched[k] {
-                    level.kdiag[n as usize] = kernels::node_diagonal(&level.model, n as usize);
+                let model = &level.model;
+                let diag: Vec<Vec3<T>> =
+                    touched[k].par_iter().map(|&n| kernels::node_diagonal(model, n as usize)).collect();
+                for (&n, d) in touched[k].iter().zip(diag) {
+                    level.kdiag[n as usize] = d;
                 }
             }
         }
