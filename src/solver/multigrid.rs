@@ -19,9 +19,17 @@
 //! the rows recomputed are those of the nodes with a new triangle, or a coarse node the cut
 //! dropped, within that radius; rows hold at most the first build's capacity (the nearest
 //! nodes), so a rewritten row always fits. A unit test checks the result equals a full rebuild
-//! bit for bit. The smoothers' weights are re-estimated after each cut (power iteration warm
-//! started from the last vector); the coarsest factor is refreshed when the stroke ends or every
-//! [`REFACTOR_EVERY`] cutting frames, and is stale but still SPD in between.
+//! bit for bit. After each cut the levels' Jacobi diagonals and the free pieces' rigid modes
+//! are set up again; the smoothers' weights (power iteration warm started from the last
+//! vector: four products of each level, at 80k cells 20 ms a cut, five times the rows' update)
+//! and the coarsest factor are refreshed when the stroke ends or every [`REFACTOR_EVERY`]
+//! cutting frames. In between the factor is stale but still SPD, and a weight stays safe while
+//! the cut raises `lambda_max(D^-1 A)` by less than 65% (`omega = 4 / (3 * 1.1 lambda)`: damped
+//! Jacobi converges while `omega lambda_max < 2`); the warm iterations after every cut did not
+//! guard that either (a mode a cut creates is local, and four iterations from the last global
+//! vector barely find it): over the benchmark's 60-frame stroke the per-cut estimates rose
+//! steadily by 9.6% in all at 22k cells, the power iteration converging, not the operator
+//! changing.
 //!
 //! The device runs the same V-cycle (`gpu::multigrid`), set up here ([`Multigrid::prepare`]):
 //! its levels are this hierarchy's models and rows, uploaded in batches. Not here yet:
@@ -40,8 +48,8 @@ use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, Shape};
 use crate::rows::PaddedRows;
 
-/// Cutting frames of one stroke after which the coarsest factor is refreshed even though the
-/// stroke goes on (see [`Multigrid::begin_step`]).
+/// Cutting frames of one stroke after which the coarsest factor and the smoothers' weights are
+/// refreshed even though the stroke goes on (see [`Multigrid::begin_step`]).
 const REFACTOR_EVERY: usize = 8;
 /// Power iterations for `lambda_max(D^-1 A)`.
 const POWER_ITERATIONS: usize = 12;
@@ -131,6 +139,10 @@ pub(crate) struct Multigrid<T: Real> {
     cuts_since_factor: usize,
     /// A cut came since the last [`Multigrid::begin_step`].
     cut_since_step: bool,
+    /// A cut came since the last set-up: the levels' Jacobi diagonals and the free pieces are
+    /// set up again at the next one, the smoother weights only with the factor (see
+    /// [`Multigrid::begin_step`]).
+    cut_since_setup: bool,
     pub(crate) fine_omega: T,
     /// Fine-level scratch: `A z`, residual.
     ax: Vec<Vec3<T>>,
@@ -646,6 +658,7 @@ impl<T: Real> Multigrid<T> {
             refactor: false,
             cuts_since_factor: 0,
             cut_since_step: false,
+            cut_since_setup: false,
             fine_omega: T::ONE,
             ax: vec![[T::ZERO; 3]; fine.node_count()],
             t: vec![[T::ZERO; 3]; fine.node_count()],
@@ -847,7 +860,7 @@ impl<T: Real> Multigrid<T> {
                 }
             }
         }
-        self.set_for = None;
+        self.cut_since_setup = true;
         self.cuts_since_factor += 1;
         self.cut_since_step = true;
         self.setup_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -885,6 +898,17 @@ impl<T: Real> Multigrid<T> {
         let (cm, ck) = (fine_op.cm, fine_op.ck);
         let key = (cm.to_f64(), ck.to_f64());
         if self.set_for == Some(key) {
+            if self.cut_since_setup {
+                // a cut within a stroke: the levels' diagonals and the free pieces now, the
+                // weights kept (see `begin_step`)
+                let t0 = Instant::now();
+                for level in &mut self.levels {
+                    super::set_preconditioner(&level.model, &level.kdiag, &mut level.dinv, cm, ck);
+                }
+                self.rigid.setup(fine_op);
+                self.cut_since_setup = false;
+                self.setup_ms += t0.elapsed().as_secs_f64() * 1e3;
+            }
             return Ok(());
         }
         let t0 = Instant::now();
@@ -908,13 +932,14 @@ impl<T: Real> Multigrid<T> {
             self.cuts_since_factor = 0;
         }
         self.set_for = Some(key);
+        self.cut_since_setup = false;
         self.setup_ms += t0.elapsed().as_secs_f64() * 1e3;
         Ok(())
     }
 
-    /// Called by the body before each step's solve: a factor made stale by cuts is refreshed
-    /// once the stroke ends (a step with no cut since the last one) or after
-    /// [`REFACTOR_EVERY`] cutting frames of one stroke. A stale factor is still the exact
+    /// Called by the body before each step's solve: a factor and smoother weights made stale
+    /// by cuts are refreshed once the stroke ends (a step with no cut since the last one) or
+    /// after [`REFACTOR_EVERY`] cutting frames of one stroke. A stale factor is still the exact
     /// inverse of a symmetric positive definite matrix (the coarsest operator before the cut),
     /// so the V-cycle stays a valid preconditioner in between; it only converges more slowly.
     pub(crate) fn begin_step(&mut self) {
@@ -980,10 +1005,14 @@ impl<T: Real> Multigrid<T> {
     /// the 10% margin of [`lambda_max`] covers the rest), refreshed only when the operator
     /// changed, as [`Multigrid::apply`] does. Returns whether anything was set up.
     pub(crate) fn prepare(&mut self, fine: &EfgModel<T>, kdiag: &[Vec3<T>], cm: T, ck: T) -> Result<bool> {
-        if self.set_for == Some((cm.to_f64(), ck.to_f64())) {
-            return Ok(false);
-        }
         let op = Operator { model: fine, rot: None, cm, ck };
+        if self.set_for == Some((cm.to_f64(), ck.to_f64())) {
+            if !self.cut_since_setup {
+                return Ok(false);
+            }
+            self.setup(&op, &[], &mut [])?; // the weights kept: nothing of the fine level read
+            return Ok(true);
+        }
         let mut dinv = vec![[T::ZERO; 3]; fine.node_count()];
         super::set_preconditioner(fine, kdiag, &mut dinv, cm, ck);
         let mut slots = vec![[T::ZERO; 3]; fine.point_nodes().rows() * fine.point_nodes().capacity()];
