@@ -2,9 +2,11 @@
 //!
 //! After every step, each body's deformed surface is tested against every other body's and
 //! against its own other pieces (a piece a cut separated rests on the organ it came from);
-//! bodies with [`SoftBody::self_contact`] also against distant parts of the same piece. Only
-//! bodies with a contact read their nodal state (one readback on the GPU backend, shared with the
-//! rapier contact that follows). Two sleeping bodies are not compared; a sleeping body that an
+//! bodies with [`SoftBody::self_contact`] also against distant parts of the same piece. Bodies
+//! with a contact read their nodal state (one readback on the GPU backend, shared with the rapier
+//! contact that follows), and so does a body on the frame after a cut, contact or not: its
+//! surface's vertices were re-laid, so its motion is measured from its nodes' speeds (one read
+//! a frame, reused by its contact). Two sleeping bodies are not compared; a sleeping body that an
 //! awake one touches wakes. [`EfgSoftContacts`] reports the force per pair of pieces.
 //!
 //! **Resting.** A projection after the step stops the touching surface but not the body above
