@@ -172,8 +172,10 @@ pub(crate) struct Multigrid<T: Real> {
 /// sum stays a valid preconditioner.
 #[derive(Default)]
 struct Rigid {
-    /// Set-ups so far (a device mirror re-uploads when it moves).
+    /// Set-ups that changed the pieces so far (a device mirror re-uploads when it moves).
     generation: u64,
+    /// The mass coefficient the factors are for (`None` before the first set-up).
+    cm: Option<f64>,
     /// Per node: its free piece, or `u32::MAX`.
     piece: Vec<u32>,
     /// Per free piece: its centroid (rest) and the factor of its 6x6 `Z^T A Z`.
@@ -217,10 +219,18 @@ impl Rigid {
         let mut held: Vec<bool> = Vec::new();
         let mut sums: Vec<([f64; 3], f64)> = Vec::new();
         let mut piece = vec![u32::MAX; n];
+        // neighbouring nodes mostly share a label: the last one is asked first
+        let mut last: Option<(u32, u32)> = None;
         for (i, slot) in piece.iter_mut().enumerate() {
             let Some(l) = model.fragment_label(i) else { continue };
-            let next = label_piece.len() as u32;
-            let p = *label_piece.entry(l).or_insert(next);
+            let p = match last {
+                Some((ll, lp)) if ll == l => lp,
+                _ => {
+                    let next = label_piece.len() as u32;
+                    *label_piece.entry(l).or_insert(next)
+                }
+            };
+            last = Some((l, p));
             if p as usize == held.len() {
                 held.push(false);
                 sums.push(([0.0; 3], 0.0));
@@ -236,11 +246,11 @@ impl Rigid {
         }
         // only free pieces: renumber them densely
         let mut free_index = vec![u32::MAX; held.len()];
-        self.centre.clear();
+        let mut centre = Vec::new();
         for (p, h) in held.iter().enumerate() {
             if !h && sums[p].1 > 0.0 {
-                free_index[p] = self.centre.len() as u32;
-                self.centre.push(std::array::from_fn(|a| sums[p].0[a] / sums[p].1));
+                free_index[p] = centre.len() as u32;
+                centre.push(std::array::from_fn(|a| sums[p].0[a] / sums[p].1));
             }
         }
         for p in piece.iter_mut() {
@@ -248,6 +258,14 @@ impl Rigid {
                 *p = free_index[*p as usize];
             }
         }
+        // the same free pieces of the same nodes (masses and rest positions never change) for
+        // the same coefficient: the same factors (a cut that frees nothing, most of a stroke)
+        let cm = op.cm.to_f64();
+        if self.cm == Some(cm) && piece == self.piece {
+            return;
+        }
+        self.cm = Some(cm);
+        self.centre = centre;
         self.piece = piece;
         self.generation += 1;
         let pieces = self.centre.len();
@@ -258,7 +276,6 @@ impl Rigid {
         // Z^T A Z = cm Z^T M Z: the stiffness (and the hourglass penalty, zero on linear fields)
         // vanishes on rigid motions, so no product is needed; under corotation this is the
         // unrotated body's, an SPD approximation (all the preconditioner needs)
-        let cm = op.cm.to_f64();
         let mut g = vec![[[0.0f64; 6]; 6]; pieces];
         for i in 0..n {
             let p = self.piece[i];
@@ -1025,7 +1042,7 @@ impl<T: Real> Multigrid<T> {
         self.rigid.device_data()
     }
 
-    /// The generation of the free pieces' set-up (it moves at each set-up).
+    /// The generation of the free pieces' set-up (it moves when the pieces or the mass coefficient change).
     pub(crate) fn rigid_generation(&self) -> u64 {
         self.rigid.generation
     }
