@@ -438,6 +438,9 @@ impl GpuSolver {
         let mg = GpuMultigrid::new(ctx, cpu, model, self.fine_side())?;
         self.kdiag = crate::solver::kernels::stiffness_diagonal(model);
         self.mg = Some(mg);
+        // a new hierarchy counts its rigid set-ups from zero again: the device's copy of an
+        // earlier one's could carry the same generation and different pieces
+        self.rigid = None;
         // a budget learned on Jacobi would dispatch far too many V-cycles
         self.budget = self.budget.min(FIRST_BUDGET);
         Ok(())
