@@ -850,12 +850,6 @@ impl<T: Real> EfgBody<T> {
     }
 
     fn after_cut(&mut self, report: CutReport) -> Result<CutReport> {
-        if let Some(mg) = self.mg.as_mut()
-            && report.triangles_added > 0
-        {
-            let (model, range) = (&self.model, report.triangle_range.clone());
-            self.pool.install(|| mg.after_cut(model, range))?;
-        }
         if report.triangles_added > 0 {
             self.piece_of.clear(); // relabelled at the next step that needs it
         }
@@ -867,6 +861,13 @@ impl<T: Real> EfgBody<T> {
             self.model.fixed[i] = true;
             self.model.prescribed[i] = self.u[i];
             self.v[i] = [T::ZERO; 3];
+        }
+        // after the dropped nodes are held: the coarse levels' held nodes follow them
+        if let Some(mg) = self.mg.as_mut()
+            && report.triangles_added > 0
+        {
+            let (model, range) = (&self.model, report.triangle_range.clone());
+            self.pool.install(|| mg.after_cut(model, range))?;
         }
         Ok(report)
     }

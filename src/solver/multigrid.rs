@@ -99,6 +99,10 @@ pub(crate) struct Level<T: Real> {
     reach: Vec<f32>,
     /// Most coarse nodes a `prol` row holds (set by the first build; 0 before).
     row_cap: usize,
+    /// The next finer level's held nodes when this level's held nodes were last decided: a
+    /// finer node held since (a node a cut dropped, a grasp) re-decides the coarse nodes its
+    /// row names.
+    finer_fixed: Vec<bool>,
     /// Per node of this level: the finer nodes and weights (`prol` transposed).
     pub(crate) restr: Packed<T>,
     pub(crate) kdiag: Vec<Vec3<T>>,
@@ -726,6 +730,7 @@ impl<T: Real> Multigrid<T> {
             level.model.fixed[j] = coarse_held(&level.restr, &finer.fixed, j);
             level.model.prescribed[j] = [T::ZERO; 3];
         }
+        level.finer_fixed = finer.fixed.clone();
         level.kdiag = kernels::stiffness_diagonal(&level.model);
         Ok(())
     }
@@ -746,6 +751,7 @@ impl<T: Real> Multigrid<T> {
             }
         }
         if changed.is_empty() {
+            level.held_follow(finer);
             return Ok((0, false));
         }
         // the restriction rows of the coarse nodes a changed row named before or names now:
@@ -814,6 +820,7 @@ impl<T: Real> Multigrid<T> {
             for j in 0..level.model.node_count() {
                 level.model.fixed[j] = coarse_held(&level.restr, &finer.fixed, j);
             }
+            level.finer_fixed.clone_from(&finer.fixed);
             level.kdiag = kernels::stiffness_diagonal(&level.model);
             return Ok((changed.len(), true));
         }
@@ -822,6 +829,7 @@ impl<T: Real> Multigrid<T> {
             level.restr.weights.set_row(*j as usize, w)?;
             level.model.fixed[*j as usize] = coarse_held(&level.restr, &finer.fixed, *j as usize);
         }
+        level.held_follow(finer);
         Ok((changed.len(), false))
     }
 
@@ -1193,6 +1201,22 @@ fn prolong_add<T: Real>(prol: &Packed<T>, x: &[Vec3<T>], fixed: &[bool], z: &mut
 type Snapshot = (Vec<Vec<(u32, f64)>>, Vec<Vec<(u32, f64)>>, Vec<bool>, Vec<[f64; 3]>);
 
 impl<T: Real> Level<T> {
+    /// Re-decides the held coarse nodes named by the rows of the finer nodes held or freed since
+    /// the last decision (`finer_fixed`), as a full rebuild would decide them.
+    fn held_follow(&mut self, finer: &EfgModel<T>) {
+        if self.finer_fixed.len() != finer.fixed.len() {
+            self.finer_fixed = vec![false; finer.fixed.len()];
+        }
+        for i in 0..finer.fixed.len() {
+            if finer.fixed[i] != self.finer_fixed[i] {
+                for &j in self.prol.nodes.row(i) {
+                    self.model.fixed[j as usize] = coarse_held(&self.restr, &finer.fixed, j as usize);
+                }
+                self.finer_fixed[i] = finer.fixed[i];
+            }
+        }
+    }
+
     #[cfg(test)]
     fn kdiag_f64(&self) -> Vec<[f64; 3]> {
         self.kdiag.iter().map(|d| cast3::<T, f64>(*d)).collect()
@@ -1206,6 +1230,7 @@ impl<T: Real> Level<T> {
             prol: Packed::new(&Vec::new(), 0)?,
             reach: Vec::new(),
             row_cap: 0,
+            finer_fixed: Vec::new(),
             restr: Packed::new(&Vec::new(), 0)?,
             kdiag: z(),
             dinv: z(),
@@ -1232,7 +1257,9 @@ mod tests {
     /// Invariant: the local update of the transfer rows after a cut (only the finer nodes whose
     /// rows the cut can reach) leaves every level exactly as a full rebuild from the cut models
     /// would: the same rows, weights, held coarse nodes and stiffness diagonals, bit for bit (the
-    /// same functions on the same inputs; any difference means the local region missed a row).
+    /// same functions on the same inputs; any difference means the local region missed a row),
+    /// also where the cut dropped nodes and a grasp held more since the last cut (the coarse
+    /// nodes their rows name are held as a rebuild would hold them).
     #[test]
     fn local_transfer_update_equals_a_full_rebuild() {
         let shape = Shape::Cuboid { min: [0.0, 0.0, 0.0], max: [0.4, 0.1, 0.1] };
@@ -1262,7 +1289,19 @@ mod tests {
                 model.cut_deformed(&blade, &from, &to, &CutSettings::default(), &u, &mut edge).unwrap()
             };
             assert!(report.triangles_added > 0);
-            println!("stroke {s}: {} triangles", report.triangles_added);
+            println!("stroke {s}: {} triangles, {} nodes dropped", report.triangles_added, report.dropped_nodes.len());
+            // as the body does: the nodes the cut dropped are held before the levels follow,
+            // and (before the second stroke) a grasp holds the bar's free end
+            for &n in &report.dropped_nodes {
+                model.fixed[n as usize] = true;
+            }
+            if s == 1 {
+                for n in 0..model.node_count() {
+                    if model.node_rest[n][0] > 0.37 {
+                        model.fixed[n] = true;
+                    }
+                }
+            }
             mg.after_cut(&model, report.triangle_range.clone()).unwrap();
             assert!(mg.rows_updated > 0, "the cut rewrote some rows");
             let local = mg.rows_snapshot();
