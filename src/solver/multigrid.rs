@@ -23,7 +23,7 @@
 //! are set up again; the smoothers' weights (power iteration warm started from the last
 //! vector: four products of each level, at 80k cells 20 ms a cut, five times the rows' update)
 //! and the coarsest factor are refreshed when the stroke ends or every [`REFACTOR_EVERY`]
-//! cutting frames. In between the factor is stale but still SPD, and a weight stays safe while
+//! cutting frames (the fine level's weight at the stroke's end only). In between the factor is stale but still SPD, and a weight stays safe while
 //! the cut raises `lambda_max(D^-1 A)` by less than 65% (`omega = 4 / (3 * 1.1 lambda)`: damped
 //! Jacobi converges while `omega lambda_max < 2`); the warm iterations after every cut did not
 //! guard that either (a mode a cut creates is local, and four iterations from the last global
@@ -139,6 +139,11 @@ pub(crate) struct Multigrid<T: Real> {
     factored_for: Option<(f64, f64)>,
     /// Refactor at the next set-up.
     refactor: bool,
+    /// The `(cm, ck)` the fine smoother's weight was estimated for.
+    fine_weight_for: Option<(f64, f64)>,
+    /// The next set-up keeps the fine weight (a refresh within a stroke: see
+    /// [`Multigrid::begin_step`]).
+    keep_fine_weight: bool,
     /// Cuts since the coarsest level was last factored.
     cuts_since_factor: usize,
     /// A cut came since the last [`Multigrid::begin_step`].
@@ -677,6 +682,8 @@ impl<T: Real> Multigrid<T> {
             set_for: None,
             factored_for: None,
             refactor: false,
+            fine_weight_for: None,
+            keep_fine_weight: false,
             cuts_since_factor: 0,
             cut_since_step: false,
             cut_since_setup: false,
@@ -900,6 +907,7 @@ impl<T: Real> Multigrid<T> {
             level.kdiag = kernels::stiffness_diagonal(&level.model);
         }
         self.set_for = None;
+        self.fine_weight_for = None; // the fine operator changed too
         self.refactor = true;
         Ok(())
     }
@@ -937,8 +945,12 @@ impl<T: Real> Multigrid<T> {
             return Ok(());
         }
         let t0 = Instant::now();
-        self.fine_omega =
-            T::from_f64(4.0 / (3.0 * lambda_max(fine_op, fine_dinv, slots, &mut self.ax, &mut self.fine_eig)));
+        if !(self.keep_fine_weight && self.fine_weight_for == Some(key)) {
+            self.fine_omega =
+                T::from_f64(4.0 / (3.0 * lambda_max(fine_op, fine_dinv, slots, &mut self.ax, &mut self.fine_eig)));
+            self.fine_weight_for = Some(key);
+        }
+        self.keep_fine_weight = false;
         let last = self.levels.len() - 1;
         for (k, level) in self.levels.iter_mut().enumerate() {
             super::set_preconditioner(&level.model, &level.kdiag, &mut level.dinv, cm, ck);
@@ -964,13 +976,16 @@ impl<T: Real> Multigrid<T> {
 
     /// Called by the body before each step's solve: a factor and smoother weights made stale
     /// by cuts are refreshed once the stroke ends (a step with no cut since the last one) or
-    /// after [`REFACTOR_EVERY`] cutting frames of one stroke. A stale factor is still the exact
+    /// after [`REFACTOR_EVERY`] cutting frames of one stroke (then the coarse levels' only:
+    /// the fine level's weight, the costliest, 20 ms at 80k cells on the CPU even for a GPU
+    /// body, waits for the stroke's end). A stale factor is still the exact
     /// inverse of a symmetric positive definite matrix (the coarsest operator before the cut),
     /// so the V-cycle stays a valid preconditioner in between; it only converges more slowly.
     pub(crate) fn begin_step(&mut self) {
         if self.cuts_since_factor > 0 && (!self.cut_since_step || self.cuts_since_factor >= REFACTOR_EVERY) {
             self.refactor = true;
             self.set_for = None;
+            self.keep_fine_weight = self.cut_since_step;
         }
         self.cut_since_step = false;
     }
