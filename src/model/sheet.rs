@@ -310,11 +310,16 @@ impl CutSurface {
         if cells as usize > self.triangles.len() {
             return self.triangles.iter().any(meets);
         }
-        for k in clo[2]..=chi[2] {
-            for j in clo[1]..=chi[1] {
-                for i in clo[0]..=chi[0] {
+        self.any_listed(clo, chi, meets)
+    }
+
+    /// Whether a triangle listed in one of the cells `lo..=hi` satisfies `pred`.
+    fn any_listed(&self, lo: [i64; 3], hi: [i64; 3], pred: impl Fn(&[DVec3; 3]) -> bool) -> bool {
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
                     if let Some(ids) = self.cells.get(&[i, j, k])
-                        && ids.iter().any(|&t| meets(&self.triangles[t as usize]))
+                        && ids.iter().any(|&t| pred(&self.triangles[t as usize]))
                     {
                         return true;
                     }
@@ -375,7 +380,7 @@ impl CutSurface {
         }
         let close = |t: &[DVec3; 3]| {
             let (a, b) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
-            (a - x).max(x - b).max(DVec3::ZERO).length() <= r && point_triangle_distance(x, t) <= r
+            box_distance2(x, (a, b)) <= r * r && point_triangle_distance(x, t) <= r
         };
         let lo = Self::cell(x - DVec3::splat(r), g);
         let hi = Self::cell(x + DVec3::splat(r), g);
@@ -386,18 +391,7 @@ impl CutSurface {
             self.ids_by_runs(x, r, &mut ids);
             return ids.into_iter().any(|t| close(&self.triangles[t as usize]));
         }
-        for k in lo[2]..=hi[2] {
-            for j in lo[1]..=hi[1] {
-                for i in lo[0]..=hi[0] {
-                    if let Some(ids) = self.cells.get(&[i, j, k])
-                        && ids.iter().any(|&t| close(&self.triangles[t as usize]))
-                    {
-                        return true;
-                    }
-                }
-            }
-        }
-        false
+        self.any_listed(lo, hi, close)
     }
 }
 
