@@ -661,3 +661,48 @@ fn gpu_auto_tries_multigrid_only_where_jacobi_is_slow() {
         assert_eq!(gpu.preconditioner_note().is_some(), slow, "tolerance {tol}");
     }
 }
+
+/// Invariant: a blocking GPU step returns its readback even when other threads poll the same
+/// device (Bevy's renderer does, on the device the plugin shares with it): such a poll can take
+/// the step's map callback from the device and call it a moment later, and the step must wait
+/// for it rather than report the readback missing (which left the step uncollected and refused
+/// every later one: a GPU body in a rendered app froze, seen once in CI as a 0.46 m difference
+/// in `tests/render.rs`). 3,000 steps of a small beam while three threads poll the device in a
+/// loop; every step must succeed. Before the mend, 3 of 11 runs of this test failed on lavapipe
+/// (at steps 1,620 and 1,679, say); after it, none of 8.
+#[test]
+fn a_step_returns_its_readback_while_another_thread_polls_the_device() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let ctx = std::sync::Arc::new(ctx);
+    let shape = Shape::Cuboid { min: [0.0, -0.02, -0.02], max: [0.2, 0.02, 0.02] };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.02)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 0.001);
+    let settings = SolverSettings::default().max_iterations(4).relative_tolerance(0.0);
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, settings).unwrap();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let pollers: Vec<_> = (0..3)
+        .map(|_| {
+            let (ctx, stop) = (ctx.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut polls = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = ctx.device.poll(wgpu::PollType::Poll);
+                    polls += 1;
+                }
+                polls
+            })
+        })
+        .collect();
+    let mut u = Vec::new();
+    let mut failed = Vec::new();
+    for k in 0..3000 {
+        if let Err(e) = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u) {
+            failed.push((k, e.to_string()));
+            break;
+        }
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let polls: u64 = pollers.into_iter().map(|p| p.join().unwrap()).sum();
+    println!("{polls} polls on the other thread; failed: {failed:?}");
+    assert!(failed.is_empty(), "{failed:?}");
+}

@@ -65,10 +65,13 @@ fn beam() -> SoftBody {
 }
 
 /// Invariant: with Bevy rendering, the GPU backend runs on the renderer's own device (the
-/// resource says so) and the beam it steps for 30 steps agrees with the CPU backend in an app
-/// without a renderer to 1% of the sag: both run the same f32 algorithm; the difference is the
-/// order of floating-point sums on the device (1.5e-5 m measured on lavapipe in the
-/// crate-device test of `tests/plugin.rs`).
+/// resource says so) and the beam it steps for 31 steps agrees with the CPU backend in an app
+/// without a renderer to 1% of the sag, every frame stepping the body on both: both run the same
+/// f32 algorithm but for the GPU's first steps, which run on a learned iteration budget (32, then
+/// 64 iterations where the CPU's solve takes 83 and 75) and end above the tolerance, and the order
+/// of floating-point sums on the device: 5.9e-4 m apart measured on lavapipe (0.04% of the
+/// beam's 1.42 m linear-elastic sag). A step whose readback another thread's poll (the
+/// renderer's) took once made the GPU body freeze: 0.46 m apart.
 #[test]
 fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
     if !adapter() {
@@ -84,8 +87,11 @@ fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
     println!("GPU: {note}");
     assert!(note.contains("RenderDevice"), "the solver should share Bevy's device: {note}");
     let body = app.world_mut().spawn(beam()).id();
+    let stepped = |app: &App| app.world().resource::<EfgFrameStats>().bodies;
+    let mut steps = 0;
     for _ in 0..31 {
         app.update();
+        steps += stepped(&app);
     }
     let s = app.world().get::<EfgBodyState>(body).expect("built");
     assert_eq!(s.backend(), BackendKind::Gpu);
@@ -98,14 +104,17 @@ fn gpu_backend_steps_on_bevys_render_device_and_agrees_with_the_cpu() {
         .insert_resource(Time::<Fixed>::from_duration(STEP));
     cpu.update();
     let body = cpu.world_mut().spawn(beam()).id();
+    let mut cpu_steps = 0;
     for _ in 0..31 {
         cpu.update();
+        cpu_steps += stepped(&cpu);
     }
+    assert_eq!(steps, cpu_steps, "frames that stepped the body: GPU {steps}, CPU {cpu_steps}");
     let xc = cpu.world().get::<EfgBodyState>(body).expect("built").surface_positions().to_vec();
     assert_eq!(xg.len(), xc.len());
     let diff = xg.iter().zip(&xc).map(|(a, b)| Vec3::from(*a).distance(Vec3::from(*b))).fold(0.0f32, f32::max);
     let sag = xc.iter().map(|p| -p[1] - 0.02).fold(0.0f32, f32::max);
-    println!("GPU (Bevy's device) vs CPU after 30 steps: max difference {diff:.2e} m, tip sag {sag:.2e} m");
+    println!("GPU (Bevy's device) vs CPU after {steps} steps: max difference {diff:.2e} m, tip sag {sag:.2e} m");
     assert!(sag > 1e-4, "the beam should sag: {sag}");
     assert!(diff < 0.01 * sag, "difference {diff} m");
 }

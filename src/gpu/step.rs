@@ -232,6 +232,9 @@ struct Gate {
 
 /// The first steps' iteration budget when a tolerance is set.
 const FIRST_BUDGET: usize = 32;
+/// How long a blocking step waits, once the device has finished it, for its readback's map
+/// callback (which another thread polling the device may be about to call).
+const READBACK_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
 /// The multigrid's coarsest level has at most about this many nodes (as on the CPU).
 const COARSEST_NODES: usize = 400;
 
@@ -662,9 +665,23 @@ impl GpuSolver {
         ctx.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
-        match self.try_collect(ctx, u_out)? {
-            Some(stats) => Ok(stats),
-            None => Err(EfgError::NoGpu("the readback did not complete after waiting for the device".into())),
+        // The submission is done, but its map callback may not have fired yet: another thread
+        // polling the same device (Bevy's renderer, on the device the plugin shares with it)
+        // can have taken it from the device and not yet called it. It fires within moments.
+        let deadline = std::time::Instant::now() + READBACK_GRACE;
+        loop {
+            if let Some(stats) = self.try_collect(ctx, u_out)? {
+                return Ok(stats);
+            }
+            if std::time::Instant::now() > deadline {
+                // never left half-collected: the next step starts afresh
+                self.pending = None;
+                self.staging.unmap();
+                return Err(EfgError::NoGpu(format!(
+                    "the step's readback did not arrive within {READBACK_GRACE:?} of the device finishing it"
+                )));
+            }
+            std::thread::yield_now();
         }
     }
 
