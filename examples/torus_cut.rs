@@ -30,7 +30,7 @@ use bevy_efg::plugin::*;
 use bevy_efg::prelude::*;
 use common::*;
 
-/// The blade's height at fixed step `k`: 0.3 m long, across the tube at x = 0.3 m, moving down
+/// The blade's height at fixed step `k`: 0.4 m long, across the tube at x = 0.3 m, moving down
 /// through it during steps 30-120 (the timing of `torus_cut_core`, whose blade runs along the
 /// tube instead).
 fn blade_height(k: u32) -> f32 {
@@ -76,8 +76,11 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     torus.surface_segments = 160;
     commands.spawn((torus, tissue(materials, Color::srgb(0.86, 0.47, 0.45)), Transform::IDENTITY));
 
-    // across the tube at z = 0 (x from 0.15 to 0.45 m): the stroke severs it
-    let blade = Blade::straight(DVec3::new(-0.15, 0.0, 0.0), DVec3::new(0.15, 0.0, 0.0)).expect("a valid blade");
+    // across the tube at z = 0 (x from 0.1 to 0.5 m): the stroke severs it. The tube spans x
+    // 0.2-0.4 m at rest, but it sags and bulges outwards (to x = 0.48 m at the blade's depth); a
+    // 0.3 m blade (to x = 0.45 m) left a 4 mm strip of the outer rim uncut, which the halves
+    // stretched into a 20 cm sliver as they sagged apart.
+    let blade = Blade::straight(DVec3::new(-0.2, 0.0, 0.0), DVec3::new(0.2, 0.0, 0.0)).expect("a valid blade");
     commands
         .spawn((
             CuttingTool::new(blade),
@@ -88,7 +91,7 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
         .with_children(|c| {
             // the blade's body above its cutting edge (the edge is the entity's x axis)
             c.spawn((
-                Mesh3d(meshes.add(Cuboid::new(0.3, 0.25, 0.004))),
+                Mesh3d(meshes.add(Cuboid::new(0.4, 0.25, 0.004))),
                 MeshMaterial3d(materials.add(StandardMaterial {
                     base_color: Color::srgb(0.8, 0.82, 0.86),
                     metallic: 0.9,
