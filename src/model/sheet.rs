@@ -164,6 +164,65 @@ impl CutSurface {
         self.crossings_by(a, b, g, segment_parameter)
     }
 
+    /// The crossing of the segment `a`-`b` nearest its midpoint: the one of
+    /// [`CutSurface::crossings`] with the least `|t - 0.5|` (the smaller `t` on a tie), found
+    /// by visiting the segment's cells from the midpoint outwards and stopping once no cell
+    /// left can hold a nearer one. What lifting a cap's interior point onto the sheet asks: in a
+    /// body cut hundreds of times the cells along the segment list the triangles of many cuts,
+    /// and the nearest crossing (the cap's own sheet, near the middle) is found in the first
+    /// cell or two. A crossing at `t` lies in the triangle, so in a cell listing it whose ball
+    /// meets the segment at `t`: no cell whose ball lies farther from the middle along the
+    /// segment than the best found (plus 1e-6, beyond which `crossings`' merging of values
+    /// within 1e-9 cannot reach) can change the answer.
+    pub(crate) fn crossing_nearest_middle(&self, a: DVec3, b: DVec3, g: &BackgroundGrid) -> Option<f64> {
+        if self.triangles.is_empty() {
+            return None;
+        }
+        let (lo, hi) = (Self::cell(a.min(b), g), Self::cell(a.max(b), g));
+        let d = b - a;
+        let len2 = d.length_squared();
+        let mut cells: Vec<(f64, &[u32])> = Vec::new();
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let c = [i, j, k];
+                    let Some(list) = self.cells.get(&c) else { continue };
+                    if !Self::near_segment(c, a, b, g) {
+                        continue;
+                    }
+                    // how far from the middle the segment's stretch inside the cell's ball begins
+                    let from_middle = if Self::clamped(c, g) || len2 == 0.0 {
+                        0.0
+                    } else {
+                        let (x, r) = Self::centre(c, g);
+                        let s = (x - a).dot(d) / len2;
+                        let half = ((r * r - (a + d * s).distance_squared(x)).max(0.0) / len2).sqrt();
+                        ((s - half) - 0.5).max(0.5 - (s + half)).max(0.0)
+                    };
+                    cells.push((from_middle, list.as_slice()));
+                }
+            }
+        }
+        cells.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let mut ts: Vec<f64> = Vec::new();
+        let mut best = f64::INFINITY;
+        for (from_middle, list) in cells {
+            if from_middle > best + 1e-6 {
+                break;
+            }
+            for &t in list {
+                if let Some(tt) = segment_parameter(a, b, &self.triangles[t as usize]) {
+                    best = best.min((tt - 0.5).abs());
+                    ts.push(tt);
+                }
+            }
+        }
+        // as `crossings` sorts and merges them
+        ts.sort_by(f64::total_cmp);
+        ts.dedup_by(|x, y| (*x - *y).abs() < 1e-9);
+        ts.into_iter().min_by(|x, y| (x - 0.5).abs().total_cmp(&(y - 0.5).abs()))
+    }
+
     /// [`CutSurface::crossings`] with an end on the cut counted as `segment_crosses`
     /// counts it (0 or 1 where the other end is behind the triangle): what splitting a render
     /// edge needs, so that a vertex lying exactly on the cut is split too.
@@ -606,6 +665,40 @@ mod tests {
             (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
         };
         move |scale: f64| DVec3::new(rnd(), rnd(), rnd()) * scale
+    }
+
+    /// Invariant: the crossing nearest a segment's middle found from the middle outwards
+    /// (`crossing_nearest_middle`) is the one `crossings` lists nearest it, bit for bit, for
+    /// segments along an axis (as a cap's lift asks) and oblique ones, short and long beside the
+    /// cells, over a dense sheet of many overlapping strips (as hundreds of strokes leave).
+    #[test]
+    fn the_crossing_nearest_the_middle_is_the_nearest_of_all_crossings() {
+        let g = BackgroundGrid { origin: [-0.1, -0.1, -0.1], cell_size: 0.01, dims: [20, 20, 20] };
+        let mut p = random_points(0x1157_ca95_0dd5_eed5u64);
+        let mut tris: Vec<[DVec3; 3]> = Vec::new();
+        for _ in 0..60 {
+            let (c, u, v) = (p(0.12), p(0.2), p(0.2));
+            tris.push([c - u - v, c + u - v, c + u + v]);
+            tris.push([c - u - v, c + u + v, c - u + v]);
+        }
+        let mut cut = CutSurface::default();
+        cut.extend(&tris, &g);
+        let mut hits = 0;
+        for k in 0..20_000 {
+            let a = p(0.25);
+            let b = if k % 2 == 0 {
+                let mut b = a;
+                b[k % 3] += [0.01, 0.04, 0.15][(k / 2) % 3] * if k % 4 < 2 { 1.0 } else { -1.0 };
+                b
+            } else {
+                a + p(0.1)
+            };
+            let want = cut.crossings(a, b, &g).into_iter().min_by(|x, y| (x - 0.5).abs().total_cmp(&(y - 0.5).abs()));
+            let got = cut.crossing_nearest_middle(a, b, &g);
+            assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "{a} {b}");
+            hits += usize::from(want.is_some());
+        }
+        assert!(hits > 2_000, "too few segments crossed the sheet: {hits}");
     }
 
     /// Invariant: the triangles gathered about a point (`near`) are exactly those within the

@@ -618,9 +618,7 @@ impl<T: Real> SurfaceMapping<T> {
         // interior points of the caps: on a lattice of the cell size, anchored at the grid
         let spacing = g.cell_size;
         let anchor = DVec3::from(g.origin);
-        let lift = |a: DVec3, b: DVec3| {
-            cut.crossings(a, b, g).into_iter().min_by(|x, y| (x - 0.5).abs().total_cmp(&(y - 0.5).abs()))
-        };
+        let lift = |a: DVec3, b: DVec3| cut.crossing_nearest_middle(a, b, g);
         for lp in loops {
             // the cap runs against its loop (each boundary edge once the other way round): a
             // constrained Delaunay triangulation of the loop and of points on the cut sheet
