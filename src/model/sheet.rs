@@ -141,14 +141,29 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return false;
         }
-        let lo = Self::cell(a.min(b), g);
-        let hi = Self::cell(a.max(b), g);
+        self.visit_segment_cells(a, b, g, |_, ids| {
+            ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
+        })
+    }
+
+    /// Calls `f` with each listed cell the segment `a`-`b` may meet (those of its bounds whose
+    /// ball it passes through, the clamped ones always) and its triangles, until `f` returns
+    /// true; says whether it did. (Plain nested loops: `blocks`, on the cut's per-frame path,
+    /// measured 7-9% slower (cut + surface at 22k) through an iterator of `flat_map`s.)
+    fn visit_segment_cells<'s>(
+        &'s self,
+        a: DVec3,
+        b: DVec3,
+        g: &BackgroundGrid,
+        mut f: impl FnMut([i64; 3], &'s [u32]) -> bool,
+    ) -> bool {
+        let (lo, hi) = (Self::cell(a.min(b), g), Self::cell(a.max(b), g));
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
-                    if let Some(ids) = self.cells.get(&[i, j, k])
+                    if let Some(list) = self.cells.get(&[i, j, k])
                         && Self::near_segment([i, j, k], a, b, g)
-                        && ids.iter().any(|&t| segment_crosses(a, b, &self.triangles[t as usize]))
+                        && f([i, j, k], list)
                     {
                         return true;
                     }
@@ -178,31 +193,22 @@ impl CutSurface {
         if self.triangles.is_empty() {
             return None;
         }
-        let (lo, hi) = (Self::cell(a.min(b), g), Self::cell(a.max(b), g));
         let d = b - a;
         let len2 = d.length_squared();
         let mut cells: Vec<(f64, &[u32])> = Vec::new();
-        for k in lo[2]..=hi[2] {
-            for j in lo[1]..=hi[1] {
-                for i in lo[0]..=hi[0] {
-                    let c = [i, j, k];
-                    let Some(list) = self.cells.get(&c) else { continue };
-                    if !Self::near_segment(c, a, b, g) {
-                        continue;
-                    }
-                    // how far from the middle the segment's stretch inside the cell's ball begins
-                    let from_middle = if Self::clamped(c, g) || len2 == 0.0 {
-                        0.0
-                    } else {
-                        let (x, r) = Self::centre(c, g);
-                        let s = (x - a).dot(d) / len2;
-                        let half = ((r * r - (a + d * s).distance_squared(x)).max(0.0) / len2).sqrt();
-                        ((s - half) - 0.5).max(0.5 - (s + half)).max(0.0)
-                    };
-                    cells.push((from_middle, list.as_slice()));
-                }
-            }
-        }
+        self.visit_segment_cells(a, b, g, |c, list| {
+            // how far from the middle the segment's stretch inside the cell's ball begins
+            let from_middle = if Self::clamped(c, g) || len2 == 0.0 {
+                0.0
+            } else {
+                let (x, r) = Self::centre(c, g);
+                let s = (x - a).dot(d) / len2;
+                let half = ((r * r - (a + d * s).distance_squared(x)).max(0.0) / len2).sqrt();
+                ((s - half) - 0.5).max(0.5 - (s + half)).max(0.0)
+            };
+            cells.push((from_middle, list));
+            false
+        });
         cells.sort_by(|x, y| x.0.total_cmp(&y.0));
         let mut ts: Vec<f64> = Vec::new();
         let mut best = f64::INFINITY;
@@ -237,23 +243,14 @@ impl CutSurface {
         g: &BackgroundGrid,
         parameter: fn(DVec3, DVec3, &[DVec3; 3]) -> Option<f64>,
     ) -> Vec<f64> {
-        let mut ids: Vec<u32> = Vec::new();
         if self.triangles.is_empty() {
             return Vec::new();
         }
-        let lo = Self::cell(a.min(b), g);
-        let hi = Self::cell(a.max(b), g);
-        for k in lo[2]..=hi[2] {
-            for j in lo[1]..=hi[1] {
-                for i in lo[0]..=hi[0] {
-                    if let Some(c) = self.cells.get(&[i, j, k])
-                        && Self::near_segment([i, j, k], a, b, g)
-                    {
-                        ids.extend_from_slice(c);
-                    }
-                }
-            }
-        }
+        let mut ids: Vec<u32> = Vec::new();
+        self.visit_segment_cells(a, b, g, |_, c| {
+            ids.extend_from_slice(c);
+            false
+        });
         ids.sort_unstable();
         ids.dedup();
         let mut ts: Vec<f64> = ids.iter().filter_map(|&t| parameter(a, b, &self.triangles[t as usize])).collect();
