@@ -672,6 +672,60 @@ fn forceps_pinch_and_pull() {
     assert_eq!(app.world().get::<Grasper>(forceps).unwrap().held_nodes(), 0);
 }
 
+/// Invariant: forceps that grasp a soft body resting on a rapier table by the middle of its top
+/// and rise 6 cm lift it clear of the table: afterwards nothing of it touches the table (no
+/// contacts, no held nodes) and its lowest surface point is at least 2 cm above the table's top.
+/// The body is an ellipsoid from a mesh (10 x 6 x 8 cm, 30 kPa, 1 cm cells: its nodes lie
+/// outside its surface by varied offsets, as an organ's do). Tolerance: the forceps rose 60 mm;
+/// hanging from them the body stretches by a few mm under its weight and its rim sags below its
+/// grasped middle by less than its 5 cm half length; 20 mm leaves room for both. Before, a node
+/// the tissue pulled off the table was held on it again at once (it still lay in the table by
+/// its offset, to round-off), so part of the bottom stayed on the table for good and the body
+/// was stretched between it and the forceps: lowest point 3.0 mm, 6 nodes still held (in
+/// `tumor_resection`: the lifted piece's spikes).
+#[test]
+fn forceps_lift_a_body_clear_of_a_rapier_table() {
+    let mut app = app(Backend::Cpu);
+    app.world_mut().spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed));
+    let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(1.0).mesh().ico(4).unwrap());
+    let body = app
+        .world_mut()
+        .spawn((
+            SoftBody::from_mesh(mesh)
+                .with_material(Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0))
+                .with_cell_size(0.01)
+                .with_friction(0.6),
+            Transform::from_xyz(0.0, 0.031, 0.0).with_scale(Vec3::new(0.05, 0.03, 0.04)),
+        ))
+        .id();
+    for _ in 0..60 {
+        app.update();
+    }
+    let rested = lowest(&mut app, body);
+    let resting = state(&mut app, body).stats().contacts;
+    let top = top_centre(&mut app, body);
+    let forceps = app.world_mut().spawn((Grasper::new(0.012), Transform::from_xyz(0.0, top, 0.0))).id();
+    app.update();
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for k in 0..120 {
+        let rise = 0.06 * ((k as f32 + 1.0) / 60.0).min(1.0);
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = top + rise;
+        app.update();
+    }
+    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let low = lowest(&mut app, body);
+    let contacts = state(&mut app, body).stats().contacts;
+    println!(
+        "resting: lowest {:.2} mm, {resting} contacts; lifted 60 mm by {held} held nodes: lowest {:.2} mm, {contacts} contacts",
+        rested * 1e3,
+        low * 1e3
+    );
+    assert!(resting > 0, "the body did not rest on the table");
+    assert!(held > 0, "the forceps hold nothing");
+    assert_eq!(contacts, 0, "nodes still touch or are held on the table");
+    assert!(low > 0.02, "the body's lowest point is {low} m above the table");
+}
+
 fn top_centre(app: &mut App, e: Entity) -> f32 {
     state(app, e)
         .surface_positions()

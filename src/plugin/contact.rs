@@ -139,9 +139,8 @@ fn contact(
         let t0 = Instant::now();
         // the nodes held on static colliders through this step: kept while the tissue presses
         // them onto the collider within the friction cone, released otherwise
-        if !b.contact_holds.is_empty() {
-            keep_holds(e, b, &list, gravity, dt, &mut momentum);
-        }
+        let released =
+            if b.contact_holds.is_empty() { Vec::new() } else { keep_holds(e, b, &list, gravity, dt, &mut momentum) };
         let (lo, hi) = b.bounds();
         let margin = Vec3::splat(b.cell_size as f32);
         // colliders whose bounding sphere meets the body's bounds
@@ -179,6 +178,18 @@ fn contact(
         // nodes that touch a static collider are held there through the next step (every
         // backend measures the force a held node puts on its holder: `held_forces`)
         let mut new_holds: Vec<ContactHold> = Vec::new();
+        // A node the tissue just pulled off its collider still lies where it was held, in the
+        // collider by its offset up to round-off: holding it again there would keep it forever
+        // (the lifted piece's bottom nodes stayed on the table, stretched into spikes). It gets
+        // a step to move away first. (A node released for slipping is held again where it is, as
+        // before: releasing it for a step too made the holds at the rim of a resting body
+        // alternate frame by frame, and the solve took twice the iterations.)
+        let mut just_released = vec![false; n];
+        for &k in &released {
+            if let Some(r) = just_released.get_mut(k as usize) {
+                *r = true;
+            }
+        }
         for &i in &near {
             let (_, c, t, fr, rb, vel, mp) = &list[i];
             let (_, rot, tr) = t.to_scale_rotation_translation();
@@ -216,7 +227,7 @@ fn contact(
                 for a in 0..3 {
                     du[k][a] += normal[a] * excess;
                 }
-                if still && !new_holds.iter().any(|h| h.node == k as u32) {
+                if still && !just_released[k] && !new_holds.iter().any(|h| h.node == k as u32) {
                     let point = p.point.as_dvec3();
                     new_holds.push(ContactHold {
                         node: k as u32,
@@ -323,7 +334,7 @@ fn pair_friction(body: f64, collider: Option<&Friction>) -> f64 {
 /// the friction cone; it is released where the tissue pulls it off or drags it along harder
 /// than friction allows, or where its collider went or is no longer static. The force of the
 /// kept ones is reported on their colliders. A sleeping body keeps its holds and their last
-/// forces.
+/// forces. Returns the nodes released because the tissue pulls them off the collider.
 fn keep_holds(
     e: Entity,
     b: &mut EfgBodyState,
@@ -331,8 +342,9 @@ fn keep_holds(
     gravity: [f64; 3],
     dt: f64,
     momentum: &mut [(DVec3, DVec3, usize)],
-) {
+) -> Vec<u32> {
     let asleep = b.stats.sleeping && !b.wake;
+    let mut released = Vec::new();
     let holds = std::mem::take(&mut b.contact_holds);
     let forces = if asleep {
         None
@@ -342,6 +354,7 @@ fn keep_holds(
     };
     for (i, mut h) in holds.into_iter().enumerate() {
         let slot = list.iter().position(|c| c.0 == h.collider);
+        let mut pulled_off = false;
         let keep = match (slot, &forces) {
             (Some(ci), _) if !is_static(list[ci].4) => None,
             (Some(ci), _) if asleep => Some(ci),
@@ -351,6 +364,7 @@ fn keep_holds(
                 let slip = (f - h.normal * pressing).length();
                 let mu = pair_friction(b.friction as f64, list[ci].3);
                 h.force = f;
+                pulled_off = pressing >= 0.0;
                 (pressing < 0.0 && slip <= mu * -pressing).then_some(ci)
             }
             _ => None,
@@ -369,10 +383,14 @@ fn keep_holds(
                 if let Err(err) = b.sim.get().hold(h.node as usize, None) {
                     error!("EFG body {e}: contact release: {err}");
                 }
+                if pulled_off {
+                    released.push(h.node);
+                }
                 b.wake = true;
             }
         }
     }
+    released
 }
 
 /// How far each node lies outside the rest surface along the nearest surface vertex's normal
