@@ -1,7 +1,7 @@
 //! Removing a tumour: an organ (an ellipsoid from a Bevy mesh, soft tissue) lies on a rapier
 //! table; a tumour ten times stiffer than the tissue around it sits in one end (the dark patch).
 //! A scalpel cuts the end off through the tumour's edge (the firm, pale tumour shows in both cut
-//! faces), forceps grasp the piece by the tumour and lift it away.
+//! faces), forceps grasp the piece by the tumour, lift it away and let it fall onto the table.
 //!
 //! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
 //! table (where the cursor points at the organ's mid-height), `W`/`S` raise and lower it
@@ -10,7 +10,7 @@
 //! onto the table, hold the button and `W` to lift the piece. `P` plays the scripted resection;
 //! right button orbits, wheel zooms, space pauses, `Esc` quits.
 //! Headless (no display or `--headless`) the scripted resection runs for `--frames` frames
-//! (default 320) and frames 60, 150 and 300 are written as PNG into `--out`.
+//! (default 400) and frames 60, 150, 300 and 390 are written as PNG into `--out`.
 //!
 //! ```text
 //! cargo run --release --example tumor_resection
@@ -39,6 +39,8 @@ const TUMOR_RADIUS: f32 = 0.028;
 const CUT_X: f32 = 0.09;
 /// The height at which the cursor's ray places the active tool (m): the organ's mid-height.
 const WORK_HEIGHT: f32 = 0.05;
+/// The script's step at which the forceps let go of the lifted piece (over the table).
+const RELEASE: u32 = 300;
 
 #[derive(Component)]
 struct Scalpel;
@@ -61,13 +63,13 @@ struct Control {
 }
 
 fn main() -> AppExit {
-    let args = ExampleArgs::parse(320);
+    let args = ExampleArgs::parse(400);
     let mut settings = args.settings();
     settings.sleep.enabled = false;
     // the lifted piece turns: corotational elasticity keeps it from ballooning
     settings.solver = settings.solver.elastic_model(ElasticModel::Corotational);
     let cells = args.cells.unwrap_or(6_000);
-    let mut app = example_app("bevy_efg: tumour resection", "tumor_resection", &args, vec![60, 150, 300]);
+    let mut app = example_app("bevy_efg: tumour resection", "tumor_resection", &args, vec![60, 150, 300, 390]);
     app.add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .add_plugins(EfgPlugins::default().with_settings(settings))
         .insert_resource(Control { active: 0, script: args.headless, step: 0, grasp_at: None })
@@ -174,7 +176,7 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
 }
 
 /// The scripted resection, one fixed step at a time: settle, cut the end off at `CUT_X`,
-/// retract, grasp the tumour, lift it away.
+/// retract, grasp the tumour, lift it away, let go over the table.
 fn script(
     mut control: ResMut<Control>,
     mut scalpel: Query<ScalpelQ, (With<Scalpel>, Without<Forceps>)>,
@@ -210,7 +212,7 @@ fn script(
         let top = control.grasp_at.unwrap_or(TUMOR_CENTER + Vec3::Y * 0.02);
         let start = Vec3::new(0.2, 0.25, 0.1);
         let mut p = start.lerp(top, approach);
-        g.closed = k >= 190.0;
+        g.closed = k >= 190.0 && control.step < RELEASE;
         let lift = ramp(195.0, 280.0);
         p += Vec3::new(0.08, 0.1, 0.0) * lift;
         t.translation = p;
@@ -302,24 +304,56 @@ fn report_events(
     }
 }
 
+/// What the scripted run measures after letting go of the piece: the released vertices (those
+/// the forceps held), their mean height at the release and in the frames since, and the lowest
+/// surface point since (m).
+struct Released {
+    vertices: Vec<usize>,
+    height: Vec<f32>,
+    lowest: f32,
+}
+
+/// The most a surface edge may stretch over its rest length ([`EfgBodyState::max_edge_stretch`]):
+/// tissue pulled by forceps stretches 2-3x; the lifted piece's bottom caught on the table
+/// stretched 9x.
+const MAX_STRETCH: f32 = 4.0;
+
+/// The scripted run's step after which the scalpel has left the organ.
+const STROKE_END: u32 = 160;
+
+/// How long the scripted run gives the released piece to fall and come to rest (steps).
+const SETTLE: u32 = 80;
+
 /// The scenario's verdict (`--check`): the organ was cut into pieces and the forceps lifted the
 /// tissue they hold by at least 1 cm: the mean height of the surface vertices within the grasp
 /// radius when the forceps closed, against their height then (the tissue's own positions, not
-/// the tool's).
+/// the tool's). The scripted run goes on: from the end of its stroke no edge of the surface
+/// stretches more than [`MAX_STRETCH`] times its rest length, and [`SETTLE`] steps after
+/// letting go over the table, the piece fell (the released vertices' mean height dropped by at least 2 cm) and rests on the
+/// table: no surface point ever more than 5 mm below the table's top (the contact's projection
+/// band; a piece falling through it would be tens of mm below), the released vertices' mean
+/// height moving less than 1 mm over the last 10 frames.
+#[allow(clippy::too_many_arguments)]
 fn judge(
+    control: Res<Control>,
     forceps: Query<(&Grasper, &GlobalTransform), With<Forceps>>,
-    organ: Query<&EfgBodyState>,
+    mut organ: Query<&mut EfgBodyState>,
     mut check: ResMut<ScenarioCheck>,
+    mut stretch: Local<f32>,
     mut grasped: Local<Option<(Vec<usize>, f32, usize)>>,
     mut best_rise: Local<f32>,
     mut most_pieces: Local<usize>,
+    mut released: Local<Option<Released>>,
 ) {
-    let Ok(body) = organ.single() else { return };
+    let Ok(mut body) = organ.single_mut() else { return };
+    // from the end of the stroke on (the grasp, the lift, the fall)
+    if control.script && control.step >= STROKE_END {
+        *stretch = stretch.max(body.max_edge_stretch());
+    }
     let x = body.surface_positions();
     *most_pieces = (*most_pieces).max(body.stats().pieces);
+    let mean_y = |vs: &[usize]| vs.iter().filter_map(|&v| x.get(v)).map(|p| p[1]).sum::<f32>() / vs.len().max(1) as f32;
     if let Ok((g, t)) = forceps.single() {
-        let mean_y =
-            |vs: &[usize]| vs.iter().filter_map(|&v| x.get(v)).map(|p| p[1]).sum::<f32>() / vs.len().max(1) as f32;
         // a cut renumbers the surface: start the measurement again
         if grasped.as_ref().is_some_and(|gr| gr.2 != x.len()) {
             *grasped = None;
@@ -334,17 +368,49 @@ fn judge(
                 }
             }
             (Some((vs, y0, _)), true) => *best_rise = best_rise.max(mean_y(vs) - y0),
-            (Some(_), false) => *grasped = None,
+            (Some((vs, _, _)), false) => {
+                if *best_rise >= 0.01 && released.is_none() {
+                    *released = Some(Released { vertices: vs.clone(), height: Vec::new(), lowest: f32::INFINITY });
+                }
+                *grasped = None;
+            }
             (None, false) => {}
         }
     }
+    if let Some(r) = released.as_mut() {
+        r.height.push(mean_y(&r.vertices));
+        r.lowest = x.iter().map(|p| p[1]).fold(r.lowest, f32::min);
+    }
     let (pieces, rise) = (*most_pieces, *best_rise);
-    check.0 = if pieces >= 2 && rise >= 0.01 {
-        Ok(format!("cut into {pieces} pieces, the grasped tissue lifted {:.1} cm", rise * 100.0))
+    let mut lifted = format!("cut into {pieces} pieces, the grasped tissue lifted {:.1} cm", rise * 100.0);
+    if control.script && control.step >= STROKE_END {
+        lifted += &format!(", the surface stretched {:.1}x at most after the stroke", *stretch);
+    }
+    check.0 = if pieces < 2 || rise < 0.01 || *stretch > MAX_STRETCH {
+        Err(format!("{lifted} (2 pieces, 1 cm and {MAX_STRETCH}x at most wanted)"))
+    } else if !control.script || control.step < RELEASE + SETTLE {
+        Ok(lifted)
     } else {
-        Err(format!(
-            "{pieces} piece(s) at most, the grasped tissue lifted {:.1} cm (2 pieces and 1 cm wanted)",
-            rise * 100.0
-        ))
+        match released.as_ref() {
+            None => Err(format!("{lifted}, but the forceps never let go")),
+            Some(r) => {
+                let first = r.height.first().copied().unwrap_or(f32::NAN);
+                let last = r.height.last().copied().unwrap_or(f32::NAN);
+                let tail = &r.height[r.height.len().saturating_sub(11)..];
+                let drift = tail.iter().fold(0.0f32, |m, &y| m.max((y - last).abs()));
+                let what = format!(
+                    "{lifted}; let go, it fell {:.1} cm, lowest surface point {:+.1} mm against the table's top, \
+                     {:.2} mm of motion over the last 10 frames",
+                    (first - last) * 100.0,
+                    r.lowest * 1e3,
+                    drift * 1e3
+                );
+                if first - last >= 0.02 && r.lowest >= -0.005 && drift < 0.001 {
+                    Ok(what)
+                } else {
+                    Err(format!("{what} (a fall of 2 cm, nothing below -5 mm, under 1 mm of motion wanted)"))
+                }
+            }
+        }
     };
 }

@@ -844,6 +844,30 @@ impl EfgBodyState {
         self.sim.get().cut_triangles()
     }
 
+    /// The largest stretch of the render surface: over every edge of its triangles, the edge's
+    /// length now over its length at rest (1 at rest; soft tissue pulled hard by forceps
+    /// reaches 2-3). Far more means the surface is stretched across something it should not
+    /// be: a strip a blade left uncut between two pieces, or tissue caught on a collider. Edges
+    /// under 0.1 mm at rest are skipped.
+    pub fn max_edge_stretch(&mut self) -> f32 {
+        let sim = self.sim.get();
+        let mesh = sim.rest_mesh();
+        let x = &self.positions;
+        let mut worst = 0.0f64;
+        for t in &mesh.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k] as usize, t[(k + 1) % 3] as usize);
+                let (Some(pa), Some(pb)) = (x.get(a), x.get(b)) else { continue };
+                let rest =
+                    bevy::math::DVec3::from(mesh.positions[a]).distance(bevy::math::DVec3::from(mesh.positions[b]));
+                if rest > 1e-4 {
+                    worst = worst.max(Vec3::from(*pa).distance(Vec3::from(*pb)) as f64 / rest);
+                }
+            }
+        }
+        worst as f32
+    }
+
     /// World axis-aligned bounds of the surface.
     pub fn bounds(&self) -> (Vec3, Vec3) {
         let mut lo = Vec3::splat(f32::INFINITY);
