@@ -290,6 +290,48 @@ pub fn polar_rotation(f: &Mat3<f64>) -> Option<Mat3<f64>> {
     Some(x)
 }
 
+/// Disjoint sets over `0..n` in flat arrays: union by size, path halving.
+#[derive(Debug, Clone)]
+pub(crate) struct UnionFind {
+    parent: Vec<u32>,
+    size: Vec<u32>,
+}
+
+impl UnionFind {
+    /// `n` singletons.
+    pub(crate) fn new(n: usize) -> Self {
+        Self { parent: (0..n as u32).collect(), size: vec![1; n] }
+    }
+
+    /// The representative of `i`'s set.
+    pub(crate) fn find(&mut self, mut i: u32) -> u32 {
+        while self.parent[i as usize] != i {
+            let gp = self.parent[self.parent[i as usize] as usize];
+            self.parent[i as usize] = gp;
+            i = gp;
+        }
+        i
+    }
+
+    /// Joins the sets of `a` and `b` (the smaller under the larger; on a tie under `a`'s) and
+    /// returns the joint set's representative.
+    pub(crate) fn union(&mut self, a: u32, b: u32) -> u32 {
+        let (a, b) = (self.find(a), self.find(b));
+        if a == b {
+            return a;
+        }
+        let (big, small) = if self.size[a as usize] >= self.size[b as usize] { (a, b) } else { (b, a) };
+        self.parent[small as usize] = big;
+        self.size[big as usize] += self.size[small as usize];
+        big
+    }
+
+    /// The size of the set whose representative is `root`.
+    pub(crate) fn size(&self, root: u32) -> u32 {
+        self.size[root as usize]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

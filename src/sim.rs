@@ -138,6 +138,56 @@ pub trait Simulation: Send {
 }
 
 /// A nodal force field for [`Simulation::set_external_forces`]: one finite value per node.
+/// No label: a surface vertex all of whose nodes are dust, or a triangle of such vertices only.
+pub const NO_LABEL: u32 = u32::MAX;
+
+/// Per surface vertex of `sim`, the label of its heaviest node that has one (`label(node)`, a
+/// piece label typically; [`NO_LABEL`] where none has).
+pub fn vertex_labels(sim: &dyn Simulation, label: impl Fn(u32) -> Option<u32>) -> Vec<u32> {
+    let (mut nodes, mut weights) = (Vec::new(), Vec::new());
+    (0..sim.vertex_count())
+        .map(|v| {
+            sim.vertex_row(v, &mut nodes, &mut weights);
+            let mut best = (NO_LABEL, f64::NEG_INFINITY);
+            for (&n, &w) in nodes.iter().zip(&weights) {
+                if let Some(p) = label(n)
+                    && w > best.1
+                {
+                    best = (p, w);
+                }
+            }
+            best.0
+        })
+        .collect()
+}
+
+/// The piece each triangle of a surface goes to, given each vertex's piece (`vertex_piece`,
+/// [`NO_LABEL`] for none): a whole connected component of the triangles goes to one piece, the
+/// one most of its labelled vertices name (ties to the lower label), so that each piece's
+/// triangles are closed where the surface is. [`NO_LABEL`] for a component with no labelled
+/// vertex. Triangles name vertices below `vertex_piece.len()`.
+pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32> {
+    let mut sets = crate::math::UnionFind::new(vertex_piece.len());
+    for t in triangles {
+        sets.union(t[0], t[1]);
+        sets.union(t[0], t[2]);
+    }
+    let mut votes: std::collections::HashMap<(u32, u32), usize> = std::collections::HashMap::new();
+    for (v, &p) in vertex_piece.iter().enumerate() {
+        if p != NO_LABEL {
+            *votes.entry((sets.find(v as u32), p)).or_insert(0) += 1;
+        }
+    }
+    let mut component_piece: std::collections::HashMap<u32, (usize, u32)> = std::collections::HashMap::new();
+    for ((c, p), n) in votes {
+        let e = component_piece.entry(c).or_insert((0, p));
+        if n > e.0 || (n == e.0 && p < e.1) {
+            *e = (n, p);
+        }
+    }
+    triangles.iter().map(|t| component_piece.get(&sets.find(t[0])).map_or(NO_LABEL, |&(_, p)| p)).collect()
+}
+
 fn check_external(f: &[[f64; 3]], nodes: usize) -> Result<()> {
     if f.len() != nodes {
         return Err(crate::EfgError::InvalidSetting(format!("expected {nodes} nodal forces, got {}", f.len())));
@@ -643,5 +693,29 @@ impl Simulation for GpuSim {
     }
     fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]> {
         cut_triangles_of(&self.model)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Invariant: every triangle of a connected component goes to the piece most of the
+    /// component's labelled vertices name (ties to the lower label), unlabelled vertices do not
+    /// vote, and a component with no labelled vertex goes to none. Exact (labels, no tolerance).
+    #[test]
+    fn a_connected_component_goes_whole_to_its_majority_piece() {
+        // three tetrahedra's surfaces: vertices 0-3, 4-7, 8-11
+        let tet = |o: u32| [[o, o + 1, o + 2], [o, o + 3, o + 1], [o + 1, o + 3, o + 2], [o, o + 2, o + 3]];
+        let tris: Vec<[u32; 3]> = [0, 4, 8].into_iter().flat_map(tet).collect();
+        let labels = [
+            1, 1, 0, NO_LABEL, // majority 1
+            2, 0, 2, 0, // a tie: the lower label, 0
+            NO_LABEL, NO_LABEL, NO_LABEL, NO_LABEL, // dust
+        ];
+        let got = triangle_pieces(&tris, &labels);
+        assert_eq!(got[..4], [1; 4]);
+        assert_eq!(got[4..8], [0; 4]);
+        assert_eq!(got[8..], [NO_LABEL; 4]);
     }
 }

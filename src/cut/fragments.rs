@@ -125,29 +125,13 @@ impl<T: Real> EfgModel<T> {
     /// dropped nodes are not in any. Also records each node's piece for the incremental check.
     pub fn fragments(&mut self) -> Vec<Fragment> {
         let nn = self.node_count();
-        // Union-find by size with path halving, over flat arrays.
-        let mut parent: Vec<u32> = (0..nn as u32).collect();
-        let mut size = vec![1u32; nn];
-        fn find(parent: &mut [u32], mut i: u32) -> u32 {
-            while parent[i as usize] != i {
-                let gp = parent[parent[i as usize] as usize];
-                parent[i as usize] = gp;
-                i = gp;
-            }
-            i
-        }
+        let mut sets = crate::math::UnionFind::new(nn);
         for p in 0..self.point_count() {
             let row = self.point_nodes.row(p);
             let Some(&first) = row.first() else { continue };
-            let mut a = find(&mut parent, first);
+            let mut a = first;
             for &n in &row[1..] {
-                let b = find(&mut parent, n);
-                if a != b {
-                    let (big, small) = if size[a as usize] >= size[b as usize] { (a, b) } else { (b, a) };
-                    parent[small as usize] = big;
-                    size[big as usize] += size[small as usize];
-                    a = big;
-                }
+                a = sets.union(a, n);
             }
         }
         // Order pieces by size (largest first), ties by smallest node: deterministic.
@@ -157,16 +141,14 @@ impl<T: Real> EfgModel<T> {
             if self.node_dropped[n] || self.node_slots.len(n) == 0 {
                 continue;
             }
-            let r = find(&mut parent, n as u32) as usize;
+            let r = sets.find(n as u32) as usize;
             if label[r] == NO_INDEX {
                 label[r] = roots.len() as u32;
                 roots.push((r as u32, n as u32));
             }
         }
         let mut order: Vec<usize> = (0..roots.len()).collect();
-        order.sort_by(|&a, &b| {
-            size[roots[b].0 as usize].cmp(&size[roots[a].0 as usize]).then(roots[a].1.cmp(&roots[b].1))
-        });
+        order.sort_by(|&a, &b| sets.size(roots[b].0).cmp(&sets.size(roots[a].0)).then(roots[a].1.cmp(&roots[b].1)));
         let mut rank = vec![0u32; roots.len()];
         for (i, &o) in order.iter().enumerate() {
             rank[o] = i as u32;
@@ -176,7 +158,7 @@ impl<T: Real> EfgModel<T> {
                 if self.node_dropped[n] || self.node_slots.len(n) == 0 {
                     NO_INDEX
                 } else {
-                    rank[label[find(&mut parent, n as u32) as usize] as usize]
+                    rank[label[sets.find(n as u32) as usize] as usize]
                 }
             })
             .collect();

@@ -88,21 +88,7 @@ impl ContactRows for SimRows<'_> {
 
 /// The piece label of every surface vertex: its heaviest node's (dust: [`NO_PIECE`]).
 fn vertex_pieces(sim: &dyn Simulation) -> Vec<u32> {
-    let (mut nodes, mut weights) = (Vec::new(), Vec::new());
-    (0..sim.vertex_count())
-        .map(|v| {
-            sim.vertex_row(v, &mut nodes, &mut weights);
-            let mut best = (NO_PIECE, f64::NEG_INFINITY);
-            for (&n, &w) in nodes.iter().zip(&weights) {
-                if let Some(p) = sim.node_piece(n as usize)
-                    && w > best.1
-                {
-                    best = (p, w);
-                }
-            }
-            best.0
-        })
-        .collect()
+    crate::sim::vertex_labels(sim, |n| sim.node_piece(n as usize))
 }
 
 fn surfaces<'a>(

@@ -324,7 +324,7 @@ fn repartition(
     meshes: &mut Assets<Mesh>,
     separated: &mut MessageWriter<FragmentSeparated>,
 ) {
-    const NONE: u32 = u32::MAX;
+    const NONE: u32 = crate::sim::NO_LABEL;
     // the pieces the last cut reported (the cut already labelled them)
     let fragments = b.fragments.clone(); // node lists are shared (`Arc`), so this is cheap
     if fragments.is_empty() {
@@ -337,61 +337,21 @@ fn repartition(
         }
     }
     // a vertex belongs to the piece of its heaviest node
-    let (mut nodes, mut weights) = (Vec::new(), Vec::new());
-    let vertex_piece: Vec<u32> = (0..b.sim.get().vertex_count())
-        .map(|v| {
-            b.sim.get().vertex_row(v, &mut nodes, &mut weights);
-            let mut best = (NONE, f64::NEG_INFINITY);
-            for (&n, &w) in nodes.iter().zip(&weights) {
-                let p = node_piece[n as usize];
-                if p != NONE && w > best.1 {
-                    best = (p, w);
-                }
-            }
-            best.0
-        })
-        .collect();
+    let vertex_piece =
+        crate::sim::vertex_labels(&**b.sim.get(), |n| Some(node_piece[n as usize]).filter(|&p| p != NONE));
     if b.generated || b.sim.get().vertex_count() != b.base_vertices {
         regenerate(b, meshes);
     }
     let Some(base) = meshes.get(&b.mesh).cloned() else { return };
-    let all = &b.all_indices;
     // Whole connected components of the surface go to one piece each (the majority of their
     // vertices' pieces), so that every piece's mesh is closed when the surface is.
-    let nv = b.sim.get().vertex_count();
-    let mut parent: Vec<u32> = (0..nv as u32).collect();
-    fn find(p: &mut [u32], mut i: u32) -> u32 {
-        while p[i as usize] != i {
-            p[i as usize] = p[p[i as usize] as usize];
-            i = p[i as usize];
-        }
-        i
-    }
+    let all = &b.all_indices;
     let sv = |i: u32| b.vertex_map[i as usize];
-    for t in all.chunks_exact(3) {
-        let r = find(&mut parent, sv(t[0]));
-        for &i in &t[1..] {
-            let q = find(&mut parent, sv(i));
-            parent[q as usize] = r;
-        }
-    }
-    let mut votes: std::collections::HashMap<(u32, u32), usize> = std::collections::HashMap::new();
-    for v in 0..nv as u32 {
-        if vertex_piece[v as usize] != NONE {
-            *votes.entry((find(&mut parent, v), vertex_piece[v as usize])).or_insert(0) += 1;
-        }
-    }
-    let mut component_piece: std::collections::HashMap<u32, (usize, u32)> = std::collections::HashMap::new();
-    for ((c, p), n) in votes {
-        let e = component_piece.entry(c).or_insert((0, p));
-        if n > e.0 || (n == e.0 && p < e.1) {
-            *e = (n, p);
-        }
-    }
+    let tris: Vec<[u32; 3]> = all.chunks_exact(3).map(|t| [sv(t[0]), sv(t[1]), sv(t[2])]).collect();
+    let tri_piece = crate::sim::triangle_pieces(&tris, &vertex_piece);
     let mut per_piece: Vec<Vec<u32>> = vec![Vec::new(); fragments.len().max(1)];
-    for t in all.chunks_exact(3) {
-        let c = find(&mut parent, sv(t[0]));
-        if let Some(&(_, piece)) = component_piece.get(&c) {
+    for (t, &piece) in all.chunks_exact(3).zip(&tri_piece) {
+        if piece != NONE {
             per_piece[piece as usize].extend_from_slice(t);
         }
     }
