@@ -329,10 +329,10 @@ const SETTLE: u32 = 80;
 /// radius when the forceps closed, against their height then (the tissue's own positions, not
 /// the tool's). The scripted run goes on: from the end of its stroke no edge of the surface
 /// stretches more than [`MAX_STRETCH`] times its rest length, and [`SETTLE`] steps after
-/// letting go over the table, the piece fell (the released vertices' mean height dropped by at least 2 cm) and rests on the
-/// table: no surface point ever more than 5 mm below the table's top (the contact's projection
-/// band; a piece falling through it would be tens of mm below), the released vertices' mean
-/// height moving less than 1 mm over the last 10 frames.
+/// letting go over the table, the piece fell (the released vertices' mean height dropped by at
+/// least 2 cm) and rests on the table: no surface point ever more than 5 mm below the table's
+/// top (the contact's projection band; a piece falling through it would be tens of mm below),
+/// the released vertices' mean height moving less than 1 mm over the last 10 frames.
 #[allow(clippy::too_many_arguments)]
 fn judge(
     control: Res<Control>,

@@ -137,7 +137,6 @@ pub trait Simulation: Send {
     }
 }
 
-/// A nodal force field for [`Simulation::set_external_forces`]: one finite value per node.
 /// No label: a surface vertex all of whose nodes are dust, or a triangle of such vertices only.
 pub const NO_LABEL: u32 = u32::MAX;
 
@@ -165,10 +164,12 @@ pub fn vertex_labels(sim: &dyn Simulation, label: impl Fn(u32) -> Option<u32>) -
 /// [`NO_LABEL`] for none): a whole connected component of the triangles goes to one piece, the
 /// one most of its labelled vertices name (ties to the lower label), so that each piece's
 /// triangles are closed where the surface is. [`NO_LABEL`] for a component with no labelled
-/// vertex. Triangles name vertices below `vertex_piece.len()`.
+/// vertex, and for a triangle naming a vertex past `vertex_piece` (it joins nothing).
 pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32> {
-    let mut sets = crate::math::UnionFind::new(vertex_piece.len());
-    for t in triangles {
+    let n = vertex_piece.len();
+    let valid = |t: &[u32; 3]| t.iter().all(|&v| (v as usize) < n);
+    let mut sets = crate::math::UnionFind::new(n);
+    for t in triangles.iter().filter(|t| valid(t)) {
         sets.union(t[0], t[1]);
         sets.union(t[0], t[2]);
     }
@@ -185,9 +186,18 @@ pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32>
             *e = (n, p);
         }
     }
-    triangles.iter().map(|t| component_piece.get(&sets.find(t[0])).map_or(NO_LABEL, |&(_, p)| p)).collect()
+    triangles
+        .iter()
+        .map(|t| {
+            if !valid(t) {
+                return NO_LABEL;
+            }
+            component_piece.get(&sets.find(t[0])).map_or(NO_LABEL, |&(_, p)| p)
+        })
+        .collect()
 }
 
+/// A nodal force field for [`Simulation::set_external_forces`]: one finite value per node.
 fn check_external(f: &[[f64; 3]], nodes: usize) -> Result<()> {
     if f.len() != nodes {
         return Err(crate::EfgError::InvalidSetting(format!("expected {nodes} nodal forces, got {}", f.len())));
@@ -713,9 +723,12 @@ mod tests {
             2, 0, 2, 0, // a tie: the lower label, 0
             NO_LABEL, NO_LABEL, NO_LABEL, NO_LABEL, // dust
         ];
+        let mut tris = tris;
+        tris.push([0, 1, 12]); // names a vertex past the labels: no piece, and joins nothing
         let got = triangle_pieces(&tris, &labels);
+        assert_eq!(got[12], NO_LABEL);
         assert_eq!(got[..4], [1; 4]);
         assert_eq!(got[4..8], [0; 4]);
-        assert_eq!(got[8..], [NO_LABEL; 4]);
+        assert_eq!(got[8..12], [NO_LABEL; 4]);
     }
 }

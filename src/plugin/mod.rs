@@ -848,11 +848,15 @@ impl EfgBodyState {
     /// length now over its length at rest (1 at rest; soft tissue pulled hard by forceps
     /// reaches 2-3). Far more means the surface is stretched across something it should not
     /// be: a strip a blade left uncut between two pieces, or tissue caught on a collider. Edges
-    /// under 0.1 mm at rest are skipped.
+    /// under 0.1 mm at rest are skipped; NaN where the positions are not yet of the surface's
+    /// numbering (after a cut, before the next step).
     pub fn max_edge_stretch(&mut self) -> f32 {
         let sim = self.sim.get();
         let mesh = sim.rest_mesh();
         let x = &self.positions;
+        if x.len() != mesh.positions.len() {
+            return f32::NAN; // positions of another numbering (a cut since the last step)
+        }
         let mut worst = 0.0f64;
         for t in &mesh.triangles {
             for k in 0..3 {
