@@ -726,6 +726,60 @@ fn forceps_lift_a_body_clear_of_a_rapier_table() {
     assert!(low > 0.02, "the body's lowest point is {low} m above the table");
 }
 
+/// Invariant: the same lift off a soft body: forceps grasp an ellipsoid (6 x 3 x 5 cm) resting
+/// on a soft block and rise 6 cm; afterwards the ellipsoid holds on nothing (no soft contacts)
+/// and its lowest point is at least 2 cm above the block's top (tolerance as in
+/// `forceps_lift_a_body_clear_of_a_rapier_table`).
+#[test]
+fn forceps_lift_a_body_clear_of_a_soft_block() {
+    let mut settings = EfgSettings { gravity: Vec3::new(0.0, -G, 0.0), ..default() };
+    settings.soft_contact.enabled = true;
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    app.world_mut().spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed));
+    let material = Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0);
+    let lower = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, 0.001, -0.05], max: [0.05, 0.041, 0.05] })
+                .with_material(material)
+                .with_cell_size(0.01),
+        )
+        .id();
+    let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(1.0).mesh().ico(4).unwrap());
+    let upper = app
+        .world_mut()
+        .spawn((
+            SoftBody::from_mesh(mesh).with_material(material).with_cell_size(0.008).with_friction(0.6),
+            Transform::from_xyz(0.0, 0.058, 0.0).with_scale(Vec3::new(0.03, 0.015, 0.025)),
+        ))
+        .id();
+    for _ in 0..90 {
+        app.update();
+    }
+    let resting = state(&mut app, upper).stats().soft_contacts;
+    let top = top_centre(&mut app, upper);
+    let forceps = app.world_mut().spawn((Grasper::new(0.01), Transform::from_xyz(0.0, top, 0.0))).id();
+    app.update();
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for k in 0..120 {
+        let rise = 0.06 * ((k as f32 + 1.0) / 60.0).min(1.0);
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = top + rise;
+        app.update();
+    }
+    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let block_top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+    let low = lowest(&mut app, upper);
+    let contacts = state(&mut app, upper).stats().soft_contacts;
+    println!(
+        "resting: {resting} soft contacts; lifted 60 mm by {held} held nodes: {:.2} mm above the block, {contacts} soft contacts",
+        (low - block_top) * 1e3
+    );
+    assert!(resting > 0, "the body did not rest on the block");
+    assert!(held > 0, "the forceps hold nothing");
+    assert_eq!(contacts, 0, "nodes still touch or are held on the block");
+    assert!(low - block_top > 0.02, "the body's lowest point is {} m above the block", low - block_top);
+}
+
 fn top_centre(app: &mut App, e: Entity) -> f32 {
     state(app, e)
         .surface_positions()
