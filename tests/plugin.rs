@@ -672,6 +672,21 @@ fn forceps_pinch_and_pull() {
     assert_eq!(app.world().get::<Grasper>(forceps).unwrap().held_nodes(), 0);
 }
 
+/// Forceps of grasp radius `radius` closed on the top centre of `body` and raised 6 cm over
+/// 60 frames, then held there 60 more; returns the nodes they hold at the end.
+fn lift_by_forceps(app: &mut App, body: Entity, radius: f32) -> usize {
+    let top = top_centre(app, body);
+    let forceps = app.world_mut().spawn((Grasper::new(radius), Transform::from_xyz(0.0, top, 0.0))).id();
+    app.update();
+    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
+    for k in 0..120 {
+        let rise = 0.06 * ((k as f32 + 1.0) / 60.0).min(1.0);
+        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = top + rise;
+        app.update();
+    }
+    app.world().get::<Grasper>(forceps).unwrap().held_nodes()
+}
+
 /// Invariant: forceps that grasp a soft body resting on a rapier table by the middle of its top
 /// and rise 6 cm lift it clear of the table: afterwards nothing of it touches the table (no
 /// contacts, no held nodes) and its lowest surface point is at least 2 cm above the table's top.
@@ -703,16 +718,7 @@ fn forceps_lift_a_body_clear_of_a_rapier_table() {
     }
     let rested = lowest(&mut app, body);
     let resting = state(&mut app, body).stats().contacts;
-    let top = top_centre(&mut app, body);
-    let forceps = app.world_mut().spawn((Grasper::new(0.012), Transform::from_xyz(0.0, top, 0.0))).id();
-    app.update();
-    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
-    for k in 0..120 {
-        let rise = 0.06 * ((k as f32 + 1.0) / 60.0).min(1.0);
-        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = top + rise;
-        app.update();
-    }
-    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let held = lift_by_forceps(&mut app, body, 0.012);
     let low = lowest(&mut app, body);
     let contacts = state(&mut app, body).stats().contacts;
     println!(
@@ -757,16 +763,7 @@ fn forceps_lift_a_body_clear_of_a_soft_block() {
         app.update();
     }
     let resting = state(&mut app, upper).stats().soft_contacts;
-    let top = top_centre(&mut app, upper);
-    let forceps = app.world_mut().spawn((Grasper::new(0.01), Transform::from_xyz(0.0, top, 0.0))).id();
-    app.update();
-    app.world_mut().get_mut::<Grasper>(forceps).unwrap().closed = true;
-    for k in 0..120 {
-        let rise = 0.06 * ((k as f32 + 1.0) / 60.0).min(1.0);
-        app.world_mut().get_mut::<Transform>(forceps).unwrap().translation.y = top + rise;
-        app.update();
-    }
-    let held = app.world().get::<Grasper>(forceps).unwrap().held_nodes();
+    let held = lift_by_forceps(&mut app, upper, 0.01);
     let block_top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
     let low = lowest(&mut app, upper);
     let contacts = state(&mut app, upper).stats().soft_contacts;

@@ -139,7 +139,7 @@ fn contact(
         let t0 = Instant::now();
         // the nodes held on static colliders through this step: kept while the tissue presses
         // them onto the collider within the friction cone, released otherwise
-        let released =
+        let mut released =
             if b.contact_holds.is_empty() { Vec::new() } else { keep_holds(e, b, &list, gravity, dt, &mut momentum) };
         let (lo, hi) = b.bounds();
         let margin = Vec3::splat(b.cell_size as f32);
@@ -184,12 +184,8 @@ fn contact(
         // a step to move away first. (A node released for slipping is held again where it is, as
         // before: releasing it for a step too made the holds at the rim of a resting body
         // alternate frame by frame, and the solve took twice the iterations.)
-        let mut just_released = vec![false; n];
-        for &k in &released {
-            if let Some(r) = just_released.get_mut(k as usize) {
-                *r = true;
-            }
-        }
+        // (sorted for the lookup; usually empty: no per-node flags allocated each frame)
+        released.sort_unstable();
         for &i in &near {
             let (_, c, t, fr, rb, vel, mp) = &list[i];
             let (_, rot, tr) = t.to_scale_rotation_translation();
@@ -227,7 +223,10 @@ fn contact(
                 for a in 0..3 {
                     du[k][a] += normal[a] * excess;
                 }
-                if still && !just_released[k] && !new_holds.iter().any(|h| h.node == k as u32) {
+                if still
+                    && released.binary_search(&(k as u32)).is_err()
+                    && !new_holds.iter().any(|h| h.node == k as u32)
+                {
                     let point = p.point.as_dvec3();
                     new_holds.push(ContactHold {
                         node: k as u32,
