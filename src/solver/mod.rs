@@ -57,7 +57,10 @@ pub enum Preconditioner {
     Multigrid,
     /// Jacobi while it converges cheaply; when the steps need more than
     /// [`AUTO_MULTIGRID_ITERATIONS`] iterations (median of 8), multigrid is built and measured
-    /// against Jacobi over the next steps, and the faster one kept. A cap below that count
+    /// against Jacobi over the next steps, and the faster one kept. The verdict is revisited
+    /// when the kept one's steps have become twice as slow as when it was chosen (the scene
+    /// changed: a cut severed the body, forceps lift a piece): the other is measured again in
+    /// the same way and the faster kept. A cap below that count
     /// keeps Jacobi. [`EfgBody::preconditioner_in_use`] says which runs. The choice depends
     /// on measured times, so two runs can choose differently (their trajectories then agree
     /// to the tolerance, not bit for bit): pin `Jacobi` or `Multigrid` for reproducible runs.
@@ -230,6 +233,12 @@ pub struct EfgBody<T: Real> {
     auto: AutoChoice,
 }
 
+/// Steps a verdict of [`Preconditioner::Auto`] stands at least before it may be revisited.
+const AUTO_REVISIT_AFTER: usize = 60;
+/// How much slower than when it was chosen (median of 8 steps) the kept preconditioner must
+/// become for [`Preconditioner::Auto`] to try the other one again.
+const AUTO_REVISIT_SLOWDOWN: f64 = 2.0;
+
 /// What [`Preconditioner::Auto`] has measured, and its decisions: the same on the CPU body and
 /// the GPU solver (`gpu::GpuSolver`), which each act on them.
 #[derive(Default)]
@@ -241,6 +250,19 @@ pub(crate) struct AutoChoice {
     /// ms of the steps since multigrid was turned on for the trial.
     trial: Vec<f64>,
     settled: bool,
+    /// After a verdict: the kept preconditioner's median ms a step when it was chosen.
+    kept_ms: f64,
+    /// After a verdict: the kept preconditioner's last steps (ms).
+    recent: Vec<f64>,
+    /// Steps since the last verdict.
+    since_verdict: usize,
+    /// A verdict being revisited: the incumbent's median ms a step (measured in the 8 steps
+    /// before), whether the incumbent is multigrid, and the challenger's steps so far (ms).
+    revisit: Option<(f64, bool, Vec<f64>)>,
+    /// Multigrid could not be built: never tried again.
+    refused: bool,
+    /// Verdicts revisited so far.
+    pub(crate) revisits: usize,
     pub(crate) note: Option<String>,
 }
 
@@ -256,59 +278,122 @@ pub(crate) enum AutoAction {
     BackToJacobi,
 }
 
+/// Steps of [`AutoChoice`]'s windows (the medians of 8 steps; a trial adds 2 for its set-up).
+const AUTO_WINDOW: usize = 8;
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 impl AutoChoice {
     /// After a step that took `ms` and `iterations`, with multigrid on or not: Jacobi is watched
     /// until the median of its last 8 steps exceeds [`AUTO_MULTIGRID_ITERATIONS`], then
     /// multigrid is tried for 10 steps (the first two carry its set-up) and the faster kept.
+    /// A verdict is not for good: when the kept preconditioner's median step has become
+    /// [`AUTO_REVISIT_SLOWDOWN`] times slower than when it was chosen (the scene changed: a cut
+    /// severed the body, a grasp lifts a piece), at least [`AUTO_REVISIT_AFTER`] steps after
+    /// the verdict, the other one is tried again the same way against the kept one's last 8
+    /// steps, and the faster kept.
     pub(crate) fn observe(&mut self, multigrid_on: bool, iterations: usize, ms: f64) -> AutoAction {
-        const WINDOW: usize = 8;
         if self.settled {
-            return AutoAction::Keep;
+            return self.watch(multigrid_on, ms);
         }
-        let median = |v: &mut Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
         if !multigrid_on {
             self.jacobi.push((iterations as f64, ms));
-            if self.jacobi.len() > WINDOW {
+            if self.jacobi.len() > AUTO_WINDOW {
                 self.jacobi.remove(0);
             }
-            let mut its: Vec<f64> = self.jacobi.iter().map(|j| j.0).collect();
-            if its.len() < WINDOW || median(&mut its) <= AUTO_MULTIGRID_ITERATIONS as f64 {
+            let its: Vec<f64> = self.jacobi.iter().map(|j| j.0).collect();
+            if its.len() < AUTO_WINDOW || median(&its) <= AUTO_MULTIGRID_ITERATIONS as f64 {
                 return AutoAction::Keep;
             }
-            let mut times: Vec<f64> = self.jacobi.iter().map(|j| j.1).collect();
-            self.jacobi_ms = median(&mut times);
-            self.jacobi_its = median(&mut its);
+            let times: Vec<f64> = self.jacobi.iter().map(|j| j.1).collect();
+            self.jacobi_ms = median(&times);
+            self.jacobi_its = median(&its);
             self.trial.clear();
             return AutoAction::TryMultigrid;
         }
         self.trial.push(ms);
-        if self.trial.len() < WINDOW + 2 {
+        if self.trial.len() < AUTO_WINDOW + 2 {
             return AutoAction::Keep;
         }
-        let mut t = self.trial[2..].to_vec();
-        let mg_ms = median(&mut t);
-        self.settled = true;
+        let mg_ms = median(&self.trial[2..]);
         if mg_ms < self.jacobi_ms {
             self.note = Some(format!(
                 "multigrid: {mg_ms:.1} ms a step against Jacobi's {:.1} ms at {:.0} iterations",
                 self.jacobi_ms, self.jacobi_its
             ));
+            self.verdict(mg_ms);
             AutoAction::Keep
         } else {
             self.note = Some(format!(
                 "Jacobi kept ({:.0} iterations, {:.1} ms a step): multigrid took {mg_ms:.1} ms",
                 self.jacobi_its, self.jacobi_ms
             ));
+            self.verdict(self.jacobi_ms);
             AutoAction::BackToJacobi
         }
+    }
+
+    fn verdict(&mut self, kept_ms: f64) {
+        self.settled = true;
+        self.kept_ms = kept_ms;
+        self.recent.clear();
+        self.since_verdict = 0;
+    }
+
+    /// After a verdict: watches the kept preconditioner's steps, and runs a revisit (see
+    /// [`AutoChoice::observe`]).
+    fn watch(&mut self, multigrid_on: bool, ms: f64) -> AutoAction {
+        let name = |mg: bool| if mg { "multigrid" } else { "Jacobi" };
+        let switch = |to_mg: bool| if to_mg { AutoAction::TryMultigrid } else { AutoAction::BackToJacobi };
+        if let Some((incumbent_ms, incumbent_mg, steps)) = self.revisit.as_mut() {
+            steps.push(ms);
+            if steps.len() < AUTO_WINDOW + 2 {
+                return AutoAction::Keep;
+            }
+            let (incumbent_ms, incumbent_mg) = (*incumbent_ms, *incumbent_mg);
+            let challenger_ms = median(&steps[2..]);
+            self.revisit = None;
+            self.revisits += 1;
+            let (kept, kept_ms, other_ms) = if challenger_ms < incumbent_ms {
+                (!incumbent_mg, challenger_ms, incumbent_ms)
+            } else {
+                (incumbent_mg, incumbent_ms, challenger_ms)
+            };
+            self.note = Some(format!(
+                "{}: {kept_ms:.1} ms a step against {}'s {other_ms:.1} ms (revisited {} time(s) as the scene changed)",
+                name(kept),
+                name(!kept),
+                self.revisits
+            ));
+            self.verdict(kept_ms);
+            return if kept == multigrid_on { AutoAction::Keep } else { switch(kept) };
+        }
+        self.since_verdict += 1;
+        self.recent.push(ms);
+        if self.recent.len() > AUTO_WINDOW {
+            self.recent.remove(0);
+        }
+        if self.since_verdict < AUTO_REVISIT_AFTER || self.recent.len() < AUTO_WINDOW || (self.refused && !multigrid_on)
+        {
+            return AutoAction::Keep;
+        }
+        let now = median(&self.recent);
+        if now <= AUTO_REVISIT_SLOWDOWN * self.kept_ms {
+            return AutoAction::Keep;
+        }
+        self.revisit = Some((now, multigrid_on, Vec::new()));
+        switch(!multigrid_on)
     }
 
     /// Multigrid could not be built for the trial: Jacobi stays, for good.
     pub(crate) fn refused(&mut self, e: &EfgError) {
         self.settled = true;
+        self.refused = true;
+        self.revisit = None;
         self.note = Some(format!("Jacobi kept: no multigrid for this body ({e})"));
     }
 }
@@ -1053,6 +1138,7 @@ impl<T: Real> EfgBody<T> {
         }
         let cg = pcg(&op, &self.settings, &mut self.slots, &mut self.work, self.mg.as_mut())?;
         let t2 = Instant::now();
+
         if !finite(&self.work.x) {
             return Err(EfgError::Diverged);
         }
@@ -1309,5 +1395,87 @@ impl<T: Real> EfgBody<T> {
             + self.rot.len() * std::mem::size_of::<Mat3<T>>()
             + self.slots.len() * v3
             + self.work.b.len() * 8 * v3
+    }
+}
+
+#[cfg(test)]
+mod auto_tests {
+    use super::*;
+
+    /// Drives an [`AutoChoice`] as a body does: `ms(step, multigrid_on)` is what a step costs,
+    /// Jacobi needing `jacobi_its` iterations. Returns whether multigrid ran at each step.
+    fn drive(steps: usize, jacobi_its: usize, ms: impl Fn(usize, bool) -> f64, auto: &mut AutoChoice) -> Vec<bool> {
+        let mut mg = false;
+        let mut ran = Vec::new();
+        for k in 0..steps {
+            ran.push(mg);
+            match auto.observe(mg, if mg { 10 } else { jacobi_its }, ms(k, mg)) {
+                AutoAction::Keep => {}
+                AutoAction::TryMultigrid => mg = true,
+                AutoAction::BackToJacobi => mg = false,
+            }
+        }
+        ran
+    }
+
+    /// Invariant: a verdict stands while the kept preconditioner costs what it did (no
+    /// switching back and forth on a steady scene).
+    #[test]
+    fn a_steady_scene_keeps_its_verdict() {
+        let mut auto = AutoChoice::default();
+        let ran = drive(400, 100, |_, mg| if mg { 10.0 } else { 30.0 }, &mut auto);
+        let first_mg = ran.iter().position(|&m| m).expect("multigrid tried");
+        assert!(ran[first_mg..].iter().all(|&m| m), "multigrid kept from step {first_mg}");
+        assert_eq!(auto.revisits, 0);
+    }
+
+    /// Invariant: once the kept multigrid has become more than twice as slow as when chosen
+    /// (here 3x: the scene changed) and Jacobi is now the faster, Jacobi runs after the revisit.
+    #[test]
+    fn a_verdict_is_revisited_when_the_kept_one_slows_down() {
+        let mut auto = AutoChoice::default();
+        let ms = |k: usize, mg: bool| match (k < 150, mg) {
+            (true, true) => 10.0,
+            (true, false) => 30.0,
+            (false, true) => 30.0,
+            (false, false) => 20.0,
+        };
+        let ran = drive(400, 100, ms, &mut auto);
+        assert!(ran[100], "multigrid chosen first");
+        assert!(ran[300..].iter().all(|&m| !m), "Jacobi after the revisit");
+        assert_eq!(auto.revisits, 1, "{:?}", auto.note);
+        assert!(auto.note.as_deref().is_some_and(|n| n.starts_with("Jacobi")), "{:?}", auto.note);
+        // the revisit took the 8 slow steps to notice and 10 of the challenger
+        let switched = (150..400).find(|&k| !ran[k]).expect("switched");
+        assert!(switched < 150 + AUTO_WINDOW + 2, "switched at {switched}");
+    }
+
+    /// Invariant: a revisit whose challenger is slower goes back to the incumbent, and the
+    /// incumbent's new cost is the baseline (no revisit every window after).
+    #[test]
+    fn a_revisit_that_loses_goes_back() {
+        let mut auto = AutoChoice::default();
+        let ms = |k: usize, mg: bool| match (k < 150, mg) {
+            (true, true) => 10.0,
+            (_, false) => 60.0,
+            (false, true) => 30.0,
+        };
+        let ran = drive(600, 100, ms, &mut auto);
+        assert!(ran[400..].iter().all(|&m| m), "multigrid again after the revisit");
+        assert_eq!(auto.revisits, 1, "{:?}", auto.note);
+    }
+
+    /// Invariant: a body whose multigrid could not be built never asks for it again.
+    #[test]
+    fn a_refused_multigrid_is_not_tried_again() {
+        let mut auto = AutoChoice::default();
+        let mut asked = 0;
+        for k in 0..300 {
+            if auto.observe(false, 100, if k < 100 { 10.0 } else { 50.0 }) == AutoAction::TryMultigrid {
+                asked += 1;
+                auto.refused(&EfgError::InvalidSetting("test".into()));
+            }
+        }
+        assert_eq!(asked, 1);
     }
 }
