@@ -488,6 +488,10 @@ pub struct SoftBody {
     /// RGBA, as [`SoftBody::interior_color`]; the last region containing a point wins): a
     /// tumour shows in the cut face.
     pub region_colors: Vec<(Region, [f32; 4])>,
+    /// Metres of a cut face per UV unit, where the source mesh has UVs (default
+    /// [`DEFAULT_INTERIOR_UV_SCALE`]): the cut faces' UVs are their rest positions projected on
+    /// the cut's plane, so a texture of the tissue's inside tiles every this many metres.
+    pub interior_uv_scale: f32,
     /// Whether distant parts of the body touch each other (a flap folded onto its own surface;
     /// off by default: it costs a query per surface vertex each step). Other bodies and the
     /// pieces a cut separates touch whatever this says.
@@ -509,7 +513,15 @@ impl SoftBody {
             open_mesh: OpenMeshPolicy::default(),
             interior_color: DEFAULT_INTERIOR_COLOR,
             region_colors: Vec::new(),
+            interior_uv_scale: DEFAULT_INTERIOR_UV_SCALE,
         }
+    }
+
+    /// Metres of a cut face per UV unit (see [`SoftBody::interior_uv_scale`]).
+    #[must_use]
+    pub fn with_interior_uv_scale(mut self, metres: f32) -> Self {
+        self.interior_uv_scale = metres;
+        self
     }
 
     /// The colour of the cut faces, the tissue's inside (see [`SoftBody::interior_color`]).
@@ -629,6 +641,9 @@ impl SoftBody {
 /// cut shows.
 pub const DEFAULT_INTERIOR_COLOR: [f32; 4] = [0.55, 0.12, 0.12, 1.0];
 
+/// The default [`SoftBody::interior_uv_scale`]: a UV unit per 5 cm of cut face.
+pub const DEFAULT_INTERIOR_UV_SCALE: f32 = 0.05;
+
 /// Per-body measurements of the last step.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Reflect)]
 pub struct BodyStats {
@@ -732,6 +747,8 @@ pub struct EfgBodyState {
     cell_size: f64,
     /// The cut faces' colour.
     interior_color: [f32; 4],
+    /// Metres of cut face per UV unit.
+    interior_uv_scale: f32,
     /// Regions with their own colour in the cut faces (rest frame).
     region_colors: Vec<(Region, [f32; 4])>,
     /// Bevy vertices from this index on are the cut faces' own copies of their surface

@@ -108,6 +108,7 @@ pub(crate) fn spawn_bodies(
                         friction: body.friction,
                         cell_size: built.cell_size,
                         interior_color: body.interior_color,
+                        interior_uv_scale: body.interior_uv_scale,
                         region_colors: body.region_colors.clone(),
                         cap_from: usize::MAX,
                         node_offset: Vec::new(),
@@ -230,6 +231,12 @@ pub(crate) fn build(
             "EFG: the mesh is not closed ({d}); built with its inside decided by winding numbers. \
              Check the surface near its holes, or refuse such meshes with OpenMeshPolicy::Refuse"
         );
+    }
+    if !(body.interior_uv_scale.is_finite() && body.interior_uv_scale > 0.0) {
+        return Err(EfgError::InvalidSetting(format!(
+            "interior UV scale {} (metres of cut face per UV unit: finite and positive)",
+            body.interior_uv_scale
+        )));
     }
     let use_gpu = choose_gpu(settings, gpu)?;
     let note = match (&use_gpu, settings.backend) {

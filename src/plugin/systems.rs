@@ -414,11 +414,57 @@ fn split_normals(x: &[[f32; 3]], tris: &[[u32; 3]], caps: std::ops::Range<usize>
     (unit(skin), unit(cap))
 }
 
+/// UVs of the cut faces' own vertices (`copy_of`: surface vertex -> its copy's index, `first`
+/// to `first + count`): each vertex's rest position projected on the
+/// plane of the cut sheet there (the area-weighted rest normal of its cap triangles), one UV
+/// unit per `scale` metres. On a flat face the map keeps lengths and areas (a texture of the
+/// tissue's inside shows undistorted); a curved sheet is mapped vertex by vertex, each in its own
+/// plane, and a face whose normal is near a tie between two world axes (45 degrees) may take
+/// two frames across it.
+fn cap_uvs(
+    mesh: &crate::model::TriMesh,
+    caps: std::ops::Range<usize>,
+    copy_of: &std::collections::HashMap<u32, u32>,
+    first: usize,
+    count: usize,
+    scale: f32,
+) -> Vec<[f32; 2]> {
+    let at = |v: u32| bevy::math::DVec3::from(mesh.positions.get(v as usize).copied().unwrap_or_default());
+    let mut normal = vec![bevy::math::DVec3::ZERO; count];
+    let mut rest = vec![bevy::math::DVec3::ZERO; count];
+    for tri in mesh.triangles.get(caps.clone()).unwrap_or_default() {
+        let [a, b, c] = tri.map(at);
+        let n = (b - a).cross(c - a);
+        for &v in tri {
+            if let Some(k) = copy_of.get(&v).and_then(|&i| (i as usize).checked_sub(first)).filter(|&k| k < count) {
+                normal[k] += n;
+                rest[k] = at(v);
+            }
+        }
+    }
+    let scale = f64::from(scale);
+    normal
+        .iter()
+        .zip(&rest)
+        .map(|(n, x)| {
+            let n = n.normalize_or(bevy::math::DVec3::Z);
+            // the first UV axis: a world axis chosen by the normal's dominant component (so
+            // every vertex of a flat face takes the same one; the least aligned axis would
+            // flip between two near-ties on an axis-aligned face), turned into the plane
+            let a = n.abs();
+            let axis = if a.x >= a.y && a.x >= a.z { bevy::math::DVec3::Z } else { bevy::math::DVec3::X };
+            let t = (axis - n * axis.dot(n)).normalize_or(bevy::math::DVec3::Y);
+            let s = n.cross(t);
+            [(x.dot(t) / scale) as f32, (x.dot(s) / scale) as f32]
+        })
+        .collect()
+}
+
 /// Once a cut has split the surface, the body's mesh is generated from the surface itself (its
 /// vertices, the cut's new ones included, and its triangles); UVs follow each vertex's origin.
 /// The cut faces get their own copies of their vertices (after the surface's: `cap_from`), so
-/// they are shaded with their own normals and take the colour of what is inside the body there
-/// (a coloured region's, else the interior colour).
+/// they are shaded with their own normals, take the colour of what is inside the body there
+/// (a coloured region's, else the interior colour) and UVs of their own ([`cap_uvs`]).
 fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     let sim = b.sim.get();
     let nv = sim.vertex_count();
@@ -453,7 +499,12 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
             .collect()
     };
     if let Some(uv) = &b.uv {
-        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, by_origin(uv));
+        let mut uvs = by_origin(uv);
+        // the cut faces: their own UVs, not their origins' (which would stretch one skin texel
+        // over the face)
+        let cap_uv = cap_uvs(sim.rest_mesh(), caps.clone(), &copy_of, nv, cap_src.len(), b.interior_uv_scale);
+        uvs[nv..].copy_from_slice(&cap_uv);
+        m.insert_attribute(Mesh::ATTRIBUTE_UV_0, uvs);
     }
     // the skin keeps its colours (white where the source had none: the material shows), the cut
     // faces take the interior's
