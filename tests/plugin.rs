@@ -232,55 +232,74 @@ fn blade_down_at(app: &mut App, x: f32, mut each: impl FnMut(&App)) -> Entity {
 /// Tolerance: every cap triangle within 1% (no gravity, so the body is at rest and its faces now
 /// are its faces at rest; f32 positions and UVs are good to ~1e-6 of these areas). Copies of the
 /// origins' UVs, as before, give areas unrelated to the face's; a frame chosen per vertex by the
-/// least aligned axis, as first written, flipped between two near-ties on this face (148 of 271
-/// within 0.8-1.25).
+/// least aligned axis, as first written, flipped between two near-ties on the straight face (148
+/// of 271 within 0.8-1.25). The blade turned 45 degrees ties two axes (the frame's axis is now
+/// chosen once per face; chosen per vertex by the dominant component it passed here as well, the
+/// tie breaking the same way at every vertex, so this case guards rather than discriminates).
 #[test]
 fn the_cut_face_gets_its_own_undistorted_uvs() {
-    // no gravity: the body stays at rest, so its faces now are its faces at rest
-    let settings = EfgSettings { gravity: Vec3::ZERO, ..default() };
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(0.08).mesh().ico(3).unwrap());
-    let scale = 0.02;
-    let body = app
-        .world_mut()
-        .spawn(
-            SoftBody::from_mesh(mesh)
-                .with_cells(1500)
-                .with_interior_uv_scale(scale)
-                .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.04, 0.2, 0.2)),
-        )
-        .id();
-    app.update();
-    blade_down_at(&mut app, 0.02, |_| {});
-    let handle = state(&mut app, body).mesh().clone();
-    let m = app.world().resource::<Assets<Mesh>>().get(&handle).unwrap();
-    let Some(VertexAttributeValues::Float32x4(colors)) = m.attribute(Mesh::ATTRIBUTE_COLOR) else { panic!("colours") };
-    let Some(VertexAttributeValues::Float32x2(uv)) = m.attribute(Mesh::ATTRIBUTE_UV_0) else { panic!("UVs") };
-    let Some(VertexAttributeValues::Float32x3(pos)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
-    let Some(Indices::U32(idx)) = m.indices() else { panic!() };
-    let is_cap = |v: u32| colors[v as usize] == DEFAULT_INTERIOR_COLOR;
-    let mut ratios: Vec<f32> = idx
-        .chunks(3)
-        .filter(|t| t.iter().all(|&v| is_cap(v)))
-        .filter_map(|t| {
-            let p = t.iter().map(|&v| Vec3::from(pos[v as usize])).collect::<Vec<_>>();
-            let q = t.iter().map(|&v| Vec2::from(uv[v as usize])).collect::<Vec<_>>();
-            let area = 0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length();
-            let uv_area = 0.5 * (q[1] - q[0]).perp_dot(q[2] - q[0]).abs() * scale * scale;
-            (area > 1e-7).then_some(uv_area / area)
-        })
-        .collect();
-    ratios.sort_by(f32::total_cmp);
-    assert!(ratios.len() >= 10, "cap triangles: {}", ratios.len());
-    let good = ratios.iter().filter(|r| (0.99..=1.01).contains(*r)).count();
-    println!(
-        "cap triangles: {}, UV area / area: median {:.4}, min {:.4}, max {:.4}; {good} within 1%",
-        ratios.len(),
-        ratios[ratios.len() / 2],
-        ratios[0],
-        ratios[ratios.len() - 1]
-    );
-    assert_eq!(good, ratios.len(), "distorted cut-face UVs: {good} of {} within 1%", ratios.len());
+    // a blade across x, and one turned 45 degrees about y: its face's normal ties x and z
+    for turn in [0.0f32, 45.0] {
+        // no gravity: the body stays at rest, so its faces now are its faces at rest
+        let settings = EfgSettings { gravity: Vec3::ZERO, ..default() };
+        let mut app = app_with(EfgPlugins::default().with_settings(settings));
+        let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(0.08).mesh().ico(3).unwrap());
+        let scale = 0.02;
+        let body = app
+            .world_mut()
+            .spawn(
+                SoftBody::from_mesh(mesh)
+                    .with_cells(1500)
+                    .with_interior_uv_scale(scale)
+                    .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.04, 0.2, 0.2)),
+            )
+            .id();
+        app.update();
+        let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+        let tool = app
+            .world_mut()
+            .spawn((
+                CuttingTool::new(blade),
+                RigidBody::KinematicPositionBased,
+                Transform::from_xyz(0.02, 0.1, 0.0).with_rotation(Quat::from_rotation_y(turn.to_radians())),
+            ))
+            .id();
+        for k in 0..30 {
+            app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 30.0;
+            app.update();
+        }
+        let handle = state(&mut app, body).mesh().clone();
+        let m = app.world().resource::<Assets<Mesh>>().get(&handle).unwrap();
+        let Some(VertexAttributeValues::Float32x4(colors)) = m.attribute(Mesh::ATTRIBUTE_COLOR) else {
+            panic!("colours")
+        };
+        let Some(VertexAttributeValues::Float32x2(uv)) = m.attribute(Mesh::ATTRIBUTE_UV_0) else { panic!("UVs") };
+        let Some(VertexAttributeValues::Float32x3(pos)) = m.attribute(Mesh::ATTRIBUTE_POSITION) else { panic!() };
+        let Some(Indices::U32(idx)) = m.indices() else { panic!() };
+        let is_cap = |v: u32| colors[v as usize] == DEFAULT_INTERIOR_COLOR;
+        let mut ratios: Vec<f32> = idx
+            .chunks(3)
+            .filter(|t| t.iter().all(|&v| is_cap(v)))
+            .filter_map(|t| {
+                let p = t.iter().map(|&v| Vec3::from(pos[v as usize])).collect::<Vec<_>>();
+                let q = t.iter().map(|&v| Vec2::from(uv[v as usize])).collect::<Vec<_>>();
+                let area = 0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length();
+                let uv_area = 0.5 * (q[1] - q[0]).perp_dot(q[2] - q[0]).abs() * scale * scale;
+                (area > 1e-7).then_some(uv_area / area)
+            })
+            .collect();
+        ratios.sort_by(f32::total_cmp);
+        assert!(ratios.len() >= 10, "turned {turn}: cap triangles: {}", ratios.len());
+        let good = ratios.iter().filter(|r| (0.99..=1.01).contains(*r)).count();
+        println!(
+            "blade turned {turn} degrees: cap triangles {}, UV area / area: median {:.4}, min {:.4}, max {:.4}; {good} within 1%",
+            ratios.len(),
+            ratios[ratios.len() / 2],
+            ratios[0],
+            ratios[ratios.len() - 1]
+        );
+        assert_eq!(good, ratios.len(), "turned {turn}: distorted cut-face UVs: {good} of {} within 1%", ratios.len());
+    }
 }
 
 /// A body with a UV scale that is not a length is refused with an error, not built.

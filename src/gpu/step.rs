@@ -553,7 +553,11 @@ impl GpuSolver {
                     bytes += b;
                     self.mg = Some(mg);
                 }
-                Err(e) => self.mg_error = Some(e),
+                Err(e) => {
+                    // for good: the automatic choice does not build it again
+                    self.auto.refused(&e);
+                    self.mg_error = Some(e);
+                }
             }
         }
         bytes
@@ -1140,7 +1144,12 @@ impl GpuSolver {
             match self.auto.observe(self.mg.is_some(), stats.iterations, stats.total_ms) {
                 AutoAction::Keep => {}
                 AutoAction::TryMultigrid => self.auto_build = true,
-                AutoAction::BackToJacobi => self.mg = None,
+                AutoAction::BackToJacobi => {
+                    self.mg = None;
+                    // a budget learned on multigrid would stop Jacobi's first steps short (and
+                    // time them as cheaper than they are); it is learned again from the cap
+                    self.budget = self.settings.max_iterations;
+                }
             }
         }
         Ok(Some(stats))

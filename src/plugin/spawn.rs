@@ -172,6 +172,12 @@ pub(crate) fn build(
     gpu: &EfgGpu,
 ) -> Result<Built> {
     body.material.validate()?;
+    if !(body.interior_uv_scale.is_finite() && body.interior_uv_scale > 0.0) {
+        return Err(EfgError::InvalidSetting(format!(
+            "interior UV scale {} (metres of cut face per UV unit: finite and positive)",
+            body.interior_uv_scale
+        )));
+    }
     let m = transform.to_matrix().as_dmat4();
     if !m.is_finite() {
         return Err(EfgError::NonFiniteInput(format!("the body's transform {transform:?}")));
@@ -231,12 +237,6 @@ pub(crate) fn build(
             "EFG: the mesh is not closed ({d}); built with its inside decided by winding numbers. \
              Check the surface near its holes, or refuse such meshes with OpenMeshPolicy::Refuse"
         );
-    }
-    if !(body.interior_uv_scale.is_finite() && body.interior_uv_scale > 0.0) {
-        return Err(EfgError::InvalidSetting(format!(
-            "interior UV scale {} (metres of cut face per UV unit: finite and positive)",
-            body.interior_uv_scale
-        )));
     }
     let use_gpu = choose_gpu(settings, gpu)?;
     let note = match (&use_gpu, settings.backend) {

@@ -417,10 +417,10 @@ fn split_normals(x: &[[f32; 3]], tris: &[[u32; 3]], caps: std::ops::Range<usize>
 /// UVs of the cut faces' own vertices (`copy_of`: surface vertex -> its copy's index, `first`
 /// to `first + count`): each vertex's rest position projected on the
 /// plane of the cut sheet there (the area-weighted rest normal of its cap triangles), one UV
-/// unit per `scale` metres. On a flat face the map keeps lengths and areas (a texture of the
-/// tissue's inside shows undistorted); a curved sheet is mapped vertex by vertex, each in its own
-/// plane, and a face whose normal is near a tie between two world axes (45 degrees) may take
-/// two frames across it.
+/// unit per `scale` metres, the plane's axes chosen once per face (cap triangles joined by
+/// their vertices). On a flat face the map keeps lengths and areas (a texture of the tissue's
+/// inside shows undistorted); a curved sheet is mapped vertex by vertex, each in its own plane,
+/// so it stretches the texture where the sheet bends.
 fn cap_uvs(
     mesh: &crate::model::TriMesh,
     caps: std::ops::Range<usize>,
@@ -432,29 +432,42 @@ fn cap_uvs(
     let at = |v: u32| bevy::math::DVec3::from(mesh.positions.get(v as usize).copied().unwrap_or_default());
     let mut normal = vec![bevy::math::DVec3::ZERO; count];
     let mut rest = vec![bevy::math::DVec3::ZERO; count];
-    for tri in mesh.triangles.get(caps.clone()).unwrap_or_default() {
+    // the faces: cap triangles joined through their shared vertices
+    let mut faces = crate::math::UnionFind::new(count);
+    let slot = |v: u32| copy_of.get(&v).and_then(|&i| (i as usize).checked_sub(first)).filter(|&k| k < count);
+    for tri in mesh.triangles.get(caps).unwrap_or_default() {
         let [a, b, c] = tri.map(at);
         let n = (b - a).cross(c - a);
+        let ks: Vec<usize> = tri.iter().filter_map(|&v| slot(v)).collect();
         for &v in tri {
-            if let Some(k) = copy_of.get(&v).and_then(|&i| (i as usize).checked_sub(first)).filter(|&k| k < count) {
+            if let Some(k) = slot(v) {
                 normal[k] += n;
                 rest[k] = at(v);
             }
         }
+        for w in ks.windows(2) {
+            faces.union(w[0] as u32, w[1] as u32);
+        }
+    }
+    let mut face_normal = vec![bevy::math::DVec3::ZERO; count];
+    for k in 0..count {
+        let root = faces.find(k as u32) as usize;
+        face_normal[root] += normal[k];
     }
     let scale = f64::from(scale);
-    normal
-        .iter()
-        .zip(&rest)
-        .map(|(n, x)| {
-            let n = n.normalize_or(bevy::math::DVec3::Z);
-            // the first UV axis: a world axis chosen by the normal's dominant component (so
-            // every vertex of a flat face takes the same one; the least aligned axis would
-            // flip between two near-ties on an axis-aligned face), turned into the plane
-            let a = n.abs();
+    (0..count)
+        .map(|k| {
+            let face = face_normal[faces.find(k as u32) as usize].normalize_or(bevy::math::DVec3::Z);
+            // a vertex where the face's normals cancel (a crack tip's loop) takes the face's
+            let n = normal[k].try_normalize().filter(|n| n.dot(face) > 0.0).unwrap_or(face);
+            // the first UV axis: a world axis chosen once per face by its normal's dominant
+            // component (per vertex, two near-tied components would flip it across a flat
+            // face), turned into the vertex's plane
+            let a = face.abs();
             let axis = if a.x >= a.y && a.x >= a.z { bevy::math::DVec3::Z } else { bevy::math::DVec3::X };
             let t = (axis - n * axis.dot(n)).normalize_or(bevy::math::DVec3::Y);
             let s = n.cross(t);
+            let x = rest[k];
             [(x.dot(t) / scale) as f32, (x.dot(s) / scale) as f32]
         })
         .collect()

@@ -58,7 +58,7 @@ pub enum Preconditioner {
     /// Jacobi while it converges cheaply; when the steps need more than
     /// [`AUTO_MULTIGRID_ITERATIONS`] iterations (median of 8), multigrid is built and measured
     /// against Jacobi over the next steps, and the faster one kept. The verdict is revisited
-    /// when the kept one's steps have become twice as slow as when it was chosen (the scene
+    /// when the kept one's last 8 steps have each become twice as slow as when it was chosen (the scene
     /// changed: a cut severed the body, forceps lift a piece): the other is measured again in
     /// the same way and the faster kept. A cap below that count
     /// keeps Jacobi. [`EfgBody::preconditioner_in_use`] says which runs. The choice depends
@@ -291,8 +291,8 @@ impl AutoChoice {
     /// After a step that took `ms` and `iterations`, with multigrid on or not: Jacobi is watched
     /// until the median of its last 8 steps exceeds [`AUTO_MULTIGRID_ITERATIONS`], then
     /// multigrid is tried for 10 steps (the first two carry its set-up) and the faster kept.
-    /// A verdict is not for good: when the kept preconditioner's median step has become
-    /// [`AUTO_REVISIT_SLOWDOWN`] times slower than when it was chosen (the scene changed: a cut
+    /// A verdict is not for good: when every one of the kept preconditioner's last 8 steps has
+    /// become [`AUTO_REVISIT_SLOWDOWN`] times slower than its median when it was chosen (the scene changed: a cut
     /// severed the body, a grasp lifts a piece), at least [`AUTO_REVISIT_AFTER`] steps after
     /// the verdict, the other one is tried again the same way against the kept one's last 8
     /// steps, and the faster kept.
@@ -381,11 +381,13 @@ impl AutoChoice {
         {
             return AutoAction::Keep;
         }
-        let now = median(&self.recent);
-        if now <= AUTO_REVISIT_SLOWDOWN * self.kept_ms {
+        // every one of the last 8 steps slow, not a few (a cutting frame's steps are slower for
+        // a frame or two: that is no reason to measure again)
+        let fastest = self.recent.iter().copied().fold(f64::INFINITY, f64::min);
+        if fastest <= AUTO_REVISIT_SLOWDOWN * self.kept_ms {
             return AutoAction::Keep;
         }
-        self.revisit = Some((now, multigrid_on, Vec::new()));
+        self.revisit = Some((median(&self.recent), multigrid_on, Vec::new()));
         switch(!multigrid_on)
     }
 
@@ -1445,9 +1447,24 @@ mod auto_tests {
         assert!(ran[300..].iter().all(|&m| !m), "Jacobi after the revisit");
         assert_eq!(auto.revisits, 1, "{:?}", auto.note);
         assert!(auto.note.as_deref().is_some_and(|n| n.starts_with("Jacobi")), "{:?}", auto.note);
-        // the revisit took the 8 slow steps to notice and 10 of the challenger
+        // the revisit took 8 slow steps to notice and 10 of the challenger
         let switched = (150..400).find(|&k| !ran[k]).expect("switched");
         assert!(switched < 150 + AUTO_WINDOW + 2, "switched at {switched}");
+    }
+
+    /// Invariant: slow steps now and then (a stroke's cutting frames, here 3x slower every
+    /// fourth step) are no reason to measure again: only a window of 8 slow steps is.
+    #[test]
+    fn a_few_slow_steps_do_not_revisit() {
+        let mut auto = AutoChoice::default();
+        let ms = |k: usize, mg: bool| match (mg, k > 100 && k.is_multiple_of(4)) {
+            (true, true) => 30.0,
+            (true, false) => 10.0,
+            (false, _) => 20.0,
+        };
+        let ran = drive(400, 100, ms, &mut auto);
+        assert!(ran[100..].iter().all(|&m| m), "multigrid kept");
+        assert_eq!(auto.revisits, 0, "{:?}", auto.note);
     }
 
     /// Invariant: a revisit whose challenger is slower goes back to the incumbent, and the
