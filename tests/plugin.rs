@@ -1123,9 +1123,24 @@ fn piece_vertices(app: &App, e: Entity) -> Vec<Vec3> {
 /// pieces, averaged over the last 30 of 120 steps, is the fragment's weight within 10% (it
 /// still rings slightly: Rayleigh damping only).
 #[test]
-#[ignore = "open (#15): a piece resting on its own body is left to the projection, which does not hold it: already while the stroke runs, the slit's two faces sink into each other (the top layer 29 mm into the block by the last cutting frame), and the freed piece falls through; run with --ignored"]
 fn a_piece_cut_off_the_top_rests_on_its_block() {
-    let mut app = soft_contact_app(Vec3::new(0.0, -G, 0.0));
+    piece_on_its_block(Backend::Cpu);
+}
+
+/// The same on the GPU backend (the holds' forces from the step's one readback, the load on the
+/// block uploaded as its external nodal forces).
+#[test]
+fn a_piece_cut_off_the_top_rests_on_its_block_on_the_gpu() {
+    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+        return;
+    }
+    piece_on_its_block(Backend::Gpu);
+}
+
+fn piece_on_its_block(backend: Backend) {
+    let mut app = soft_contact_app_on(backend, Vec3::new(0.0, -G, 0.0));
     let body = app
         .world_mut()
         .spawn(
@@ -1166,7 +1181,7 @@ fn a_piece_cut_off_the_top_rests_on_its_block() {
         .fold(f32::NEG_INFINITY, f32::max);
     let pairs = app.world().resource::<EfgSoftContacts>().pairs.clone();
     println!(
-        "fragment {mass:.4} kg: lowest vertex {:.2} mm, block top beneath {:.2} mm; force from the block {force:.4} N \
+        "{backend:?}: fragment {mass:.4} kg: lowest vertex {:.2} mm, block top beneath {:.2} mm; force from the block {force:.4} N \
          against weight {:.4} N; pairs {pairs:?}",
         low.y * 1e3,
         under * 1e3,
@@ -1348,7 +1363,12 @@ fn a_strip_folded_onto_itself_does_not_pass_through_itself() {
 /// An app on the CPU with contact between soft bodies turned on (it is off by default) and the
 /// given gravity.
 fn soft_contact_app(gravity: Vec3) -> App {
-    let mut settings = EfgSettings { backend: Backend::Cpu, gravity, ..Default::default() };
+    soft_contact_app_on(Backend::Cpu, gravity)
+}
+
+/// The same on the given backend (a software GPU allowed).
+fn soft_contact_app_on(backend: Backend, gravity: Vec3) -> App {
+    let mut settings = EfgSettings { backend, allow_software_gpu: true, gravity, ..Default::default() };
     settings.soft_contact.enabled = true;
     app_with(EfgPlugins::default().with_settings(settings))
 }

@@ -147,9 +147,8 @@ pub struct EfgSettings {
     /// Contact between soft bodies (and between the pieces of a cut body). **Experimental and off
     /// by default**: bodies that collide are pushed apart with their momentum exchanged exactly,
     /// and a body resting on another (a stack) is held on it through the step, its weight
-    /// loading the body beneath; but a piece cut off resting on its own body, and self contact,
-    /// are left to the projection after the step, which does not hold them: they sink through
-    /// over a few steps. Turn it on with `soft_contact.enabled = true`.
+    /// loading the body beneath, and so is a piece cut off resting on the body it came from.
+    /// Turn it on with `soft_contact.enabled = true`.
     pub soft_contact: SoftContactSettings,
 }
 

@@ -21,8 +21,11 @@
 //! blow up). Two blocks stacked on a table: the table carries both weights and the lower block
 //! the upper one's (0.1% off in the test, which allows 10%; CPU and GPU). The bound counts any
 //! impulse the piece took between the records, a rapier collider's or forceps' too (the momentum
-//! is recorded before the rapier contact of the frame runs). Not yet for a piece resting on its own body (a
-//! fragment on the organ it came from) or self contact: those keep the projection alone.
+//! is recorded before the rapier contact of the frame runs). The same holds a piece resting on
+//! its own body: a fragment on the organ it came from, the upper face of a slit on the lower one
+//! while the stroke runs, or (with self contact) a fold on the surface beneath it. The load
+//! follows its measured value by half the change each step (see `LOAD_RELAXATION`): a piece
+//! on the cut body it came from rang up without it.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -202,6 +205,44 @@ fn set_load(e: Entity, b: &mut EfgBodyState, f: Vec<[f64; 3]>) {
             b.soft_load = f;
         }
         Err(err) => error!("EFG body {e}: soft contact: {err}"),
+    }
+}
+
+/// The share of a change in a body's soft-contact load that is applied at once: the rest
+/// follows over the next steps (1 - 0.5^n of it after n).
+///
+/// The hold and the load are a partitioned coupling: the piece above is held where the surface
+/// beneath is (a Dirichlet condition), the body beneath feels the piece's force a step late (a
+/// Neumann one). Where the surface beneath is the more compliant of the two, that loop gains
+/// more than one each step and rings up: a fragment cut off the top of a block and lying on it
+/// (the block's top under the cut hangs on the extrapolated rows of the nodes below the cut,
+/// its edge nodes half-supported) had per-node forces swing from +-0.4 N to +-1 N of a 1.53 N
+/// weight within three steps, the block's cut edge was flung 13-50 mm a step and the piece
+/// fell through by the 15th; with the whole change applied but no load on the block, the same
+/// piece rested, its holds' forces settling to its weight. Relaxing the load by half (the
+/// classic interface under-relaxation of Dirichlet-Neumann coupling; stable while the loop's
+/// gain is under 3) keeps the steady load exact and let it rest (measured with 0.3 and 0.5;
+/// `tests/plugin.rs::a_piece_cut_off_the_top_rests_on_its_block`).
+const LOAD_RELAXATION: f64 = 0.5;
+
+/// A change in a load smaller than this (N, per node and axis) is applied whole: the relaxed load
+/// reaches its target and stops changing (a sleeping stack is not re-uploaded every frame).
+const LOAD_SNAP: f64 = 1e-6;
+
+/// Moves `target`, the load measured for the next step, only part of the way from `applied`, the
+/// load of the last step (see [`LOAD_RELAXATION`]); a load newly put on (or one whose node count
+/// changed with a cut) is taken whole.
+fn relax_load(target: &mut [[f64; 3]], applied: &[[f64; 3]]) {
+    if target.len() != applied.len() {
+        return;
+    }
+    for (t, a) in target.iter_mut().zip(applied) {
+        for k in 0..3 {
+            let change = t[k] - a[k];
+            if change.abs() > LOAD_SNAP {
+                t[k] = a[k] + LOAD_RELAXATION * change;
+            }
+        }
     }
 }
 
@@ -536,14 +577,9 @@ pub(crate) fn soft_contact(
                 if DVec3::from(c.normal).dot(up) < 0.5 || c.depth > 0.5 * surf[i].band {
                     continue;
                 }
-                // Between two bodies only, for now: a piece cut off resting on its own body (the
-                // same model on both sides of the hold) went unstable in the test that cuts one
-                // off (false deep contacts grew the capture radius, which adds the body's largest
-                // vertex motion twice, step by step; with the radius clamped it still stretched
-                // the block), and is left to the projection alone as before (#15).
-                if i == j {
-                    continue;
-                }
+                // i == j too: a piece resting on its own body (a fragment on the organ it came
+                // from; the upper face of a slit on the lower while the stroke runs). What made
+                // that unstable was the lagged load, not the hold (see `relax_load`).
                 let (Some(Some((x, _))), Some(Some((_, im)))) = (state.get(i), nodal.get(i)) else { continue };
                 // the probe's heaviest free node
                 let mut best: Option<(u32, f64)> = None;
@@ -678,6 +714,7 @@ pub(crate) fn soft_contact(
                 }
             }
         }
+        relax_load(&mut f, &b.soft_load);
         set_load(*e, b, f);
     }
 
