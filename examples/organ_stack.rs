@@ -11,9 +11,14 @@
 //! wheel zooms, space pauses, `Esc` quits. Headless (no display or `--headless`) it runs
 //! `--frames` frames (default 240) and writes frames 60 and 240 as PNG into `--out`.
 //!
+//! At the end it prints what soft contact cost over the last second (medians) against the
+//! simulation's other work and the frame; `--cells N` sets the lower organ's cells,
+//! `--upper-cells N` the upper's (half the lower's by default), `--no-sleep` keeps both awake.
+//!
 //! ```text
 //! cargo run --release --example organ_stack
 //! cargo run --release --example organ_stack -- --headless --check
+//! cargo run --release --example organ_stack -- --headless --check --cells 10000 --upper-cells 10000 --no-sleep
 //! ```
 
 #[path = "common/mod.rs"]
@@ -42,7 +47,17 @@ fn main() -> AppExit {
     let args = ExampleArgs::parse(240);
     let mut settings = args.settings();
     settings.soft_contact.enabled = true;
+    // `--no-sleep`: the bodies stay awake (to measure contact while both are stepped)
+    settings.sleep.enabled &= !std::env::args().any(|a| a == "--no-sleep");
     let cells = args.cells.unwrap_or(2_500);
+    // the upper organ's cells: half the lower's unless `--upper-cells N` says
+    let a: Vec<String> = std::env::args().collect();
+    let upper_cells = a
+        .iter()
+        .position(|x| x == "--upper-cells")
+        .and_then(|i| a.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(cells / 2);
     let mut app = example_app("bevy_efg: organs stacked", "organ_stack", &args, vec![60, 240]);
     app.add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .add_plugins(EfgPlugins::default().with_settings(settings))
@@ -52,14 +67,20 @@ fn main() -> AppExit {
             move |mut commands: Commands,
                   mut meshes: ResMut<Assets<Mesh>>,
                   mut materials: ResMut<Assets<StandardMaterial>>| {
-                setup(&mut commands, &mut meshes, &mut materials, cells)
+                setup(&mut commands, &mut meshes, &mut materials, cells, upper_cells)
             },
         )
         .add_systems(FixedUpdate, judge.after(EfgSystems::Contact));
     app.run()
 }
 
-fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Assets<StandardMaterial>, cells: usize) {
+fn setup(
+    commands: &mut Commands,
+    meshes: &mut Assets<Mesh>,
+    materials: &mut Assets<StandardMaterial>,
+    cells: usize,
+    upper_cells: usize,
+) {
     let orbit = Orbit { target: Vec3::new(-0.1, 0.07, 0.0), radius: 0.6, yaw: 0.6, pitch: 0.5 };
     spawn_stage(commands, meshes, materials, orbit, -0.45);
     commands.spawn((
@@ -82,7 +103,7 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     commands.spawn((
         SoftBody::from_mesh(meshes.add(Sphere::new(1.0).mesh().ico(12).expect("icosphere")))
             .with_material(Material { youngs_modulus: 6.0e4, density: 1050.0, ..tissue_material })
-            .with_cells(cells / 2)
+            .with_cells(upper_cells)
             .with_friction(0.6),
         Upper,
         tissue(materials, Color::srgb(0.55, 0.2, 0.32)),
@@ -90,18 +111,34 @@ fn setup(commands: &mut Commands, meshes: &mut Assets<Mesh>, materials: &mut Ass
     ));
 }
 
-/// Over the last second: the upper organ rests on the lower one, which carries its weight.
-#[allow(clippy::type_complexity)]
+/// One frame's simulation times (ms): soft contact, the steps, the rapier contact and cuts, and
+/// the whole frame's wall time since the last one.
+type FrameTimes = [f64; 4];
+
+/// The median of each column of `rows`.
+fn medians(rows: &[FrameTimes]) -> FrameTimes {
+    std::array::from_fn(|k| {
+        let mut v: Vec<f64> = rows.iter().map(|r| r[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    })
+}
+
+/// Over the last second: the upper organ rests on the lower one, which carries its weight; and
+/// what soft contact cost of the frame then (medians), printed at the end.
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn judge(
     args: Res<ExampleArgs>,
+    stats: Res<EfgFrameStats>,
+    mut times: Local<(Option<std::time::Instant>, Vec<FrameTimes>)>,
     contacts: Res<EfgSoftContacts>,
-    lower: Query<&EfgBodyState, With<Lower>>,
-    upper: Query<(Entity, &EfgBodyState), With<Upper>>,
+    mut lower: Query<&mut EfgBodyState, (With<Lower>, Without<Upper>)>,
+    mut upper: Query<(Entity, &mut EfgBodyState), With<Upper>>,
     mut check: ResMut<ScenarioCheck>,
     mut frame: Local<u32>,
     mut window: Local<Vec<(f32, f32)>>,
 ) {
-    let (Ok(low), Ok((up_e, up))) = (lower.single(), upper.single()) else { return };
+    let (Ok(mut low), Ok((up_e, mut up))) = (lower.single_mut(), upper.single_mut()) else { return };
     *frame += 1;
     let weight = up.total_mass() as f32 * 9.81;
     let force = contacts.force_on(up_e).y;
@@ -128,8 +165,37 @@ fn judge(
     if window.len() > last {
         window.remove(0);
     }
+    let now = std::time::Instant::now();
+    let wall = times.0.map_or(f64::NAN, |t| (now - t).as_secs_f64() * 1e3);
+    times.0 = Some(now);
+    if *frame + last as u32 >= args.frames {
+        times.1.push([stats.soft_contact_ms, stats.step_ms, stats.contact_ms + stats.cut_ms, wall]);
+    }
     if window.len() < last || *frame + 1 < args.frames {
         return;
+    }
+    let [soft, step, other, wall] = medians(&times.1);
+    if *frame + 1 == args.frames {
+        println!(
+            "cells {} + {}; medians over the last {} frames: soft contact {soft:.2} ms, steps {step:.2} ms, rapier \
+         contact and cuts {other:.2} ms; soft contact {:.1}% of the simulation ({:.2} ms), {:.1}% of the frame's \
+         {wall:.2} ms",
+            low.stats().cells,
+            up.stats().cells,
+            times.1.len(),
+            100.0 * soft / (soft + step + other),
+            soft + step + other,
+            100.0 * soft / wall
+        );
+        for (name, b) in [("lower", &mut low), ("upper", &mut up)] {
+            let st = b.stats().step;
+            println!(
+                "{name} organ: {}, its last step {} CG iterations to a relative residual of {:.1e}",
+                b.preconditioner(),
+                st.iterations,
+                st.relative_residual
+            );
+        }
     }
     let mean = window.iter().map(|w| w.0).sum::<f32>() / window.len() as f32;
     let deepest = window.iter().map(|w| w.1).fold(f32::NEG_INFINITY, f32::max);
