@@ -838,16 +838,7 @@ fn forceps_lift_a_body_clear_of_a_soft_block() {
     let mut settings = EfgSettings { gravity: Vec3::new(0.0, -G, 0.0), ..default() };
     settings.soft_contact.enabled = true;
     let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    app.world_mut().spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed));
-    let material = Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0);
-    let lower = app
-        .world_mut()
-        .spawn(
-            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, 0.001, -0.05], max: [0.05, 0.041, 0.05] })
-                .with_material(material)
-                .with_cell_size(0.01),
-        )
-        .id();
+    let (_, lower, material) = soft_block_on_table(&mut app);
     let mesh = app.world_mut().resource_mut::<Assets<Mesh>>().add(Sphere::new(1.0).mesh().ico(4).unwrap());
     let upper = app
         .world_mut()
@@ -1214,16 +1205,15 @@ fn two_soft_blocks_stack_on_a_rapier_table_on_the_gpu() {
     stack_two_blocks(Backend::Gpu);
 }
 
-fn stack_two_blocks(backend: Backend) {
-    let mut settings = EfgSettings { backend, allow_software_gpu: true, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
-    settings.soft_contact.enabled = true;
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+/// A fixed rapier table (top at y = 0) and on it, 1 mm above, a 10 x 4 x 10 cm soft block at 1 cm
+/// cells: the table's and the block's entities and the block's material.
+fn soft_block_on_table(app: &mut App) -> (Entity, Entity, Material) {
     let table = app
         .world_mut()
         .spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed))
         .id();
     let material = Material::new(3e4, 0.3, 1000.0).with_damping(8.0, 0.0);
-    let lower = app
+    let block = app
         .world_mut()
         .spawn(
             SoftBody::from_shape(Shape::Cuboid { min: [-0.05, 0.001, -0.05], max: [0.05, 0.041, 0.05] })
@@ -1231,6 +1221,14 @@ fn stack_two_blocks(backend: Backend) {
                 .with_cell_size(0.01),
         )
         .id();
+    (table, block, material)
+}
+
+fn stack_two_blocks(backend: Backend) {
+    let mut settings = EfgSettings { backend, allow_software_gpu: true, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
+    settings.soft_contact.enabled = true;
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    let (table, lower, material) = soft_block_on_table(&mut app);
     let upper = app
         .world_mut()
         .spawn(
@@ -1352,7 +1350,7 @@ fn fold_strip(self_contact: bool) -> f32 {
 /// them); with self contact off the same fold sinks the end more than 3 mm in (the control: the
 /// test can fail).
 #[test]
-#[ignore = "open (#15): the fold never reaches the strip (its control fails: the end stays 37 mm above), and self contact rests by the projection alone; run with --ignored"]
+#[ignore = "open (#15): the fold never reaches the strip (its control fails: the end stays 37 mm above): the forceps translate without turning, so the held end keeps pointing along +x and the strip makes an S, its tip vertices blends of held and free nodes 24 mm apart; turned forceps on a soft 5 mm strip gave thousands of false self contacts (see the issue note); run with --ignored"]
 fn a_strip_folded_onto_itself_does_not_pass_through_itself() {
     let with = fold_strip(true);
     let without = fold_strip(false);

@@ -758,3 +758,41 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
     let sim = b.sim.get();
     anchors.into_iter().find(|(a, _)| sim.node_piece(*a as usize) == Some(piece)).map(|(_, pe)| pe).unwrap_or(*e)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Invariant: the relaxed load moves half the change each step and reaches its target
+    /// exactly once within [`LOAD_SNAP`] (then it stops changing, so nothing is re-uploaded); a
+    /// load put on where there was none, or on a body whose node count changed, is taken whole.
+    /// Tolerance: exact (halving and the snap are exact in binary floating point here).
+    #[test]
+    fn a_load_moves_half_way_each_step_then_snaps_to_its_target() {
+        let target = [[0.0, -1.0, 0.25]];
+        let mut applied = vec![[0.0; 3]];
+        let mut steps = 0;
+        loop {
+            let mut next = target;
+            relax_load(&mut next, &applied);
+            if steps == 0 {
+                assert_eq!(next, [[0.0, -0.5, 0.125]]);
+            }
+            if next[0] == applied[0] {
+                break;
+            }
+            applied = next.to_vec();
+            steps += 1;
+            assert!(steps < 64, "never reached its target: {applied:?}");
+        }
+        assert_eq!(applied, target.to_vec());
+        // 1 N halved down to within a micronewton: 20 halvings, then the snap
+        assert_eq!(steps, 21);
+        let mut fresh = target;
+        relax_load(&mut fresh, &[]);
+        assert_eq!(fresh, target, "a new load is taken whole");
+        let mut regrown = [[1.0; 3], [2.0; 3]];
+        relax_load(&mut regrown, &[[0.0; 3]]);
+        assert_eq!(regrown, [[1.0; 3], [2.0; 3]], "a load over a changed node count is taken whole");
+    }
+}
