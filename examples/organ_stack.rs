@@ -52,12 +52,15 @@ fn main() -> AppExit {
     let cells = args.cells.unwrap_or(2_500);
     // the upper organ's cells: half the lower's unless `--upper-cells N` says
     let a: Vec<String> = std::env::args().collect();
-    let upper_cells = a
-        .iter()
-        .position(|x| x == "--upper-cells")
-        .and_then(|i| a.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(cells / 2);
+    let upper_cells =
+        match a.iter().position(|x| x == "--upper-cells").map(|i| a.get(i + 1).and_then(|v| v.parse().ok())) {
+            None => cells / 2,
+            Some(Some(n)) => n,
+            Some(None) => {
+                eprintln!("--upper-cells wants a number of cells; using {}", cells / 2);
+                cells / 2
+            }
+        };
     let mut app = example_app("bevy_efg: organs stacked", "organ_stack", &args, vec![60, 240]);
     app.add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .add_plugins(EfgPlugins::default().with_settings(settings))
@@ -130,7 +133,7 @@ fn medians(rows: &[FrameTimes]) -> FrameTimes {
 fn judge(
     args: Res<ExampleArgs>,
     stats: Res<EfgFrameStats>,
-    mut times: Local<(Option<std::time::Instant>, Vec<FrameTimes>)>,
+    mut times: Local<(Option<std::time::Instant>, Vec<FrameTimes>, bool)>,
     contacts: Res<EfgSoftContacts>,
     mut lower: Query<&mut EfgBodyState, (With<Lower>, Without<Upper>)>,
     mut upper: Query<(Entity, &mut EfgBodyState), With<Upper>>,
@@ -175,11 +178,11 @@ fn judge(
         return;
     }
     let [soft, step, other, wall] = medians(&times.1);
-    if *frame + 1 == args.frames {
+    if !std::mem::replace(&mut times.2, true) {
         println!(
             "cells {} + {}; medians over the last {} frames: soft contact {soft:.2} ms, steps {step:.2} ms, rapier \
-         contact and cuts {other:.2} ms; soft contact {:.1}% of the simulation ({:.2} ms), {:.1}% of the frame's \
-         {wall:.2} ms",
+         contact and cuts {other:.2} ms; soft contact {:.1}% of these three ({:.2} ms, a sum of medians), {:.1}% \
+         of the time between frames' fixed updates, {wall:.2} ms",
             low.stats().cells,
             up.stats().cells,
             times.1.len(),

@@ -163,7 +163,7 @@ impl Default for EfgSettings {
             max_dt: 1.0 / 30.0,
             paused: false,
             sleep: SleepSettings::default(),
-            // experimental and off: a piece resting on its own body does not hold yet (#15)
+            // experimental and off: a fold onto its own piece does not hold yet (#15)
             soft_contact: SoftContactSettings { enabled: false, ..SoftContactSettings::default() },
         }
     }

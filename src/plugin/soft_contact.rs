@@ -11,7 +11,8 @@
 //!
 //! **Resting.** A projection after the step stops the touching surface but not the body above
 //! it, which goes on falling through the step and sinks in (a block on a block sank through in
-//! a few steps). So where a vertex rests on another body's surface (shallow, the normal within
+//! a few steps). So where a vertex rests on another body's surface or another piece's of its own
+//! body (shallow, the normal within
 //! 60 degrees of up), its heaviest free node is *held* where the projection put it through the
 //! next step, as a node on a static rapier collider is, following the point it rests on as that
 //! surface moves; it stays held while its force on the surface (quasi-static: weight and
@@ -22,10 +23,12 @@
 //! the upper one's (0.1% off in the test, which allows 10%; CPU and GPU). The bound counts any
 //! impulse the piece took between the records, a rapier collider's or forceps' too (the momentum
 //! is recorded before the rapier contact of the frame runs). The same holds a piece resting on
-//! its own body: a fragment on the organ it came from, the upper face of a slit on the lower one
-//! while the stroke runs, or (with self contact) a fold on the surface beneath it. The load
-//! follows its measured value by half the change each step (see `LOAD_RELAXATION`): a piece
-//! on the cut body it came from rang up without it.
+//! its own body: a fragment on the organ it came from (tested), or (with self contact) a fold on
+//! the surface beneath it (not yet tested: the fold's test is ignored). The load follows its
+//! measured value by half the change each step (see `LOAD_RELAXATION`): a
+//! piece on the cut body it came from rang up without it. While a stroke runs, the upper face of
+//! the slit is held on the lower one too, but a step at a time and without loading it: every
+//! cutting frame renumbers the surface, which releases the holds on it before they are measured.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -220,8 +223,8 @@ fn set_load(e: Entity, b: &mut EfgBodyState, f: Vec<[f64; 3]>) {
 /// weight within three steps, the block's cut edge was flung 13-50 mm a step and the piece
 /// fell through by the 15th; with the whole change applied but no load on the block, the same
 /// piece rested, its holds' forces settling to its weight. Relaxing the load by half (the
-/// classic interface under-relaxation of Dirichlet-Neumann coupling; stable while the loop's
-/// gain is under 3) keeps the steady load exact and let it rest (measured with 0.3 and 0.5;
+/// classic interface under-relaxation of Dirichlet-Neumann coupling; an oscillating loop stays
+/// stable while its gain is under 3) keeps the steady load exact and lets it rest (measured with 0.3 and 0.5;
 /// `tests/plugin.rs::a_piece_cut_off_the_top_rests_on_its_block`).
 const LOAD_RELAXATION: f64 = 0.5;
 
@@ -230,8 +233,10 @@ const LOAD_RELAXATION: f64 = 0.5;
 const LOAD_SNAP: f64 = 1e-6;
 
 /// Moves `target`, the load measured for the next step, only part of the way from `applied`, the
-/// load of the last step (see [`LOAD_RELAXATION`]); a load newly put on (or one whose node count
-/// changed with a cut) is taken whole.
+/// load of the last step (see [`LOAD_RELAXATION`]). A load put on where there was none, or taken
+/// off (`target` empty), is taken whole: relaxing those too (from and to zero) left the stacked
+/// organ of `organ_stack` resting 0.90 mm into the slab instead of 0.05 mm. (A body's node
+/// count never changes with a cut: cut nodes are marked dropped, so the lengths differ only then.)
 fn relax_load(target: &mut [[f64; 3]], applied: &[[f64; 3]]) {
     if target.len() != applied.len() {
         return;
@@ -602,6 +607,11 @@ pub(crate) fn soft_contact(
                     continue;
                 }
                 let corners = surf[j].triangles[c.triangle as usize];
+                // Within one body the surface beneath can move with the held node itself: while a
+                // stroke runs, the lower face of the slit has the held node in its vertices' rows
+                // in most holds (near the sheet's front the faces still share nodes). Leaving those
+                // out let the upper face sag through the slit again (the piece then fell through
+                // the block), so they stay: the node follows a point it moves a little itself.
                 let Some((p, _)) = point_on(surf[j].positions, corners, c.barycentric) else { continue };
                 let du = resolution.du[i].get(k as usize).copied().unwrap_or([0.0; 3]);
                 let xk = DVec3::from(x[k as usize]) + DVec3::from(du);
@@ -765,7 +775,7 @@ mod tests {
 
     /// Invariant: the relaxed load moves half the change each step and reaches its target
     /// exactly once within [`LOAD_SNAP`] (then it stops changing, so nothing is re-uploaded); a
-    /// load put on where there was none, or on a body whose node count changed, is taken whole.
+    /// load put on where there was none, or taken off, is taken whole.
     /// Tolerance: exact (halving and the snap are exact in binary floating point here).
     #[test]
     fn a_load_moves_half_way_each_step_then_snaps_to_its_target() {
@@ -773,10 +783,10 @@ mod tests {
         let mut applied = vec![[0.0; 3]];
         let mut steps = 0;
         loop {
-            let mut next = target;
+            let mut next = target.to_vec();
             relax_load(&mut next, &applied);
             if steps == 0 {
-                assert_eq!(next, [[0.0, -0.5, 0.125]]);
+                assert_eq!(next, vec![[0.0, -0.5, 0.125]]);
             }
             if next[0] == applied[0] {
                 break;
@@ -788,11 +798,12 @@ mod tests {
         assert_eq!(applied, target.to_vec());
         // 1 N halved down to within a micronewton: 20 halvings, then the snap
         assert_eq!(steps, 21);
-        let mut fresh = target;
+        // put on where there was none, or taken off: whole
+        let mut fresh = target.to_vec();
         relax_load(&mut fresh, &[]);
-        assert_eq!(fresh, target, "a new load is taken whole");
-        let mut regrown = [[1.0; 3], [2.0; 3]];
-        relax_load(&mut regrown, &[[0.0; 3]]);
-        assert_eq!(regrown, [[1.0; 3], [2.0; 3]], "a load over a changed node count is taken whole");
+        assert_eq!(fresh, target.to_vec(), "a new load is taken whole");
+        let mut off: Vec<[f64; 3]> = Vec::new();
+        relax_load(&mut off, &target);
+        assert!(off.is_empty(), "a load taken off is taken off whole");
     }
 }
