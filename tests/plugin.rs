@@ -156,9 +156,7 @@ fn a_block_resting_on_a_rapier_table_keeps_its_height() {
 /// The same on the GPU backend (its held nodes' forces measured on the CPU from the readback).
 #[test]
 fn a_block_resting_on_a_rapier_table_keeps_its_height_on_the_gpu() {
-    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
-        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
-        println!("no GPU adapter: not run");
+    if no_gpu(&app(Backend::Gpu)) {
         return;
     }
     block_on_a_table(Backend::Gpu);
@@ -522,9 +520,7 @@ fn auto_backend_falls_back_to_the_cpu_and_says_why() {
 #[test]
 fn gpu_backend_in_an_app_agrees_with_the_cpu() {
     let probe = app(Backend::Gpu);
-    if probe.world().resource::<EfgGpu>().context.is_none() {
-        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
-        println!("no GPU adapter: not run");
+    if no_gpu(&probe) {
         return;
     }
     drop(probe);
@@ -577,9 +573,7 @@ fn the_gpu_frame_reads_back_once_and_uploads_only_corrected_nodes() {
     let mut settings = EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, ..default() };
     settings.sleep.enabled = false;
     let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    if app.world().resource::<EfgGpu>().context.is_none() {
-        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
-        println!("no GPU adapter: not run");
+    if no_gpu(&app) {
         return;
     }
     app.world_mut().spawn((Collider::cuboid(0.5, 0.05, 0.5), Transform::from_xyz(0.0, -0.05, 0.0), RigidBody::Fixed));
@@ -1034,6 +1028,17 @@ fn forceps_carry_the_weight_of_what_they_hold() {
     assert!(f.x.abs() < 0.03 * weight && f.z.abs() < 0.03 * weight);
 }
 
+/// Whether `app` has no GPU adapter, so that a GPU test is not run (it says so); under
+/// `EFG_REQUIRE_GPU=1` a missing adapter fails the test instead.
+fn no_gpu(app: &App) -> bool {
+    let none = app.world().resource::<EfgGpu>().context.is_none();
+    if none {
+        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
+        println!("no GPU adapter: not run");
+    }
+    none
+}
+
 /// The highest surface point of a body within `x0..x1` near the mid-plane z = 0.
 fn top_between(app: &mut App, e: Entity, x0: f32, x1: f32) -> f32 {
     state(app, e)
@@ -1122,9 +1127,7 @@ fn a_piece_cut_off_the_top_rests_on_its_block() {
 /// block uploaded as its external nodal forces).
 #[test]
 fn a_piece_cut_off_the_top_rests_on_its_block_on_the_gpu() {
-    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
-        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
-        println!("no GPU adapter: not run");
+    if no_gpu(&app(Backend::Gpu)) {
         return;
     }
     piece_on_its_block(Backend::Gpu);
@@ -1197,9 +1200,7 @@ fn two_soft_blocks_stack_on_a_rapier_table() {
 /// the load on the lower block uploaded as its external nodal forces).
 #[test]
 fn two_soft_blocks_stack_on_a_rapier_table_on_the_gpu() {
-    if app(Backend::Gpu).world().resource::<EfgGpu>().context.is_none() {
-        assert!(!bevy_efg::gpu::gpu_required(), "EFG_REQUIRE_GPU=1 but no adapter");
-        println!("no GPU adapter: not run");
+    if no_gpu(&app(Backend::Gpu)) {
         return;
     }
     stack_two_blocks(Backend::Gpu);
