@@ -120,7 +120,8 @@ pub trait Simulation: Send {
     fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>>;
     /// Sets the external nodal forces (N, world frame, one per node) that every following step
     /// applies until they are set again (zeros remove them). Non-finite forces or a wrong count
-    /// are refused and leave the forces as they were.
+    /// are refused and leave the forces as they were. On the GPU only the nodes whose force
+    /// changed since the last call are uploaded (the whole field where more than a quarter did).
     fn set_external_forces(&mut self, f: &[[f64; 3]]) -> Result<()>;
     /// Makes the body `factor` times as stiff (a live Young's modulus).
     fn scale_stiffness(&mut self, factor: f64) -> Result<()>;
@@ -666,10 +667,21 @@ impl Simulation for GpuSim {
         Some(forces)
     }
     fn set_external_forces(&mut self, f: &[[f64; 3]]) -> Result<()> {
-        check_external(f, self.model.node_count())?;
+        let n = self.model.node_count();
+        check_external(f, n)?;
         let f: Vec<Vec3<f32>> = f.iter().map(|f| cast3(*f)).collect();
-        self.solver.set_external(&self.ctx, &f)?;
-        self.pending_up += f.len() as u64 * 12;
+        // only the nodes whose force changed go up (none set: the device holds zeros), the
+        // whole field where more than a quarter changed
+        let changed: Vec<u32> = match &self.external {
+            Some(old) => (0..n).filter(|&i| old[i] != f[i]).map(|i| i as u32).collect(),
+            None => (0..n).filter(|&i| f[i] != [0.0; 3]).map(|i| i as u32).collect(),
+        };
+        if changed.len() > n / 4 {
+            self.solver.set_external(&self.ctx, &f)?;
+            self.pending_up += n as u64 * 12;
+        } else {
+            self.pending_up += self.solver.set_external_nodes(&self.ctx, &changed, &f)?;
+        }
         self.external = f.iter().any(|f| *f != [0.0; 3]).then_some(f);
         Ok(())
     }

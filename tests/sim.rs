@@ -149,6 +149,65 @@ fn cpu_and_gpu_bodies_agree_frame_by_frame() {
     }
 }
 
+/// Invariant: on the GPU a load that changes on a few nodes uploads those nodes only (soft
+/// contact's load relaxes towards its target a step at a time, on the nodes beneath the piece),
+/// and the device's other nodes keep their forces. Exact byte counts: 12 bytes per node whose
+/// force changed, nothing for a field set again unchanged, the whole field (12 bytes per node)
+/// where more than a quarter of the nodes changed; a plain step of this body uploads nothing
+/// else (asserted). A second GPU body gets the same loads always whole (each preceded by a
+/// field on every node): the two end bit for bit alike (the same kernels on the same data), so
+/// what the batched uploads left on the device is the whole field.
+#[test]
+fn a_load_changed_on_a_few_nodes_uploads_those_nodes_only() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let Some(other_ctx) = GpuContext::for_tests() else { return };
+    let (_, mut gpu) = pair(ctx, Preconditioner::Jacobi);
+    let (_, mut whole) = pair(other_ctx, Preconditioner::Jacobi);
+    let n = gpu.node_count();
+    let tip = gpu.nodes_within([0.2, 0.0, 0.0], 0.025);
+    assert!(!tip.is_empty() && tip.len() < n / 8, "the tip is a few nodes: {} of {n}", tip.len());
+    for sim in [&mut gpu, &mut whole] {
+        sim.step(DT, [0.0; 3]).unwrap();
+        assert_eq!(sim.step(DT, [0.0; 3]).unwrap().uploaded_bytes, 0, "a plain step uploads nothing");
+    }
+    let mut f = vec![[0.0f64; 3]; n];
+    for &k in &tip {
+        f[k as usize][1] = -0.05 / tip.len() as f64;
+    }
+    // (the field, the bytes it must upload): the load put on, half of it relaxed, the same
+    // again, a field on every node, and the field taken off
+    let half: Vec<u32> = tip.iter().copied().step_by(2).collect();
+    let mut relaxed = f.clone();
+    for &k in &half {
+        relaxed[k as usize][1] *= 0.5;
+    }
+    let everywhere = vec![[0.0, -0.02 / n as f64, 0.0]; n];
+    let twelve = |k: usize| 12 * k as u64;
+    let sequence = [
+        (f.clone(), twelve(tip.len())),
+        (relaxed.clone(), twelve(half.len())),
+        (relaxed, 0),
+        (everywhere, twelve(n)),
+        (f, twelve(n)),
+    ];
+    let other = vec![[1e-3, 0.0, 0.0]; n];
+    for (load, bytes) in sequence {
+        gpu.set_external_forces(&load).unwrap();
+        assert_eq!(gpu.step(DT, [0.0; 3]).unwrap().uploaded_bytes, bytes, "bytes uploaded for the load");
+        whole.set_external_forces(&other).unwrap();
+        whole.set_external_forces(&load).unwrap();
+        assert_eq!(whole.step(DT, [0.0; 3]).unwrap().uploaded_bytes, twelve(2 * n), "two whole fields");
+        for _ in 0..11 {
+            gpu.step(DT, [0.0; 3]).unwrap();
+            whole.step(DT, [0.0; 3]).unwrap();
+        }
+    }
+    let (d, u) = gap(&gpu, &whole);
+    println!("after the loads: batched and whole uploads end {d:.2e} m apart of {u:.2e} m");
+    assert!(u > 1e-4, "the loads moved the bar: {u:.3e} m");
+    assert_eq!(d, 0.0, "the batched uploads left the whole field on the device");
+}
+
 /// Invariant: external nodal forces (what soft contact puts on a body that another rests on)
 /// load both backends alike and stay until set again. The clamped cantilever, without gravity,
 /// gets 0.05 N down spread over its tip nodes for 60 steps: both tips sag, their surfaces within

@@ -530,6 +530,30 @@ impl GpuSolver {
         Ok(())
     }
 
+    /// Sets the external forces of `nodes` only (ascending, existing), from `f` (one value per
+    /// node of the body; the other nodes' forces stay as they are on the device), in runs of
+    /// consecutive nodes like [`GpuSolver::set_nodes`]; returns the bytes moved. What a load
+    /// that changes on a few nodes (soft contact's, relaxing towards its target) uploads.
+    pub fn set_external_nodes(&mut self, ctx: &GpuContext, nodes: &[u32], f: &[Vec3<f32>]) -> Result<u64> {
+        let n = self.n as usize;
+        if f.len() != n {
+            return Err(EfgError::InvalidSetting(format!("expected {n} nodal values, got {}", f.len())));
+        }
+        if !ascending_within(nodes, n) {
+            return Err(EfgError::InvalidSetting("set_external_nodes: nodes must ascend and exist".into()));
+        }
+        if !nodes.iter().all(|&i| f[i as usize].iter().all(|x| x.is_finite())) {
+            return Err(EfgError::NonFiniteInput("external nodal forces".into()));
+        }
+        let mut bytes = 0;
+        for (s, e) in runs(nodes) {
+            let at = (EXT as u64 * self.n as u64 + s as u64) * 12;
+            ctx.queue.write_buffer(&self.state, at, bytemuck::cast_slice(&f[s..e]));
+            bytes += (e - s) as u64 * 12;
+        }
+        Ok(bytes)
+    }
+
     /// After a cut: uploads the dirty row batches and the stiffness diagonal of the nodes in
     /// dirty adjacency batches; returns the bytes moved. Nothing is reallocated.
     /// With the multigrid V-cycle, the cut reaches its levels too (the CPU hierarchy's local
