@@ -171,6 +171,95 @@ fn surface_mapping_matches_cpu() {
     assert!(before < 1e-6 && after < 1e-6);
 }
 
+/// The GPU surface follows the split surface through cuts: after each of three strokes through
+/// the 50k-triangle torus surface (part way through the tube, through it whole, and part way
+/// at another place) the device maps every vertex of the split surface, the new ones and the
+/// caps' included, as the CPU does, to 1e-6 m (the bound of the uncut test above: f32 sums of a
+/// few roundings), and gives the skin's and the cut faces' normals apart as
+/// `surface::split_normals` does on the CPU, to 5e-5 per component (the normals test's bound)
+/// wherever the CPU's sum is not tiny (a vertex whose own triangles nearly cancel, e.g. a cap
+/// vertex on a fold, turns its unit normal with round-off; such vertices are counted and must
+/// be few). A sync moves what the cut changed, not the whole set: under a tenth of its full
+/// bytes (0.9-4.3% measured: an untouched triangle keeps its slot through the split, so only
+/// the split's own triangles, the caps and their vertices' rows go up), and the buffers are not
+/// made again (the reserve holds). Before a sync the GPU surface says it is not current, after
+/// it that it is.
+#[test]
+fn gpu_surface_follows_the_split_surface_through_cuts() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let shape = Shape::Torus { center: [0.0; 3], major: 0.3, minor: 0.1 };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.02)).unwrap();
+    let mut surface = SurfaceMapping::new(&model, TriMesh::torus([0.0; 3], 0.3, 0.099, 250, 100)).unwrap();
+    let mut gpu = bevy_efg::gpu::GpuSurface::new(&ctx, &mut surface, model.node_count()).unwrap();
+    assert!(gpu.is_current(&surface));
+    let strokes = [
+        // (blade from, to, start, end)
+        ([0.0, 0.0, -0.05], [0.0, 0.0, 0.05], [0.3, 0.12, 0.0], [0.3, 0.0, 0.0]),
+        ([0.0, 0.0, -0.15], [0.0, 0.0, 0.15], [-0.3, 0.12, 0.0], [-0.3, -0.12, 0.0]),
+        ([-0.15, 0.0, 0.0], [0.15, 0.0, 0.0], [0.0, 0.12, 0.3], [0.0, -0.02, 0.3]),
+    ];
+    for (k, (a, b, from, to)) in strokes.into_iter().enumerate() {
+        let blade = Blade::straight(DVec3::from(a), DVec3::from(b)).unwrap();
+        let r = model
+            .cut(
+                &blade,
+                &Pose::from_translation(DVec3::from(from)),
+                &Pose::from_translation(DVec3::from(to)),
+                &CutSettings::default(),
+            )
+            .unwrap();
+        let nv_before = gpu.vertex_count();
+        surface.update_after_cut(&model, &r).unwrap();
+        assert!(!gpu.is_current(&surface), "stroke {k}: the split changed the surface");
+        let moved = gpu.sync(&ctx, &mut surface).unwrap();
+        assert!(gpu.is_current(&surface), "stroke {k}: synced");
+        let nv = surface.mesh().positions.len();
+        assert_eq!(gpu.vertex_count(), nv);
+        let u = field(&model);
+        let (x, skin, cap) = gpu.positions_and_split_normals(&ctx, &u).unwrap();
+        let mut want = Vec::new();
+        surface.positions_into(&u, &mut want).unwrap();
+        let dx = x.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |i| (a[i] - b[i]).abs())).fold(0.0f32, f32::max);
+        let caps = surface.cap_triangles();
+        let (want_skin, want_cap) = bevy_efg::surface::split_normals(&want, &surface.mesh().triangles, caps.clone());
+        // the CPU's unnormalised sums, to leave out the vertices whose direction is round-off
+        let mut sums = vec![[DVec3::ZERO; 2]; nv];
+        for (t, tri) in surface.mesh().triangles.iter().enumerate() {
+            let [p, q, o] = tri.map(|v| DVec3::from(want[v as usize].map(f64::from)));
+            let n = (q - p).cross(o - p);
+            for &v in tri {
+                sums[v as usize][usize::from(caps.contains(&t))] += n;
+            }
+        }
+        let (mut dn, mut tiny) = (0.0f32, 0usize);
+        for v in 0..nv {
+            for (kind, (got, want)) in [(&skin, &want_skin), (&cap, &want_cap)].into_iter().enumerate() {
+                let s = sums[v][kind].length();
+                if s == 0.0 {
+                    assert_eq!(got[v], [0.0, 1.0, 0.0], "a vertex on no such triangle gets +y");
+                } else if s < 1e-9 {
+                    tiny += 1;
+                } else {
+                    dn = dn.max((0..3).map(|i| (got[v][i] - want[v][i]).abs()).fold(0.0, f32::max));
+                }
+            }
+        }
+        println!(
+            "stroke {k}: {nv_before} -> {nv} vertices, {} cap triangles; sync {moved} B of {} B full; \
+             |gpu - cpu| positions {dx:.2e} m, normals {dn:.2e} ({tiny} tiny sums left out)",
+            caps.len(),
+            gpu.full_bytes()
+        );
+        assert!(nv > nv_before || k > 0, "the first stroke adds vertices");
+        assert!(!caps.is_empty(), "stroke {k}: the cut is capped");
+        assert!(dx < 1e-6, "stroke {k}: positions {dx:e}");
+        assert!(dn < 5e-5, "stroke {k}: normals {dn:e}");
+        assert!(tiny < 10, "stroke {k}: {tiny} vertices with a tiny normal sum");
+        assert!(moved > 0 && moved < gpu.full_bytes() / 10, "stroke {k}: {moved} B of {}", gpu.full_bytes());
+        assert_eq!(gpu.rebuilds(), 0, "the reserve holds three strokes");
+    }
+}
+
 /// The whole implicit step on the GPU against the CPU f32 step, 20 PCG iterations, gravity, a
 /// torus resting on fixed nodes: after 1 step, 30 steps, and 100 steps with a cut every 10
 /// steps, the displacements agree to 2e-3 of the largest displacement. Both run the same f32

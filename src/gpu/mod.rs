@@ -7,7 +7,9 @@
 //! inside the loop and one per step: blocking
 //! ([`GpuSolver::step`]) or collected a frame later ([`GpuSolver::submit_step`] /
 //! [`GpuSolver::try_collect`]). [`GpuSurface`] maps the render surface (deformed vertex positions
-//! and vertex normals) on the device. It all runs on any `wgpu::Device`: one this crate creates
+//! and vertex normals, the skin's and the cut faces' apart) on the device, and follows the split
+//! surface through cuts ([`GpuSurface::sync`]: the runs a cut changed, in buffers sized for the
+//! mapping's reserve). It all runs on any `wgpu::Device`: one this crate creates
 //! headless ([`GpuContext::headless`]) or one the caller owns ([`GpuContext::from_device`]; the
 //! plugin passes Bevy's `RenderDevice` when Bevy renders). Each kernel mirrors a CPU reference
 //! (`solver::kernels`, the CPU step, `SurfaceMapping`) and `tests/gpu.rs` compares them.
@@ -476,6 +478,17 @@ pub(crate) fn read_back(
     mut enc: wgpu::CommandEncoder,
 ) -> Result<Vec<u8>> {
     enc.copy_buffer_to_buffer(src, 0, staging, 0, bytes);
+    map_read(ctx, staging, bytes, enc)
+}
+
+/// Submits `enc` (which has copied what is to be read into `staging`) and reads the first
+/// `bytes` of `staging` back, blocking.
+pub(crate) fn map_read(
+    ctx: &GpuContext,
+    staging: &wgpu::Buffer,
+    bytes: u64,
+    enc: wgpu::CommandEncoder,
+) -> Result<Vec<u8>> {
     ctx.queue.submit([enc.finish()]);
     let slice = staging.slice(..bytes);
     let (tx, rx) = std::sync::mpsc::channel();

@@ -285,7 +285,8 @@ pub(crate) fn writeback(
         let nor: Vec<[f32; 3]> = if b.cap_from < b.vertex_map.len() {
             // a sharp rim: the skin's normals from the skin alone, the caps' from the caps
             let sim = b.sim.get();
-            let (skin, cap) = split_normals(&b.positions, &sim.rest_mesh().triangles, sim.cap_triangles());
+            let (skin, cap) =
+                crate::surface::split_normals(&b.positions, &sim.rest_mesh().triangles, sim.cap_triangles());
             b.vertex_map
                 .iter()
                 .enumerate()
@@ -393,25 +394,6 @@ fn repartition(
         }
     }
     b.pieces = new_pieces;
-}
-
-/// Per surface vertex, area-weighted normals of the skin triangles and of the cap triangles
-/// (`caps`) apart: the rim of a cut face is sharp.
-fn split_normals(x: &[[f32; 3]], tris: &[[u32; 3]], caps: std::ops::Range<usize>) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let mut skin = vec![Vec3::ZERO; x.len()];
-    let mut cap = vec![Vec3::ZERO; x.len()];
-    for (t, tri) in tris.iter().enumerate() {
-        let [a, b, c] = tri.map(|v| Vec3::from(x.get(v as usize).copied().unwrap_or_default()));
-        let n = (b - a).cross(c - a);
-        let acc = if caps.contains(&t) { &mut cap } else { &mut skin };
-        for &v in tri {
-            if let Some(s) = acc.get_mut(v as usize) {
-                *s += n;
-            }
-        }
-    }
-    let unit = |v: Vec<Vec3>| v.into_iter().map(|n| n.normalize_or(Vec3::Y).to_array()).collect();
-    (unit(skin), unit(cap))
 }
 
 /// UVs of the cut faces' own vertices (`copy_of`: surface vertex -> its copy's index, `first`

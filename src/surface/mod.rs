@@ -36,6 +36,33 @@ use crate::rows::PaddedRows;
 mod cap;
 use cap::{CapReach, ear_clip, newell, refine_cap};
 
+/// Per surface vertex (positions `x`), the unit area-weighted normals of the skin's triangles
+/// and of the cut faces' (`caps`, see [`SurfaceMapping::cap_triangles`]) apart, so that a
+/// renderer that gives a cut face's rim its own vertices keeps the rim sharp; a vertex on no
+/// triangle of a kind gets `(0, 1, 0)` there. [`crate::gpu::GpuSurface`] computes the same on
+/// the device. A vertex past `x` is read as the origin (and gets no normal).
+pub fn split_normals(
+    x: &[[f32; 3]],
+    tris: &[[u32; 3]],
+    caps: std::ops::Range<usize>,
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    use glam::Vec3;
+    let mut skin = vec![Vec3::ZERO; x.len()];
+    let mut cap = vec![Vec3::ZERO; x.len()];
+    for (t, tri) in tris.iter().enumerate() {
+        let [a, b, c] = tri.map(|v| Vec3::from(x.get(v as usize).copied().unwrap_or_default()));
+        let n = (b - a).cross(c - a);
+        let acc = if caps.contains(&t) { &mut cap } else { &mut skin };
+        for &v in tri {
+            if let Some(s) = acc.get_mut(v as usize) {
+                *s += n;
+            }
+        }
+    }
+    let unit = |v: Vec<Vec3>| v.into_iter().map(|n| n.normalize_or(Vec3::Y).to_array()).collect();
+    (unit(skin), unit(cap))
+}
+
 /// A closed render mesh embedded in an EFG body.
 #[derive(Debug, Clone)]
 pub struct SurfaceMapping<T: Real> {
@@ -68,6 +95,8 @@ pub struct SurfaceMapping<T: Real> {
     mapped_last: (usize, usize),
     /// The cap triangles of the split (the last ones of the mesh's triangles).
     caps: std::ops::Range<usize>,
+    /// Per triangle before the caps, its stable slot (empty: each its own number).
+    triangle_slots: Vec<u32>,
     /// Per vertex past the base ones: the base vertex it was made from (its side's end of the
     /// crossed edge; for a cap centre, a vertex of its loop's).
     origin: Vec<u32>,
@@ -182,6 +211,7 @@ impl<T: Real> SurfaceMapping<T> {
             cap_cache: HashMap::new(),
             mapped_last: (0, 0),
             caps: 0..0,
+            triangle_slots: Vec::new(),
             origin: Vec::new(),
             rest,
             vertex_nodes,
@@ -244,6 +274,17 @@ impl<T: Real> SurfaceMapping<T> {
         weights.clear();
         nodes.extend_from_slice(self.vertex_nodes.row(v));
         weights.extend(self.weights.row(v).iter().map(|w| w.to_f64()));
+    }
+
+    /// Triangle `t`'s slot (of [`SurfaceMapping::mesh`]'s triangles): a permutation of the
+    /// triangles' numbers that stays the same from cut to cut where the surface did not change.
+    /// A base triangle's slot is its number in the uncut mesh (a split triangle's first piece
+    /// takes it), the further pieces of split triangles follow the base triangles, and the
+    /// caps' are their own numbers. The mesh keeps each split triangle's pieces in its place
+    /// (what the contact's and the plugin's passes see); a copy indexed by slot, such as
+    /// [`crate::gpu::GpuSurface`]'s, changes only where a cut did.
+    pub fn triangle_slot(&self, t: usize) -> usize {
+        self.triangle_slots.get(t).map_or(t, |&s| s as usize)
     }
 
     /// Vertex -> weights rows, aligned with [`SurfaceMapping::vertex_nodes`].
@@ -395,6 +436,7 @@ impl<T: Real> SurfaceMapping<T> {
         if crossed.is_empty() {
             self.origin.clear();
             self.caps = 0..0;
+            self.triangle_slots.clear();
             return self.commit_split(
                 model,
                 Vec::new(),
@@ -414,11 +456,12 @@ impl<T: Real> SurfaceMapping<T> {
         self.cap_cache = caps_cache;
         let skipped = self.splits_skipped;
         let caps = cap_start..verts.triangles.len();
-        let Split { extra, at, origin, keys, triangles } = verts;
+        let Split { extra, at, origin, keys, triangles, slots } = verts;
         self.commit_split(model, extra, at, keys, &centres, triangles, new_sheet)?;
         if self.splits_skipped == skipped {
             self.origin = origin;
             self.caps = caps;
+            self.triangle_slots = slots;
         }
         Ok(self.mesh.positions.len() - n0)
     }
@@ -512,16 +555,22 @@ impl<T: Real> SurfaceMapping<T> {
             })
         };
         // only the triangles around crossed edges can change: the runs between them are copied
-        // whole
+        // whole. Each triangle also gets a slot that stays the same from cut to cut: a base
+        // triangle's is its number (a split one's first piece takes it), the further pieces'
+        // follow the base triangles, the caps' are their own numbers (see `triangle_slots`)
         let mut touched: Vec<u32> =
             crossed.keys().flat_map(|e| self.base_vertex_tris[e.0 as usize].iter().copied()).collect();
         touched.sort_unstable();
         touched.dedup();
-        let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(self.base.triangles.len() + 64);
+        let nb = self.base.triangles.len();
+        let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(nb + 2 * touched.len() + 64);
+        let mut slots: Vec<u32> = Vec::with_capacity(nb + 2 * touched.len() + 64);
         let mut subs: Vec<[u32; 3]> = Vec::new(); // the triangles the split made
+        let mut further = nb as u32; // the next slot of a piece after the first
         let mut next = 0;
         for &t in &touched {
             triangles.extend_from_slice(&self.base.triangles[next..t as usize]);
+            slots.extend(next as u32..t);
             next = t as usize + 1;
             let tri = &self.base.triangles[t as usize];
             let c = [0, 1, 2].map(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3])));
@@ -552,11 +601,18 @@ impl<T: Real> SurfaceMapping<T> {
                 }
                 _ => triangles.push(*tri),
             }
+            slots.push(t);
+            for _ in before + 1..triangles.len() {
+                slots.push(further);
+                further += 1;
+            }
             if triangles.len() > before + 1 {
                 subs.extend_from_slice(&triangles[before..]);
             }
         }
         triangles.extend_from_slice(&self.base.triangles[next..]);
+        slots.extend(next as u32..nb as u32);
+        verts.slots = slots;
         verts.triangles = triangles;
         (verts, subs)
     }
@@ -1056,6 +1112,9 @@ struct Split {
     keys: Vec<Option<RowKey>>,
     /// The mesh's triangles (the base's, split, then the caps).
     triangles: Vec<[u32; 3]>,
+    /// The stable slot of each of the split's triangles before the caps (see
+    /// [`SurfaceMapping::triangle_slots`]).
+    slots: Vec<u32>,
 }
 
 #[cfg(test)]
