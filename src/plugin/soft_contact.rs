@@ -235,7 +235,8 @@ const LOAD_SNAP: f64 = 1e-6;
 /// Moves `target`, the load measured for the next step, only part of the way from `applied`, the
 /// load of the last step (see [`LOAD_RELAXATION`]). A load put on where there was none, or taken
 /// off (`target` empty), is taken whole: relaxing those too (from and to zero) left the stacked
-/// organ of `organ_stack` resting 0.90 mm into the slab instead of 0.05 mm. (A body's node
+/// organ of `organ_stack` resting 0.90 mm into the slab instead of 0.05 mm (measured when a
+/// node's hold went to its first contact; with [`HoldChoice`] it rests 0.34 mm in). (A body's node
 /// count never changes with a cut: cut nodes are marked dropped, so the lengths differ only then.)
 fn relax_load(target: &mut [[f64; 3]], applied: &[[f64; 3]]) {
     if target.len() != applied.len() {
@@ -260,6 +261,39 @@ struct NewHold {
     holder: usize,
     at: [f64; 3],
     hold: SoftHold,
+}
+
+/// The holds made from a step's contacts: of the contacts that would hold one node, the one
+/// whose probe weighs the node most, ties to the shallower (equal in both: the first offered).
+/// So which contact holds a node does not follow the order the contacts come in, which is the
+/// surface's triangle order: with the first contact taking the node, a fragment on its block
+/// fell through once its surface's triangles were numbered otherwise (same triangles).
+#[derive(Default)]
+struct HoldChoice {
+    chosen: HashMap<(usize, u32), (f64, f64, NewHold)>,
+}
+
+impl HoldChoice {
+    /// Whether a contact weighing body `key.0`'s node `key.1` by `w`, `depth` deep, would be
+    /// taken over what was offered so far.
+    fn would_take(&self, key: (usize, u32), w: f64, depth: f64) -> bool {
+        self.chosen.get(&key).is_none_or(|&(cw, cd, _)| w > cw || (w == cw && depth < cd))
+    }
+
+    /// Offers a hold (taken where [`HoldChoice::would_take`] says so).
+    fn offer(&mut self, w: f64, depth: f64, hold: NewHold) {
+        let key = (hold.holder, hold.hold.node);
+        if self.would_take(key, w, depth) {
+            self.chosen.insert(key, (w, depth, hold));
+        }
+    }
+
+    /// The chosen holds, by body and node.
+    fn into_holds(self) -> Vec<NewHold> {
+        let mut chosen: Vec<_> = self.chosen.into_iter().collect();
+        chosen.sort_unstable_by_key(|(key, _)| *key);
+        chosen.into_iter().map(|(_, (_, _, hold))| hold).collect()
+    }
 }
 
 /// Detects and resolves contact between all soft bodies after the step.
@@ -574,7 +608,8 @@ pub(crate) fn soft_contact(
         if up != DVec3::ZERO {
             let (surf, sims) = surfaces(&mut list, &motion);
             let (mut nodes, mut weights) = (Vec::new(), Vec::new());
-            let mut taken: std::collections::HashSet<(usize, u32)> = std::collections::HashSet::new();
+            // per (body, node), the contact whose probe weighs the node most (see HoldChoice)
+            let mut choice = HoldChoice::default();
             for c in world.contacts() {
                 let (i, j) = (c.probe_body as usize, c.triangle_body as usize);
                 // resting: beneath (the normal within 60 degrees of up) and shallow (a deep
@@ -602,8 +637,8 @@ pub(crate) fn soft_contact(
                         }
                     }
                 }
-                let Some((k, _)) = best else { continue };
-                if !taken.insert((i, k)) {
+                let Some((k, wk)) = best else { continue };
+                if !choice.would_take((i, k), wk, c.depth) {
                     continue;
                 }
                 let corners = surf[j].triangles[c.triangle as usize];
@@ -619,7 +654,7 @@ pub(crate) fn soft_contact(
                 if !at.is_finite() {
                     continue;
                 }
-                new_holds.push(NewHold {
+                let hold = NewHold {
                     holder: i,
                     at: at.to_array(),
                     hold: SoftHold {
@@ -631,8 +666,10 @@ pub(crate) fn soft_contact(
                         offset: xk - p,
                         force: DVec3::ZERO,
                     },
-                });
+                };
+                choice.offer(wk, c.depth, hold);
             }
+            new_holds.extend(choice.into_holds());
         }
         // the force per pair of pieces, by entity
         for p in &resolution.pairs {
@@ -772,6 +809,42 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Invariant: the holds made from a step's contacts do not depend on the order the contacts
+    /// come in (the surface's triangle order): every order of the same offers gives the same
+    /// holds, each node by the contact that weighs it most, ties to the shallower, listed by
+    /// body and node. Exact (a choice, no arithmetic).
+    #[test]
+    fn the_holds_made_do_not_follow_the_order_of_the_contacts() {
+        let hold = |holder: usize, node: u32, tag: f64| NewHold {
+            holder,
+            at: [tag; 3],
+            hold: SoftHold {
+                node,
+                on: Entity::PLACEHOLDER,
+                topology: 0,
+                corners: [0, 1, 2],
+                barycentric: [tag, 0.0, 1.0 - tag],
+                offset: DVec3::ZERO,
+                force: DVec3::ZERO,
+            },
+        };
+        // (weight, depth, holder, node, tag): node 7 of body 0 by three contacts, the heaviest
+        // (0.6) twice at different depths; node 3 of body 1 by one
+        let offers = [(0.4, 1e-4, 0, 7, 0.1), (0.6, 2e-4, 0, 7, 0.2), (0.6, 1e-4, 0, 7, 0.3), (0.5, 1e-4, 1, 3, 0.4)];
+        let result = |order: &[usize]| -> Vec<(usize, u32, f64)> {
+            let mut choice = HoldChoice::default();
+            for &k in order {
+                let (w, d, i, n, tag) = offers[k];
+                choice.offer(w, d, hold(i, n, tag));
+            }
+            choice.into_holds().iter().map(|h| (h.holder, h.hold.node, h.at[0])).collect()
+        };
+        let want = vec![(0, 7, 0.3), (1, 3, 0.4)];
+        for order in [[0, 1, 2, 3], [3, 2, 1, 0], [1, 3, 0, 2], [2, 0, 3, 1]] {
+            assert_eq!(result(&order), want, "order {order:?}");
+        }
+    }
 
     /// Invariant: the relaxed load moves half the change each step and reaches its target
     /// exactly once within [`LOAD_SNAP`] (then it stops changing, so nothing is re-uploaded); a
