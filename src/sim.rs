@@ -670,11 +670,13 @@ impl Simulation for GpuSim {
         let n = self.model.node_count();
         check_external(f, n)?;
         let f: Vec<Vec3<f32>> = f.iter().map(|f| cast3(*f)).collect();
-        // only the nodes whose force changed go up (none set: the device holds zeros), the
-        // whole field where more than a quarter changed
+        // only the nodes whose force changed (bit for bit) go up (none set: the device holds
+        // zeros), the whole field where more than a quarter changed
         let changed: Vec<u32> = match &self.external {
-            Some(old) => (0..n).filter(|&i| old[i] != f[i]).map(|i| i as u32).collect(),
-            None => (0..n).filter(|&i| f[i] != [0.0; 3]).map(|i| i as u32).collect(),
+            Some(old) => {
+                (0..n).filter(|&i| old[i].map(f32::to_bits) != f[i].map(f32::to_bits)).map(|i| i as u32).collect()
+            }
+            None => (0..n).filter(|&i| f[i].map(f32::to_bits) != [0; 3]).map(|i| i as u32).collect(),
         };
         if changed.len() > n / 4 {
             self.solver.set_external(&self.ctx, &f)?;
@@ -682,7 +684,7 @@ impl Simulation for GpuSim {
         } else {
             self.pending_up += self.solver.set_external_nodes(&self.ctx, &changed, &f)?;
         }
-        self.external = f.iter().any(|f| *f != [0.0; 3]).then_some(f);
+        self.external = f.iter().any(|f| f.map(f32::to_bits) != [0; 3]).then_some(f);
         Ok(())
     }
     fn preconditioner(&self) -> String {

@@ -246,11 +246,14 @@ fn gpu_surface_follows_the_split_surface_through_cuts() {
         }
         println!(
             "stroke {k}: {nv_before} -> {nv} vertices, {} cap triangles; sync {moved} B of {} B full; \
-             |gpu - cpu| positions {dx:.2e} m, normals {dn:.2e} ({tiny} tiny sums left out)",
+             |gpu - cpu| positions {dx:.2e} m, normals {dn:.2e} ({tiny} tiny sums left out); {} overflow rows",
             caps.len(),
-            gpu.full_bytes()
+            gpu.full_bytes(),
+            gpu.overflow_rows_used()
         );
-        assert!(nv > nv_before || k > 0, "the first stroke adds vertices");
+        assert!(nv > nv_before, "stroke {k} adds vertices");
+        // the first stroke's cap is a fan of 58 triangles round one vertex: overflow rows
+        assert!(gpu.overflow_rows_used() > 0, "stroke {k}: a vertex with more triangles than a row holds");
         assert!(!caps.is_empty(), "stroke {k}: the cut is capped");
         assert!(dx < 1e-6, "stroke {k}: positions {dx:e}");
         assert!(dn < 5e-5, "stroke {k}: normals {dn:e}");

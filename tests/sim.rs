@@ -153,8 +153,9 @@ fn cpu_and_gpu_bodies_agree_frame_by_frame() {
 /// contact's load relaxes towards its target a step at a time, on the nodes beneath the piece),
 /// and the device's other nodes keep their forces. Exact byte counts: 12 bytes per node whose
 /// force changed, nothing for a field set again unchanged, the whole field (12 bytes per node)
-/// where more than a quarter of the nodes changed; a plain step of this body uploads nothing
-/// else (asserted). A second GPU body gets the same loads always whole (each preceded by a
+/// where more than a quarter of the nodes changed, the nodes that had a force when the field
+/// is taken off (and again from none when it is put back); a plain step of this body uploads
+/// nothing else (asserted). A second GPU body gets the same loads always whole (each preceded by a
 /// field on every node): the two end bit for bit alike (the same kernels on the same data), so
 /// what the batched uploads left on the device is the whole field.
 #[test]
@@ -175,7 +176,8 @@ fn a_load_changed_on_a_few_nodes_uploads_those_nodes_only() {
         f[k as usize][1] = -0.05 / tip.len() as f64;
     }
     // (the field, the bytes it must upload): the load put on, half of it relaxed, the same
-    // again, a field on every node, and the field taken off
+    // again, a field on every node, the tip's alone again (every node changed), taken off, and
+    // put back
     let half: Vec<u32> = tip.iter().copied().step_by(2).collect();
     let mut relaxed = f.clone();
     for &k in &half {
@@ -188,7 +190,9 @@ fn a_load_changed_on_a_few_nodes_uploads_those_nodes_only() {
         (relaxed.clone(), twelve(half.len())),
         (relaxed, 0),
         (everywhere, twelve(n)),
-        (f, twelve(n)),
+        (f.clone(), twelve(n)),
+        (vec![[0.0; 3]; n], twelve(tip.len())),
+        (f, twelve(tip.len())),
     ];
     let other = vec![[1e-3, 0.0, 0.0]; n];
     for (load, bytes) in sequence {

@@ -271,6 +271,46 @@ fn an_incision_keeps_the_surface_closed_and_whole() {
     assert_eq!(pieces(s.mesh()).len(), 1);
 }
 
+/// Invariant: the triangles' slots (`SurfaceMapping::triangle_slot`, what a GPU copy of the
+/// triangles is indexed by) are a permutation of their numbers after every cut, and every base
+/// triangle no cut touched keeps its own number as its slot through later cuts: after two
+/// incisions into the sphere, each slot is taken once, a slot below the base's triangle count
+/// holds either its base triangle unchanged or a piece of it (a triangle with a split vertex),
+/// and the base triangles kept whole are all but the few the cuts split. Exact (indices).
+#[test]
+fn untouched_triangles_keep_their_slot_through_cuts() {
+    let (mut m, mesh) = sphere_body();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.1), DVec3::new(0.0, 0.0, 0.1)).unwrap();
+    for x in [0.003, -0.021] {
+        let r = m
+            .cut(
+                &blade,
+                &Pose::from_translation(DVec3::new(x, 0.08, 0.0)),
+                &Pose::from_translation(DVec3::new(x, 0.01, 0.0)),
+                &CutSettings::default(),
+            )
+            .unwrap();
+        s.update_after_cut(&m, &r).unwrap();
+        let (base, now) = (s.base_mesh(), s.mesh());
+        let (nb, n0, nt) = (base.triangles.len(), base.positions.len() as u32, now.triangles.len());
+        let mut taken = vec![false; nt];
+        let mut kept = 0;
+        for (t, tri) in now.triangles.iter().enumerate() {
+            let slot = s.triangle_slot(t);
+            assert!(slot < nt && !std::mem::replace(&mut taken[slot], true), "slot {slot} of triangle {t}");
+            if slot < nb {
+                let whole = *tri == base.triangles[slot];
+                assert!(whole || tri.iter().any(|&v| v >= n0), "slot {slot}: neither its base triangle nor a piece");
+                kept += usize::from(whole);
+            }
+        }
+        let split = nb - kept;
+        println!("cut at x = {x}: {nt} triangles, {kept} of {nb} base triangles whole in their slots, {split} split");
+        assert!(split > 0 && split < nb / 20, "{split} of {nb} base triangles split");
+    }
+}
+
 /// Invariant: after a curved cut that separates a body, no render vertex is mapped to nodes of
 /// two pieces. A vertical blade swept along a semicircle (radius 4 cm, from the slab's front
 /// face round to it again) cuts a half disc out of a 10 x 2 x 10 cm slab; the outer piece's cut

@@ -7,8 +7,9 @@
 //! not their sizes: [`GpuSurface::sync`] uploads what the cut changed, in runs (the mapping's
 //! dirty row batches, and of the rest positions, triangles and vertex -> triangle rows the runs
 //! that differ from what the device holds, kept in mirrors here). The device holds the
-//! triangles by [`SurfaceMapping::triangle_slot`], which a cut changes only where it split or
-//! capped, so those runs are short. Only when a long session
+//! triangles by [`SurfaceMapping::triangle_slot`], in which every triangle the cuts did not
+//! touch keeps its place, so those runs are the split's pieces, the caps and their vertices'
+//! rows. Only when a long session
 //! outgrows the reserve are the buffers made again, larger, in one full upload
 //! ([`GpuSurface::rebuilds`] counts it).
 
@@ -75,6 +76,8 @@ pub struct GpuSurface {
     vertex_tri_mirror: Vec<u32>,
     vertex_tri_len_mirror: Vec<u32>,
     rebuilds: usize,
+    /// Overflow rows the vertex -> triangle rows use now.
+    overflow_used: usize,
 }
 
 /// Slots in a vertex -> triangle row. A vertex with more triangles (a cap's fan round one
@@ -130,6 +133,19 @@ fn vertex_triangle_rows(
         data[row * C..row * C + rest.len()].copy_from_slice(rest);
     }
     Some((data, lens, next - rows))
+}
+
+/// The overflow rows the vertex -> triangle rows of `triangles` need (see
+/// [`vertex_triangle_rows`]): a vertex with `l > TRI_SLOTS` triangles takes
+/// `ceil((l - TRI_SLOTS) / (TRI_SLOTS - 1))`.
+fn overflow_needed(nv: usize, triangles: &[[u32; 3]]) -> usize {
+    let mut l = vec![0usize; nv];
+    for &i in triangles.iter().flatten() {
+        if let Some(c) = l.get_mut(i as usize) {
+            *c += 1;
+        }
+    }
+    l.into_iter().filter(|&l| l > TRI_SLOTS).map(|l| (l - TRI_SLOTS).div_ceil(TRI_SLOTS - 1)).sum()
 }
 
 /// The runs `[s, e)` of `0..n` where `changed` holds, runs closer than [`RUN_GAP`] merged.
@@ -248,6 +264,7 @@ impl GpuSurface {
             vertex_tri_mirror: Vec::new(),
             vertex_tri_len_mirror: Vec::new(),
             rebuilds,
+            overflow_used: 0,
         };
         // every mapping row, then the rest by the sync (the mirrors are empty: all of it)
         ctx.queue.write_buffer(&me.vertex_nodes, 0, bytemuck::cast_slice(surface.vertex_nodes().data()));
@@ -265,6 +282,7 @@ impl GpuSurface {
     pub fn is_current(&self, surface: &SurfaceMapping<f32>) -> bool {
         let mesh = surface.mesh();
         mesh.positions.len() == self.vertex_count as usize
+            && mesh.positions.iter().zip(&self.rest_mirror).all(|(p, q)| p.map(|v| v as f32) == *q)
             && mesh.triangles.len() == self.triangle_mirror.len()
             && mesh
                 .triangles
@@ -281,6 +299,12 @@ impl GpuSurface {
     /// full upload each).
     pub fn rebuilds(&self) -> usize {
         self.rebuilds
+    }
+
+    /// Overflow rows the vertex -> triangle rows use now (for vertices with more than 16
+    /// triangles, such as the centre of a cap's fan).
+    pub fn overflow_rows_used(&self) -> usize {
+        self.overflow_used
     }
 
     /// Vertices the device maps now.
@@ -305,7 +329,9 @@ impl GpuSurface {
         let mesh = surface.mesh();
         let rows = surface.vertex_nodes().rows().max(self.rows);
         let triangle_rows = (mesh.triangles.len() + mesh.triangles.len() / 2).max(self.triangle_rows);
-        let overflow_rows = (2 * self.overflow_rows).max(rows / 16 + 64);
+        let overflow_rows = (2 * self.overflow_rows)
+            .max(rows / 16 + 64)
+            .max(overflow_needed(mesh.positions.len(), &mesh.triangles) * 3 / 2);
         *self = Self::with_room(ctx, surface, self.node_count, rows, triangle_rows, overflow_rows, self.rebuilds + 1)?;
         Ok(self.full_bytes())
     }
@@ -343,7 +369,8 @@ impl GpuSurface {
                 _ => return Err(EfgError::InvalidSetting("the surface's triangle slots are not a permutation".into())),
             }
         }
-        let Some((vt, vt_lens, _)) = vertex_triangle_rows(nv, &by_slot, self.rows, self.overflow_rows) else {
+        let Some((vt, vt_lens, overflow_used)) = vertex_triangle_rows(nv, &by_slot, self.rows, self.overflow_rows)
+        else {
             return Ok(None);
         };
         let q = &ctx.queue;
@@ -378,6 +405,7 @@ impl GpuSurface {
         self.vertex_tri_mirror = vt;
         self.vertex_tri_len_mirror = vt_lens;
         self.triangle_mirror = by_slot;
+        self.overflow_used = overflow_used;
         // the kernels' parameters
         let caps = surface.cap_triangles();
         if nv as u32 != self.vertex_count || caps != self.caps {

@@ -277,12 +277,13 @@ impl<T: Real> SurfaceMapping<T> {
     }
 
     /// Triangle `t`'s slot (of [`SurfaceMapping::mesh`]'s triangles): a permutation of the
-    /// triangles' numbers that stays the same from cut to cut where the surface did not change.
-    /// A base triangle's slot is its number in the uncut mesh (a split triangle's first piece
-    /// takes it), the further pieces of split triangles follow the base triangles, and the
-    /// caps' are their own numbers. The mesh keeps each split triangle's pieces in its place
-    /// (what the contact's and the plugin's passes see); a copy indexed by slot, such as
-    /// [`crate::gpu::GpuSurface`]'s, changes only where a cut did.
+    /// triangles' numbers in which every base triangle no cut touched keeps its place from cut
+    /// to cut. A base triangle's slot is its number in the uncut mesh (a split triangle's first
+    /// piece takes it), the further pieces of split triangles follow the base triangles in the
+    /// base triangles' order, and the caps' slots are their own numbers (so those can move
+    /// when a cut splits more). The mesh keeps each split triangle's pieces in its place (what
+    /// the contact's and the plugin's passes see); a copy indexed by slot, such as
+    /// [`crate::gpu::GpuSurface`]'s, changes in the pieces, the caps and nowhere else.
     pub fn triangle_slot(&self, t: usize) -> usize {
         self.triangle_slots.get(t).map_or(t, |&s| s as usize)
     }
