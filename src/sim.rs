@@ -672,12 +672,8 @@ impl Simulation for GpuSim {
         let f: Vec<Vec3<f32>> = f.iter().map(|f| cast3(*f)).collect();
         // only the nodes whose force changed (bit for bit) go up (none set: the device holds
         // zeros), the whole field where more than a quarter changed
-        let changed: Vec<u32> = match &self.external {
-            Some(old) => {
-                (0..n).filter(|&i| old[i].map(f32::to_bits) != f[i].map(f32::to_bits)).map(|i| i as u32).collect()
-            }
-            None => (0..n).filter(|&i| f[i].map(f32::to_bits) != [0; 3]).map(|i| i as u32).collect(),
-        };
+        let old = |i: usize| self.external.as_ref().map_or([0; 3], |o| o[i].map(f32::to_bits));
+        let changed: Vec<u32> = (0..n).filter(|&i| old(i) != f[i].map(f32::to_bits)).map(|i| i as u32).collect();
         if changed.len() > n / 4 {
             self.solver.set_external(&self.ctx, &f)?;
             self.pending_up += n as u64 * 12;

@@ -477,8 +477,9 @@ impl GpuSurface {
     /// and read back together; the normals are the skin's (see
     /// [`GpuSurface::positions_and_split_normals`]; on an uncut surface, every triangle's).
     pub fn positions_and_normals(&self, ctx: &GpuContext, u: &[Vec3<f32>]) -> Result<(NodalField, NodalField)> {
-        let (x, skin, _) = self.positions_and_split_normals(ctx, u)?;
-        Ok((x, skin))
+        let mut parts = self.read_mapped(ctx, u, &[&self.normals])?;
+        let normals = parts.pop().unwrap_or_default();
+        Ok((parts.pop().unwrap_or_default(), normals))
     }
 
     /// Positions, the skin's unit normals (from the triangles outside
@@ -490,6 +491,15 @@ impl GpuSurface {
         ctx: &GpuContext,
         u: &[Vec3<f32>],
     ) -> Result<(NodalField, NodalField, NodalField)> {
+        let mut parts = self.read_mapped(ctx, u, &[&self.normals, &self.cap_normals])?;
+        let cap = parts.pop().unwrap_or_default();
+        let skin = parts.pop().unwrap_or_default();
+        Ok((parts.pop().unwrap_or_default(), skin, cap))
+    }
+
+    /// Maps the surface for `u`, runs the normals kernel, and reads back the positions and then
+    /// each of `normals` (buffers the kernel writes) in one copy.
+    fn read_mapped(&self, ctx: &GpuContext, u: &[Vec3<f32>], normals: &[&wgpu::Buffer]) -> Result<Vec<NodalField>> {
         let mut enc = self.map_pass(ctx, u)?;
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -501,16 +511,18 @@ impl GpuSurface {
             pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
         }
         let bytes = (self.vertex_count as u64 * 12).max(16);
-        enc.copy_buffer_to_buffer(&self.positions, 0, &self.readback, 0, bytes);
-        enc.copy_buffer_to_buffer(&self.normals, 0, &self.readback, bytes, bytes);
-        enc.copy_buffer_to_buffer(&self.cap_normals, 0, &self.readback, 2 * bytes, bytes);
-        let raw = map_read(ctx, &self.readback, 3 * bytes, enc)?;
+        let sources: Vec<&wgpu::Buffer> = std::iter::once(&self.positions).chain(normals.iter().copied()).collect();
+        for (k, src) in sources.iter().enumerate() {
+            enc.copy_buffer_to_buffer(src, 0, &self.readback, k as u64 * bytes, bytes);
+        }
+        let raw = map_read(ctx, &self.readback, sources.len() as u64 * bytes, enc)?;
         let nv = self.vertex_count as usize;
-        let part = |k: usize| -> NodalField {
-            let at = k * bytes as usize;
-            bytemuck::cast_slice::<u8, [f32; 3]>(&raw[at..at + nv * 12]).to_vec()
-        };
-        Ok((part(0), part(1), part(2)))
+        Ok((0..sources.len())
+            .map(|k| {
+                let at = k * bytes as usize;
+                bytemuck::cast_slice::<u8, [f32; 3]>(&raw[at..at + nv * 12]).to_vec()
+            })
+            .collect())
     }
 
     /// Deformed vertex positions for nodal displacements `u`, computed on the GPU and read back.
