@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use crate::cut::{Blade, CutReport, CutSettings, Pose, RestEdge};
 use crate::error::Result;
-use crate::gpu::{GpuContext, GpuSolver};
+use crate::gpu::{GpuContext, GpuSolver, GpuSurface};
 use crate::math::{Real, Vec3, cast3};
 use crate::model::{EfgModel, UploadBytes};
 use crate::solver::{EfgBody, SolverSettings};
@@ -16,6 +16,9 @@ use crate::surface::SurfaceMapping;
 
 /// Per-node vectors in f64.
 pub type Nodal64 = Vec<[f64; 3]>;
+
+/// Per-vertex (or per-node) vectors in f32.
+pub type Nodal32 = Vec<[f32; 3]>;
 
 /// Which engine runs a body.
 #[cfg_attr(feature = "plugin", derive(bevy::reflect::Reflect))]
@@ -136,6 +139,34 @@ pub trait Simulation: Send {
     fn preconditioner(&self) -> String {
         "Jacobi".into()
     }
+    /// From now on maps the render surface on the device in every step (positions, and the
+    /// skin's and cut faces' normals), into [`Simulation::device_surface`]'s buffers: `Ok(true)`
+    /// on a GPU body, `Ok(false)` where the backend has no device (the CPU maps it on request,
+    /// as always).
+    fn map_surface_on_device(&mut self) -> Result<bool> {
+        Ok(false)
+    }
+    /// The device buffers the render surface is mapped into every step, once
+    /// [`Simulation::map_surface_on_device`] turned it on.
+    fn device_surface(&self) -> Option<DeviceSurface> {
+        None
+    }
+}
+
+/// A GPU body's render surface as the device holds it after each step (see
+/// [`Simulation::map_surface_on_device`]): 3 f32 a vertex in the numbering of
+/// [`Simulation::rest_mesh`], for a renderer to read in place. The buffers are made again when
+/// a long cutting session outgrows them, so take them again after a cut.
+#[derive(Debug, Clone)]
+pub struct DeviceSurface {
+    /// Deformed vertex positions (world frame).
+    pub positions: wgpu::Buffer,
+    /// Unit normals from the skin's triangles.
+    pub normals: wgpu::Buffer,
+    /// Unit normals from the cut faces' triangles (`(0, 1, 0)` for a vertex on none).
+    pub cap_normals: wgpu::Buffer,
+    /// Vertices the buffers hold now.
+    pub vertices: u32,
 }
 
 /// No label: a surface vertex all of whose nodes are dust, or a triangle of such vertices only.
@@ -418,6 +449,11 @@ pub struct GpuSim {
     multigrid_lost: Option<String>,
     /// The external nodal forces set last, if any (a rebuilt solver gets them again).
     external: Option<Vec<Vec3<f32>>>,
+    /// The render surface on the device, mapped in each step's submission from the solver's
+    /// displacements ([`Simulation::map_surface_on_device`]).
+    device_surface: Option<GpuSurface>,
+    /// A cut changed the split surface since the device surface was synced.
+    device_surface_stale: bool,
 }
 
 impl GpuSim {
@@ -443,7 +479,27 @@ impl GpuSim {
             pending_down: 0,
             multigrid_lost: None,
             external: None,
+            device_surface: None,
+            device_surface_stale: false,
         })
+    }
+
+    /// What the device surface holds now (positions, the skin's normals, the cut faces'
+    /// normals), read back: a check of [`Simulation::map_surface_on_device`] (a renderer reads
+    /// the buffers in place). `None` while the surface is not mapped on the device.
+    pub fn read_device_surface(&self) -> Result<Option<(Nodal32, Nodal32, Nodal32)>> {
+        self.device_surface.as_ref().map(|ds| ds.read_current(&self.ctx)).transpose()
+    }
+
+    /// Maps the device surface again from the displacements the device holds now (after a
+    /// correction or a failed step), in a submission of its own.
+    fn remap_device_surface(&mut self) -> Result<()> {
+        if let Some(ds) = &self.device_surface {
+            let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+            ds.encode(&mut enc)?;
+            self.ctx.queue.submit([enc.finish()]);
+        }
+        Ok(())
     }
 
     /// u and v as the device holds them: the cache, or (after a rebuild) a blocking readback.
@@ -491,8 +547,24 @@ impl Simulation for GpuSim {
             up += self.dust.len() as u64 * 36;
             self.dust.clear();
         }
+        if let Some(ds) = self.device_surface.as_mut()
+            && std::mem::take(&mut self.device_surface_stale)
+        {
+            // what the cuts since the last step changed in the split surface
+            up += ds.sync(&self.ctx, &mut self.surface)?;
+        }
         let t = std::time::Instant::now();
-        let s = self.solver.step(&self.ctx, &self.model, dt, gravity, &mut self.u)?;
+        let surface = self.device_surface.as_ref();
+        let map = |enc: &mut wgpu::CommandEncoder| surface.map_or(Ok(()), |ds| ds.encode(enc));
+        let then: Option<&crate::gpu::EncodeAfter<'_>> = surface.map(|_| &map as _);
+        let s = match self.solver.step_then(&self.ctx, &self.model, dt, gravity, &mut self.u, then) {
+            Ok(s) => s,
+            Err(e) => {
+                // the solver restored its state; the surface maps it again
+                self.remap_device_surface()?;
+                return Err(e);
+            }
+        };
         // the step read back u and v together: the contact this frame works from them
         self.state_cache = Some((self.u.clone(), self.solver.velocities().to_vec()));
         self.surface.clear_dirty();
@@ -514,6 +586,7 @@ impl Simulation for GpuSim {
     ) -> Result<CutReport> {
         let r = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
         self.surface.update_after_cut(&self.model, &r)?;
+        self.device_surface_stale = true;
         for &n in &r.dropped_nodes {
             // held still on the device before the next step, as the CPU body does at once
             self.model.fixed[n as usize] = true;
@@ -588,6 +661,10 @@ impl Simulation for GpuSim {
             self.u[i as usize] = u[i as usize];
         }
         self.state_cache = Some((u, v));
+        if !moved.is_empty() {
+            // the surface on the device follows the correction (a submission, no readback)
+            self.remap_device_surface()?;
+        }
         Ok(())
     }
     fn masses(&self) -> Vec<f64> {
@@ -629,6 +706,10 @@ impl Simulation for GpuSim {
         self.pending_up += 2 * u.len() as u64 * 12 + self.dust.len() as u64 * 36;
         self.dust.clear();
         self.solver = solver;
+        if let Some(ds) = self.device_surface.as_mut() {
+            ds.bind_displacements(&self.ctx, self.solver.state_buffer())?;
+        }
+        self.remap_device_surface()?;
         self.multigrid_lost = None; // a fresh solver builds its levels again
         self.state_cache = Some((u, v));
         Ok(())
@@ -713,6 +794,26 @@ impl Simulation for GpuSim {
     }
     fn cut_triangles(&self) -> Vec<[[f32; 3]; 3]> {
         cut_triangles_of(&self.model)
+    }
+    fn map_surface_on_device(&mut self) -> Result<bool> {
+        if self.device_surface.is_none() {
+            let mut ds = GpuSurface::new(&self.ctx, &mut self.surface, self.model.node_count())?;
+            ds.bind_displacements(&self.ctx, self.solver.state_buffer())?;
+            self.pending_up += ds.full_bytes();
+            self.device_surface = Some(ds);
+            self.device_surface_stale = false;
+            // the state as it is now, until the next step maps it again
+            self.remap_device_surface()?;
+        }
+        Ok(true)
+    }
+    fn device_surface(&self) -> Option<DeviceSurface> {
+        self.device_surface.as_ref().map(|ds| DeviceSurface {
+            positions: ds.positions_buffer().clone(),
+            normals: ds.normals_buffer().clone(),
+            cap_normals: ds.cap_normals_buffer().clone(),
+            vertices: ds.vertex_count() as u32,
+        })
     }
 }
 

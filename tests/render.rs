@@ -26,6 +26,12 @@ fn adapter() -> bool {
 /// A headless rendering app: Bevy's plugins without windows, pipelines compiled synchronously,
 /// exactly one fixed step of 1/60 s per update; `capture` frames saved under `dir`.
 fn render_app(settings: EfgSettings, capture: Vec<u32>, dir: &str) -> App {
+    render_app_with(settings, capture, dir, |_| {})
+}
+
+/// [`render_app`], `setup` called before the plugins finish (while the render sub-app can still
+/// be reached: pipelined rendering moves it to its own thread).
+fn render_app_with(settings: EfgSettings, capture: Vec<u32>, dir: &str, setup: impl FnOnce(&mut App)) -> App {
     let mut app = App::new();
     app.add_plugins(
         DefaultPlugins
@@ -52,6 +58,7 @@ fn render_app(settings: EfgSettings, capture: Vec<u32>, dir: &str) -> App {
     while app.plugins_state() == PluginsState::Adding {
         bevy::tasks::tick_global_task_pools_on_main_thread();
     }
+    setup(&mut app);
     app.finish();
     app.cleanup();
     app.update(); // startup; the first frame has no elapsed time
@@ -245,4 +252,182 @@ fn a_coloured_region_shows_in_the_rendered_cut_face() {
     }
     assert!(fractions[0] > 0.01, "the region should show in the cut face: {:.3}%", fractions[0] * 100.0);
     assert!(fractions[1] < 0.0005, "the control has green: {:.3}%", fractions[1] * 100.0);
+}
+
+/// Shared with the render world (on its own thread): which mesh's vertex buffer to read back
+/// after the frame is rendered, what it held (position and normal of each vertex), and the
+/// device path's write count.
+#[derive(Resource, Clone, Default)]
+struct Probe {
+    want: std::sync::Arc<std::sync::Mutex<Option<AssetId<Mesh>>>>,
+    out: std::sync::Arc<std::sync::Mutex<Option<Vec<[f32; 6]>>>>,
+    written: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+fn read_vertices(
+    probe: Res<Probe>,
+    writes: Option<Res<DeviceMeshWrites>>,
+    allocator: Res<bevy::render::mesh::allocator::MeshAllocator>,
+    meshes: Res<bevy::render::render_asset::RenderAssets<bevy::render::mesh::RenderMesh>>,
+    device: Res<bevy::render::renderer::RenderDevice>,
+    queue: Res<bevy::render::renderer::RenderQueue>,
+) {
+    if let Some(w) = writes {
+        probe.written.store(w.total, std::sync::atomic::Ordering::Relaxed);
+    }
+    let Some(id) = *probe.want.lock().unwrap() else { return };
+    let (Some(slice), Some(mesh)) = (allocator.mesh_vertex_slice(&id), meshes.get(id)) else { return };
+    let layout = &mesh.layout.0;
+    let at = |id| {
+        let i = layout.attribute_ids().iter().position(|a| *a == id).expect("attribute");
+        layout.layout().attributes[i].offset as usize
+    };
+    let (p, n) = (at(Mesh::ATTRIBUTE_POSITION.id), at(Mesh::ATTRIBUTE_NORMAL.id));
+    let stride = layout.layout().array_stride;
+    let bytes = slice.range.len() as u64 * stride;
+    let d = device.wgpu_device();
+    let staging = d.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("test_vertices"),
+        size: bytes,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let mut enc = d.create_command_encoder(&Default::default());
+    enc.copy_buffer_to_buffer(slice.buffer, slice.range.start as u64 * stride, &staging, 0, bytes);
+    queue.submit([enc.finish()]);
+    staging.slice(..).map_async(wgpu::MapMode::Read, |_| {});
+    d.poll(wgpu::PollType::wait_indefinitely()).expect("poll");
+    let raw = staging.slice(..).get_mapped_range().to_vec();
+    let f = |o: usize| f32::from_le_bytes(raw[o..o + 4].try_into().unwrap());
+    let v = (0..slice.range.len())
+        .map(|i| {
+            let o = i * stride as usize;
+            [f(o + p), f(o + p + 4), f(o + p + 8), f(o + n), f(o + n + 4), f(o + n + 8)]
+        })
+        .collect();
+    *probe.out.lock().unwrap() = Some(v);
+}
+
+/// Per-pixel difference of two saved frames: the mean over all channels (levels of 255) and the
+/// fraction of pixels where some channel differs by more than 8 levels.
+fn frame_difference(a: &std::path::Path, b: &std::path::Path) -> (f64, f64) {
+    let load = |p: &std::path::Path| {
+        let bytes = std::fs::read(p).expect("the frame was written");
+        Image::from_buffer(
+            &bytes,
+            bevy::image::ImageType::Extension("png"),
+            bevy::image::CompressedImageFormats::NONE,
+            true,
+            bevy::image::ImageSampler::Default,
+            bevy::asset::RenderAssetUsages::default(),
+        )
+        .expect("a PNG")
+        .try_into_dynamic()
+        .expect("an RGBA image")
+        .to_rgb8()
+    };
+    let (a, b) = (load(a), load(b));
+    assert_eq!(a.dimensions(), b.dimensions());
+    let (mut sum, mut off, mut n) = (0.0f64, 0usize, 0usize);
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        let d: Vec<i32> = (0..3).map(|k| (p.0[k] as i32 - q.0[k] as i32).abs()).collect();
+        sum += d.iter().sum::<i32>() as f64;
+        off += usize::from(d.iter().any(|&x| x > 8));
+        n += 1;
+    }
+    (sum / (3 * n).max(1) as f64, off as f64 / n.max(1) as f64)
+}
+
+/// Invariant: on the GPU backend the surface mapped on the device and written by the render world
+/// straight into Bevy's vertex buffer (`EfgSettings::surface_on_device`, the default) draws what
+/// the CPU path draws (the surface mapped on the CPU from the step's readback and uploaded by
+/// Bevy): the same cut scene (a block cut through, the piece falling away, then paused so both
+/// hold one state) rendered both ways on lavapipe gives frames with a mean difference under 0.5
+/// of 255 levels and under 0.5% of pixels off by more than 8 levels (normals computed in another
+/// order shade alike; measured: identical frames), and the vertex buffers Bevy draws from agree:
+/// positions to 1e-6 m (f32 round-off of ~0.1 m coordinates; the same weighted sums, measured
+/// 0) and normals to 1e-4 (unit vectors summed from the same triangles in another order). The
+/// device path wrote the meshes every frame from the first cut on; the CPU path never did.
+#[test]
+fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
+    if !adapter() {
+        return;
+    }
+    let mut results = Vec::new();
+    for on_device in [true, false] {
+        let mut settings =
+            EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, surface_on_device: on_device, ..default() };
+        settings.sleep.enabled = false;
+        settings.solver.preconditioner = Preconditioner::Jacobi;
+        let dir = if on_device { "efg_render_device_surface" } else { "efg_render_cpu_surface" };
+        let probe = Probe::default();
+        let p = probe.clone();
+        let mut app = render_app_with(settings, vec![50], dir, move |app| {
+            app.sub_app_mut(bevy::render::RenderApp)
+                .insert_resource(p)
+                .add_systems(bevy::render::Render, read_vertices.in_set(bevy::render::RenderSystems::Cleanup));
+        });
+        assert!(app.world().resource::<EfgGpu>().shares_renderer);
+        let w = app.world_mut();
+        w.spawn((
+            Camera3d::default(),
+            Transform::from_xyz(0.25, 0.15, 0.25).looking_at(Vec3::new(0.0, -0.02, 0.0), Vec3::Y),
+            CaptureCamera,
+        ));
+        w.spawn((DirectionalLight::default(), Transform::from_xyz(1.0, 0.4, 0.3).looking_at(Vec3::ZERO, Vec3::Y)));
+        let m = w.resource_mut::<Assets<StandardMaterial>>().add(StandardMaterial::from(Color::srgb(0.9, 0.5, 0.4)));
+        let body = SoftBody::from_shape(Shape::Cuboid { min: [-0.1, -0.05, -0.05], max: [0.1, 0.05, 0.05] })
+            .with_cell_size(0.0125)
+            .fixed_in_box(Vec3::new(-0.2, -0.2, -0.2), Vec3::new(-0.08, 0.2, 0.2))
+            .with_interior_color(Color::srgb(0.7, 0.2, 0.2));
+        let body = w.spawn((body, MeshMaterial3d(m))).id();
+        app.update();
+        let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+        let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.03, 0.1, 0.0))).id();
+        for k in 0..60 {
+            if k < 20 {
+                app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 20.0;
+            }
+            if k == 40 {
+                app.world_mut().resource_mut::<EfgSettings>().paused = true;
+            }
+            if k == 55 {
+                *probe.want.lock().unwrap() = Some(app.world().get::<EfgBodyState>(body).unwrap().mesh().id());
+            }
+            app.update();
+        }
+        let written = probe.written.load(std::sync::atomic::Ordering::Relaxed);
+        let frames = app.world().resource::<CapturedFrames>().frames.clone();
+        assert_eq!(frames.len(), 1, "the frame should have been captured (device: {on_device})");
+        let s = app.world().get::<EfgBodyState>(body).unwrap();
+        assert!(s.stats().pieces >= 2, "the blade should have cut the block in two: {:?}", s.stats().pieces);
+        let vertices = probe.out.lock().unwrap().take().expect("the vertex buffer was read");
+        println!(
+            "device: {on_device}: {} vertices drawn, device writes {written}, frame {:?}",
+            vertices.len(),
+            frames[0].path
+        );
+        if on_device {
+            assert!(written >= 40, "the render world wrote the vertex buffers every frame: {written}");
+        } else {
+            assert_eq!(written, 0, "the CPU path writes no vertex buffer on the device");
+        }
+        results.push((frames[0].path.clone().expect("written"), vertices));
+    }
+    let (dp, dv) = &results[0];
+    let (cp, cv) = &results[1];
+    assert_eq!(dv.len(), cv.len(), "the same mesh");
+    let worst = |r: std::ops::Range<usize>| {
+        dv.iter().zip(cv).flat_map(|(a, b)| r.clone().map(move |k| (a[k] - b[k]).abs())).fold(0.0f32, f32::max)
+    };
+    let (dx, dn) = (worst(0..3), worst(3..6));
+    let (mean, off) = frame_difference(dp, cp);
+    println!(
+        "device path vs CPU path: positions {dx:.2e} m, normals {dn:.2e}; frames: mean difference {mean:.3} levels, \
+         {:.3}% of pixels off by more than 8",
+        off * 100.0
+    );
+    assert!(dx <= 1e-6, "positions {dx}");
+    assert!(dn <= 1e-4, "normals {dn}");
+    assert!(mean < 0.5 && off < 0.005, "frames differ: mean {mean}, {off} of pixels");
 }

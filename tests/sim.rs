@@ -256,3 +256,76 @@ fn external_forces_load_both_backends_alike() {
     println!("after unloading: CPU {:.3} mm, GPU {:.3} mm", rc * 1e3, rg * 1e3);
     assert!(rc > 0.5 * sc && rg > 0.5 * sg, "the tips spring back: {rc} of {sc}, {rg} of {sg}");
 }
+
+/// Invariant: a GPU body that maps its render surface on the device
+/// (`Simulation::map_surface_on_device`) leaves in `device_surface`'s buffers, after every
+/// step, cut and contact correction, the surface the CPU maps from the same displacements:
+/// positions to 1e-6 m (f32 round-off on coordinates of ~0.2 m, should the device sum the
+/// weighted rows in another order; measured 0: the same order) and the skin's and the cut faces' normals to 1e-4 of
+/// `surface::split_normals` (unit vectors summed from the same triangles; measured ~1e-7),
+/// with the split vertices of a cut through the bar (the surface synced in the next step).
+/// Mapping on the device changes nothing the solver computes: a second GPU body without it
+/// ends bit for bit the same. A step without a cut uploads nothing for the surface.
+#[test]
+fn a_gpu_body_maps_its_render_surface_on_the_device_through_cuts_and_contact() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let Some(ctx2) = GpuContext::for_tests() else { return };
+    let (_, mut gpu) = pair(ctx, Preconditioner::Jacobi);
+    let (_, mut plain) = pair(ctx2, Preconditioner::Jacobi);
+    assert!(gpu.map_surface_on_device().unwrap());
+    assert!(gpu.device_surface().is_some() && plain.device_surface().is_none());
+    let uncut_vertices = gpu.vertex_count();
+    let blade = Blade::straight(DVec3::new(0.1, 0.0, -0.05), DVec3::new(0.1, 0.0, 0.05)).unwrap();
+    let (mut edge, mut plain_edge) = (RestEdge::default(), RestEdge::default());
+    let (mut worst_x, mut worst_n, mut checked) = (0.0f32, 0.0f32, 0);
+    let mut quiet_up = Vec::new();
+    for frame in 0..40 {
+        let cut_frame = (10..16).contains(&frame);
+        if cut_frame {
+            let y = |k: i32| 0.05 - 0.011 * k as f64;
+            let k = frame - 10;
+            let (a, b) = (
+                Pose::from_translation(DVec3::new(0.0, y(k), 0.0)),
+                Pose::from_translation(DVec3::new(0.0, y(k + 1), 0.0)),
+            );
+            gpu.cut(&blade, &a, &b, &CutSettings::default(), &mut edge).unwrap();
+            plain.cut(&blade, &a, &b, &CutSettings::default(), &mut plain_edge).unwrap();
+        }
+        let s = gpu.step(DT, G).unwrap();
+        plain.step(DT, G).unwrap();
+        if frame > 20 && frame < 25 {
+            quiet_up.push(s.uploaded_bytes);
+        }
+        if (25..35).contains(&frame) {
+            floor(&mut gpu);
+            floor(&mut plain);
+        }
+        let (x, skin, cap) = gpu.read_device_surface().unwrap().expect("mapped on the device");
+        let mut cpu_x = Vec::new();
+        gpu.vertex_positions(&mut cpu_x).unwrap();
+        assert_eq!(x.len(), cpu_x.len(), "frame {frame}: the device maps the split surface");
+        let (cpu_skin, cpu_cap) =
+            bevy_efg::surface::split_normals(&cpu_x, &gpu.rest_mesh().triangles, gpu.cap_triangles());
+        let d = |a: &[[f32; 3]], b: &[[f32; 3]]| {
+            a.iter().zip(b).flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs())).fold(0.0f32, f32::max)
+        };
+        worst_x = worst_x.max(d(&x, &cpu_x));
+        worst_n = worst_n.max(d(&skin, &cpu_skin)).max(d(&cap, &cpu_cap));
+        checked += 1;
+    }
+    let caps = gpu.cap_triangles();
+    println!(
+        "device surface vs CPU mapping over {checked} frames: positions {worst_x:.2e} m, normals {worst_n:.2e}; \
+         {uncut_vertices} -> {} vertices, {} cap triangles; uploads of quiet steps {quiet_up:?}",
+        gpu.vertex_count(),
+        caps.len()
+    );
+    assert!(gpu.vertex_count() > uncut_vertices && !caps.is_empty(), "the blade split the surface");
+    assert!(worst_x <= 1e-6, "positions {worst_x}");
+    assert!(worst_n <= 1e-4, "normals {worst_n}");
+    assert!(quiet_up.iter().all(|&b| b == 0), "a step without a cut uploads nothing: {quiet_up:?}");
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    gpu.node_positions(&mut a);
+    plain.node_positions(&mut b);
+    assert!(a.iter().zip(&b).all(|(p, q)| p.map(f32::to_bits) == q.map(f32::to_bits)), "the solver is unchanged");
+}

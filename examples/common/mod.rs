@@ -56,6 +56,9 @@ pub struct ExampleArgs {
     pub require_frames: bool,
     /// Fail unless the example's scenario check ([`ScenarioCheck`]) passed at the end.
     pub check: bool,
+    /// GPU bodies map their surface on the CPU and Bevy uploads it (the path before the
+    /// device wrote the vertex buffers; for comparison).
+    pub cpu_surface: bool,
 }
 
 fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
@@ -63,7 +66,7 @@ fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
 }
 
 impl ExampleArgs {
-    /// Parses `--headless --frames N --out DIR --cpu --gpu --cells N --size WxH`.
+    /// Parses `--headless --frames N --out DIR --cpu --gpu --cells N --size WxH --cpu-surface`.
     pub fn parse(default_frames: u32) -> Self {
         let a: Vec<String> = std::env::args().collect();
         let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
@@ -84,6 +87,7 @@ impl ExampleArgs {
             screenshot: a.iter().any(|x| x == "--screenshot"),
             require_frames: a.iter().any(|x| x == "--require-frames"),
             check: a.iter().any(|x| x == "--check"),
+            cpu_surface: a.iter().any(|x| x == "--cpu-surface"),
         }
     }
 
@@ -98,6 +102,7 @@ impl ExampleArgs {
                 Backend::Auto
             },
             allow_software_gpu: self.gpu,
+            surface_on_device: !self.cpu_surface,
             ..Default::default()
         }
     }

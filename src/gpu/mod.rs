@@ -18,9 +18,11 @@
 //! `Multigrid` (its set-up on the CPU, its levels, transfers and coarsest inverse uploaded in
 //! batches; `Auto` measures and chooses as on the CPU). Not on the GPU:
 //! `SolverSettings::exact_momentum` (ignored). The
-//! plugin uses neither [`GpuSurface`] (it maps the surface on the CPU from the displacements the
-//! step reads back) nor the asynchronous readback (it steps with the blocking
-//! [`GpuSolver::step`]).
+//! plugin, where the GPU backend shares Bevy's render device, maps a GPU body's surface with
+//! [`GpuSurface`] bound to the solver's displacements, in the step's own submission
+//! ([`GpuSolver::step_then`]), and its render world writes the result into the mesh's vertex
+//! buffers (`shaders/surface_vertices.wgsl`). It steps with the blocking [`GpuSolver::step`]
+//! (one readback a step, which contact works from), not the asynchronous one.
 
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
@@ -53,7 +55,7 @@ pub const GATE_WGSL: &str = include_str!("../../shaders/gate.wgsl");
 mod multigrid;
 mod step;
 mod surface;
-pub use step::{GpuSolver, GpuStepStats, NodalField};
+pub use step::{EncodeAfter, GpuSolver, GpuStepStats, NodalField};
 pub use surface::GpuSurface;
 
 const WORKGROUP: u32 = 64;

@@ -14,6 +14,10 @@ use crate::math::Vec3;
 use crate::model::EfgModel;
 use crate::solver::{AutoAction, AutoChoice, Preconditioner, SolverSettings};
 
+/// Passes of the caller's encoded into a step's submission after the step's own (see
+/// [`GpuSolver::step_then`]).
+pub type EncodeAfter<'a> = dyn Fn(&mut wgpu::CommandEncoder) -> Result<()> + 'a;
+
 // Vector slots of the state buffer (see shaders/pcg.wgsl).
 const U: u32 = 0;
 const V: u32 = 1;
@@ -259,6 +263,13 @@ impl GpuSolver {
         } else {
             (used + used / 4 + 4).clamp(1, cap)
         };
+    }
+
+    /// The device buffer of the step's state: its first `12 * n` bytes are the nodal
+    /// displacements (3 f32 a node, node order) after each step, which a
+    /// [`super::GpuSurface`] can map in place ([`super::GpuSurface::bind_displacements`]).
+    pub fn state_buffer(&self) -> &wgpu::Buffer {
+        &self.state
     }
 
     /// The settings its passes were built with.
@@ -689,7 +700,24 @@ impl GpuSolver {
         gravity: [f64; 3],
         u_out: &mut Vec<Vec3<f32>>,
     ) -> Result<GpuStepStats> {
-        self.submit_step(ctx, model, dt, gravity)?;
+        self.step_then(ctx, model, dt, gravity, u_out, None)
+    }
+
+    /// [`GpuSolver::step`], with `then` encoding passes of the caller's into the step's own
+    /// submission after the step's last pass and before its readback (a [`super::GpuSurface`]
+    /// mapping the new displacements from [`GpuSolver::state_buffer`], say): they run on the
+    /// step's result with no second submission or round trip. If the step fails, the state is
+    /// restored but what `then` wrote is not: encode it again.
+    pub fn step_then(
+        &mut self,
+        ctx: &GpuContext,
+        model: &EfgModel<f32>,
+        dt: f64,
+        gravity: [f64; 3],
+        u_out: &mut Vec<Vec3<f32>>,
+        then: Option<&EncodeAfter<'_>>,
+    ) -> Result<GpuStepStats> {
+        self.submit_step_then(ctx, model, dt, gravity, then)?;
         ctx.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
@@ -1015,6 +1043,19 @@ impl GpuSolver {
     /// returns at once. Collect it with [`GpuSolver::try_collect`] (a frame later, typically).
     /// A step submitted while another is uncollected is refused.
     pub fn submit_step(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
+        self.submit_step_then(ctx, model, dt, gravity, None)
+    }
+
+    /// [`GpuSolver::submit_step`] with the caller's passes after the step's (see
+    /// [`GpuSolver::step_then`]).
+    pub fn submit_step_then(
+        &mut self,
+        ctx: &GpuContext,
+        model: &EfgModel<f32>,
+        dt: f64,
+        gravity: [f64; 3],
+        then: Option<&EncodeAfter<'_>>,
+    ) -> Result<()> {
         if self.pending.is_some() {
             return Err(EfgError::InvalidSetting("the previous GPU step has not been collected".into()));
         }
@@ -1100,6 +1141,9 @@ impl GpuSolver {
             self.encode_passes(&mut enc, &[&dot_rz.0, &dot_rz.1, &dot_rr.0, &dot_rr.1, beta, update_p], gated);
         }
         run(&mut enc, &[finish]);
+        if let Some(then) = then {
+            then(&mut enc)?;
+        }
         // One readback: u and v (vectors 0 and 1, contiguous), then the first 16 scalars.
         enc.copy_buffer_to_buffer(&self.state, U as u64 * vec_bytes, &self.staging, 0, 2 * vec_bytes);
         let staging_scalars = 2 * vec_bytes;

@@ -78,6 +78,9 @@ pub struct GpuSurface {
     rebuilds: usize,
     /// Overflow rows the vertex -> triangle rows use now.
     overflow_used: usize,
+    /// A device buffer holding the nodal displacements (a solver's state; see
+    /// [`GpuSurface::bind_displacements`]) and the mapping's bind group reading them.
+    bound: Option<(wgpu::Buffer, wgpu::BindGroup)>,
 }
 
 /// Slots in a vertex -> triangle row. A vertex with more triangles (a cap's fan round one
@@ -265,6 +268,7 @@ impl GpuSurface {
             vertex_tri_len_mirror: Vec::new(),
             rebuilds,
             overflow_used: 0,
+            bound: None,
         };
         // every mapping row, then the rest by the sync (the mirrors are empty: all of it)
         ctx.queue.write_buffer(&me.vertex_nodes, 0, bytemuck::cast_slice(surface.vertex_nodes().data()));
@@ -332,7 +336,11 @@ impl GpuSurface {
         let overflow_rows = (2 * self.overflow_rows)
             .max(rows / 16 + 64)
             .max(overflow_needed(mesh.positions.len(), &mesh.triangles) * 3 / 2);
+        let bound = self.bound.take();
         *self = Self::with_room(ctx, surface, self.node_count, rows, triangle_rows, overflow_rows, self.rebuilds + 1)?;
+        if let Some((buffer, _)) = bound {
+            self.bind_displacements(ctx, &buffer)?;
+        }
         Ok(self.full_bytes())
     }
 
@@ -453,6 +461,84 @@ impl GpuSurface {
         bytes
     }
 
+    /// Makes the mapping read the nodal displacements from `buffer` on the device, its first
+    /// `12 * node_count` bytes (3 f32 a node; a [`super::GpuSolver`]'s state buffer holds them
+    /// there, [`super::GpuSolver::state_buffer`]), so [`GpuSurface::encode`] maps a solver's
+    /// result without a round trip through the CPU. Kept through a rebuild by
+    /// [`GpuSurface::sync`]; bind again when the solver is made again.
+    pub fn bind_displacements(&mut self, ctx: &GpuContext, buffer: &wgpu::Buffer) -> Result<()> {
+        let bytes = self.node_count as u64 * 12;
+        if buffer.size() < bytes {
+            return Err(EfgError::InvalidSetting(format!(
+                "a displacement buffer of {} bytes for {} nodes",
+                buffer.size(),
+                self.node_count
+            )));
+        }
+        let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("surface_map_bound"),
+            layout: &self.pipeline.get_bind_group_layout(0),
+            entries: &entries(&[
+                &self.params,
+                &self.vertex_nodes,
+                &self.vertex_lens,
+                &self.weights,
+                &self.rest,
+                buffer,
+                &self.positions,
+            ]),
+        });
+        self.bound = Some((buffer.clone(), group));
+        Ok(())
+    }
+
+    /// Whether [`GpuSurface::bind_displacements`] gave the mapping a device buffer to read.
+    pub fn is_bound(&self) -> bool {
+        self.bound.is_some()
+    }
+
+    /// Encodes the mapping (from the buffer [`GpuSurface::bind_displacements`] bound) and the
+    /// normals kernel into `enc`: after it runs, [`GpuSurface::positions_buffer`],
+    /// [`GpuSurface::normals_buffer`] and [`GpuSurface::cap_normals_buffer`] hold the surface
+    /// for the displacements the buffer held. Nothing is uploaded or read back.
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) -> Result<()> {
+        let Some((_, group)) = &self.bound else {
+            return Err(EfgError::InvalidSetting("the surface has no displacement buffer bound".into()));
+        };
+        self.encode_map(enc, group);
+        self.encode_normals(enc);
+        Ok(())
+    }
+
+    fn encode_map(&self, enc: &mut wgpu::CommandEncoder, group: &wgpu::BindGroup) {
+        let mut pass =
+            enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("surface_map"), timestamp_writes: None });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, group, &[]);
+        pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
+    }
+
+    fn encode_normals(&self, enc: &mut wgpu::CommandEncoder) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("surface_normals"),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(&self.normals_pipeline);
+        pass.set_bind_group(0, &self.normals_group, &[]);
+        pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
+    }
+
+    /// Reads back what the last [`GpuSurface::encode`] (or any mapping) left on the device:
+    /// positions, the skin's normals and the cut faces' normals (a check; a renderer reads the
+    /// buffers in place).
+    pub fn read_current(&self, ctx: &GpuContext) -> Result<(NodalField, NodalField, NodalField)> {
+        let enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_read") });
+        let mut parts = self.copy_back(ctx, enc, &[&self.normals, &self.cap_normals])?;
+        let cap = parts.pop().unwrap_or_default();
+        let skin = parts.pop().unwrap_or_default();
+        Ok((parts.pop().unwrap_or_default(), skin, cap))
+    }
+
     /// The buffer the mapping kernel writes the deformed positions into (3 f32 per vertex, in
     /// the numbering of [`SurfaceMapping::mesh`]): a renderer can read its vertices from it
     /// without a round trip through the CPU.
@@ -501,15 +587,18 @@ impl GpuSurface {
     /// each of `normals` (buffers the kernel writes) in one copy.
     fn read_mapped(&self, ctx: &GpuContext, u: &[Vec3<f32>], normals: &[&wgpu::Buffer]) -> Result<Vec<NodalField>> {
         let mut enc = self.map_pass(ctx, u)?;
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("surface_normals"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.normals_pipeline);
-            pass.set_bind_group(0, &self.normals_group, &[]);
-            pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
-        }
+        self.encode_normals(&mut enc);
+        self.copy_back(ctx, enc, normals)
+    }
+
+    /// Copies the positions and then each of `normals` into the readback buffer after `enc`'s
+    /// passes, submits, and reads them back.
+    fn copy_back(
+        &self,
+        ctx: &GpuContext,
+        mut enc: wgpu::CommandEncoder,
+        normals: &[&wgpu::Buffer],
+    ) -> Result<Vec<NodalField>> {
         let bytes = (self.vertex_count as u64 * 12).max(16);
         let sources: Vec<&wgpu::Buffer> = std::iter::once(&self.positions).chain(normals.iter().copied()).collect();
         for (k, src) in sources.iter().enumerate() {
@@ -547,15 +636,7 @@ impl GpuSurface {
         }
         ctx.queue.write_buffer(&self.u, 0, bytemuck::cast_slice(u));
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_map") });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("surface_map"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.group, &[]);
-            pass.dispatch_workgroups(self.vertex_count.div_ceil(64).max(1), 1, 1);
-        }
+        self.encode_map(&mut enc, &self.group);
         Ok(enc)
     }
 }

@@ -71,8 +71,8 @@ pub use crate::sim::{BackendKind, StepInfo};
 pub use contact::{ContactForce, EfgContactPlugin, NoSoftContact};
 #[cfg(feature = "render")]
 pub use render::{
-    CaptureCamera, CaptureTarget, CapturedFrames, FrameCapture, FrameStats, RenderStopped, measure_and_save,
-    tolerant_render_errors,
+    CaptureCamera, CaptureTarget, CapturedFrames, DeviceMeshWrites, FrameCapture, FrameStats, RenderStopped,
+    measure_and_save, tolerant_render_errors,
 };
 pub use soft_contact::{EfgSoftContacts, SoftContactPair};
 #[cfg(feature = "ui")]
@@ -150,6 +150,14 @@ pub struct EfgSettings {
     /// loading the body beneath, and so is a piece cut off resting on the body it came from.
     /// Turn it on with `soft_contact.enabled = true`.
     pub soft_contact: SoftContactSettings,
+    /// With Bevy's renderer and the GPU backend on its device (feature `render`): a GPU body's
+    /// render surface is mapped on the device in the step's own submission, and the render
+    /// world writes its positions and normals straight into the body's mesh vertex buffers,
+    /// so no normals are computed on the CPU and no vertex data is uploaded per frame (the
+    /// mesh assets change only when a cut changes their triangles; their positions in the main
+    /// world are those of the last cut then; [`EfgBodyState::surface_positions`] stays
+    /// current). On by default; read at spawn.
+    pub surface_on_device: bool,
 }
 
 impl Default for EfgSettings {
@@ -165,6 +173,7 @@ impl Default for EfgSettings {
             sleep: SleepSettings::default(),
             // experimental and off: a fold onto its own piece does not hold yet (#15)
             soft_contact: SoftContactSettings { enabled: false, ..SoftContactSettings::default() },
+            surface_on_device: true,
         }
     }
 }
@@ -200,6 +209,9 @@ pub struct EfgGpu {
     pub context: Option<Arc<GpuContext>>,
     /// Why there is no context, or which adapter it is.
     pub note: String,
+    /// The context is Bevy's own render device (so GPU bodies can write their meshes' vertex
+    /// buffers on it; see [`EfgSettings::surface_on_device`]).
+    pub shares_renderer: bool,
 }
 
 /// Everything the crate adds to an app: the core (spawn, step, writeback, tools), cutting, with
@@ -285,11 +297,11 @@ impl Plugin for EfgCorePlugin {
         #[cfg(not(feature = "render"))]
         let renders = false;
         let gpu = match self.settings.backend {
-            Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into() },
+            Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into(), shares_renderer: false },
             // the renderer's device arrives in `finish`
             Backend::Auto | Backend::Gpu if renders => {
                 app.insert_resource(AwaitRenderDevice);
-                EfgGpu { context: None, note: "waiting for the renderer".into() }
+                EfgGpu { context: None, note: "waiting for the renderer".into(), shares_renderer: false }
             }
             Backend::Auto | Backend::Gpu => headless_gpu(),
         };
@@ -327,7 +339,10 @@ impl Plugin for EfgCorePlugin {
             .add_systems(s, soft_contact::soft_contact.in_set(EfgSystems::SoftContact))
             .add_systems(PostUpdate, systems::writeback.in_set(EfgSystems::Writeback));
         #[cfg(feature = "render")]
-        app.add_systems(PostUpdate, render::prepare_drawables.after(EfgSystems::Writeback));
+        app.add_systems(
+            PostUpdate,
+            (render::prepare_drawables, systems::update_device_meshes).after(EfgSystems::Writeback),
+        );
     }
 
     fn finish(&self, app: &mut App) {
@@ -337,6 +352,17 @@ impl Plugin for EfgCorePlugin {
         }
         #[cfg(feature = "render")]
         let gpu = render::adopt_render_device(app).unwrap_or_else(headless_gpu);
+        #[cfg(feature = "render")]
+        if let (Some(settings), Some(ctx)) = (app.world().get_resource::<EfgSettings>(), &gpu.context) {
+            // only where a body can run on the device: Bevy's vertex buffers then get the
+            // usage the write needs
+            let bodies_may_run_there = settings.backend == Backend::Gpu
+                || settings.allow_software_gpu
+                || ctx.adapter.device_type != wgpu::DeviceType::Cpu;
+            if gpu.shares_renderer && settings.surface_on_device && bodies_may_run_there {
+                render::enable_device_meshes(app);
+            }
+        }
         #[cfg(not(feature = "render"))]
         let gpu = headless_gpu();
         app.insert_resource(gpu);
@@ -352,9 +378,9 @@ fn headless_gpu() -> EfgGpu {
     match GpuContext::headless() {
         Ok(ctx) => {
             let note = format!("{} ({:?}, {:?})", ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type);
-            EfgGpu { context: Some(Arc::new(ctx)), note }
+            EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: false }
         }
-        Err(e) => EfgGpu { context: None, note: e.to_string() },
+        Err(e) => EfgGpu { context: None, note: e.to_string(), shares_renderer: false },
     }
 }
 
@@ -773,10 +799,21 @@ pub struct EfgBodyState {
     topology_generation: u64,
     /// The piece label of each surface vertex as of `topology_generation` (empty: one piece).
     vertex_piece: (u64, Vec<u32>),
+    /// The device maps the render surface and writes the mesh's vertex buffers (see
+    /// [`EfgSettings::surface_on_device`]): the writeback leaves positions and normals alone.
+    on_device: bool,
+    /// Counts the changes of `vertex_map` (the device's copy follows it).
+    map_generation: u64,
     stats: BodyStats,
 }
 
 impl EfgBodyState {
+    /// Whether the device maps this body's render surface and writes its meshes' vertex buffers
+    /// (see [`EfgSettings::surface_on_device`]).
+    pub fn surface_on_device(&self) -> bool {
+        self.on_device
+    }
+
     /// The last step's measurements.
     pub fn stats(&self) -> &BodyStats {
         &self.stats

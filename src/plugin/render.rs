@@ -49,7 +49,7 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
                 ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type
             );
             info!("EFG: the GPU backend shares the renderer's device: {note}");
-            Some(EfgGpu { context: Some(Arc::new(ctx)), note })
+            Some(EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: true })
         }
         Err(e) => {
             warn!("EFG: Bevy's RenderDevice cannot run the solver ({e}); trying a device of our own");
@@ -296,4 +296,191 @@ fn exit_when_captured(
         }
         exit.write(AppExit::Success);
     }
+}
+
+/// A GPU body whose render surface the device maps in its step (see
+/// [`crate::sim::Simulation::map_surface_on_device`]): what the render world needs to write it
+/// into its meshes' vertex buffers, kept current by the writeback. The main world's mesh assets
+/// then change only when a cut changes their triangles.
+#[derive(Component, Clone, Default)]
+pub(crate) struct DeviceMesh {
+    /// The meshes showing the body (its own and its pieces'), each with every surface vertex.
+    pub(crate) meshes: Vec<AssetId<Mesh>>,
+    /// The buffers the step maps the surface into.
+    pub(crate) surface: Option<crate::sim::DeviceSurface>,
+    /// Bevy vertex -> surface vertex (the body's `vertex_map`), on the device.
+    pub(crate) map: Option<wgpu::Buffer>,
+    /// Bevy vertices (the map's length).
+    pub(crate) vertices: u32,
+    /// Bevy vertices from this one on show a cut face (its normals).
+    pub(crate) cap_from: u32,
+    /// Whether the device surface holds the split surface the map names (not so between a cut
+    /// and the step that syncs it, e.g. while paused).
+    pub(crate) ready: bool,
+    /// The body's `map_generation` the map was uploaded for.
+    pub(crate) map_generation: u64,
+}
+
+/// The surface-to-vertex-buffer kernel's WGSL source.
+const SURFACE_VERTICES_WGSL: &str = include_str!("../../shaders/surface_vertices.wgsl");
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct VertexParams {
+    count: u32,
+    cap_from: u32,
+    base: u32,
+    stride: u32,
+    position_at: u32,
+    normal_at: u32,
+    surface_vertices: u32,
+    _pad: u32,
+}
+
+/// The render world's copy of this frame's [`DeviceMesh`]es.
+#[derive(Resource, Default)]
+struct DeviceMeshes(Vec<DeviceMesh>);
+
+/// The kernel, made at the first frame that needs it.
+#[derive(Resource)]
+struct VertexWriter {
+    pipeline: wgpu::ComputePipeline,
+}
+
+/// What the render world's writes did (a render-world resource, for tests): meshes written in
+/// the last frame, and meshes skipped because Bevy had not allocated them (again, after a cut)
+/// yet or their layout has no `Float32x3` position and normal.
+#[derive(Resource, Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeviceMeshWrites {
+    /// Meshes whose vertex buffer the device wrote in the last frame.
+    pub written: usize,
+    /// Meshes it could not write in the last frame.
+    pub skipped: usize,
+    /// Meshes written since the app started.
+    pub total: u64,
+}
+
+/// Sets the render world up to write device-mapped surfaces into Bevy's vertex buffers: vertex
+/// buffers made with `STORAGE` usage too (so a kernel can write them), the extraction and the
+/// write. Called from the core plugin's `finish` once the GPU backend shares Bevy's device.
+pub(crate) fn enable_device_meshes(app: &mut App) {
+    use bevy::render::{ExtractSchedule, Render, RenderApp, RenderSystems};
+    let Some(render_app) = app.get_sub_app_mut(RenderApp) else { return };
+    if let Some(mut s) =
+        render_app.world_mut().get_resource_mut::<bevy::render::mesh::allocator::MeshAllocatorSettings>()
+    {
+        s.extra_buffer_usages |= wgpu::BufferUsages::STORAGE;
+    }
+    render_app
+        .init_resource::<DeviceMeshes>()
+        .init_resource::<DeviceMeshWrites>()
+        .add_systems(ExtractSchedule, extract_device_meshes)
+        .add_systems(Render, write_device_meshes.in_set(RenderSystems::PrepareResources));
+}
+
+fn extract_device_meshes(mut jobs: ResMut<DeviceMeshes>, bodies: bevy::render::Extract<Query<&DeviceMesh>>) {
+    jobs.0.clear();
+    jobs.0.extend(bodies.iter().filter(|d| d.ready).cloned());
+}
+
+/// Where in a mesh's interleaved vertex layout its position and normal are (in words), and its
+/// stride (in words); `None` unless both are `Float32x3` at word offsets.
+fn position_and_normal(layout: &bevy::mesh::MeshVertexBufferLayout) -> Option<(u32, u32, u32)> {
+    let l = layout.layout();
+    let at = |id: bevy::mesh::MeshVertexAttributeId| -> Option<u32> {
+        let i = layout.attribute_ids().iter().position(|a| *a == id)?;
+        let a = l.attributes.get(i)?;
+        (a.format == wgpu::VertexFormat::Float32x3 && a.offset % 4 == 0).then_some((a.offset / 4) as u32)
+    };
+    let stride = l.array_stride;
+    stride.is_multiple_of(4).then_some(())?;
+    Some((at(Mesh::ATTRIBUTE_POSITION.id)?, at(Mesh::ATTRIBUTE_NORMAL.id)?, (stride / 4) as u32))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn write_device_meshes(
+    jobs: Res<DeviceMeshes>,
+    allocator: Res<bevy::render::mesh::allocator::MeshAllocator>,
+    render_meshes: Res<bevy::render::render_asset::RenderAssets<bevy::render::mesh::RenderMesh>>,
+    device: Res<RenderDevice>,
+    queue: Res<RenderQueue>,
+    mut writer: Local<Option<VertexWriter>>,
+    mut writes: ResMut<DeviceMeshWrites>,
+) {
+    writes.written = 0;
+    writes.skipped = 0;
+    if jobs.0.is_empty() {
+        return;
+    }
+    let d = device.wgpu_device();
+    let writer = writer.get_or_insert_with(|| VertexWriter {
+        pipeline: crate::gpu::compute_pipeline(d, "WgSurfaceVertices", SURFACE_VERTICES_WGSL, "main", None),
+    });
+    let align = d.limits().min_storage_buffer_offset_alignment as u64;
+    let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("efg_surface_vertices") });
+    for job in &jobs.0 {
+        let (Some(surface), Some(map)) = (&job.surface, &job.map) else { continue };
+        for id in &job.meshes {
+            let (Some(slice), Some(mesh)) = (allocator.mesh_vertex_slice(id), render_meshes.get(*id)) else {
+                writes.skipped += 1;
+                continue;
+            };
+            let Some((position_at, normal_at, stride)) = position_and_normal(&mesh.layout.0) else {
+                writes.skipped += 1;
+                continue;
+            };
+            if mesh.vertex_count != job.vertices || slice.range.len() < job.vertices as usize {
+                writes.skipped += 1; // a mesh Bevy has not re-uploaded since the cut
+                continue;
+            }
+            // the mesh's vertices within the slab: bound from an aligned offset below them
+            let start = slice.range.start as u64 * stride as u64 * 4;
+            let end = start + job.vertices as u64 * stride as u64 * 4;
+            let offset = start / align * align;
+            let params = VertexParams {
+                count: job.vertices,
+                cap_from: job.cap_from,
+                base: ((start - offset) / 4) as u32,
+                stride,
+                position_at,
+                normal_at,
+                surface_vertices: surface.vertices,
+                _pad: 0,
+            };
+            let uniform = crate::gpu::uniform(d, "efg_vertex_params", &params, false);
+            let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("efg_surface_vertices"),
+                layout: &writer.pipeline.get_bind_group_layout(0),
+                entries: &[
+                    whole(0, &uniform),
+                    whole(1, &surface.positions),
+                    whole(2, &surface.normals),
+                    whole(3, &surface.cap_normals),
+                    whole(4, map),
+                    wgpu::BindGroupEntry {
+                        binding: 5,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: slice.buffer,
+                            offset,
+                            size: wgpu::BufferSize::new(end - offset),
+                        }),
+                    },
+                ],
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("efg_surface_vertices"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&writer.pipeline);
+            pass.set_bind_group(0, &group, &[]);
+            pass.dispatch_workgroups(job.vertices.div_ceil(64).max(1), 1, 1);
+            writes.written += 1;
+        }
+    }
+    writes.total += writes.written as u64;
+    queue.submit([enc.finish()]);
+}
+
+fn whole(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+    wgpu::BindGroupEntry { binding, resource: buffer.as_entire_binding() }
 }

@@ -53,7 +53,23 @@ pub(crate) fn spawn_bodies(
                 let colors = per_surface_vertex(&built.mesh, Mesh::ATTRIBUTE_COLOR, &built.vertex_map, nv, [1.0; 4]);
                 let base_vertices = built.sim.vertex_count();
                 let handle = meshes.add(built.mesh);
-                let sim = built.sim;
+                #[allow(unused_mut)]
+                let mut sim = built.sim;
+                // a GPU body on the renderer's device maps its surface on the device, and the
+                // render world writes it into the mesh's vertex buffer
+                #[cfg(feature = "render")]
+                let device_mesh = (gpu.shares_renderer && settings.surface_on_device)
+                    .then(|| sim.map_surface_on_device())
+                    .and_then(|r| match r {
+                        Ok(on) => on.then(super::render::DeviceMesh::default),
+                        Err(e) => {
+                            warn!("EFG body {entity}: its surface stays mapped on the CPU ({e})");
+                            None
+                        }
+                    });
+                #[cfg(not(feature = "render"))]
+                let device_mesh: Option<()> = None;
+                let on_device = device_mesh.is_some();
                 let stats = BodyStats {
                     backend: Some(sim.kind()),
                     cells: built.cells,
@@ -120,9 +136,15 @@ pub(crate) fn spawn_bodies(
                         self_contact: body.self_contact,
                         topology_generation: 0,
                         vertex_piece: (0, Vec::new()),
+                        on_device,
+                        map_generation: 0,
                         stats,
                     },
                 ));
+                #[cfg(feature = "render")]
+                if let Some(d) = device_mesh {
+                    commands.entity(entity).insert(d);
+                }
             }
             Err(error) => {
                 error!("EFG body {entity} was not built: {error}");

@@ -281,6 +281,11 @@ pub(crate) fn writeback(
             repartition(&mut commands, e, b, &mut meshes, &mut separated);
         }
         b.moved = false;
+        if b.on_device {
+            // the render world writes positions and normals on the device
+            b.stats.writeback_ms = t0.elapsed().as_secs_f64() * 1e3;
+            continue;
+        }
         let pos: Vec<[f32; 3]> = b.vertex_map.iter().map(|&v| b.positions[v as usize]).collect();
         let nor: Vec<[f32; 3]> = if b.cap_from < b.vertex_map.len() {
             // a sharp rim: the skin's normals from the skin alone, the caps' from the caps
@@ -529,7 +534,47 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     b.all_indices = all;
     b.cap_from = if cap_src.is_empty() { usize::MAX } else { nv };
     b.vertex_map = vertex_map;
+    b.map_generation += 1;
     b.generated = true;
+}
+
+/// Keeps each device-mapped body's [`super::render::DeviceMesh`] current for the render world:
+/// the surface's device buffers (made again when a long session outgrows them), the meshes
+/// showing the body, and the Bevy vertex -> surface vertex map on the device, uploaded again
+/// only after a cut changed it.
+#[cfg(feature = "render")]
+pub(crate) fn update_device_meshes(
+    mut bodies: Query<(Entity, &mut EfgBodyState, &mut super::render::DeviceMesh)>,
+    gpu: Res<super::EfgGpu>,
+) {
+    use wgpu::util::DeviceExt;
+    let Some(ctx) = &gpu.context else { return };
+    for (e, mut b, mut d) in &mut bodies {
+        let b = &mut *b;
+        let sim = b.sim.get();
+        d.surface = sim.device_surface();
+        let vertices = sim.vertex_count();
+        if d.map.is_none() || d.map_generation != b.map_generation {
+            if b.vertex_map.iter().any(|&v| v as usize >= vertices) {
+                error!("EFG body {e}: its mesh names a surface vertex past the surface; not drawn from the device");
+                d.ready = false;
+                continue;
+            }
+            let map: &[u32] = if b.vertex_map.is_empty() { &[0] } else { &b.vertex_map };
+            d.map = Some(ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("efg_vertex_map"),
+                contents: bytemuck::cast_slice(map),
+                usage: wgpu::BufferUsages::STORAGE,
+            }));
+            d.vertices = b.vertex_map.len() as u32;
+            d.cap_from = b.cap_from.min(u32::MAX as usize) as u32;
+            d.map_generation = b.map_generation;
+        }
+        d.ready = d.surface.as_ref().is_some_and(|s| s.vertices as usize == vertices);
+        d.meshes.clear();
+        d.meshes.push(b.mesh.id());
+        d.meshes.extend(b.pieces.iter().skip(1).map(|p| p.mesh.id()));
+    }
 }
 
 /// A mesh's triangle indices as u32 (a list without indices counts its vertices in order).

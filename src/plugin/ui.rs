@@ -121,12 +121,13 @@ fn panel(
             for (e, body, mut state) in &mut bodies {
                 let st = *state.stats();
                 ui.label(format!(
-                    "{e}: {:?}, {} cells, {} nodes, {} vertices, {} piece(s){}",
+                    "{e}: {:?}, {} cells, {} nodes, {} vertices, {} piece(s){}{}",
                     st.backend.unwrap_or(super::BackendKind::CpuF32),
                     st.cells,
                     st.nodes,
                     st.vertices,
                     st.pieces,
+                    if state.surface_on_device() { ", surface mapped on the device" } else { "" },
                     if st.sleeping { ", asleep" } else { "" }
                 ));
                 let e0 = body.material.youngs_modulus;
