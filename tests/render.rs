@@ -347,7 +347,8 @@ fn frame_difference(a: &std::path::Path, b: &std::path::Path) -> (f64, f64) {
 /// order shade alike; measured: identical frames), and the vertex buffers Bevy draws from agree:
 /// positions to 1e-6 m (f32 round-off of ~0.1 m coordinates; the same weighted sums, measured
 /// 0) and normals to 1e-4 (unit vectors summed from the same triangles in another order). The
-/// device path wrote the meshes every frame from the first cut on; the CPU path never did.
+/// device path wrote the meshes every frame and handed Bevy no mesh data in a frame that cut
+/// nothing; the CPU path never wrote them on the device and handed Bevy the moved vertices.
 #[test]
 fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
     if !adapter() {
@@ -384,6 +385,7 @@ fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
         app.update();
         let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
         let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.03, 0.1, 0.0))).id();
+        let mut mesh_bytes = 0;
         for k in 0..60 {
             if k < 20 {
                 app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 20.0;
@@ -395,6 +397,10 @@ fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
                 *probe.want.lock().unwrap() = Some(app.world().get::<EfgBodyState>(body).unwrap().mesh().id());
             }
             app.update();
+            if k == 35 {
+                // a frame that moves the body and cuts nothing
+                mesh_bytes = app.world().get::<EfgBodyState>(body).unwrap().stats().mesh_upload_bytes;
+            }
         }
         let written = probe.written.load(std::sync::atomic::Ordering::Relaxed);
         let frames = app.world().resource::<CapturedFrames>().frames.clone();
@@ -403,14 +409,17 @@ fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
         assert!(s.stats().pieces >= 2, "the blade should have cut the block in two: {:?}", s.stats().pieces);
         let vertices = probe.out.lock().unwrap().take().expect("the vertex buffer was read");
         println!(
-            "device: {on_device}: {} vertices drawn, device writes {written}, frame {:?}",
+            "device: {on_device}: {} vertices drawn, device writes {written}, mesh bytes to Bevy in a frame without a cut \
+             {mesh_bytes}, frame {:?}",
             vertices.len(),
             frames[0].path
         );
         if on_device {
             assert!(written >= 40, "the render world wrote the vertex buffers every frame: {written}");
+            assert_eq!(mesh_bytes, 0, "the device path hands Bevy no mesh data in a frame without a cut");
         } else {
             assert_eq!(written, 0, "the CPU path writes no vertex buffer on the device");
+            assert!(mesh_bytes > 0, "the CPU path hands Bevy the moved vertices");
         }
         results.push((frames[0].path.clone().expect("written"), vertices));
     }

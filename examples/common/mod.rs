@@ -170,6 +170,10 @@ struct Summary {
     iterations: usize,
     worst_step_ms: f64,
     uploaded: u64,
+    /// Wall time between consecutive frames (ms): the whole frame, the renderer's share included.
+    frame_wall_ms: Vec<f64>,
+    /// Mesh bytes the writeback handed Bevy to upload.
+    mesh_upload: u64,
 }
 
 /// A Bevy app for an example: a window with the panel, or headless rendering `args.frames`
@@ -329,8 +333,13 @@ fn report(
     bodies: Query<&EfgBodyState>,
     mut summary: ResMut<Summary>,
     mut last_step: Local<f64>,
+    mut last_frame: Local<Option<std::time::Instant>>,
 ) {
     summary.frames += 1;
+    let now = std::time::Instant::now();
+    if let Some(t) = last_frame.replace(now) {
+        summary.frame_wall_ms.push((now - t).as_secs_f64() * 1e3);
+    }
     // a frame without a fixed step leaves the last step's figures in place
     if stats.bodies > 0 && stats.step_ms != *last_step {
         *last_step = stats.step_ms;
@@ -344,10 +353,11 @@ fn report(
     }
     let wb: f64 = bodies.iter().map(|b| b.stats().writeback_ms + b.stats().surface_ms).sum();
     summary.writeback_ms += wb;
+    summary.mesh_upload += bodies.iter().map(|b| b.stats().mesh_upload_bytes).sum::<u64>();
     if frame.0.is_multiple_of(30) && frame.0 > 0 {
         let pieces: usize = bodies.iter().map(|b| b.stats().pieces).sum();
         println!(
-            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms, {} B up; {} bodies, {} piece(s)",
+            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms, {} B up, {} B of mesh to Bevy; {} bodies, {} piece(s)",
             frame.0,
             stats.step_ms,
             stats.iterations,
@@ -355,6 +365,7 @@ fn report(
             stats.contact_ms,
             wb,
             stats.uploaded_bytes,
+            bodies.iter().map(|b| b.stats().mesh_upload_bytes).sum::<u64>(),
             stats.bodies,
             pieces
         );
@@ -376,6 +387,18 @@ fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
         s.iterations as f64 / n,
         s.uploaded
     );
+    let mut wall = s.frame_wall_ms.clone();
+    wall.sort_by(f64::total_cmp);
+    if !wall.is_empty() {
+        println!(
+            "frame wall time: median {:.2} ms (p90 {:.2}) over {} frames; mesh data handed to Bevy to upload: {} B ({} B a frame)",
+            wall[wall.len() / 2],
+            wall[wall.len() * 9 / 10],
+            wall.len(),
+            s.mesh_upload,
+            s.mesh_upload / s.frames.max(1) as u64
+        );
+    }
     for b in bodies {
         let st = b.stats();
         println!(

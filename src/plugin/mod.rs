@@ -706,6 +706,11 @@ pub struct BodyStats {
     /// Surface vertices inside another soft body or piece (or, with self contact, a distant
     /// part of their own) in the last step.
     pub soft_contacts: usize,
+    /// Vertex and index bytes the last writeback handed Bevy to upload for the body's meshes
+    /// (a mesh asset written is uploaded whole): every frame the body moved on the CPU path,
+    /// only after a cut where the device writes the vertex buffers
+    /// ([`EfgSettings::surface_on_device`]).
+    pub mesh_upload_bytes: u64,
 }
 
 /// Totals over all bodies for the last step (a resource, e.g. for a panel).

@@ -269,6 +269,7 @@ pub(crate) fn writeback(
             continue;
         }
         let t0 = Instant::now();
+        b.stats.mesh_upload_bytes = 0;
         if b.positions.len() != b.sim.get().vertex_count() {
             // a cut changed the surface since the last step (paused, say)
             if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
@@ -276,7 +277,8 @@ pub(crate) fn writeback(
                 continue;
             }
         }
-        if b.topology_changed {
+        let recut = b.topology_changed;
+        if recut {
             b.topology_changed = false;
             repartition(&mut commands, e, b, &mut meshes, &mut separated);
         }
@@ -312,7 +314,12 @@ pub(crate) fn writeback(
             if let Some(mut m) = meshes.get_mut(&h) {
                 let ok = m.try_insert_attribute(Mesh::ATTRIBUTE_POSITION, pos.clone()).is_ok()
                     && m.try_insert_attribute(Mesh::ATTRIBUTE_NORMAL, nor.clone()).is_ok();
-                if !ok {
+                if ok {
+                    if !recut {
+                        // (after a cut the mesh was replaced this frame, and counted then)
+                        b.stats.mesh_upload_bytes += mesh_bytes(&m);
+                    }
+                } else {
                     warn!("EFG body {e}: its mesh data is not in the main world (RenderAssetUsages); not updated");
                 }
             }
@@ -380,6 +387,7 @@ fn repartition(
             None => {
                 let mut m = base.clone();
                 m.insert_indices(Indices::U32(Vec::new()));
+                b.stats.mesh_upload_bytes += mesh_bytes(&m);
                 let mesh = meshes.add(m);
                 let entity = commands.spawn((Mesh3d(mesh.clone()), Transform::IDENTITY, EfgFragment { body })).id();
                 let f = &fragments[k];
@@ -529,6 +537,7 @@ fn regenerate(b: &mut EfgBodyState, meshes: &mut Assets<Mesh>) {
     for h in std::iter::once(b.mesh.clone()).chain(b.pieces.iter().skip(1).map(|p| p.mesh.clone())) {
         if let Some(mut slot) = meshes.get_mut(&h) {
             *slot = m.clone();
+            b.stats.mesh_upload_bytes += mesh_bytes(&m);
         }
     }
     b.all_indices = all;
@@ -575,6 +584,19 @@ pub(crate) fn update_device_meshes(
         d.meshes.push(b.mesh.id());
         d.meshes.extend(b.pieces.iter().skip(1).map(|p| p.mesh.id()));
     }
+}
+
+/// The bytes Bevy uploads for `m` when the asset changed: its interleaved vertices and its
+/// indices (the renderer re-uploads a changed mesh whole). The mesh's data must be in the main
+/// world.
+fn mesh_bytes(m: &Mesh) -> u64 {
+    let indices = match m.try_indices_option() {
+        Ok(Some(Indices::U16(i))) => i.len() * 2,
+        Ok(Some(Indices::U32(i))) => i.len() * 4,
+        _ => 0,
+    };
+    let vertices = m.count_vertices() * m.get_vertex_size() as usize;
+    (vertices + indices) as u64
 }
 
 /// A mesh's triangle indices as u32 (a list without indices counts its vertices in order).

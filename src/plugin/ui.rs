@@ -151,6 +151,15 @@ fn panel(
                     st.step.iterations, st.step.relative_residual, st.step.ms
                 ));
                 ui.label(format!("preconditioner: {}", state.preconditioner()));
+                ui.label(format!(
+                    "mesh data to Bevy this frame: {} B ({})",
+                    st.mesh_upload_bytes,
+                    if state.surface_on_device() {
+                        "the device writes the vertex buffers"
+                    } else {
+                        "mapped on the CPU"
+                    }
+                ));
                 if st.upload_full > 0 {
                     ui.label(format!(
                         "last cut uploaded {} B batched ({} B full, {:.1}% saved)",
