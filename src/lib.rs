@@ -71,8 +71,9 @@ pub use math::Real;
 pub use model::{BuildSettings, EfgModel, Material, Quadrature, Shape, TriMesh, WeightFunction};
 pub use rows::PaddedRows;
 pub use solver::{
-    AUTO_MULTIGRID_ITERATIONS, AccuracyEstimate, EfgBody, ElasticModel, Energy, MultigridStats, Preconditioner,
-    PreconditionerInUse, SolverSettings, StepStats, cell_size_for_accuracy, static_compliance,
+    AUTO_MULTIGRID_ITERATIONS, AccuracyEstimate, BudgetEstimate, EfgBody, ElasticModel, Energy, MultigridStats,
+    Preconditioner, PreconditionerInUse, SolverSettings, StepStats, cell_size_for_accuracy, cell_size_for_budget,
+    static_compliance,
 };
 
 /// The types most users need.

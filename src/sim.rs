@@ -294,8 +294,12 @@ impl<T: Real> Simulation for CpuSim<T> {
         settings: &CutSettings,
         edge: &mut RestEdge,
     ) -> Result<CutReport> {
-        let r = self.body.cut_deformed(blade, from, to, settings, edge)?;
-        self.surface.update_after_cut(self.body.model(), &r)?;
+        // the render surface's split beside the multigrid levels' update
+        let surface = &mut self.surface;
+        let (r, split) = self
+            .body
+            .cut_deformed_and(blade, from, to, settings, edge, |model, r| surface.update_after_cut(model, r))?;
+        split?;
         Ok(r)
     }
     fn upload_bytes(&self) -> UploadBytes {

@@ -376,11 +376,8 @@ fn choose_gpu(settings: &EfgSettings, gpu: &EfgGpu) -> Result<Option<Arc<GpuCont
     })
 }
 
-/// The cell size whose step fits `budget_ms`: one step timed on a ~1,500-cell probe of the same
-/// body and backend (median of three after a warm-up), scaled to the target in cells as a step
-/// converged to the tolerance costs: Jacobi's iterations grow as `1/h`, so the time as
-/// `cells^(4/3)`; where the probe already ran into the iteration cap, linearly. (Where the
-/// automatic preconditioner later chooses multigrid, the step is cheaper than this estimate.)
+/// The cell size whose step fits `budget_ms` on the backend that will run the body
+/// ([`crate::solver::cell_size_for_budget`]: a ~1,500-cell probe of the same body timed), logged.
 fn budget_cell_size(
     shape: &Shape,
     body: &SoftBody,
@@ -389,56 +386,24 @@ fn budget_cell_size(
     volume: f64,
     budget_ms: f64,
 ) -> Result<f64> {
-    let h0 = (volume / 1500.0).cbrt();
-    let mut times = Vec::new();
-    let mut its = Vec::new();
-    let cells;
-    let dt = 1.0 / 60.0;
     let g = settings.gravity.as_dvec3().to_array();
-    match gpu {
-        Some(ctx) => {
-            let mut model = build_model::<f32>(shape, body, h0)?;
-            cells = model.cell_count();
-            let mut solver = crate::gpu::GpuSolver::new(ctx, &mut model, settings.solver)?;
-            let mut u = Vec::new();
-            for k in 0..4 {
-                let t = Instant::now();
-                let s = solver.step(ctx, &model, dt, g, &mut u)?;
-                if k > 0 {
-                    times.push(t.elapsed().as_secs_f64() * 1e3);
-                    its.push(s.iterations);
-                }
-            }
-        }
-        None => {
-            let model = build_model::<f32>(shape, body, h0)?;
-            cells = model.cell_count();
-            let mut b = EfgBody::new(model, settings.solver)?;
-            b.set_gravity(g)?;
-            for k in 0..4 {
-                let s = b.step(dt)?;
-                if k > 0 {
-                    times.push(s.total_ms);
-                    its.push(s.iterations);
-                }
-            }
-        }
-    }
-    times.sort_by(f64::total_cmp);
-    its.sort_unstable();
-    let capped = its[1] >= settings.solver.max_iterations;
-    let t0 = times[1].max(1e-4);
-    let ratio = budget_ms / t0;
-    // cells grow as ratio (capped: linear) or ratio^(3/4) (converged Jacobi: t ~ cells^(4/3))
-    let grow = if capped { ratio } else { ratio.powf(0.75) };
-    let target = (cells as f64 * grow).clamp(300.0, 1e6);
+    let e = crate::solver::cell_size_for_budget(
+        |h| build_model::<f32>(shape, body, h),
+        volume,
+        settings.solver,
+        g,
+        gpu.map(|c| &**c),
+        budget_ms,
+    )?;
     info!(
-        "EFG: frame budget {budget_ms} ms: probe {cells} cells took {t0:.3} ms per step ({} iterations{}) -> about \
-         {target:.0} cells",
-        its[1],
-        if capped { ", at the cap" } else { "" }
+        "EFG: frame budget {budget_ms} ms: probe {} cells took {:.3} ms per step ({} iterations{}) -> about {:.0} cells",
+        e.probe_cells,
+        e.probe_ms,
+        e.probe_iterations,
+        if e.capped { ", at the cap" } else { "" },
+        e.target_cells
     );
-    Ok((volume / target).cbrt() * 1.05)
+    Ok(e.cell_size)
 }
 
 /// The cell size an accuracy target asks for (see [`Resolution::AccuracyTarget`]).

@@ -24,7 +24,9 @@ use crate::error::{EfgError, Result};
 use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
 use crate::model::EfgModel;
 use kernels::NODE_GRAIN;
-pub use resolution::{AccuracyEstimate, cell_size_for_accuracy, static_compliance};
+pub use resolution::{
+    AccuracyEstimate, BudgetEstimate, cell_size_for_accuracy, cell_size_for_budget, cells_for_budget, static_compliance,
+};
 
 /// Entries per partial sum of a dot product: fixed, so the sum is the same on any thread count.
 const DOT_CHUNK: usize = 2048;
@@ -849,6 +851,24 @@ impl<T: Real> EfgBody<T> {
         self.after_cut(report)
     }
 
+    /// [`EfgBody::cut_deformed`], then `also` on the cut model and the cut's report, run beside
+    /// the update of the multigrid's coarse levels (both only read the model; a render surface's
+    /// split and re-mapping, say, which does not wait for the levels then). Returns the report
+    /// and what `also` returned.
+    #[allow(clippy::too_many_arguments)]
+    pub fn cut_deformed_and<R: Send>(
+        &mut self,
+        blade: &Blade,
+        from: &Pose,
+        to: &Pose,
+        settings: &CutSettings,
+        edge: &mut crate::cut::RestEdge,
+        also: impl FnOnce(&EfgModel<T>, &CutReport) -> R + Send,
+    ) -> Result<(CutReport, R)> {
+        let report = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
+        self.after_cut_and(report, also)
+    }
+
     /// Preconditions the step's CG with a geometric multigrid V-cycle instead of Jacobi: the
     /// body is built again from the shape its model was built from
     /// ([`EfgModel::source_shape`]) at 2h, 4h, ... down to a few hundred nodes (see the
@@ -937,6 +957,14 @@ impl<T: Real> EfgBody<T> {
     }
 
     fn after_cut(&mut self, report: CutReport) -> Result<CutReport> {
+        self.after_cut_and(report, |_, _| ()).map(|(r, ())| r)
+    }
+
+    fn after_cut_and<R: Send>(
+        &mut self,
+        report: CutReport,
+        also: impl FnOnce(&EfgModel<T>, &CutReport) -> R + Send,
+    ) -> Result<(CutReport, R)> {
         if report.triangles_added > 0 {
             self.piece_of.clear(); // relabelled at the next step that needs it
         }
@@ -950,13 +978,18 @@ impl<T: Real> EfgBody<T> {
             self.v[i] = [T::ZERO; 3];
         }
         // after the dropped nodes are held: the coarse levels' held nodes follow them
-        if let Some(mg) = self.mg.as_mut()
-            && report.triangles_added > 0
-        {
-            let (model, range) = (&self.model, report.triangle_range.clone());
-            self.pool.install(|| mg.after_cut(model, range))?;
-        }
-        Ok(report)
+        let model = &self.model;
+        let also = match self.mg.as_mut() {
+            Some(mg) if report.triangles_added > 0 => {
+                let range = report.triangle_range.clone();
+                let (levels, also) =
+                    self.pool.install(|| rayon::join(|| mg.after_cut(model, range), || also(model, &report)));
+                levels?;
+                also
+            }
+            _ => also(model, &report),
+        };
+        Ok((report, also))
     }
 
     /// The step's preconditioner applied once, `z = B r`, for the operator of a step of `dt`

@@ -1,5 +1,6 @@
-//! Picking a resolution from an accuracy target: the body's own convergence, measured on two
-//! coarse probes of its static sag under gravity.
+//! Picking a resolution from an accuracy target (the body's own convergence, measured on two
+//! coarse probes of its static sag under gravity) or from a frame budget (a probe's step timed
+//! on the backend that will run the body).
 
 use super::{EfgBody, SolverSettings};
 use crate::error::{EfgError, Result};
@@ -92,4 +93,117 @@ pub fn cell_size_for_accuracy(
         limit,
         constant,
     })
+}
+
+/// What [`cell_size_for_budget`] measured and chose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BudgetEstimate {
+    /// The cell size chosen (m).
+    pub cell_size: f64,
+    /// Cells of the probe.
+    pub probe_cells: usize,
+    /// The probe's step time (ms, the median of three after a warm-up).
+    pub probe_ms: f64,
+    /// The probe's CG iterations (median).
+    pub probe_iterations: usize,
+    /// Whether the probe's solve ran into the iteration cap.
+    pub capped: bool,
+    /// The cells the budget allows, by [`cells_for_budget`].
+    pub target_cells: f64,
+}
+
+/// The cells whose step fits `budget_ms`, from a probe of `probe_cells` cells whose step took
+/// `probe_ms`: a step converged to the tolerance costs as `cells^(4/3)` (Jacobi's iterations
+/// grow as `1/h`), so the cells grow as the budget's ratio to the probe's time to the power
+/// 3/4; where the probe ran into the iteration cap (`capped`), linearly. Kept between 300 and a
+/// million cells. (Where the automatic preconditioner later chooses multigrid, whose iterations
+/// do not grow, the step comes out cheaper than this.)
+pub fn cells_for_budget(probe_cells: usize, probe_ms: f64, capped: bool, budget_ms: f64) -> f64 {
+    let ratio = budget_ms / probe_ms.max(1e-4);
+    let grow = if capped { ratio } else { ratio.powf(0.75) };
+    (probe_cells as f64 * grow).clamp(300.0, 1e6)
+}
+
+/// The cell size whose dynamic step (1/60 s, under `gravity`, with `settings`) fits `budget_ms`,
+/// on the backend that will run the body: a probe of about 1,500 cells (`build(h)` builds the
+/// body at cell size `h`, with its fixed nodes) is stepped four times on the GPU of `gpu`, or on
+/// the CPU where it is `None`, and the median of the last three steps scaled by
+/// [`cells_for_budget`] to the body's `volume`. The result is 5% coarser than the estimate, to
+/// leave the frame its other work.
+pub fn cell_size_for_budget(
+    build: impl Fn(f64) -> Result<EfgModel<f32>>,
+    volume: f64,
+    settings: SolverSettings,
+    gravity: [f64; 3],
+    gpu: Option<&crate::gpu::GpuContext>,
+    budget_ms: f64,
+) -> Result<BudgetEstimate> {
+    if !(budget_ms.is_finite() && budget_ms > 0.0) {
+        return Err(EfgError::InvalidSetting(format!("frame budget {budget_ms} ms")));
+    }
+    if !(volume.is_finite() && volume > 0.0) {
+        return Err(EfgError::InvalidSetting(format!("volume {volume}")));
+    }
+    let h0 = (volume / 1500.0).cbrt();
+    let dt = 1.0 / 60.0;
+    let (mut times, mut its) = (Vec::new(), Vec::new());
+    let mut model = build(h0)?;
+    let probe_cells = model.cell_count();
+    match gpu {
+        Some(ctx) => {
+            let mut solver = crate::gpu::GpuSolver::new(ctx, &mut model, settings)?;
+            let mut u = Vec::new();
+            for k in 0..4 {
+                let t = std::time::Instant::now();
+                let s = solver.step(ctx, &model, dt, gravity, &mut u)?;
+                if k > 0 {
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                    its.push(s.iterations);
+                }
+            }
+        }
+        None => {
+            let mut b = EfgBody::new(model, settings)?;
+            b.set_gravity(gravity)?;
+            for k in 0..4 {
+                let s = b.step(dt)?;
+                if k > 0 {
+                    times.push(s.total_ms);
+                    its.push(s.iterations);
+                }
+            }
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    its.sort_unstable();
+    let (probe_ms, probe_iterations) = (times[1], its[1]);
+    let capped = probe_iterations >= settings.max_iterations;
+    let target_cells = cells_for_budget(probe_cells, probe_ms, capped, budget_ms);
+    Ok(BudgetEstimate {
+        cell_size: (volume / target_cells).cbrt() * 1.05,
+        probe_cells,
+        probe_ms,
+        probe_iterations,
+        capped,
+        target_cells,
+    })
+}
+
+#[cfg(test)]
+mod budget_tests {
+    use super::*;
+
+    /// Invariant: the budget's cells scale as `(budget / probe)^(3/4)` for a converged probe and
+    /// linearly for a capped one, from the probe's cells, and stay within [300, 1e6]. Exact
+    /// arithmetic (the tolerance is f64 round-off).
+    #[test]
+    fn the_cells_a_budget_allows_follow_the_cost_of_a_converged_step() {
+        let c = cells_for_budget(1500, 2.0, false, 32.0);
+        assert!((c - 1500.0 * 16f64.powf(0.75)).abs() < 1e-9, "{c}");
+        assert!((cells_for_budget(1500, 2.0, true, 32.0) - 24_000.0).abs() < 1e-9);
+        assert_eq!(cells_for_budget(1500, 2.0, false, 1e-6), 300.0);
+        assert_eq!(cells_for_budget(1500, 1e-9, true, 1e9), 1e6);
+        // a slower probe for the same budget allows fewer cells
+        assert!(cells_for_budget(1500, 4.0, false, 32.0) < c);
+    }
 }
