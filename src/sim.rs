@@ -147,7 +147,9 @@ pub trait Simulation: Send {
         Ok(false)
     }
     /// The device buffers the render surface is mapped into every step, once
-    /// [`Simulation::map_surface_on_device`] turned it on.
+    /// [`Simulation::map_surface_on_device`] turned it on; `None` between a cut and the step
+    /// that syncs the device with it (the surface is then mapped on the CPU, as without), and
+    /// for good should the device surface have been given up (a sync that failed).
     fn device_surface(&self) -> Option<DeviceSurface> {
         None
     }
@@ -156,7 +158,8 @@ pub trait Simulation: Send {
 /// A GPU body's render surface as the device holds it after each step (see
 /// [`Simulation::map_surface_on_device`]): 3 f32 a vertex in the numbering of
 /// [`Simulation::rest_mesh`], for a renderer to read in place. The buffers are made again when
-/// a long cutting session outgrows them, so take them again after a cut.
+/// a long cutting session outgrows them, so take them again after each step that followed a
+/// cut.
 #[derive(Debug, Clone)]
 pub struct DeviceSurface {
     /// Deformed vertex positions (world frame).
@@ -458,6 +461,8 @@ pub struct GpuSim {
     device_surface: Option<GpuSurface>,
     /// A cut changed the split surface since the device surface was synced.
     device_surface_stale: bool,
+    /// Why the device surface was given up, if it was (the CPU maps the surface again).
+    device_surface_lost: Option<String>,
 }
 
 impl GpuSim {
@@ -485,6 +490,7 @@ impl GpuSim {
             external: None,
             device_surface: None,
             device_surface_stale: false,
+            device_surface_lost: None,
         })
     }
 
@@ -552,10 +558,19 @@ impl Simulation for GpuSim {
             self.dust.clear();
         }
         if let Some(ds) = self.device_surface.as_mut()
-            && std::mem::take(&mut self.device_surface_stale)
+            && self.device_surface_stale
         {
             // what the cuts since the last step changed in the split surface
-            up += ds.sync(&self.ctx, &mut self.surface)?;
+            match ds.sync(&self.ctx, &mut self.surface) {
+                Ok(bytes) => up += bytes,
+                Err(e) => {
+                    // the surface is mapped on the CPU again (the renderer is told by
+                    // `device_surface` turning `None`)
+                    self.device_surface = None;
+                    self.device_surface_lost = Some(e.to_string());
+                }
+            }
+            self.device_surface_stale = false;
         }
         let t = std::time::Instant::now();
         let surface = self.device_surface.as_ref();
@@ -564,8 +579,12 @@ impl Simulation for GpuSim {
         let s = match self.solver.step_then(&self.ctx, &self.model, dt, gravity, &mut self.u, then) {
             Ok(s) => s,
             Err(e) => {
-                // the solver restored its state; the surface maps it again
-                self.remap_device_surface()?;
+                // the solver restored its state; the surface maps it again (the step's error is
+                // the one reported)
+                if let Err(lost) = self.remap_device_surface() {
+                    self.device_surface = None;
+                    self.device_surface_lost = Some(lost.to_string());
+                }
                 return Err(e);
             }
         };
@@ -589,8 +608,9 @@ impl Simulation for GpuSim {
         edge: &mut RestEdge,
     ) -> Result<CutReport> {
         let r = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
-        self.surface.update_after_cut(&self.model, &r)?;
+        // the device surface is out of date from here until the next step syncs it
         self.device_surface_stale = true;
+        self.surface.update_after_cut(&self.model, &r)?;
         for &n in &r.dropped_nodes {
             // held still on the device before the next step, as the CPU body does at once
             self.model.fixed[n as usize] = true;
@@ -800,6 +820,9 @@ impl Simulation for GpuSim {
         cut_triangles_of(&self.model)
     }
     fn map_surface_on_device(&mut self) -> Result<bool> {
+        if let Some(why) = &self.device_surface_lost {
+            return Err(crate::error::EfgError::NoGpu(format!("the device surface was given up: {why}")));
+        }
         if self.device_surface.is_none() {
             let mut ds = GpuSurface::new(&self.ctx, &mut self.surface, self.model.node_count())?;
             ds.bind_displacements(&self.ctx, self.solver.state_buffer())?;
@@ -812,6 +835,9 @@ impl Simulation for GpuSim {
         Ok(true)
     }
     fn device_surface(&self) -> Option<DeviceSurface> {
+        if self.device_surface_stale {
+            return None; // a cut since the last step: synced by the next
+        }
         self.device_surface.as_ref().map(|ds| DeviceSurface {
             positions: ds.positions_buffer().clone(),
             normals: ds.normals_buffer().clone(),

@@ -342,7 +342,8 @@ fn frame_difference(a: &std::path::Path, b: &std::path::Path) -> (f64, f64) {
 /// straight into Bevy's vertex buffer (`EfgSettings::surface_on_device`, the default) draws what
 /// the CPU path draws (the surface mapped on the CPU from the step's readback and uploaded by
 /// Bevy): the same cut scene (a block cut through, the piece falling away, then paused so both
-/// hold one state) rendered both ways on lavapipe gives frames with a mean difference under 0.5
+/// hold one state, and cut again while paused, which the device path must draw through the CPU
+/// since no step syncs the device) rendered both ways on lavapipe gives frames with a mean difference under 0.5
 /// of 255 levels and under 0.5% of pixels off by more than 8 levels (normals computed in another
 /// order shade alike; measured: identical frames), and the vertex buffers Bevy draws from agree:
 /// positions to 1e-6 m (f32 round-off of ~0.1 m coordinates; the same weighted sums, measured
@@ -386,12 +387,23 @@ fn the_device_mapped_surface_draws_what_the_cpu_path_draws() {
         let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
         let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.03, 0.1, 0.0))).id();
         let mut mesh_bytes = 0;
+        let mut second = None;
         for k in 0..60 {
             if k < 20 {
                 app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.1 - 0.2 * (k as f32 + 1.0) / 20.0;
             }
             if k == 40 {
                 app.world_mut().resource_mut::<EfgSettings>().paused = true;
+            }
+            // a second stroke while paused: no step follows it, so the device surface is not
+            // synced with the new split and the CPU path must draw it
+            if k == 41 {
+                let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+                second =
+                    Some(app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(-0.03, 0.1, 0.0))).id());
+            }
+            if let Some(t) = second.filter(|_| (42..48).contains(&k)) {
+                app.world_mut().get_mut::<Transform>(t).unwrap().translation.y = 0.1 - 0.2 * (k - 41) as f32 / 6.0;
             }
             if k == 55 {
                 *probe.want.lock().unwrap() = Some(app.world().get::<EfgBodyState>(body).unwrap().mesh().id());

@@ -259,11 +259,13 @@ fn external_forces_load_both_backends_alike() {
 
 /// Invariant: a GPU body that maps its render surface on the device
 /// (`Simulation::map_surface_on_device`) leaves in `device_surface`'s buffers, after every
-/// step, cut and contact correction, the surface the CPU maps from the same displacements:
+/// step and every contact correction (read after the frame's correction, against a floor the
+/// sagging bar reaches), the surface the CPU maps from the same displacements:
 /// positions to 1e-6 m (f32 round-off on coordinates of ~0.2 m, should the device sum the
 /// weighted rows in another order; measured 0: the same order) and the skin's and the cut faces' normals to 1e-4 of
 /// `surface::split_normals` (unit vectors summed from the same triangles; measured ~1e-7),
-/// with the split vertices of a cut through the bar (the surface synced in the next step).
+/// with the split vertices of an incision through the bar's top four fifths (the surface
+/// synced in the next step; between the cut and that step `device_surface` is `None`).
 /// Mapping on the device changes nothing the solver computes: a second GPU body without it
 /// ends bit for bit the same. A step without a cut uploads nothing for the surface.
 #[test]
@@ -279,6 +281,7 @@ fn a_gpu_body_maps_its_render_surface_on_the_device_through_cuts_and_contact() {
     let (mut edge, mut plain_edge) = (RestEdge::default(), RestEdge::default());
     let (mut worst_x, mut worst_n, mut checked) = (0.0f32, 0.0f32, 0);
     let mut quiet_up = Vec::new();
+    let mut touched = 0;
     for frame in 0..40 {
         let cut_frame = (10..16).contains(&frame);
         if cut_frame {
@@ -290,6 +293,7 @@ fn a_gpu_body_maps_its_render_surface_on_the_device_through_cuts_and_contact() {
             );
             gpu.cut(&blade, &a, &b, &CutSettings::default(), &mut edge).unwrap();
             plain.cut(&blade, &a, &b, &CutSettings::default(), &mut plain_edge).unwrap();
+            assert!(gpu.device_surface().is_none(), "frame {frame}: stale until the next step");
         }
         let s = gpu.step(DT, G).unwrap();
         plain.step(DT, G).unwrap();
@@ -297,7 +301,7 @@ fn a_gpu_body_maps_its_render_surface_on_the_device_through_cuts_and_contact() {
             quiet_up.push(s.uploaded_bytes);
         }
         if (25..35).contains(&frame) {
-            floor(&mut gpu);
+            touched += floor(&mut gpu);
             floor(&mut plain);
         }
         let (x, skin, cap) = gpu.read_device_surface().unwrap().expect("mapped on the device");
@@ -321,6 +325,7 @@ fn a_gpu_body_maps_its_render_surface_on_the_device_through_cuts_and_contact() {
         caps.len()
     );
     assert!(gpu.vertex_count() > uncut_vertices && !caps.is_empty(), "the blade split the surface");
+    assert!(touched > 0, "the floor corrected some nodes");
     assert!(worst_x <= 1e-6, "positions {worst_x}");
     assert!(worst_n <= 1e-4, "normals {worst_n}");
     assert!(quiet_up.iter().all(|&b| b == 0), "a step without a cut uploads nothing: {quiet_up:?}");

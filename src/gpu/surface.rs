@@ -336,11 +336,13 @@ impl GpuSurface {
         let overflow_rows = (2 * self.overflow_rows)
             .max(rows / 16 + 64)
             .max(overflow_needed(mesh.positions.len(), &mesh.triangles) * 3 / 2);
-        let bound = self.bound.take();
-        *self = Self::with_room(ctx, surface, self.node_count, rows, triangle_rows, overflow_rows, self.rebuilds + 1)?;
-        if let Some((buffer, _)) = bound {
-            self.bind_displacements(ctx, &buffer)?;
+        // made whole before it replaces this one (which stays as it was should that fail)
+        let mut fresh =
+            Self::with_room(ctx, surface, self.node_count, rows, triangle_rows, overflow_rows, self.rebuilds + 1)?;
+        if let Some((buffer, _)) = &self.bound {
+            fresh.bind_displacements(ctx, buffer)?;
         }
+        *self = fresh;
         Ok(self.full_bytes())
     }
 

@@ -156,7 +156,8 @@ pub struct EfgSettings {
     /// so no normals are computed on the CPU and no vertex data is uploaded per frame (the
     /// mesh assets change only when a cut changes their triangles; their positions in the main
     /// world are those of the last cut then; [`EfgBodyState::surface_positions`] stays
-    /// current). On by default; read at spawn.
+    /// current). On by default. Read when the app starts (the render world's writer is set up
+    /// then, see [`EfgGpu::device_meshes`]) and at each body's spawn.
     pub surface_on_device: bool,
 }
 
@@ -212,6 +213,10 @@ pub struct EfgGpu {
     /// The context is Bevy's own render device (so GPU bodies can write their meshes' vertex
     /// buffers on it; see [`EfgSettings::surface_on_device`]).
     pub shares_renderer: bool,
+    /// The render world writes device-mapped surfaces into Bevy's vertex buffers (set up when
+    /// the app starts, where [`EfgSettings::surface_on_device`] is on and a body may run on
+    /// the renderer's device); GPU bodies spawned while it is true map their surface there.
+    pub device_meshes: bool,
 }
 
 /// Everything the crate adds to an app: the core (spawn, step, writeback, tools), cutting, with
@@ -297,11 +302,18 @@ impl Plugin for EfgCorePlugin {
         #[cfg(not(feature = "render"))]
         let renders = false;
         let gpu = match self.settings.backend {
-            Backend::Cpu => EfgGpu { context: None, note: "backend Cpu".into(), shares_renderer: false },
+            Backend::Cpu => {
+                EfgGpu { context: None, note: "backend Cpu".into(), shares_renderer: false, device_meshes: false }
+            }
             // the renderer's device arrives in `finish`
             Backend::Auto | Backend::Gpu if renders => {
                 app.insert_resource(AwaitRenderDevice);
-                EfgGpu { context: None, note: "waiting for the renderer".into(), shares_renderer: false }
+                EfgGpu {
+                    context: None,
+                    note: "waiting for the renderer".into(),
+                    shares_renderer: false,
+                    device_meshes: false,
+                }
             }
             Backend::Auto | Backend::Gpu => headless_gpu(),
         };
@@ -351,7 +363,7 @@ impl Plugin for EfgCorePlugin {
             return;
         }
         #[cfg(feature = "render")]
-        let gpu = render::adopt_render_device(app).unwrap_or_else(headless_gpu);
+        let mut gpu = render::adopt_render_device(app).unwrap_or_else(headless_gpu);
         #[cfg(feature = "render")]
         if let (Some(settings), Some(ctx)) = (app.world().get_resource::<EfgSettings>(), &gpu.context) {
             // only where a body can run on the device: Bevy's vertex buffers then get the
@@ -361,6 +373,7 @@ impl Plugin for EfgCorePlugin {
                 || ctx.adapter.device_type != wgpu::DeviceType::Cpu;
             if gpu.shares_renderer && settings.surface_on_device && bodies_may_run_there {
                 render::enable_device_meshes(app);
+                gpu.device_meshes = true;
             }
         }
         #[cfg(not(feature = "render"))]
@@ -378,9 +391,9 @@ fn headless_gpu() -> EfgGpu {
     match GpuContext::headless() {
         Ok(ctx) => {
             let note = format!("{} ({:?}, {:?})", ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type);
-            EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: false }
+            EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: false, device_meshes: false }
         }
-        Err(e) => EfgGpu { context: None, note: e.to_string(), shares_renderer: false },
+        Err(e) => EfgGpu { context: None, note: e.to_string(), shares_renderer: false, device_meshes: false },
     }
 }
 

@@ -49,7 +49,7 @@ pub(crate) fn adopt_render_device(app: &mut App) -> Option<EfgGpu> {
                 ctx.adapter.name, ctx.adapter.backend, ctx.adapter.device_type
             );
             info!("EFG: the GPU backend shares the renderer's device: {note}");
-            Some(EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: true })
+            Some(EfgGpu { context: Some(Arc::new(ctx)), note, shares_renderer: true, device_meshes: false })
         }
         Err(e) => {
             warn!("EFG: Bevy's RenderDevice cannot run the solver ({e}); trying a device of our own");
@@ -319,6 +319,8 @@ pub(crate) struct DeviceMesh {
     pub(crate) ready: bool,
     /// The body's `map_generation` the map was uploaded for.
     pub(crate) map_generation: u64,
+    /// The `map_generation` whose map named vertices past the surface (said once).
+    pub(crate) map_refused: Option<u64>,
 }
 
 /// The surface-to-vertex-buffer kernel's WGSL source.
@@ -417,6 +419,7 @@ fn write_device_meshes(
         pipeline: crate::gpu::compute_pipeline(d, "WgSurfaceVertices", SURFACE_VERTICES_WGSL, "main", None),
     });
     let align = d.limits().min_storage_buffer_offset_alignment as u64;
+    let max_binding = d.limits().max_storage_buffer_binding_size;
     let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("efg_surface_vertices") });
     for job in &jobs.0 {
         let (Some(surface), Some(map)) = (&job.surface, &job.map) else { continue };
@@ -437,6 +440,10 @@ fn write_device_meshes(
             let start = slice.range.start as u64 * stride as u64 * 4;
             let end = start + job.vertices as u64 * stride as u64 * 4;
             let offset = start / align * align;
+            if end - offset > max_binding {
+                writes.skipped += 1; // a mesh larger than one storage binding
+                continue;
+            }
             let params = VertexParams {
                 count: job.vertices,
                 cap_from: job.cap_from,

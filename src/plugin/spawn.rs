@@ -58,7 +58,7 @@ pub(crate) fn spawn_bodies(
                 // a GPU body on the renderer's device maps its surface on the device, and the
                 // render world writes it into the mesh's vertex buffer
                 #[cfg(feature = "render")]
-                let device_mesh = (gpu.shares_renderer && settings.surface_on_device)
+                let device_mesh = (gpu.device_meshes && settings.surface_on_device)
                     .then(|| sim.map_surface_on_device())
                     .and_then(|r| match r {
                         Ok(on) => on.then(super::render::DeviceMesh::default),

@@ -265,11 +265,11 @@ pub(crate) fn writeback(
 ) {
     for (e, mut b) in &mut bodies {
         let b = &mut *b;
+        b.stats.mesh_upload_bytes = 0;
         if !b.moved && !b.topology_changed {
             continue;
         }
         let t0 = Instant::now();
-        b.stats.mesh_upload_bytes = 0;
         if b.positions.len() != b.sim.get().vertex_count() {
             // a cut changed the surface since the last step (paused, say)
             if let Err(err) = b.sim.get().vertex_positions(&mut b.positions) {
@@ -283,8 +283,9 @@ pub(crate) fn writeback(
             repartition(&mut commands, e, b, &mut meshes, &mut separated);
         }
         b.moved = false;
-        if b.on_device {
-            // the render world writes positions and normals on the device
+        if b.on_device && b.sim.get().device_surface().is_some() {
+            // the render world writes positions and normals on the device (not so between a
+            // cut and the step that syncs the device, e.g. while paused: then the CPU path)
             b.stats.writeback_ms = t0.elapsed().as_secs_f64() * 1e3;
             continue;
         }
@@ -565,7 +566,11 @@ pub(crate) fn update_device_meshes(
         let vertices = sim.vertex_count();
         if d.map.is_none() || d.map_generation != b.map_generation {
             if b.vertex_map.iter().any(|&v| v as usize >= vertices) {
-                error!("EFG body {e}: its mesh names a surface vertex past the surface; not drawn from the device");
+                if d.map_refused != Some(b.map_generation) {
+                    error!("EFG body {e}: its mesh names a surface vertex past the surface; not drawn from the device");
+                    d.map_refused = Some(b.map_generation);
+                }
+                d.map = None;
                 d.ready = false;
                 continue;
             }

@@ -847,14 +847,15 @@ impl<T: Real> EfgBody<T> {
         settings: &CutSettings,
         edge: &mut crate::cut::RestEdge,
     ) -> Result<CutReport> {
-        let report = self.model.cut_deformed(blade, from, to, settings, &self.u, edge)?;
-        self.after_cut(report)
+        self.cut_deformed_and(blade, from, to, settings, edge, |_, _| ()).map(|(r, ())| r)
     }
 
     /// [`EfgBody::cut_deformed`], then `also` on the cut model and the cut's report, run beside
     /// the update of the multigrid's coarse levels (both only read the model; a render surface's
     /// split and re-mapping, say, which does not wait for the levels then). Returns the report
-    /// and what `also` returned.
+    /// and what `also` returned. Should the levels' update fail, the multigrid is turned off
+    /// (Jacobi from the next step, the reason in [`EfgBody::preconditioner_note`]) and the cut
+    /// still succeeds: the model is cut and `also` has run.
     #[allow(clippy::too_many_arguments)]
     pub fn cut_deformed_and<R: Send>(
         &mut self,
@@ -984,7 +985,12 @@ impl<T: Real> EfgBody<T> {
                 let range = report.triangle_range.clone();
                 let (levels, also) =
                     self.pool.install(|| rayon::join(|| mg.after_cut(model, range), || also(model, &report)));
-                levels?;
+                if let Err(e) = levels {
+                    // the body is cut (and `also` ran on it): the steps go on with Jacobi, said
+                    // in the preconditioner's note, rather than the cut being reported refused
+                    self.mg = None;
+                    self.auto.refused(&e);
+                }
                 also
             }
             _ => also(model, &report),
