@@ -46,7 +46,7 @@ struct Upper;
 fn main() -> AppExit {
     let args = ExampleArgs::parse(240);
     let mut settings = args.settings();
-    settings.soft_contact.enabled = true;
+    settings.soft_contact.enabled = args.soft_contact.unwrap_or(true);
     // `--no-sleep`: the bodies stay awake (to measure contact while both are stepped)
     settings.sleep.enabled &= !std::env::args().any(|a| a == "--no-sleep");
     let cells = args.cells.unwrap_or(2_500);

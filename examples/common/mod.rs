@@ -59,6 +59,9 @@ pub struct ExampleArgs {
     /// GPU bodies map their surface on the CPU and Bevy uploads it (the path before the
     /// device wrote the vertex buffers; for comparison).
     pub cpu_surface: bool,
+    /// `--soft-contact` / `--no-soft-contact`: contact between soft bodies (pieces of one body
+    /// against each other included) on or off; `None`: the example's own default.
+    pub soft_contact: Option<bool>,
 }
 
 fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
@@ -66,7 +69,8 @@ fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
 }
 
 impl ExampleArgs {
-    /// Parses `--headless --frames N --out DIR --cpu --gpu --cells N --size WxH --cpu-surface`.
+    /// Parses `--headless --frames N --out DIR --cpu --gpu --cells N --size WxH --cpu-surface
+    /// --[no-]soft-contact`.
     pub fn parse(default_frames: u32) -> Self {
         let a: Vec<String> = std::env::args().collect();
         let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
@@ -88,12 +92,17 @@ impl ExampleArgs {
             require_frames: a.iter().any(|x| x == "--require-frames"),
             check: a.iter().any(|x| x == "--check"),
             cpu_surface: a.iter().any(|x| x == "--cpu-surface"),
+            soft_contact: if a.iter().any(|x| x == "--no-soft-contact") {
+                Some(false)
+            } else {
+                a.iter().any(|x| x == "--soft-contact").then_some(true)
+            },
         }
     }
 
     /// The simulation settings these options ask for.
     pub fn settings(&self) -> EfgSettings {
-        EfgSettings {
+        let mut settings = EfgSettings {
             backend: if self.cpu {
                 Backend::Cpu
             } else if self.gpu {
@@ -104,7 +113,11 @@ impl ExampleArgs {
             allow_software_gpu: self.gpu,
             surface_on_device: !self.cpu_surface,
             ..Default::default()
+        };
+        if let Some(on) = self.soft_contact {
+            settings.soft_contact.enabled = on;
         }
+        settings
     }
 }
 
@@ -174,6 +187,8 @@ struct Summary {
     frame_wall_ms: Vec<f64>,
     /// Mesh bytes the writeback handed Bevy to upload.
     mesh_upload: u64,
+    /// Contact between soft bodies per step (ms), where it is on.
+    soft_contact_ms: Vec<f64>,
 }
 
 /// A Bevy app for an example: a window with the panel, or headless rendering `args.frames`
@@ -347,6 +362,9 @@ fn report(
         summary.step_ms += stats.step_ms;
         summary.cut_ms += stats.cut_ms;
         summary.contact_ms += stats.contact_ms;
+        if stats.soft_contact_ms > 0.0 {
+            summary.soft_contact_ms.push(stats.soft_contact_ms);
+        }
         summary.worst_step_ms = summary.worst_step_ms.max(stats.step_ms);
         summary.iterations += stats.iterations;
         summary.uploaded += stats.uploaded_bytes;
@@ -357,12 +375,13 @@ fn report(
     if frame.0.is_multiple_of(30) && frame.0 > 0 {
         let pieces: usize = bodies.iter().map(|b| b.stats().pieces).sum();
         println!(
-            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, surface + writeback {:.2} ms, {} B up, {} B of mesh to Bevy; {} bodies, {} piece(s)",
+            "frame {:4}: step {:.2} ms ({} CG it), cut {:.2} ms, contact {:.2} ms, soft contact {:.2} ms, surface + writeback {:.2} ms, {} B up, {} B of mesh to Bevy; {} bodies, {} piece(s)",
             frame.0,
             stats.step_ms,
             stats.iterations,
             stats.cut_ms,
             stats.contact_ms,
+            stats.soft_contact_ms,
             wb,
             stats.uploaded_bytes,
             bodies.iter().map(|b| b.stats().mesh_upload_bytes).sum::<u64>(),
@@ -387,6 +406,17 @@ fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
         s.iterations as f64 / n,
         s.uploaded
     );
+    if !s.soft_contact_ms.is_empty() {
+        let mut soft = s.soft_contact_ms.clone();
+        soft.sort_by(f64::total_cmp);
+        println!(
+            "soft contact: median {:.2} ms a step (p90 {:.2}, worst {:.2}) over {} steps",
+            soft[soft.len() / 2],
+            soft[soft.len() * 9 / 10],
+            soft[soft.len() - 1],
+            soft.len()
+        );
+    }
     let mut wall = s.frame_wall_ms.clone();
     wall.sort_by(f64::total_cmp);
     if !wall.is_empty() {

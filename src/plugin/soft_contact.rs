@@ -30,7 +30,7 @@
 //! the slit is held on the lower one too, but a step at a time and without loading it: every
 //! cutting frame renumbers the surface, which releases the holds on it before they are measured.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
 use bevy::math::DVec3;
@@ -126,6 +126,9 @@ fn surfaces<'a>(
     }
     (out, sims)
 }
+
+/// A piece of one of the frame's bodies: (the body's index in the frame's list, the piece's label).
+type PieceKey = (usize, u32);
 
 /// A node of one piece resting on another soft surface (above it, against gravity), held where
 /// it touches through the next step so that the implicit step sees the support, as a node on a
@@ -385,6 +388,50 @@ pub(crate) fn soft_contact(
     // the friction cone
     let supports: Vec<Vec<Option<(usize, DVec3, DVec3)>>> =
         list.iter().map(|(_, b)| b.soft_holds.iter().map(|h| support_of(h, &list, &index)).collect()).collect();
+    // The pieces each hold joins: (holder body, its piece) rests on (body beneath, its piece).
+    // A hold loads the piece beneath only where the holder rests on soft surfaces alone; the
+    // others keep their node where it rests and load nothing:
+    // - a hold on its own piece (the upper face of a slit resting on the lower while a stroke
+    //   runs, a fold with self contact): its force is internal to the piece, and fed back as a
+    //   load on that piece nothing balances it;
+    // - a hold of a grounded piece (one with a node fixed or held by anything but a soft hold:
+    //   the organ on its table, a piece in forceps): its weight goes to that support, and the
+    //   piece's momentum bound below is then its whole weight, no bound at all. The organ's rim
+    //   resting on the piece lying in the cavity it was cut from loaded that piece with the
+    //   organ's weight, a step late, and nothing carried it on;
+    // - a hold between two pieces that each rest on the other: each load is the other's
+    //   reaction a step late, a loop with no static meaning.
+    // In `tumor_resection` with soft contact on, such loads pressed the 0.7 kg piece with up to
+    // 450 N and flung it metres a step (`docs/BENCHMARKS.md` §9).
+    let mut grounded: Vec<HashSet<u32>> = vec![HashSet::new(); list.len()];
+    let mut holders: Vec<Vec<u32>> = Vec::with_capacity(list.len());
+    for (i, (_, b)) in list.iter_mut().enumerate() {
+        let b = &mut **b;
+        let sim = b.sim.get();
+        let soft: HashSet<u32> = b.soft_holds.iter().map(|h| h.node).collect();
+        grounded[i] = (0..sim.node_count())
+            .filter(|&k| sim.is_fixed(k) && !soft.contains(&(k as u32)))
+            .filter_map(|k| sim.node_piece(k))
+            .collect();
+        holders.push(b.soft_holds.iter().map(|h| sim.node_piece(h.node as usize).unwrap_or(NO_PIECE)).collect());
+    }
+    let joins: Vec<Vec<Option<(PieceKey, PieceKey)>>> = list
+        .iter()
+        .enumerate()
+        .map(|(i, (_, b))| {
+            let holds = b.soft_holds.iter().zip(&supports[i]).zip(&holders[i]);
+            holds
+                .map(|((h, s), &hp)| {
+                    let beneath = |j: usize| list[j].1.vertex_piece.1.get(h.corners[0] as usize).copied().unwrap_or(0);
+                    s.map(|(j, ..)| ((i, hp), (j, beneath(j))))
+                })
+                .collect()
+        })
+        .collect();
+    let linked: HashSet<(PieceKey, PieceKey)> = joins.iter().flatten().flatten().copied().collect();
+    let unloaded = |i: usize, k: usize| {
+        joins[i][k].is_some_and(|(a, b)| a == b || grounded[i].contains(&a.1) || linked.contains(&(b, a)))
+    };
     // per body beneath: the nodes resting on it
     let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
     // (holder, node, body beneath, a corner, force) of each hold that pressed on the surface
@@ -427,15 +474,20 @@ pub(crate) fn soft_contact(
         // into the surface within the friction cone. (Judging a piece's holds together, on
         // their sum, kept nodes in tension glued on, and the stacked block blew up.)
         let sim = b.sim.get();
-        let pieces: Vec<u32> = holds.iter().map(|h| sim.node_piece(h.node as usize).unwrap_or(NO_PIECE)).collect();
+        let pieces = &holders[i];
         let mut measured_holds: Vec<(SoftHold, Option<(usize, DVec3)>)> = Vec::with_capacity(holds.len());
         // per (piece, body beneath): total force, summed normals
         let mut sums: HashMap<(u32, usize), (DVec3, DVec3)> = HashMap::new();
+        let internal: Vec<bool> = (0..holds.len()).map(|k| unloaded(i, k)).collect();
         for (k, mut h) in holds.into_iter().enumerate() {
             let on = match (supports[i][k], &measured) {
                 (Some((j, _, n)), Some(f)) => {
                     let force = DVec3::from(f[k]);
                     h.force = if force.is_finite() { force } else { DVec3::ZERO };
+                    if internal[k] {
+                        measured_holds.push((h, Some((j, n))));
+                        continue;
+                    }
                     let e = sums.entry((pieces[k], j)).or_insert((DVec3::ZERO, DVec3::ZERO));
                     e.0 += h.force;
                     e.1 += n;
@@ -496,9 +548,11 @@ pub(crate) fn soft_contact(
                     // the hold is kept for the next one, a node pulling away too: its hold pulled
                     // it down through the step, and leaving that out overloads the body beneath
                     // (the stacked organ then carried 4.6 N of a 2.1 N weight)
-                    h.force *= scale.get(&(pieces[k], j)).copied().unwrap_or(1.0);
-                    loads[j].push((h.corners, h.barycentric, h.force));
-                    held_pairs.push((i, h.node, j, h.corners[0], h.force));
+                    if !internal[k] {
+                        h.force *= scale.get(&(pieces[k], j)).copied().unwrap_or(1.0);
+                        loads[j].push((h.corners, h.barycentric, h.force));
+                        held_pairs.push((i, h.node, j, h.corners[0], h.force));
+                    }
                     keep
                 }
                 None => false,
@@ -638,6 +692,13 @@ pub(crate) fn soft_contact(
                     }
                 }
                 let Some((k, wk)) = best else { continue };
+                // A grounded piece (see `grounded` above) rests on its support, not on another
+                // piece: the projection alone keeps it out of the other. (The organ's rim resting
+                // on the piece in its cavity followed that piece up when the forceps lifted it.)
+                // Within its own piece it holds (the slit's faces).
+                if grounded[i].contains(&c.probe_piece) && !(i == j && c.probe_piece == c.triangle_piece) {
+                    continue;
+                }
                 if !choice.would_take((i, k), wk, c.depth) {
                     continue;
                 }
