@@ -573,9 +573,8 @@ impl Simulation for GpuSim {
             self.device_surface_stale = false;
         }
         let t = std::time::Instant::now();
-        let surface = self.device_surface.as_ref();
-        let map = |enc: &mut wgpu::CommandEncoder| surface.map_or(Ok(()), |ds| ds.encode(enc));
-        let then: Option<&crate::gpu::EncodeAfter<'_>> = surface.map(|_| &map as _);
+        let map = self.device_surface.as_ref().map(|ds| move |enc: &mut wgpu::CommandEncoder| ds.encode(enc));
+        let then: Option<&crate::gpu::EncodeAfter<'_>> = map.as_ref().map(|m| m as _);
         let s = match self.solver.step_then(&self.ctx, &self.model, dt, gravity, &mut self.u, then) {
             Ok(s) => s,
             Err(e) => {

@@ -180,18 +180,7 @@ fn a_body_rendered_headless_is_not_blank() {
 /// Pixels of a saved frame that are clearly green (the green channel 60 levels above both others):
 /// the colour the cut-face test gives its region and nothing else in its scene has.
 fn green_fraction(path: &std::path::Path) -> f64 {
-    let bytes = std::fs::read(path).expect("the frame was written");
-    let img = Image::from_buffer(
-        &bytes,
-        bevy::image::ImageType::Extension("png"),
-        bevy::image::CompressedImageFormats::NONE,
-        true,
-        bevy::image::ImageSampler::Default,
-        bevy::asset::RenderAssetUsages::default(),
-    )
-    .expect("a PNG");
-    let rgb = img.try_into_dynamic().expect("an RGBA image").to_rgb8();
-    let px: Vec<[u8; 3]> = rgb.pixels().map(|p| p.0).collect();
+    let (_, px) = load_rgb(path);
     let green = px.iter().filter(|p| p[1] as i32 > p[0] as i32 + 60 && p[1] as i32 > p[2] as i32 + 60).count();
     green as f64 / px.len().max(1) as f64
 }
@@ -308,29 +297,32 @@ fn read_vertices(
     *probe.out.lock().unwrap() = Some(v);
 }
 
+/// A saved PNG frame: its size and its pixels' RGB, row by row.
+fn load_rgb(path: &std::path::Path) -> ((u32, u32), Vec<[u8; 3]>) {
+    let bytes = std::fs::read(path).expect("the frame was written");
+    let rgb = Image::from_buffer(
+        &bytes,
+        bevy::image::ImageType::Extension("png"),
+        bevy::image::CompressedImageFormats::NONE,
+        true,
+        bevy::image::ImageSampler::Default,
+        bevy::asset::RenderAssetUsages::default(),
+    )
+    .expect("a PNG")
+    .try_into_dynamic()
+    .expect("an RGBA image")
+    .to_rgb8();
+    (rgb.dimensions(), rgb.pixels().map(|p| p.0).collect())
+}
+
 /// Per-pixel difference of two saved frames: the mean over all channels (levels of 255) and the
 /// fraction of pixels where some channel differs by more than 8 levels.
 fn frame_difference(a: &std::path::Path, b: &std::path::Path) -> (f64, f64) {
-    let load = |p: &std::path::Path| {
-        let bytes = std::fs::read(p).expect("the frame was written");
-        Image::from_buffer(
-            &bytes,
-            bevy::image::ImageType::Extension("png"),
-            bevy::image::CompressedImageFormats::NONE,
-            true,
-            bevy::image::ImageSampler::Default,
-            bevy::asset::RenderAssetUsages::default(),
-        )
-        .expect("a PNG")
-        .try_into_dynamic()
-        .expect("an RGBA image")
-        .to_rgb8()
-    };
-    let (a, b) = (load(a), load(b));
-    assert_eq!(a.dimensions(), b.dimensions());
+    let ((size_a, a), (size_b, b)) = (load_rgb(a), load_rgb(b));
+    assert_eq!(size_a, size_b);
     let (mut sum, mut off, mut n) = (0.0f64, 0usize, 0usize);
-    for (p, q) in a.pixels().zip(b.pixels()) {
-        let d: Vec<i32> = (0..3).map(|k| (p.0[k] as i32 - q.0[k] as i32).abs()).collect();
+    for (p, q) in a.iter().zip(&b) {
+        let d: Vec<i32> = (0..3).map(|k| (p[k] as i32 - q[k] as i32).abs()).collect();
         sum += d.iter().sum::<i32>() as f64;
         off += usize::from(d.iter().any(|&x| x > 8));
         n += 1;

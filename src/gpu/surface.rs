@@ -45,7 +45,6 @@ pub struct GpuSurface {
     vertex_lens: wgpu::Buffer,
     weights: wgpu::Buffer,
     rest: wgpu::Buffer,
-    u: wgpu::Buffer,
     positions: wgpu::Buffer,
     normals: wgpu::Buffer,
     cap_normals: wgpu::Buffer,
@@ -54,9 +53,13 @@ pub struct GpuSurface {
     triangles: wgpu::Buffer,
     params: wgpu::Buffer,
     normal_params: wgpu::Buffer,
-    readback: wgpu::Buffer,
+    /// Made on first use: a surface bound to a solver's state never reads back or takes `u`
+    /// from the CPU but in checks.
+    readback: std::sync::OnceLock<wgpu::Buffer>,
     pipeline: wgpu::ComputePipeline,
-    group: wgpu::BindGroup,
+    /// The CPU's `u` for [`GpuSurface::positions`] and its kin, and the mapping's bind group
+    /// reading it; made on first use (a bound surface maps from the solver's buffer instead).
+    unbound: std::sync::OnceLock<(wgpu::Buffer, wgpu::BindGroup)>,
     normals_pipeline: wgpu::ComputePipeline,
     normals_group: wgpu::BindGroup,
     node_count: usize,
@@ -200,28 +203,16 @@ impl GpuSurface {
         let vertex_lens = b("vertex_lens", rows * 4);
         let weights = b("weights", rows * cap * 4);
         let rest = b("surface_rest", rows * 12);
-        let u = b("surface_u", node_count * 12);
         let positions = b("surface_positions", rows * 12);
         let normals = b("surface_normals", rows * 12);
         let cap_normals = b("surface_cap_normals", rows * 12);
         let vertex_tris = b("vertex_tris", (rows + overflow_rows) * TRI_SLOTS * 4);
         let vertex_tri_lens = b("vertex_tri_lens", rows * 4);
         let triangles = b("triangles", triangle_rows * 12);
-        let readback = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("surface_readback"),
-            size: ((3 * rows * 12) as u64).max(16),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         let zero = Params { vertex_count: 0, cap: cap as u32, cap_start: 0, cap_end: 0 };
         let params = uniform(d, "surface_params", &zero, true);
         let normal_params = uniform(d, "normal_params", &Params { cap: TRI_SLOTS as u32, ..zero }, true);
         let pipeline = compute_pipeline(d, "WgSurfaceMap", SURFACE_MAP_WGSL, "main", None);
-        let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("surface_map"),
-            layout: &pipeline.get_bind_group_layout(0),
-            entries: &entries(&[&params, &vertex_nodes, &vertex_lens, &weights, &rest, &u, &positions]),
-        });
         let normals_pipeline = compute_pipeline(d, "WgSurfaceNormals", SURFACE_NORMALS_WGSL, "main", None);
         let normals_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("surface_normals"),
@@ -241,7 +232,6 @@ impl GpuSurface {
             vertex_lens,
             weights,
             rest,
-            u,
             positions,
             normals,
             cap_normals,
@@ -250,9 +240,9 @@ impl GpuSurface {
             triangles,
             params,
             normal_params,
-            readback,
+            readback: std::sync::OnceLock::new(),
             pipeline,
-            group,
+            unbound: std::sync::OnceLock::new(),
             normals_pipeline,
             normals_group,
             node_count,
@@ -604,9 +594,9 @@ impl GpuSurface {
         let bytes = (self.vertex_count as u64 * 12).max(16);
         let sources: Vec<&wgpu::Buffer> = std::iter::once(&self.positions).chain(normals.iter().copied()).collect();
         for (k, src) in sources.iter().enumerate() {
-            enc.copy_buffer_to_buffer(src, 0, &self.readback, k as u64 * bytes, bytes);
+            enc.copy_buffer_to_buffer(src, 0, self.readback(ctx), k as u64 * bytes, bytes);
         }
-        let raw = map_read(ctx, &self.readback, sources.len() as u64 * bytes, enc)?;
+        let raw = map_read(ctx, self.readback(ctx), sources.len() as u64 * bytes, enc)?;
         let nv = self.vertex_count as usize;
         Ok((0..sources.len())
             .map(|k| {
@@ -620,7 +610,7 @@ impl GpuSurface {
     pub fn positions(&self, ctx: &GpuContext, u: &[Vec3<f32>]) -> Result<Vec<Vec3<f32>>> {
         let enc = self.map_pass(ctx, u)?;
         let bytes = (self.vertex_count as u64 * 12).max(16);
-        let raw = read_back(ctx, &self.positions, &self.readback, bytes, enc)?;
+        let raw = read_back(ctx, &self.positions, self.readback(ctx), bytes, enc)?;
         Ok(bytemuck::cast_slice::<u8, [f32; 3]>(&raw[..self.vertex_count as usize * 12]).to_vec())
     }
 
@@ -636,10 +626,39 @@ impl GpuSurface {
         if !u.iter().flatten().all(|v| v.is_finite()) {
             return Err(EfgError::NonFiniteInput("nodal displacements for the surface".into()));
         }
-        ctx.queue.write_buffer(&self.u, 0, bytemuck::cast_slice(u));
+        let (buffer, group) = self.unbound.get_or_init(|| {
+            let u = storage(&ctx.device, "surface_u", self.node_count as u64 * 12);
+            let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("surface_map"),
+                layout: &self.pipeline.get_bind_group_layout(0),
+                entries: &entries(&[
+                    &self.params,
+                    &self.vertex_nodes,
+                    &self.vertex_lens,
+                    &self.weights,
+                    &self.rest,
+                    &u,
+                    &self.positions,
+                ]),
+            });
+            (u, group)
+        });
+        ctx.queue.write_buffer(buffer, 0, bytemuck::cast_slice(u));
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_map") });
-        self.encode_map(&mut enc, &self.group);
+        self.encode_map(&mut enc, group);
         Ok(enc)
+    }
+
+    /// The readback buffer (positions and both normals of every row), made on first use.
+    fn readback(&self, ctx: &GpuContext) -> &wgpu::Buffer {
+        self.readback.get_or_init(|| {
+            ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("surface_readback"),
+                size: ((3 * self.rows * 12) as u64).max(16),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        })
     }
 }
 

@@ -347,6 +347,29 @@ struct DeviceMeshes(Vec<DeviceMesh>);
 #[derive(Resource)]
 struct VertexWriter {
     pipeline: wgpu::ComputePipeline,
+    /// Each mesh's uniform and bind group, kept while what they bind is unchanged (Bevy's slab
+    /// slice, the device surface's buffers, the vertex map, the parameters): remade only after
+    /// a cut or when the allocator moves the mesh.
+    groups: std::collections::HashMap<AssetId<Mesh>, CachedGroup>,
+}
+
+/// What one mesh's bind group binds, and the group.
+struct CachedGroup {
+    key: GroupKey,
+    group: wgpu::BindGroup,
+    /// Whether the mesh was written this frame (the others are dropped).
+    used: bool,
+}
+
+/// The slab, the bound range's offset and size, the surface's positions, normals and cap
+/// normals, the vertex map, and the parameters' bytes.
+#[derive(PartialEq)]
+struct GroupKey {
+    slab: wgpu::Buffer,
+    offset: u64,
+    size: u64,
+    buffers: [wgpu::Buffer; 4],
+    params: [u32; 8],
 }
 
 /// What the render world's writes did (a render-world resource, for tests): meshes written in
@@ -417,7 +440,11 @@ fn write_device_meshes(
     let d = device.wgpu_device();
     let writer = writer.get_or_insert_with(|| VertexWriter {
         pipeline: crate::gpu::compute_pipeline(d, "WgSurfaceVertices", SURFACE_VERTICES_WGSL, "main", None),
+        groups: Default::default(),
     });
+    for g in writer.groups.values_mut() {
+        g.used = false;
+    }
     let align = d.limits().min_storage_buffer_offset_alignment as u64;
     let max_binding = d.limits().max_storage_buffer_binding_size;
     let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("efg_surface_vertices") });
@@ -454,26 +481,40 @@ fn write_device_meshes(
                 surface_vertices: surface.vertices,
                 _pad: 0,
             };
-            let uniform = crate::gpu::uniform(d, "efg_vertex_params", &params, false);
-            let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("efg_surface_vertices"),
-                layout: &writer.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    whole(0, &uniform),
-                    whole(1, &surface.positions),
-                    whole(2, &surface.normals),
-                    whole(3, &surface.cap_normals),
-                    whole(4, map),
-                    wgpu::BindGroupEntry {
-                        binding: 5,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: slice.buffer,
-                            offset,
-                            size: wgpu::BufferSize::new(end - offset),
-                        }),
-                    },
-                ],
-            });
+            let key = GroupKey {
+                slab: wgpu::Buffer::clone(slice.buffer),
+                offset,
+                size: end - offset,
+                buffers: [surface.positions.clone(), surface.normals.clone(), surface.cap_normals.clone(), map.clone()],
+                params: bytemuck::cast(params),
+            };
+            let cached = writer.groups.get(id).filter(|g| g.key == key);
+            let group = match cached {
+                Some(g) => g.group.clone(),
+                None => {
+                    let uniform = crate::gpu::uniform(d, "efg_vertex_params", &params, false);
+                    d.create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some("efg_surface_vertices"),
+                        layout: &writer.pipeline.get_bind_group_layout(0),
+                        entries: &[
+                            whole(0, &uniform),
+                            whole(1, &surface.positions),
+                            whole(2, &surface.normals),
+                            whole(3, &surface.cap_normals),
+                            whole(4, map),
+                            wgpu::BindGroupEntry {
+                                binding: 5,
+                                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                    buffer: slice.buffer,
+                                    offset,
+                                    size: wgpu::BufferSize::new(end - offset),
+                                }),
+                            },
+                        ],
+                    })
+                }
+            };
+            writer.groups.insert(*id, CachedGroup { key, group: group.clone(), used: true });
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("efg_surface_vertices"),
                 timestamp_writes: None,
@@ -484,6 +525,7 @@ fn write_device_meshes(
             writes.written += 1;
         }
     }
+    writer.groups.retain(|_, g| g.used);
     writes.total += writes.written as u64;
     queue.submit([enc.finish()]);
 }
