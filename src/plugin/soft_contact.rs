@@ -130,6 +130,18 @@ fn surfaces<'a>(
 /// A piece of one of the frame's bodies: (the body's index in the frame's list, the piece's label).
 type PieceKey = (usize, u32);
 
+/// Whether a hold joining `holder` to the piece beneath (`join`) loads that piece: not on its
+/// own piece, not from a grounded piece (`grounded`: the holder body's pieces with a node fixed
+/// or held by anything but a soft hold), not where the piece beneath also rests on the holder
+/// (`linked`: every join of the frame). Why: the comment on `grounded` in [`soft_contact`].
+fn loads_beneath(
+    (holder, beneath): (PieceKey, PieceKey),
+    grounded: &HashSet<u32>,
+    linked: &HashSet<(PieceKey, PieceKey)>,
+) -> bool {
+    holder != beneath && !grounded.contains(&holder.1) && !linked.contains(&(beneath, holder))
+}
+
 /// A node of one piece resting on another soft surface (above it, against gravity), held where
 /// it touches through the next step so that the implicit step sees the support, as a node on a
 /// static rapier collider is (a correction after the step alone stops the touching layer but
@@ -429,9 +441,7 @@ pub(crate) fn soft_contact(
         })
         .collect();
     let linked: HashSet<(PieceKey, PieceKey)> = joins.iter().flatten().flatten().copied().collect();
-    let unloaded = |i: usize, k: usize| {
-        joins[i][k].is_some_and(|(a, b)| a == b || grounded[i].contains(&a.1) || linked.contains(&(b, a)))
-    };
+    let unloaded = |i: usize, k: usize| joins[i][k].is_some_and(|join| !loads_beneath(join, &grounded[i], &linked));
     // per body beneath: the nodes resting on it
     let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
     // (holder, node, body beneath, a corner, force) of each hold that pressed on the surface
@@ -869,6 +879,26 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
 
 #[cfg(test)]
 mod tests {
+    /// Invariant: a hold loads the piece beneath only from a piece resting on soft surfaces
+    /// alone: a piece on another body or on another piece of its own body does; a hold on its
+    /// own piece, one from a grounded piece and either of two pieces resting on each other do
+    /// not. Exact (a rule).
+    #[test]
+    fn only_a_piece_resting_on_soft_surfaces_alone_loads_the_piece_beneath() {
+        use std::collections::HashSet;
+        let (fragment, organ, other) = ((0, 1), (0, 0), (1, 0));
+        let none = HashSet::new();
+        let linked: HashSet<_> = [(fragment, organ)].into_iter().collect();
+        assert!(super::loads_beneath((fragment, organ), &none, &linked));
+        assert!(super::loads_beneath((fragment, other), &none, &linked));
+        assert!(!super::loads_beneath((organ, organ), &none, &linked), "its own piece");
+        let grounded: HashSet<u32> = [1].into_iter().collect();
+        assert!(!super::loads_beneath((fragment, organ), &grounded, &linked), "a grounded piece");
+        let both: HashSet<_> = [(fragment, organ), (organ, fragment)].into_iter().collect();
+        assert!(!super::loads_beneath((fragment, organ), &none, &both), "resting on each other");
+        assert!(!super::loads_beneath((organ, fragment), &none, &both), "resting on each other");
+    }
+
     use super::*;
 
     /// Invariant: the holds made from a step's contacts do not depend on the order the contacts
