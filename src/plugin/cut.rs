@@ -1,0 +1,41 @@
+//! Cutting: [`EfgCutPlugin`] and the [`CuttingTool`] component it drives (the system itself is
+//! `systems::cut_bodies`).
+
+use super::*;
+
+/// Cutting bodies with [`CuttingTool`]s.
+pub struct EfgCutPlugin;
+
+impl Plugin for EfgCutPlugin {
+    fn build(&self, app: &mut App) {
+        let s = app.world().get_resource::<EfgSchedule>().map(|s| s.0).unwrap_or_else(|| FixedUpdate.intern());
+        app.register_type::<CuttingTool>().add_systems(s, systems::cut_bodies.in_set(EfgSystems::Cut));
+    }
+}
+
+/// A blade: its segments (in the entity's frame) cut every body they sweep through between two
+/// steps. Put it on any entity with a transform (a rapier kinematic body, typically).
+#[derive(Component, Debug, Clone, Reflect)]
+#[reflect(Component)]
+#[require(Transform)]
+pub struct CuttingTool {
+    /// The cutting edge, in the entity's frame.
+    pub blade: Blade,
+    /// Cuts only while enabled.
+    pub enabled: bool,
+    /// Sweep limits and fragment size.
+    pub settings: CutSettings,
+    #[reflect(ignore)]
+    pub(super) last: Option<Pose>,
+    /// Per body: the blade's trailing edge in its rest shape, so that the frames of one stroke
+    /// join (cleared when the tool is disabled or jumps).
+    #[reflect(ignore)]
+    pub(super) edges: std::collections::HashMap<Entity, crate::cut::RestEdge>,
+}
+
+impl CuttingTool {
+    /// An enabled tool with the default cut settings.
+    pub fn new(blade: Blade) -> Self {
+        Self { blade, enabled: true, settings: CutSettings::default(), last: None, edges: Default::default() }
+    }
+}
