@@ -13,7 +13,9 @@
 //!
 //! At the end it prints what soft contact cost over the last second (medians) against the
 //! simulation's other work and the frame; `--cells N` sets the lower organ's cells,
-//! `--upper-cells N` the upper's (half the lower's by default), `--no-sleep` keeps both awake.
+//! `--upper-cells N` the upper's (half the lower's by default), `--no-sleep` keeps both awake,
+//! `--no-soft-contact` turns soft contact off (the kidney then sinks into the slab, and
+//! `--check` fails, as it should).
 //!
 //! ```text
 //! cargo run --release --example organ_stack

@@ -343,7 +343,7 @@ fn judge(
     forceps: Query<(&Grasper, &GlobalTransform), With<Forceps>>,
     mut organ: Query<&mut EfgBodyState>,
     mut check: ResMut<ScenarioCheck>,
-    mut stretch: Local<f32>,
+    mut stretch: Local<(f32, u32)>,
     mut grasped: Local<Option<(Vec<usize>, f32, usize)>>,
     mut best_rise: Local<f32>,
     mut most_pieces: Local<usize>,
@@ -352,7 +352,10 @@ fn judge(
     let Ok(mut body) = organ.single_mut() else { return };
     // from the end of the stroke on (the grasp, the lift, the fall)
     if control.script && control.step >= STROKE_END {
-        *stretch = stretch.max(body.max_edge_stretch());
+        let now = body.max_edge_stretch();
+        if now > stretch.0 {
+            *stretch = (now, control.step);
+        }
     }
     let x = body.surface_positions();
     *most_pieces = (*most_pieces).max(body.stats().pieces);
@@ -388,9 +391,9 @@ fn judge(
     let (pieces, rise) = (*most_pieces, *best_rise);
     let mut lifted = format!("cut into {pieces} pieces, the grasped tissue lifted {:.1} cm", rise * 100.0);
     if control.script && control.step >= STROKE_END {
-        lifted += &format!(", the surface stretched {:.1}x at most after the stroke", *stretch);
+        lifted += &format!(", the surface stretched {:.1}x at most after the stroke (step {})", stretch.0, stretch.1);
     }
-    check.0 = if pieces < 2 || rise < 0.01 || *stretch > MAX_STRETCH {
+    check.0 = if pieces < 2 || rise < 0.01 || stretch.0 > MAX_STRETCH {
         Err(format!("{lifted} (2 pieces, 1 cm and {MAX_STRETCH}x at most wanted)"))
     } else if !control.script || control.step < RELEASE + SETTLE {
         Ok(lifted)

@@ -189,6 +189,10 @@ struct Summary {
     mesh_upload: u64,
     /// Contact between soft bodies per step (ms), where it is on.
     soft_contact_ms: Vec<f64>,
+    /// Body steps whose CG stopped short of the relative tolerance, and the worst residual.
+    short_steps: usize,
+    body_steps: usize,
+    worst_residual: f64,
 }
 
 /// A Bevy app for an example: a window with the panel, or headless rendering `args.frames`
@@ -342,9 +346,11 @@ fn pause_key(keys: Res<ButtonInput<KeyCode>>, mut settings: ResMut<EfgSettings>)
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn report(
     frame: Res<FrameCount>,
     stats: Res<EfgFrameStats>,
+    settings: Res<EfgSettings>,
     bodies: Query<&EfgBodyState>,
     mut summary: ResMut<Summary>,
     mut last_step: Local<f64>,
@@ -368,6 +374,19 @@ fn report(
         summary.worst_step_ms = summary.worst_step_ms.max(stats.step_ms);
         summary.iterations += stats.iterations;
         summary.uploaded += stats.uploaded_bytes;
+        let tolerance = settings.solver.relative_tolerance;
+        for b in &bodies {
+            let r = b.stats().step.relative_residual;
+            summary.body_steps += 1;
+            if tolerance > 0.0 && r > tolerance {
+                summary.short_steps += 1;
+            }
+            if r.is_finite() {
+                summary.worst_residual = summary.worst_residual.max(r);
+            } else {
+                summary.worst_residual = f64::INFINITY;
+            }
+        }
     }
     let wb: f64 = bodies.iter().map(|b| b.stats().writeback_ms + b.stats().surface_ms).sum();
     summary.writeback_ms += wb;
@@ -405,6 +424,10 @@ fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
         s.writeback_ms / s.frames.max(1) as f64,
         s.iterations as f64 / n,
         s.uploaded
+    );
+    println!(
+        "steps short of the CG tolerance: {} of {} body steps (worst relative residual {:.1e})",
+        s.short_steps, s.body_steps, s.worst_residual
     );
     if !s.soft_contact_ms.is_empty() {
         let mut soft = s.soft_contact_ms.clone();

@@ -435,6 +435,10 @@ fn write_device_meshes(
     writes.written = 0;
     writes.skipped = 0;
     if jobs.0.is_empty() {
+        // nothing to write: let go of the last bodies' buffers
+        if let Some(w) = writer.as_mut() {
+            w.groups.clear();
+        }
         return;
     }
     let d = device.wgpu_device();

@@ -49,7 +49,9 @@ pub struct SoftContactPair {
     pub b: Entity,
     /// The force `b` applied to `a` (N), world frame; `a` applied the opposite to `b`.
     pub force_on_a: Vec3,
-    /// Surface vertices in contact.
+    /// Surface vertices in contact. (A node held resting on the other piece counts as one. A
+    /// piece that is also fixed, on a static collider or in forceps makes no such holds on
+    /// other pieces: its weight goes to that support, and its contact here is the projection's.)
     pub contacts: usize,
 }
 
@@ -130,16 +132,24 @@ fn surfaces<'a>(
 /// A piece of one of the frame's bodies: (the body's index in the frame's list, the piece's label).
 type PieceKey = (usize, u32);
 
-/// Whether a hold joining `holder` to the piece beneath (`join`) loads that piece: not on its
-/// own piece, not from a grounded piece (`grounded`: the holder body's pieces with a node fixed
-/// or held by anything but a soft hold), not where the piece beneath also rests on the holder
-/// (`linked`: every join of the frame). Why: the comment on `grounded` in [`soft_contact`].
+/// Whether a hold joining `holder` to the piece beneath loads that piece: on its own piece
+/// always; on another piece not from a grounded piece (`grounded`: the holder body's pieces
+/// with a node fixed or held by anything but a soft hold) and not where the piece beneath also
+/// rests on the holder (`linked`: every join of the frame). Why: the comment on `grounded` in
+/// [`soft_contact`].
 fn loads_beneath(
     (holder, beneath): (PieceKey, PieceKey),
     grounded: &HashSet<u32>,
     linked: &HashSet<(PieceKey, PieceKey)>,
 ) -> bool {
-    holder != beneath && !grounded.contains(&holder.1) && !linked.contains(&(beneath, holder))
+    holder == beneath || (!grounded.contains(&holder.1) && !linked.contains(&(beneath, holder)))
+}
+
+/// The piece label of body `b`'s surface vertex `v` (0 for a body that was never cut: its
+/// labels are empty; [`NO_PIECE`] for a vertex past them).
+fn surface_piece(b: &EfgBodyState, v: u32) -> u32 {
+    let labels = &b.vertex_piece.1;
+    if labels.is_empty() { 0 } else { labels.get(v as usize).copied().unwrap_or(NO_PIECE) }
 }
 
 /// A node of one piece resting on another soft surface (above it, against gravity), held where
@@ -401,11 +411,8 @@ pub(crate) fn soft_contact(
     let supports: Vec<Vec<Option<(usize, DVec3, DVec3)>>> =
         list.iter().map(|(_, b)| b.soft_holds.iter().map(|h| support_of(h, &list, &index)).collect()).collect();
     // The pieces each hold joins: (holder body, its piece) rests on (body beneath, its piece).
-    // A hold loads the piece beneath only where the holder rests on soft surfaces alone; the
-    // others keep their node where it rests and load nothing:
-    // - a hold on its own piece (the upper face of a slit resting on the lower while a stroke
-    //   runs, a fold with self contact): its force is internal to the piece, and fed back as a
-    //   load on that piece nothing balances it;
+    // A hold loads another piece beneath only where its holder rests on soft surfaces alone;
+    // the others keep their node where it rests and load nothing:
     // - a hold of a grounded piece (one with a node fixed or held by anything but a soft hold:
     //   the organ on its table, a piece in forceps): its weight goes to that support, and the
     //   piece's momentum bound below is then its whole weight, no bound at all. The organ's rim
@@ -414,7 +421,10 @@ pub(crate) fn soft_contact(
     // - a hold between two pieces that each rest on the other: each load is the other's
     //   reaction a step late, a loop with no static meaning.
     // In `tumor_resection` with soft contact on, such loads pressed the 0.7 kg piece with up to
-    // 450 N and flung it metres a step (`docs/BENCHMARKS.md` §9).
+    // 450 N and flung it metres a step (`docs/BENCHMARKS.md` §9). A hold on its own piece (the
+    // upper face of a slit on the lower, a fold with self contact) loads it as before: hold and
+    // load are one internal pair, and without the load the hold would carry the flap's weight
+    // out of the piece.
     let mut grounded: Vec<HashSet<u32>> = vec![HashSet::new(); list.len()];
     let mut holders: Vec<Vec<u32>> = Vec::with_capacity(list.len());
     for (i, (_, b)) in list.iter_mut().enumerate() {
@@ -434,7 +444,7 @@ pub(crate) fn soft_contact(
             let holds = b.soft_holds.iter().zip(&supports[i]).zip(&holders[i]);
             holds
                 .map(|((h, s), &hp)| {
-                    let beneath = |j: usize| list[j].1.vertex_piece.1.get(h.corners[0] as usize).copied().unwrap_or(0);
+                    let beneath = |j: usize| surface_piece(&list[j].1, h.corners[0]);
                     s.map(|(j, ..)| ((i, hp), (j, beneath(j))))
                 })
                 .collect()
@@ -814,7 +824,12 @@ pub(crate) fn soft_contact(
     for (j, (e, b)) in list.iter_mut().enumerate() {
         let b = &mut **b;
         if loads[j].is_empty() {
-            set_load(*e, b, Vec::new());
+            // taken off as it was put on, half the rest a step (a hold that comes and goes would
+            // otherwise switch the whole load on and off), then whole
+            let mut f = vec![[0.0f64; 3]; b.soft_load.len()];
+            relax_load(&mut f, &b.soft_load);
+            let gone = f.iter().flatten().all(|&x| x == 0.0);
+            set_load(*e, b, if gone { Vec::new() } else { f });
             continue;
         }
         let sim = b.sim.get();
@@ -839,7 +854,7 @@ pub(crate) fn soft_contact(
     // the report: the response's impulses and the held nodes' forces, per pair of pieces
     for (i, node, j, corner, force) in held_pairs {
         let pa = list[i].1.sim.get().node_piece(node as usize).unwrap_or(0);
-        let pb = list[j].1.vertex_piece.1.get(corner as usize).copied().unwrap_or(0);
+        let pb = surface_piece(&list[j].1, corner);
         let a = entity_of(i as u32, pa, &mut list);
         let b = entity_of(j as u32, pb, &mut list);
         // the surface beneath pushes the held node back: -force on the holder's piece
@@ -879,27 +894,28 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
 
 #[cfg(test)]
 mod tests {
-    /// Invariant: a hold loads the piece beneath only from a piece resting on soft surfaces
-    /// alone: a piece on another body or on another piece of its own body does; a hold on its
-    /// own piece, one from a grounded piece and either of two pieces resting on each other do
-    /// not. Exact (a rule).
+    use super::*;
+
+    /// Invariant: a hold loads another piece beneath only from a piece resting on soft surfaces
+    /// alone: a piece on another body or on another piece of its own body does, and a hold on
+    /// its own piece always does; one from a grounded piece and either of two pieces resting on
+    /// each other do not. Exact (a rule).
     #[test]
     fn only_a_piece_resting_on_soft_surfaces_alone_loads_the_piece_beneath() {
-        use std::collections::HashSet;
         let (fragment, organ, other) = ((0, 1), (0, 0), (1, 0));
         let none = HashSet::new();
         let linked: HashSet<_> = [(fragment, organ)].into_iter().collect();
-        assert!(super::loads_beneath((fragment, organ), &none, &linked));
-        assert!(super::loads_beneath((fragment, other), &none, &linked));
-        assert!(!super::loads_beneath((organ, organ), &none, &linked), "its own piece");
+        assert!(loads_beneath((fragment, organ), &none, &linked));
+        assert!(loads_beneath((fragment, other), &none, &linked));
         let grounded: HashSet<u32> = [1].into_iter().collect();
-        assert!(!super::loads_beneath((fragment, organ), &grounded, &linked), "a grounded piece");
+        assert!(!loads_beneath((fragment, organ), &grounded, &linked), "a grounded piece");
+        let own: HashSet<_> = [(organ, organ)].into_iter().collect();
+        assert!(loads_beneath((organ, organ), &grounded, &own), "its own piece, grounded or not");
+        assert!(loads_beneath((fragment, fragment), &grounded, &own), "its own piece, grounded or not");
         let both: HashSet<_> = [(fragment, organ), (organ, fragment)].into_iter().collect();
-        assert!(!super::loads_beneath((fragment, organ), &none, &both), "resting on each other");
-        assert!(!super::loads_beneath((organ, fragment), &none, &both), "resting on each other");
+        assert!(!loads_beneath((fragment, organ), &none, &both), "resting on each other");
+        assert!(!loads_beneath((organ, fragment), &none, &both), "resting on each other");
     }
-
-    use super::*;
 
     /// Invariant: the holds made from a step's contacts do not depend on the order the contacts
     /// come in (the surface's triangle order): every order of the same offers gives the same
