@@ -595,7 +595,7 @@ impl Simulation for GpuSim {
             relative_residual: s.relative_residual,
             ms: t.elapsed().as_secs_f64() * 1e3,
             uploaded_bytes: up,
-            downloaded_bytes: self.solver.readback_bytes() + std::mem::take(&mut self.pending_down),
+            downloaded_bytes: self.solver.readback_bytes() * s.attempts as u64 + std::mem::take(&mut self.pending_down),
         })
     }
     fn cut(

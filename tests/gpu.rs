@@ -586,9 +586,13 @@ fn a_rebuilt_solver_uploads_the_whole_model() {
 
 /// Invariant: the GPU's learned iteration budget. Its loop has no readback, so it dispatches a
 /// budget of iterations rather than the whole cap: a soft cantilever solved to 1e-5 (a few
-/// hundred Jacobi iterations) starts at 32, a step that runs out of budget reports itself
-/// unconverged and doubles it, and within 12 steps every step converges; the budget never
-/// exceeds the cap, and once learned stays within 1.25x + 4 of what the steps use.
+/// hundred Jacobi iterations) starts at 32. The blocking step never hands on a step its budget
+/// stopped short: it solves it again from the step's start with the budget doubled, so every
+/// step converges, the first in more than one attempt and the steps after the budget is learned
+/// in one; the budget never exceeds the cap, and once learned stays within 1.25x + 4 of what
+/// the steps use. The asynchronous path (`submit_step` / `try_collect`) has no second try: a
+/// step that runs out reports itself unconverged, having used its whole budget, and the next
+/// budget doubles.
 #[test]
 fn the_gpu_learns_its_iteration_budget() {
     let Some(ctx) = GpuContext::for_tests() else { return };
@@ -603,19 +607,28 @@ fn the_gpu_learns_its_iteration_budget() {
     for _ in 0..16 {
         let budget = gpu.iteration_budget();
         let s = gpu.step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0], &mut u).unwrap();
-        let converged = s.relative_residual <= 1e-5;
-        log.push((budget, s.iterations, converged));
+        log.push((budget, s.iterations, s.attempts));
+        assert!(s.relative_residual <= 1e-5, "a blocking step converges: {}", s.relative_residual);
         assert!(gpu.iteration_budget() <= 400);
-        if !converged {
-            assert_eq!(s.iterations, budget, "an unconverged step used its whole budget");
-            assert_eq!(gpu.iteration_budget(), (2 * budget).min(400), "and the next doubles it");
-        } else {
-            assert!(gpu.iteration_budget() <= s.iterations + s.iterations / 4 + 4);
-        }
+        assert!(gpu.iteration_budget() <= s.iterations + s.iterations / 4 + 4);
     }
-    println!("(budget, iterations, converged) per step: {log:?}");
-    assert!(!log[0].2, "the first step needs more than 32 iterations");
-    assert!(log[12..].iter().all(|l| l.2), "the last steps converge");
+    println!("(budget, iterations, attempts) per step: {log:?}");
+    assert!(log[0].2 > 1, "the first step needs more than 32 iterations");
+    assert!(log[12..].iter().all(|l| l.2 == 1), "the last steps converge within their budget");
+
+    // the asynchronous path: one submission, one result
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    model.fix_nodes_where(|p| p[0] < 1e-9);
+    let mut gpu = bevy_efg::gpu::GpuSolver::new(&ctx, &mut model, settings).unwrap();
+    gpu.submit_step(&ctx, &model, 1.0 / 60.0, [0.0, -9.81, 0.0]).unwrap();
+    let s = loop {
+        if let Some(s) = gpu.try_collect(&ctx, &mut u).unwrap() {
+            break s;
+        }
+        std::thread::yield_now();
+    };
+    assert!(s.relative_residual > 1e-5 && s.iterations == 32 && s.attempts == 1, "{s:?}");
+    assert_eq!(gpu.iteration_budget(), 64, "the next budget doubles");
 }
 
 /// A clamped soft-tissue cantilever, 0.24 x 0.04 x 0.04 m at cell size `h` (1 cm: one coarse

@@ -564,10 +564,12 @@ fn gpu_backend_in_an_app_agrees_with_the_cpu() {
 }
 
 /// Invariant: one GPU round trip a frame. A block resting on a rapier table on the GPU backend:
-/// every frame reads back exactly one step's worth (displacements, velocities and the solve's
-/// scalars: 24 B a node + 64), the contact working from that same readback; and the contact's
-/// corrections go up node by node, so a frame uploads less than half of a whole state
-/// (24 B a node: what the correction used to upload), here the table's layer of nodes.
+/// every frame reads back one step's worth (displacements, velocities and the solve's scalars:
+/// 24 B a node + 64) per solve, the contact working from that same readback; a step is solved a
+/// second time only where its learned iteration budget ran out before the tolerance (as the
+/// block lands: at most 5 of the 57 frames here); and the contact's corrections go up node by
+/// node, so a frame uploads less than half of a whole state (24 B a node: what the correction
+/// used to upload), here the table's layer of nodes.
 #[test]
 fn the_gpu_frame_reads_back_once_and_uploads_only_corrected_nodes() {
     let mut settings = EfgSettings { backend: Backend::Gpu, allow_software_gpu: true, ..default() };
@@ -588,21 +590,29 @@ fn the_gpu_frame_reads_back_once_and_uploads_only_corrected_nodes() {
     app.update();
     assert_eq!(state(&mut app, body).backend(), BackendKind::Gpu);
     let n = state(&mut app, body).stats().nodes as u64;
-    let (mut touching, mut log) = (0, Vec::new());
+    let (mut touching, mut log, mut solved_again) = (0, Vec::new(), 0);
+    let one = 24 * n + 64;
     for k in 0..60 {
         app.update();
         let f = *app.world().resource::<EfgFrameStats>();
         let contacts = state(&mut app, body).stats().contacts;
         if k > 2 {
-            assert_eq!(f.downloaded_bytes, 24 * n + 64, "frame {k}: one readback of u, v and the scalars");
+            assert!(
+                f.downloaded_bytes % one == 0 && f.downloaded_bytes > 0,
+                "frame {k}: readbacks of u, v and the scalars"
+            );
+            solved_again += usize::from(f.downloaded_bytes > one);
         }
         if contacts > 0 {
             touching += 1;
             log.push((contacts, f.uploaded_bytes));
         }
     }
-    println!("{n} nodes; frames touching {touching}; (contacts, bytes up the next frame): {log:?}");
+    println!(
+        "{n} nodes; frames touching {touching}; frames solved again {solved_again}; (contacts, bytes up the next frame): {log:?}"
+    );
     assert!(touching > 20, "the block rests on the table");
+    assert!(solved_again <= 5, "{solved_again} of 57 frames read back more than once");
     // a frame's upload carries the corrections of the frame before
     for w in log.windows(2).skip(1) {
         assert!(w[1].1 < 12 * n, "uploaded {} B, a whole state is {} B", w[1].1, 24 * n);

@@ -83,6 +83,10 @@ pub struct GpuStepStats {
     pub relative_residual: f64,
     /// Wall time of the step, readback included (ms).
     pub total_ms: f64,
+    /// Solves the step took: 1, or more where the learned iteration budget ran out before the
+    /// tolerance and the blocking [`GpuSolver::step`] solved it again from the step's start
+    /// with the budget doubled (each one more submission and readback).
+    pub attempts: usize,
 }
 
 struct Pending {
@@ -186,6 +190,8 @@ pub struct GpuSolver {
     settings: SolverSettings,
     /// CG iterations the next step dispatches (see [`GpuSolver::iteration_budget`]).
     budget: usize,
+    /// Within [`GpuSolver::step_then`]: the automatic choice sees the step once, when solved.
+    defer_observe: bool,
     /// The multigrid V-cycle, where the settings ask for it.
     mg: Option<GpuMultigrid>,
     /// Why the V-cycle was turned off after a cut (see [`GpuSolver::upload`]).
@@ -411,6 +417,7 @@ impl GpuSolver {
             } else {
                 settings.max_iterations.max(1)
             },
+            defer_observe: false,
             mg: None,
             mg_error: None,
             kdiag: Vec::new(),
@@ -708,7 +715,51 @@ impl GpuSolver {
     /// mapping the new displacements from [`GpuSolver::state_buffer`], say): they run on the
     /// step's result with no second submission or round trip. If the step fails, the state is
     /// restored but what `then` wrote is not: encode it again.
+    ///
+    /// The device's loop runs a budget of iterations learned from the last steps (it cannot stop
+    /// the dispatches early, only turn them into no-ops). Where that budget runs out before the
+    /// relative tolerance (a grasp or a cut changed the system since), the step is solved again
+    /// from its start with the budget doubled, up to `max_iterations`: a step that stops short
+    /// of its tolerance because of the budget is never handed on (in `tumor_resection` on the
+    /// GPU backend such steps, residuals up to 0.27, stretched the surface 6.8x at the grasp).
+    /// Each retry is one more submission and readback ([`GpuStepStats::attempts`]).
     pub fn step_then(
+        &mut self,
+        ctx: &GpuContext,
+        model: &EfgModel<f32>,
+        dt: f64,
+        gravity: [f64; 3],
+        u_out: &mut Vec<Vec3<f32>>,
+        then: Option<&EncodeAfter<'_>>,
+    ) -> Result<GpuStepStats> {
+        let t0 = std::time::Instant::now();
+        self.defer_observe = true;
+        let mut attempts = 0;
+        let result = loop {
+            let budget = self.budget;
+            attempts += 1;
+            let stats = match self.solve_once(ctx, model, dt, gravity, u_out, then) {
+                Ok(s) => s,
+                Err(e) => break Err(e),
+            };
+            let tol = self.settings.relative_tolerance;
+            let short = tol > 0.0 && !(stats.relative_residual <= tol);
+            if short && stats.iterations >= budget && self.budget > budget {
+                // the budget ran out (learn_budget doubled it): solve the step again
+                self.restore(ctx);
+                continue;
+            }
+            break Ok(GpuStepStats { total_ms: t0.elapsed().as_secs_f64() * 1e3, attempts, ..stats });
+        };
+        self.defer_observe = false;
+        if let Ok(stats) = &result {
+            self.observe_auto(stats.iterations, stats.total_ms);
+        }
+        result
+    }
+
+    /// One submission of the step and its blocking collection.
+    fn solve_once(
         &mut self,
         ctx: &GpuContext,
         model: &EfgModel<f32>,
@@ -1206,10 +1257,19 @@ impl GpuSolver {
             iterations: sc[8] as usize,
             relative_residual: if bb > 0.0 { (rr / bb).sqrt() } else { rr.sqrt() },
             total_ms: started.elapsed().as_secs_f64() * 1e3,
+            attempts: 1,
         };
         self.learn_budget(stats.iterations, stats.relative_residual <= self.settings.relative_tolerance);
+        if !self.defer_observe {
+            self.observe_auto(stats.iterations, stats.total_ms);
+        }
+        Ok(Some(stats))
+    }
+
+    /// The automatic preconditioner choice sees a step's iterations and time.
+    fn observe_auto(&mut self, iterations: usize, ms: f64) {
         if self.settings.preconditioner == Preconditioner::Auto {
-            match self.auto.observe(self.mg.is_some(), stats.iterations, stats.total_ms) {
+            match self.auto.observe(self.mg.is_some(), iterations, ms) {
                 AutoAction::Keep => {}
                 AutoAction::TryMultigrid => self.auto_build = true,
                 AutoAction::BackToJacobi => {
@@ -1220,7 +1280,6 @@ impl GpuSolver {
                 }
             }
         }
-        Ok(Some(stats))
     }
 
     /// Puts back u and v as they were before the step that failed.
