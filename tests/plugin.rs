@@ -598,7 +598,7 @@ fn the_gpu_frame_reads_back_once_and_uploads_only_corrected_nodes() {
         let contacts = state(&mut app, body).stats().contacts;
         if k > 2 {
             assert!(
-                f.downloaded_bytes % one == 0 && f.downloaded_bytes > 0,
+                f.downloaded_bytes.is_multiple_of(one) && f.downloaded_bytes > 0,
                 "frame {k}: readbacks of u, v and the scalars"
             );
             solved_again += usize::from(f.downloaded_bytes > one);
