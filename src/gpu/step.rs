@@ -720,9 +720,8 @@ impl GpuSolver {
     /// the dispatches early, only turn them into no-ops). Where that budget runs out before the
     /// relative tolerance (a grasp or a cut changed the system since), the step is solved again
     /// from its start with the budget doubled, up to `max_iterations`: a step that stops short
-    /// of its tolerance because of the budget is never handed on (in `tumor_resection` on the
-    /// GPU backend such steps, residuals up to 0.27, stretched the surface 6.8x at the grasp).
-    /// Each retry is one more submission and readback ([`GpuStepStats::attempts`]).
+    /// of its tolerance because of the budget is never handed on (what such steps did to a
+    /// grasped surface: `docs/BENCHMARKS.md` §9). Each retry is one more submission and readback ([`GpuStepStats::attempts`]).
     pub fn step_then(
         &mut self,
         ctx: &GpuContext,
@@ -733,12 +732,14 @@ impl GpuSolver {
         then: Option<&EncodeAfter<'_>>,
     ) -> Result<GpuStepStats> {
         let t0 = std::time::Instant::now();
+        self.check_step(dt, gravity)?;
+        self.set_up_step(ctx, model, dt, gravity)?;
         self.defer_observe = true;
         let mut attempts = 0;
         let result = loop {
             let budget = self.budget;
             attempts += 1;
-            let stats = match self.solve_once(ctx, model, dt, gravity, u_out, then) {
+            let stats = match self.solve_once(ctx, u_out, then) {
                 Ok(s) => s,
                 Err(e) => break Err(e),
             };
@@ -758,17 +759,14 @@ impl GpuSolver {
         result
     }
 
-    /// One submission of the step and its blocking collection.
+    /// One submission of the set-up step and its blocking collection.
     fn solve_once(
         &mut self,
         ctx: &GpuContext,
-        model: &EfgModel<f32>,
-        dt: f64,
-        gravity: [f64; 3],
         u_out: &mut Vec<Vec3<f32>>,
         then: Option<&EncodeAfter<'_>>,
     ) -> Result<GpuStepStats> {
-        self.submit_step_then(ctx, model, dt, gravity, then)?;
+        self.encode_step(ctx, then, std::time::Instant::now())?;
         ctx.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| EfgError::NoGpu(format!("device lost: {e}")))?;
@@ -1107,19 +1105,39 @@ impl GpuSolver {
         gravity: [f64; 3],
         then: Option<&EncodeAfter<'_>>,
     ) -> Result<()> {
+        self.check_step(dt, gravity)?;
+        let t0 = std::time::Instant::now();
+        self.set_up_step(ctx, model, dt, gravity)?;
+        self.encode_step(ctx, then, t0)
+    }
+
+    /// Refuses a step while another is uncollected, and a non-finite or non-positive time step
+    /// or gravity.
+    fn check_step(&self, dt: f64, gravity: [f64; 3]) -> Result<()> {
         if self.pending.is_some() {
             return Err(EfgError::InvalidSetting("the previous GPU step has not been collected".into()));
         }
         if !(dt.is_finite() && dt > 0.0 && gravity.iter().all(|g| g.is_finite())) {
             return Err(EfgError::NonFiniteInput(format!("time step {dt}, gravity {gravity:?}")));
         }
-        let t0 = std::time::Instant::now();
+        Ok(())
+    }
+
+    /// The step's CPU side before its passes are encoded: the V-cycle built where it was asked
+    /// for, the uniforms and the V-cycle's set-up for this operator. Once a step: a second solve
+    /// of the same step (after its budget ran out) has nothing new to set up, and running it
+    /// again would count one step twice in the coarse levels' cadence.
+    fn set_up_step(&mut self, ctx: &GpuContext, model: &EfgModel<f32>, dt: f64, gravity: [f64; 3]) -> Result<()> {
         if std::mem::take(&mut self.auto_build)
             && let Err(e) = self.enable_multigrid(ctx, model)
         {
             self.auto.refused(&e);
         }
-        self.write_common(ctx, model, dt, gravity)?;
+        self.write_common(ctx, model, dt, gravity)
+    }
+
+    /// Encodes the step's passes (and `then`) and submits them with the readback.
+    fn encode_step(&mut self, ctx: &GpuContext, then: Option<&EncodeAfter<'_>>, t0: std::time::Instant) -> Result<()> {
         self.ensure_gate(ctx);
         let passes = self.passes.as_ref().expect("built in new");
         let Passes {

@@ -467,19 +467,7 @@ impl GpuSurface {
                 self.node_count
             )));
         }
-        let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("surface_map_bound"),
-            layout: &self.pipeline.get_bind_group_layout(0),
-            entries: &entries(&[
-                &self.params,
-                &self.vertex_nodes,
-                &self.vertex_lens,
-                &self.weights,
-                &self.rest,
-                buffer,
-                &self.positions,
-            ]),
-        });
+        let group = self.map_group(ctx, buffer, "surface_map_bound");
         self.bound = Some((buffer.clone(), group));
         Ok(())
     }
@@ -628,25 +616,30 @@ impl GpuSurface {
         }
         let (buffer, group) = self.unbound.get_or_init(|| {
             let u = storage(&ctx.device, "surface_u", self.node_count as u64 * 12);
-            let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("surface_map"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &entries(&[
-                    &self.params,
-                    &self.vertex_nodes,
-                    &self.vertex_lens,
-                    &self.weights,
-                    &self.rest,
-                    &u,
-                    &self.positions,
-                ]),
-            });
+            let group = self.map_group(ctx, &u, "surface_map");
             (u, group)
         });
         ctx.queue.write_buffer(buffer, 0, bytemuck::cast_slice(u));
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("surface_map") });
         self.encode_map(&mut enc, group);
         Ok(enc)
+    }
+
+    /// The mapping kernel's bind group, reading the nodal displacements from `u`.
+    fn map_group(&self, ctx: &GpuContext, u: &wgpu::Buffer, label: &str) -> wgpu::BindGroup {
+        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout: &self.pipeline.get_bind_group_layout(0),
+            entries: &entries(&[
+                &self.params,
+                &self.vertex_nodes,
+                &self.vertex_lens,
+                &self.weights,
+                &self.rest,
+                u,
+                &self.positions,
+            ]),
+        })
     }
 
     /// The readback buffer (positions and both normals of every row), made on first use.

@@ -152,6 +152,17 @@ fn surface_piece(b: &EfgBodyState, v: u32) -> u32 {
     if labels.is_empty() { 0 } else { labels.get(v as usize).copied().unwrap_or(NO_PIECE) }
 }
 
+/// The pieces of a body that are grounded: those with a node fixed or held by anything but a
+/// soft hold (a table's hold, a grasp, a fixed region).
+fn grounded_pieces(b: &mut EfgBodyState) -> HashSet<u32> {
+    let soft: HashSet<u32> = b.soft_holds.iter().map(|h| h.node).collect();
+    let sim = b.sim.get();
+    (0..sim.node_count())
+        .filter(|&k| sim.is_fixed(k) && !soft.contains(&(k as u32)))
+        .filter_map(|k| sim.node_piece(k))
+        .collect()
+}
+
 /// A node of one piece resting on another soft surface (above it, against gravity), held where
 /// it touches through the next step so that the implicit step sees the support, as a node on a
 /// static rapier collider is (a correction after the step alone stops the touching layer but
@@ -425,18 +436,19 @@ pub(crate) fn soft_contact(
     // upper face of a slit on the lower, a fold with self contact) loads it as before: hold and
     // load are one internal pair, and without the load the hold would carry the flap's weight
     // out of the piece.
-    let mut grounded: Vec<HashSet<u32>> = vec![HashSet::new(); list.len()];
+    // Only bodies that hold (here) or probe a contact (step 4) need theirs: walking every
+    // node of every body each frame cost a sleeping scene its fixed nodes' scan for nothing.
+    let mut grounded: Vec<Option<HashSet<u32>>> = vec![None; list.len()];
     let mut holders: Vec<Vec<u32>> = Vec::with_capacity(list.len());
     for (i, (_, b)) in list.iter_mut().enumerate() {
         let b = &mut **b;
+        if !b.soft_holds.is_empty() {
+            grounded[i] = Some(grounded_pieces(b));
+        }
         let sim = b.sim.get();
-        let soft: HashSet<u32> = b.soft_holds.iter().map(|h| h.node).collect();
-        grounded[i] = (0..sim.node_count())
-            .filter(|&k| sim.is_fixed(k) && !soft.contains(&(k as u32)))
-            .filter_map(|k| sim.node_piece(k))
-            .collect();
         holders.push(b.soft_holds.iter().map(|h| sim.node_piece(h.node as usize).unwrap_or(NO_PIECE)).collect());
     }
+    let no_pieces = HashSet::new();
     let joins: Vec<Vec<Option<(PieceKey, PieceKey)>>> = list
         .iter()
         .enumerate()
@@ -451,7 +463,9 @@ pub(crate) fn soft_contact(
         })
         .collect();
     let linked: HashSet<(PieceKey, PieceKey)> = joins.iter().flatten().flatten().copied().collect();
-    let unloaded = |i: usize, k: usize| joins[i][k].is_some_and(|join| !loads_beneath(join, &grounded[i], &linked));
+    let unloaded = |i: usize, k: usize| {
+        joins[i][k].is_some_and(|join| !loads_beneath(join, grounded[i].as_ref().unwrap_or(&no_pieces), &linked))
+    };
     // per body beneath: the nodes resting on it
     let mut loads: Vec<Vec<Load>> = vec![Vec::new(); list.len()];
     // (holder, node, body beneath, a corner, force) of each hold that pressed on the surface
@@ -680,6 +694,12 @@ pub(crate) fn soft_contact(
         // 4. vertices resting on a surface beneath them: their heaviest free node is held where
         // the correction left it, following the point it rests on
         if up != DVec3::ZERO {
+            for c in world.contacts() {
+                let i = c.probe_body as usize;
+                if let (Some(None), Some((_, b))) = (grounded.get(i), list.get_mut(i)) {
+                    grounded[i] = Some(grounded_pieces(b));
+                }
+            }
             let (surf, sims) = surfaces(&mut list, &motion);
             let (mut nodes, mut weights) = (Vec::new(), Vec::new());
             // per (body, node), the contact whose probe weighs the node most (see HoldChoice)
@@ -716,7 +736,9 @@ pub(crate) fn soft_contact(
                 // piece: the projection alone keeps it out of the other. (The organ's rim resting
                 // on the piece in its cavity followed that piece up when the forceps lifted it.)
                 // Within its own piece it holds (the slit's faces).
-                if grounded[i].contains(&c.probe_piece) && !(i == j && c.probe_piece == c.triangle_piece) {
+                if grounded[i].as_ref().is_some_and(|g| g.contains(&c.probe_piece))
+                    && !(i == j && c.probe_piece == c.triangle_piece)
+                {
                     continue;
                 }
                 if !choice.would_take((i, k), wk, c.depth) {
