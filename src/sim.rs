@@ -739,10 +739,12 @@ impl Simulation for GpuSim {
     }
     fn held_forces(&mut self, nodes: &[u32], gravity: [f64; 3]) -> Option<Vec<[f64; 3]>> {
         // On the CPU from the model and the displacements the step read back: the force each
-        // point adjacent to a held node puts on it (linear stiffness: a corotational body's
-        // rotations live on the device; the release test only needs the force's direction and
-        // size at a support, where rotations are small), plus the node's weight. Only the
-        // points touching held nodes are evaluated.
+        // point adjacent to a held node puts on it, plus the node's weight. Only the points
+        // touching held nodes are evaluated. A corotational body's points are corotated with
+        // their rotation from u (the device keeps its own): the linear force of a piece that
+        // turned is the turn's spurious strain, and in `tumor_resection` it pressed the tilted
+        // piece's bottom into the table, so its holds there never let go in the lift.
+        let corotated = self.solver.settings().elastic_model == crate::solver::ElasticModel::Corotational;
         let model = &self.model;
         let n = model.node_count();
         if self.u.len() != n || nodes.iter().any(|&k| k as usize >= n) {
@@ -758,7 +760,11 @@ impl Simulation for GpuSim {
             for &slot in model.node_slots().row(k as usize) {
                 let (p, s) = (slot as usize / cap, slot as usize % cap);
                 let pf = cache.entry(p as u32).or_insert_with(|| {
-                    crate::solver::kernels::point_forces_one(model, p, &self.u, &mut out);
+                    if corotated {
+                        crate::solver::kernels::point_forces_corotated_one(model, p, &self.u, &mut out);
+                    } else {
+                        crate::solver::kernels::point_forces_one(model, p, &self.u, &mut out);
+                    }
                     out.clone()
                 });
                 for a in 0..3 {

@@ -257,6 +257,74 @@ fn external_forces_load_both_backends_alike() {
     assert!(rc > 0.5 * sc && rg > 0.5 * sg, "the tips spring back: {rc} of {sc}, {rg} of {sg}");
 }
 
+/// Invariant: the force a held node's neighbourhood puts on it (`held_forces`: what the
+/// contact's release test and the soft holds' loads read) of a corotational body turned
+/// rigidly by 60 degrees is its weight alone, on the GPU as on the CPU: a rigid turn strains
+/// nothing. Bound: within 5% of the node's weight on each backend (the corotated strain of a
+/// rigid turn is zero up to f32 round-off of `E * 1e-7`, ~1e-3 N/m^2 here; the MLS fit
+/// reproduces the linear field, so the hourglass term is round-off too), and the two backends
+/// within 5% of the weight of each other. The test discriminates: a linear body turned the same
+/// way puts more than ten times its weight on the same nodes (the turn's spurious strain). The
+/// GPU body once evaluated its held nodes linearly whatever its model: in `tumor_resection`
+/// the forceps tilted the lifted piece and its bottom's holds on the table never let go.
+#[test]
+fn a_turned_corotational_body_holds_only_its_weight_on_both_backends() {
+    let Some(ctx) = GpuContext::for_tests() else { return };
+    let ctx = Arc::new(ctx);
+    let (min, max) = ([0.0, -0.02, -0.02], [0.1, 0.02, 0.02]);
+    let shape = Shape::Cuboid { min, max };
+    let mut model = EfgModel::<f32>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.01)).unwrap();
+    let mesh = TriMesh::cuboid_subdivided(min, max, 4);
+    let (c, s) = (60f64.to_radians().cos(), 60f64.to_radians().sin());
+    let turn = |x: [f64; 3]| [c * x[0] - s * x[1] - x[0], s * x[0] + c * x[1] - x[1], 0.0];
+    let mut forces = Vec::new();
+    for elastic in [ElasticModel::Corotational, ElasticModel::Linear] {
+        let settings = SolverSettings::default().elastic_model(elastic);
+        let cpu = CpuSim::new(
+            EfgBody::new(model.clone(), settings).unwrap(),
+            SurfaceMapping::new(&model, mesh.clone()).unwrap(),
+        );
+        let mapping = SurfaceMapping::new(&model, mesh.clone()).unwrap();
+        let gpu = GpuSim::with_surface(ctx.clone(), &mut model, settings, mapping).unwrap();
+        let mut pair: [Box<dyn Simulation>; 2] = [Box::new(cpu), Box::new(gpu)];
+        let n = pair[0].node_count();
+        let du: Vec<[f64; 3]> = (0..n).map(|k| turn(pair[0].rest_node(k))).collect();
+        let bottom: Vec<u32> = (0..n as u32).filter(|&k| pair[0].rest_node(k as usize)[1] < -0.015).collect();
+        assert!(bottom.len() >= 8, "the bottom face's nodes: {}", bottom.len());
+        let weight: Vec<f64> = bottom.iter().map(|&k| pair[0].masses()[k as usize] * 9.81).collect();
+        let mut per = Vec::new();
+        for sim in pair.iter_mut() {
+            sim.correct(&du, &vec![[0.0; 3]; n]).unwrap();
+            let f = sim.held_forces(&bottom, G).expect("forces of the held nodes");
+            // the elastic part, over the node's weight
+            let excess: Vec<f64> =
+                f.iter().zip(&weight).map(|(f, w)| DVec3::new(f[0], f[1] + w, f[2]).length() / w).collect();
+            per.push((f, excess));
+        }
+        let worst = |e: &[f64]| e.iter().copied().fold(0.0, f64::max);
+        println!(
+            "{elastic:?}: elastic force over weight, worst of {} nodes: CPU {:.3}, GPU {:.3}",
+            bottom.len(),
+            worst(&per[0].1),
+            worst(&per[1].1)
+        );
+        forces.push(per);
+    }
+    let (rot, lin) = (&forces[0], &forces[1]);
+    for (name, (_, excess)) in ["CPU", "GPU"].iter().zip(rot) {
+        let w = excess.iter().copied().fold(0.0, f64::max);
+        assert!(w < 0.05, "{name}: a corotational body turned rigidly holds more than its weight: {w:.3} of it");
+    }
+    for (k, (fc, fg)) in rot[0].0.iter().zip(&rot[1].0).enumerate() {
+        let d = DVec3::from(*fc).distance(DVec3::from(*fg));
+        assert!(d < 0.05 * DVec3::from(*fc).length(), "node {k}: CPU {fc:?}, GPU {fg:?}");
+    }
+    for (name, (_, excess)) in ["CPU", "GPU"].iter().zip(lin) {
+        let w = excess.iter().copied().fold(0.0, f64::max);
+        assert!(w > 10.0, "{name}: the linear body's spurious force should be large: {w:.3} of its weight");
+    }
+}
+
 /// Invariant: a GPU body that maps its render surface on the device
 /// (`Simulation::map_surface_on_device`) leaves in `device_surface`'s buffers, after every
 /// step and every contact correction (read after the frame's correction, against a floor the

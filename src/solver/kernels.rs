@@ -104,6 +104,36 @@ pub(crate) fn point_forces_one<T: Real>(model: &EfgModel<T>, p: usize, u: &[Vec3
     point_dispatch(model, p, None, u, false, out);
 }
 
+/// Point `p`'s corotated forces alone into `out` (its row's slots), its rotation taken from
+/// `u` itself (the polar factor of its deformation gradient, as the solver's own rotations
+/// are at the start of a step): the force a point of a body whose rotations live elsewhere (on
+/// the device) puts on its nodes. The linear forces of a point that turned with its piece are
+/// the rotation's spurious strain, not the tissue's pull.
+pub(crate) fn point_forces_corotated_one<T: Real>(model: &EfgModel<T>, p: usize, u: &[Vec3<T>], out: &mut [Vec3<T>]) {
+    match point_rotation(model, p, u) {
+        Some(r) => point_dispatch(model, p, Some(&crate::math::cast33(&r)), u, true, out),
+        // a degenerate gradient (an inverted point): the linear force
+        None => point_dispatch(model, p, None, u, false, out),
+    }
+}
+
+/// The rotation of point `p` under `u`: the polar factor of its deformation gradient
+/// `I + sum u_n grad_n^T` (`None` where the gradient is degenerate).
+pub(crate) fn point_rotation<T: Real>(model: &EfgModel<T>, p: usize, u: &[Vec3<T>]) -> Option<Mat3<f64>> {
+    let mut f = [[0.0f64; 3]; 3];
+    for (&n, g) in model.point_nodes.row(p).iter().zip(model.grad.row(p)) {
+        for a in 0..3 {
+            for b in 0..3 {
+                f[a][b] += u[n as usize][a].to_f64() * g[b].to_f64();
+            }
+        }
+    }
+    for (a, row) in f.iter_mut().enumerate() {
+        row[a] += 1.0;
+    }
+    crate::math::polar_rotation(&f)
+}
+
 /// [`point_kernel`] with the smallest row bound that fits point `p`'s row.
 #[inline(always)]
 fn point_dispatch<T: Real>(

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use crate::cut::{Blade, CutReport, CutSettings, Pose};
 use crate::error::{EfgError, Result};
-use crate::math::{Mat3, Real, Vec3, cast33, identity, polar_rotation};
+use crate::math::{Mat3, Real, Vec3, cast33, identity};
 use crate::model::EfgModel;
 use kernels::NODE_GRAIN;
 pub use resolution::{
@@ -781,18 +781,7 @@ impl<T: Real> EfgBody<T> {
         let model = &self.model;
         let u = &self.u;
         self.rot.par_iter_mut().with_min_len(256).enumerate().for_each(|(p, r)| {
-            let mut f = [[0.0f64; 3]; 3];
-            for (&n, g) in model.point_nodes.row(p).iter().zip(model.grad.row(p)) {
-                for a in 0..3 {
-                    for b in 0..3 {
-                        f[a][b] += u[n as usize][a].to_f64() * g[b].to_f64();
-                    }
-                }
-            }
-            for (a, row) in f.iter_mut().enumerate() {
-                row[a] += 1.0;
-            }
-            if let Some(rot) = polar_rotation(&f) {
+            if let Some(rot) = kernels::point_rotation(model, p, u) {
                 *r = cast33(&rot);
             }
         });
