@@ -2,11 +2,9 @@
 //! table; a tumour ten times stiffer than the tissue around it sits in one end (the dark patch).
 //! A scalpel cuts the end off through the tumour's edge (the firm, pale tumour shows in both cut
 //! faces), forceps grasp the piece by the tumour, lift it away and let it fall onto the table.
-//! `--soft-contact` turns contact between soft bodies on: the piece then touches the organ it
-//! was cut from while it lies in its cavity and is lifted out. It is off by default: on the
-//! CPU backend the scripted run passes its `--check` with it and without; on the GPU backend
-//! (lavapipe) the check fails with it and without (the surface stretches 5.6x in the lift
-//! without it, 17x with it), which is open (#15).
+//! Contact between soft bodies is on (`--no-soft-contact` turns it off): the piece touches the
+//! organ it was cut from while it lies in its cavity and is lifted out. The scripted run passes
+//! its `--check` with it and without, on the CPU and the GPU backend.
 //!
 //! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
 //! table (where the cursor points at the organ's mid-height), `W`/`S` raise and lower it
@@ -71,8 +69,8 @@ fn main() -> AppExit {
     let args = ExampleArgs::parse(400);
     let mut settings = args.settings();
     settings.sleep.enabled = false;
-    // `--soft-contact`: the resected piece touches the organ it was cut from (see the top)
-    settings.soft_contact.enabled = args.soft_contact.unwrap_or(false);
+    // the resected piece touches the organ it was cut from (see the top)
+    settings.soft_contact.enabled = args.soft_contact.unwrap_or(true);
     // the lifted piece turns: corotational elasticity keeps it from ballooning
     settings.solver = settings.solver.elastic_model(ElasticModel::Corotational);
     let cells = args.cells.unwrap_or(6_000);
