@@ -1144,6 +1144,80 @@ fn a_piece_cut_off_the_top_rests_on_its_block_on_the_gpu() {
 }
 
 fn piece_on_its_block(backend: Backend) {
+    let (mut app, body, frag, mass) = piece_settled_on_its_block(backend);
+    let force = mean_over(&mut app, 30, |app| app.world().resource::<EfgSoftContacts>().force_on(frag).y);
+    let top = piece_vertices(&app, frag);
+    let base = piece_vertices(&app, body);
+    // the block's top under the fragment's lowest vertex
+    let low = top.iter().copied().min_by(|a, b| a.y.total_cmp(&b.y)).unwrap();
+    let under = base
+        .iter()
+        .filter(|p| (p.x - low.x).abs() < 0.01 && (p.z - low.z).abs() < 0.01)
+        .map(|p| p.y)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let pairs = app.world().resource::<EfgSoftContacts>().pairs.clone();
+    println!(
+        "{backend:?}: fragment {mass:.4} kg: lowest vertex {:.2} mm, block top beneath {:.2} mm; force from the block {force:.4} N \
+         against weight {:.4} N; pairs {pairs:?}",
+        low.y * 1e3,
+        under * 1e3,
+        mass * G
+    );
+    assert!(low.y > under - 0.0027 - 0.001, "the fragment sank {} m into the block", under - low.y);
+    assert!(low.y > 0.03, "the fragment fell to {} m", low.y);
+    assert!((force - mass * G).abs() < 0.1 * mass * G, "the block carries {force} N of {} N", mass * G);
+}
+
+/// Invariant: a piece resting on its block stays held there through the cutting frames of a
+/// stroke elsewhere on the block (a notch into the block's side, 1 cm below the face the piece
+/// lies on): in every cutting frame the block carries the piece's weight within 25% and the
+/// piece sinks no more than 1 mm. (25%: the settled piece still rings by a few per cent, and
+/// the notch's frames re-map the block's surface near it.)
+///
+/// Not so yet (#15): each cutting frame renumbers the block's surface and still releases every
+/// hold resting on it, so the force falls to nothing for the frame and the piece drops a
+/// step's fall, frame after frame of the stroke. Carrying the holds through the split's renumbering
+/// ([`bevy_efg::surface::SurfaceMapping::take_renumbering`]) passed this on the CPU (1.527-1.538 N
+/// of 1.533 N in all 7 frames; 0.005-0.013 N without), but on the GPU backend the piece freed
+/// in `piece_settled_on_its_block`, whose holds it carried through the stroke's last two
+/// frames, went unstable some 30 frames later and fell through its block; the cause is open.
+#[test]
+#[ignore = "holds are still released in every cutting frame of the body beneath (#15)"]
+fn a_piece_on_its_block_stays_held_through_a_cut_elsewhere() {
+    let (mut app, _body, frag, mass) = piece_settled_on_its_block(Backend::Cpu);
+    let weight = mass * G;
+    let low = |app: &App| piece_vertices(app, frag).iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+    let before = low(&app);
+    // a vertical blade (y from 0.01 to 0.03 m) at x = -0.03 m, pushed in along z to z = -0.02 m
+    let blade = Blade::straight([0.0, -0.01, 0.0].into(), [0.0, 0.01, 0.0].into()).unwrap();
+    let tool = app
+        .world_mut()
+        .spawn((CuttingTool::new(blade), RigidBody::KinematicPositionBased, Transform::from_xyz(-0.03, 0.02, -0.1)))
+        .id();
+    let mut cuts = Inbox::<BodyCut>::new();
+    let mut during = Vec::new();
+    for k in 0..12 {
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.z = -0.1 + 0.08 * (k as f32 + 1.0) / 12.0;
+        let seen = cuts.got.len();
+        app.update();
+        cuts.poll(&app);
+        if cuts.got.len() > seen {
+            during.push((app.world().resource::<EfgSoftContacts>().force_on(frag).y, low(&app)));
+        }
+    }
+    println!(
+        "a notch in {} cutting frames: (force from the block, lowest vertex) {during:?}; weight {weight:.4} N, lowest before {before:.4} m",
+        during.len()
+    );
+    assert!(during.len() >= 3, "the notch cut in {} frames", during.len());
+    assert!(cuts.got.iter().all(|c| c.pieces <= 2), "the notch severs nothing: {:?}", cuts.got);
+    for (k, &(f, y)) in during.iter().enumerate() {
+        assert!((f - weight).abs() < 0.25 * weight, "cutting frame {k}: the block carries {f} N of {weight} N");
+        assert!(y > before - 0.001, "cutting frame {k}: the piece sank to {y} m from {before} m");
+    }
+}
+
+fn piece_settled_on_its_block(backend: Backend) -> (App, Entity, Entity, f32) {
     let mut app = soft_contact_app_on(backend, Vec3::new(0.0, -G, 0.0));
     let body = app
         .world_mut()
@@ -1173,27 +1247,7 @@ fn piece_on_its_block(backend: Backend) {
     for _ in 0..90 {
         app.update();
     }
-    let force = mean_over(&mut app, 30, |app| app.world().resource::<EfgSoftContacts>().force_on(frag).y);
-    let top = piece_vertices(&app, frag);
-    let base = piece_vertices(&app, body);
-    // the block's top under the fragment's lowest vertex
-    let low = top.iter().copied().min_by(|a, b| a.y.total_cmp(&b.y)).unwrap();
-    let under = base
-        .iter()
-        .filter(|p| (p.x - low.x).abs() < 0.01 && (p.z - low.z).abs() < 0.01)
-        .map(|p| p.y)
-        .fold(f32::NEG_INFINITY, f32::max);
-    let pairs = app.world().resource::<EfgSoftContacts>().pairs.clone();
-    println!(
-        "{backend:?}: fragment {mass:.4} kg: lowest vertex {:.2} mm, block top beneath {:.2} mm; force from the block {force:.4} N \
-         against weight {:.4} N; pairs {pairs:?}",
-        low.y * 1e3,
-        under * 1e3,
-        mass * G
-    );
-    assert!(low.y > under - 0.0027 - 0.001, "the fragment sank {} m into the block", under - low.y);
-    assert!(low.y > 0.03, "the fragment fell to {} m", low.y);
-    assert!((force - mass * G).abs() < 0.1 * mass * G, "the block carries {force} N of {} N", mass * G);
+    (app, body, frag, mass)
 }
 
 /// Invariant: two soft blocks stacked on a fixed rapier table come to rest: the table carries

@@ -1,6 +1,7 @@
 //! The render surface mapped onto the nodes: linear fields reproduced, normals right, and after a
 //! cut each side of the surface mapped only to the nodes on its side.
 
+use bevy_efg::model::NO_INDEX;
 use bevy_efg::prelude::*;
 use glam::DVec3;
 
@@ -308,6 +309,66 @@ fn untouched_triangles_keep_their_slot_through_cuts() {
         let split = nb - kept;
         println!("cut at x = {x}: {nt} triangles, {kept} of {nb} base triangles whole in their slots, {split} split");
         assert!(split > 0 && split < nb / 20, "{split} of {nb} base triangles split");
+    }
+}
+
+/// Invariant: a split's renumbering (`SurfaceMapping::take_renumbering`, once tracked) says where each vertex
+/// of the last numbering is now: after a second incision far from the first, every vertex the
+/// first made (but its caps' centres) is found again at a vertex with the very same rest
+/// position (exact: the first cut's crossings do not change), the base vertices stay where
+/// they are, and no two old vertices land on one new one; a vertex is `NO_INDEX` only if no
+/// vertex of the new split has its identity. Taking it clears it; nothing before the first
+/// cut. Exact (indices and positions).
+#[test]
+fn a_split_says_where_each_vertex_went() {
+    let (mut m, mesh) = sphere_body();
+    let mut untracked = SurfaceMapping::new(&m, mesh.clone()).unwrap();
+    let mut s = SurfaceMapping::new(&m, mesh).unwrap();
+    s.track_renumbering();
+    assert!(s.take_renumbering().is_none(), "nothing cut yet");
+    let blade = Blade::straight(DVec3::new(0.0, 0.0, -0.1), DVec3::new(0.0, 0.0, 0.1)).unwrap();
+    let n0 = s.base_mesh().positions.len();
+    let mut before: Vec<[f64; 3]> = s.mesh().positions.clone();
+    for (k, x) in [0.021, -0.021].into_iter().enumerate() {
+        let r = m
+            .cut(
+                &blade,
+                &Pose::from_translation(DVec3::new(x, 0.08, 0.0)),
+                &Pose::from_translation(DVec3::new(x, 0.02, 0.0)),
+                &CutSettings::default(),
+            )
+            .unwrap();
+        s.update_after_cut(&m, &r).unwrap();
+        untracked.update_after_cut(&m, &r).unwrap();
+        assert!(untracked.take_renumbering().is_none(), "recorded only where tracked");
+        assert_eq!(untracked.mesh().positions, s.mesh().positions, "tracking changes no split");
+        let map = s.take_renumbering().expect("a split renumbers");
+        assert!(s.take_renumbering().is_none(), "taking it clears it");
+        assert_eq!(map.len(), before.len(), "one entry per vertex of the last numbering");
+        let now = &s.mesh().positions;
+        let mut hit = vec![false; now.len()];
+        let (mut found, mut lost) = (0, 0);
+        for (v, &w) in map.iter().enumerate() {
+            if v < n0 {
+                assert_eq!(w as usize, v, "a base vertex keeps its index");
+                continue;
+            }
+            if w == NO_INDEX {
+                lost += 1;
+                continue;
+            }
+            found += 1;
+            assert!(!std::mem::replace(&mut hit[w as usize], true), "two vertices went to {w}");
+            assert_eq!(now[w as usize], before[v], "vertex {v} -> {w}: another point");
+        }
+        let caps = s.mesh().triangles[s.cap_triangles()].len();
+        println!("cut {k}: {found} split vertices followed, {lost} not ({caps} cap triangles now)");
+        if k == 1 {
+            assert!(found > 0, "the first incision's vertices are followed");
+            // only cap centres are not followed (one per cap loop of the first incision)
+            assert!(lost <= 4, "{lost} of the first incision's vertices lost");
+        }
+        before = now.clone();
     }
 }
 

@@ -152,6 +152,19 @@ fn surface_piece(b: &EfgBodyState, v: u32) -> u32 {
     if labels.is_empty() { 0 } else { labels.get(v as usize).copied().unwrap_or(NO_PIECE) }
 }
 
+/// The factor a piece's holds' loads on one body beneath are scaled by: at most the support
+/// the piece's momentum says it had through the step, along the holds' mean normal `n` (unit,
+/// pointing out of the surface beneath). `p0`, `p1`: the piece's momentum entering and leaving
+/// the step, `mass` its mass, `force` the holds' summed quasi-static force (into the surface
+/// beneath: `-force . n` presses). The support is the momentum change less gravity's impulse,
+/// `((p1 - p0) / dt - m g) . n`, none where the piece was accelerated away; a piece pressing
+/// harder than that has its loads scaled down to it, one pressing less keeps them whole.
+fn load_scale(p0: DVec3, p1: DVec3, mass: f64, dt: f64, gravity: DVec3, force: DVec3, n: DVec3) -> f64 {
+    let support = ((p1 - p0) / dt - gravity * mass).dot(n).max(0.0);
+    let pressing = -force.dot(n);
+    if pressing > support { support / pressing } else { 1.0 }
+}
+
 /// The pieces of a body that are grounded: those with a node fixed or held by anything but a
 /// soft hold (a table's hold, a grasp, a fixed region).
 fn grounded_pieces(b: &mut EfgBodyState) -> HashSet<u32> {
@@ -562,9 +575,7 @@ pub(crate) fn soft_contact(
                     .iter()
                     .find(|(anchor, _)| sim.node_piece(*anchor as usize) == Some(piece))
                     .map_or(p1, |(_, p)| *p);
-                let support = ((p1 - p0) / dt - gravity * mass).dot(n).max(0.0);
-                let pressing = -f.dot(n);
-                scale.insert((piece, j), if pressing > support { support / pressing } else { 1.0 });
+                scale.insert((piece, j), load_scale(p0, p1, mass, dt, gravity, f, n));
             }
         }
         for (k, (mut h, on)) in measured_holds.into_iter().enumerate() {
@@ -917,6 +928,42 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Invariant: the loads a piece passes to the body beneath are bounded by the support its
+    /// momentum shows it had: a piece at rest on the surface (no momentum change) had its
+    /// weight's support, so holds pressing with its weight pass it whole and holds pressing with
+    /// ten times its weight (tissue strained out of balance) are scaled to a tenth; a piece
+    /// that fell freely through the step (its momentum grew by gravity's impulse) or was
+    /// pushed down faster had no support and passes nothing; a piece rising or stopped from
+    /// falling had its weight plus the momentum it gained upwards. (The bound takes every
+    /// change of momentum for the support's: a piece lifted by forceps shows more than it had,
+    /// which is why a grounded piece's holds load nothing, `loads_beneath`.) Tolerance 1e-12 (a
+    /// few f64 operations on figures of order 1-100).
+    #[test]
+    fn the_loads_are_bounded_by_the_support_the_pieces_momentum_shows() {
+        let (m, dt) = (0.7, 1.0 / 60.0);
+        let g = DVec3::new(0.0, -9.81, 0.0);
+        let up = DVec3::Y;
+        let weight = -g * m; // the holds' force on the surface beneath is m g (downwards)
+        let rest = DVec3::ZERO;
+        let scale = |p0: DVec3, p1: DVec3, f: DVec3| load_scale(p0, p1, m, dt, g, f, up);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(scale(rest, rest, -weight), 1.0), "resting, pressing its weight");
+        assert!(close(scale(rest, rest, -weight * 0.5), 1.0), "pressing less than the support");
+        assert!(close(scale(rest, rest, -weight * 10.0), 0.1), "ten times its weight: a tenth");
+        let fell = g * m * dt;
+        assert!(close(scale(rest, fell, -weight), 0.0), "falling freely: no support");
+        let pushed_down = up * (-m * 9.81 * dt * 2.0);
+        assert!(close(scale(rest, pushed_down, -weight), 0.0), "accelerated down faster than gravity");
+        // accelerated up at half g: the momentum says 1.5 weights of support
+        let rising = up * (m * 9.81 * dt * 0.5);
+        assert!(close(scale(rest, rising, -weight * 3.0), 0.5), "a support of 1.5 weights, pressed with 3");
+        // stopped from falling at 1 m/s within the step: its weight plus m (1 m/s) / dt
+        let stopped = scale(-up * m, rest, -weight * 100.0);
+        assert!(close(stopped, (m * 9.81 + m / dt) / (100.0 * m * 9.81)), "stopped: {stopped}");
+        // a pull away from the surface presses nothing: kept whole (there is nothing to scale)
+        assert!(close(scale(rest, rest, weight), 1.0), "a hold pulling away");
+    }
 
     /// Invariant: a hold loads another piece beneath only from a piece resting on soft surfaces
     /// alone: a piece on another body or on another piece of its own body does, and a hold on

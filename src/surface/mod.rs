@@ -106,6 +106,13 @@ pub struct SurfaceMapping<T: Real> {
     /// The base vertices by background cell.
     cells: VertexCells,
     node_count: usize,
+    /// Per vertex past the base ones, its row identity in the last split (`None`: a cap centre).
+    vertex_keys: Vec<Option<RowKey>>,
+    /// Where each vertex of the numbering at the last [`SurfaceMapping::take_renumbering`] is
+    /// now, if a split renumbered them since.
+    renumbering: Option<Vec<u32>>,
+    /// Whether splits record their renumbering ([`SurfaceMapping::track_renumbering`]).
+    tracking: bool,
 }
 
 /// A split vertex's identity: the base edge it lies on (ascending) and the side (the edge's
@@ -218,7 +225,68 @@ impl<T: Real> SurfaceMapping<T> {
             weights,
             cells,
             node_count: model.node_count(),
+            vertex_keys: Vec::new(),
+            renumbering: None,
+            tracking: false,
         })
+    }
+
+    /// Where each vertex of the surface's numbering at the last call (or when tracking began:
+    /// [`SurfaceMapping::track_renumbering`]) is now, if cuts renumbered the surface since
+    /// (`None`: they did not, or nothing tracks them): [`crate::model::NO_INDEX`] for a vertex
+    /// that is gone. A split keeps the base mesh's vertices at their index and lays out the vertices
+    /// past them anew; one of those is found again where the new split has a vertex of the same
+    /// identity (the same crossed edge and side, or a cap's interior point mapped from the same
+    /// place). Cap centres are not followed. For what refers to vertices across frames, such as
+    /// a contact resting on a triangle of this surface.
+    pub fn take_renumbering(&mut self) -> Option<Vec<u32>> {
+        self.renumbering.take()
+    }
+
+    /// From now on each split records where the vertices went, for
+    /// [`SurfaceMapping::take_renumbering`] (off by default: finding the vertices again costs
+    /// every cut two hash maps of the split vertices).
+    pub fn track_renumbering(&mut self) {
+        self.tracking = true;
+    }
+
+    /// Records where the vertices of the numbering before a split are after it (`keys`: the new
+    /// split's identities of the vertices past the base, `old_total` the vertices before it).
+    fn record_renumbering(&mut self, keys: &[Option<RowKey>], old_total: usize) {
+        if !self.tracking {
+            // the identities are kept: tracking started later follows from this split on
+            self.vertex_keys = keys.to_vec();
+            return;
+        }
+        let n0 = self.base.positions.len();
+        // an identity two vertices share (on either side) is not followed
+        let unique = |keys: &[Option<RowKey>]| {
+            let mut at: HashMap<RowKey, Option<u32>> = HashMap::new();
+            for (k, key) in keys.iter().enumerate() {
+                if let Some(key) = key {
+                    at.entry(*key).and_modify(|v| *v = None).or_insert(Some((n0 + k) as u32));
+                }
+            }
+            at
+        };
+        let now = unique(keys);
+        let before = unique(&self.vertex_keys);
+        let step: Vec<u32> = (0..old_total)
+            .map(|v| {
+                if v < n0 {
+                    return v as u32;
+                }
+                let key = self.vertex_keys.get(v - n0).copied().flatten();
+                key.filter(|k| before.get(k).copied().flatten() == Some(v as u32))
+                    .and_then(|k| now.get(&k).copied().flatten())
+                    .unwrap_or(NO_INDEX)
+            })
+            .collect();
+        self.renumbering = Some(match self.renumbering.take() {
+            None => step,
+            Some(prev) => prev.iter().map(|&v| step.get(v as usize).copied().unwrap_or(NO_INDEX)).collect(),
+        });
+        self.vertex_keys = keys.to_vec();
     }
 
     /// The mesh (rest positions and triangles), split along the cuts so far.
@@ -798,6 +866,7 @@ impl<T: Real> SurfaceMapping<T> {
             self.storage_grows += 1;
         }
         let old_total = self.mesh.positions.len();
+        self.record_renumbering(&keys, old_total);
         // A vertex's row depends on the nodes, dropped nodes and cut triangles within the
         // radius it was found at: one with the same edge, side and position keeps its row (what
         // a fresh mapping would give, bit for bit) if no new triangle is that near, or if every
