@@ -86,6 +86,10 @@ pub trait Simulation: Send {
     fn vertex_origin(&self, v: usize) -> u32;
     /// The triangles of [`Simulation::rest_mesh`] that cap cut faces.
     fn cap_triangles(&self) -> std::ops::Range<usize>;
+    /// Where each render vertex of the numbering at the last call is now, if cuts renumbered
+    /// the surface since ([`crate::surface::SurfaceMapping::take_renumbering`]; the first call
+    /// starts the record and answers `None`).
+    fn take_vertex_renumbering(&mut self) -> Option<Vec<u32>>;
     /// Node positions (current) and velocities, f64.
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)>;
     /// Adds `du` to the displacements and `dv` to the velocities (contact projection).
@@ -334,6 +338,10 @@ impl<T: Real> Simulation for CpuSim<T> {
     }
     fn cap_triangles(&self) -> std::ops::Range<usize> {
         self.surface.cap_triangles()
+    }
+    fn take_vertex_renumbering(&mut self) -> Option<Vec<u32>> {
+        self.surface.track_renumbering();
+        self.surface.take_renumbering()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         let x = self.body.positions().into_iter().map(cast3::<T, f64>).collect();
@@ -642,6 +650,10 @@ impl Simulation for GpuSim {
     }
     fn cap_triangles(&self) -> std::ops::Range<usize> {
         self.surface.cap_triangles()
+    }
+    fn take_vertex_renumbering(&mut self) -> Option<Vec<u32>> {
+        self.surface.track_renumbering();
+        self.surface.take_renumbering()
     }
     fn node_state(&mut self) -> Result<(Nodal64, Nodal64)> {
         // the step's own readback: the soft contact and the rapier contact share it

@@ -1174,17 +1174,26 @@ fn piece_on_its_block(backend: Backend) {
 /// piece sinks no more than 1 mm. (25%: the settled piece still rings by a few per cent, and
 /// the notch's frames re-map the block's surface near it.)
 ///
-/// Not so yet (#15): each cutting frame renumbers the block's surface and still releases every
-/// hold resting on it, so the force falls to nothing for the frame and the piece drops a
-/// step's fall, frame after frame of the stroke. Carrying the holds through the split's renumbering
-/// ([`bevy_efg::surface::SurfaceMapping::take_renumbering`]) passed this on the CPU (1.527-1.538 N
-/// of 1.533 N in all 7 frames; 0.005-0.013 N without), but on the GPU backend the piece freed
-/// in `piece_settled_on_its_block`, whose holds it carried through the stroke's last two
-/// frames, went unstable some 30 frames later and fell through its block; the cause is open.
+/// Each cutting frame renumbers the block's surface; the holds on it follow their triangle's
+/// corners through the renumbering, and the block keeps its nodal load through the frame.
+/// Before, every cutting frame released every hold on the block: the force fell to nothing
+/// for the frame (0.005-0.013 N) and the piece dropped out of its holds, frame after frame.
 #[test]
-#[ignore = "holds are still released in every cutting frame of the body beneath (#15)"]
 fn a_piece_on_its_block_stays_held_through_a_cut_elsewhere() {
-    let (mut app, _body, frag, mass) = piece_settled_on_its_block(Backend::Cpu);
+    held_through_a_cut_elsewhere(Backend::Cpu);
+}
+
+/// The same on the GPU backend.
+#[test]
+fn a_piece_on_its_block_stays_held_through_a_cut_elsewhere_on_the_gpu() {
+    if no_gpu(&app(Backend::Gpu)) {
+        return;
+    }
+    held_through_a_cut_elsewhere(Backend::Gpu);
+}
+
+fn held_through_a_cut_elsewhere(backend: Backend) {
+    let (mut app, _body, frag, mass) = piece_settled_on_its_block(backend);
     let weight = mass * G;
     let low = |app: &App| piece_vertices(app, frag).iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
     let before = low(&app);
@@ -1206,7 +1215,7 @@ fn a_piece_on_its_block_stays_held_through_a_cut_elsewhere() {
         }
     }
     println!(
-        "a notch in {} cutting frames: (force from the block, lowest vertex) {during:?}; weight {weight:.4} N, lowest before {before:.4} m",
+        "{backend:?}: a notch in {} cutting frames: (force from the block, lowest vertex) {during:?}; weight {weight:.4} N, lowest before {before:.4} m",
         during.len()
     );
     assert!(during.len() >= 3, "the notch cut in {} frames", during.len());

@@ -210,7 +210,8 @@ fn point_on(positions: &[[f32; 3]], corners: [u32; 3], bary: [f64; 3]) -> Option
 }
 
 /// The body a hold rests on (its index in `list`), and the point it rests on and the surface's
-/// normal there now; `None` where that body is gone or a cut changed its surface.
+/// normal there now; `None` where that body is gone or a cut changed its surface under it
+/// (the holds a cut's renumbering carries were carried before: [`follow_corners`]).
 fn support_of(
     h: &SoftHold,
     list: &[(Entity, Mut<EfgBodyState>)],
@@ -223,6 +224,30 @@ fn support_of(
     }
     let (p, n) = point_on(&s.positions, h.corners, h.barycentric)?;
     Some((j, p, n))
+}
+
+/// A hold carried across a cut's renumbering: the topology generation and the corners now.
+type Carried = Option<(u64, [u32; 3])>;
+
+/// A hold's triangle corners on a surface cuts renumbered: where `renumbering` (`None`: the
+/// numbering did not change) put them, if it kept all three and the cut left them in one
+/// piece (`labels`: the surface's piece labels now); `None` if not (the hold is released).
+/// A split keeps the base mesh's vertices and finds its other vertices again by their identity
+/// ([`crate::surface::SurfaceMapping::take_renumbering`]), so a point blended of the same three
+/// vertices is the same point of the tissue.
+fn follow_corners(corners: [u32; 3], renumbering: Option<&[u32]>, labels: &[u32]) -> Option<[u32; 3]> {
+    let mut out = corners;
+    for c in out.iter_mut() {
+        if let Some(map) = renumbering {
+            *c = *map.get(*c as usize)?;
+        }
+        if *c == crate::model::NO_INDEX {
+            return None;
+        }
+    }
+    let piece = |v: u32| if labels.is_empty() { Some(0) } else { labels.get(v as usize).copied() };
+    let p = piece(out[0])?;
+    (p != NO_PIECE && out.iter().all(|&v| piece(v) == Some(p))).then_some(out)
 }
 
 /// Releases every soft hold of a body and removes the nodal forces soft holds put on it.
@@ -426,6 +451,34 @@ pub(crate) fn soft_contact(
         asleep.push(b.stats.sleeping && !b.wake);
     }
     let friction: Vec<f64> = list.iter().map(|(_, b)| b.friction as f64).collect();
+    // Holds resting on a surface cuts renumbered since the last frame follow their corners
+    // (`follow_corners`). Every cutting frame on a body used to release every hold resting on
+    // it: a piece lying on the block it was cut from dropped out of its holds, and the block
+    // carried nothing, in each cutting frame of a stroke elsewhere on the block.
+    let renumbered: Vec<Option<Vec<u32>>> =
+        list.iter_mut().map(|(_, b)| b.sim.get().take_vertex_renumbering()).collect();
+    let carried: Vec<Vec<Carried>> = list
+        .iter()
+        .map(|(_, b)| {
+            let carry = |h: &SoftHold| {
+                let &j = index.get(&h.on)?;
+                let s = &list[j].1;
+                if s.topology_generation == h.topology {
+                    return None;
+                }
+                let corners = follow_corners(h.corners, renumbered[j].as_deref(), &s.vertex_piece.1)?;
+                Some((s.topology_generation, corners))
+            };
+            b.soft_holds.iter().map(carry).collect()
+        })
+        .collect();
+    for ((_, b), carried) in list.iter_mut().zip(carried) {
+        for (h, c) in b.soft_holds.iter_mut().zip(carried) {
+            if let Some((topology, corners)) = c {
+                (h.topology, h.corners) = (topology, corners);
+            }
+        }
+    }
 
     // 1. the holds of the last step: each node's force on the surface beneath (quasi-static:
     // its weight and the elastic force the tissue pulls it with, as the table's holds measure
@@ -865,6 +918,16 @@ pub(crate) fn soft_contact(
             set_load(*e, b, if gone { Vec::new() } else { f });
             continue;
         }
+        if renumbered[j].is_some() {
+            // Cut this frame: the body keeps the nodal load of the frame before (its nodes do
+            // not renumber; the piece resting on it is held where it was). Re-mapping the
+            // load through the rows the cut had just re-laid set off, on the GPU backend, an
+            // oscillation of a piece lying on the block it was cut from that grew over some 30
+            // frames until it fell through (the CPU backend stayed at rest; why the device
+            // body amplifies it is not established): the stroke's last frames ran past the
+            // freed piece's edge.
+            continue;
+        }
         let sim = b.sim.get();
         let mut f = vec![[0.0f64; 3]; sim.node_count()];
         let (mut nodes, mut weights) = (Vec::new(), Vec::new());
@@ -928,6 +991,25 @@ fn entity_of(body: u32, piece: u32, list: &mut [(Entity, Mut<EfgBodyState>)]) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Invariant: a hold's corners follow a renumbering where it kept all three and the cut
+    /// left them in one piece, and are dropped otherwise; without a renumbering they stay (a
+    /// cut that changed only other vertices' pieces). Exact (indices).
+    #[test]
+    fn a_holds_corners_follow_a_renumbering_only_whole_and_in_one_piece() {
+        use crate::model::NO_INDEX;
+        let map = [0, 1, 2, 7, NO_INDEX, 5, 9];
+        let one_piece = [];
+        let labels = [0, 0, 0, 0, 0, 0, 0, 1, 0, 0];
+        assert_eq!(follow_corners([0, 3, 6], Some(&map), &one_piece), Some([0, 7, 9]));
+        assert_eq!(follow_corners([0, 4, 6], Some(&map), &one_piece), None, "a corner is gone");
+        assert_eq!(follow_corners([0, 3, 8], Some(&map), &one_piece), None, "a corner past the old numbering");
+        assert_eq!(follow_corners([0, 3, 6], Some(&map), &labels), None, "7 is in another piece");
+        assert_eq!(follow_corners([0, 5, 6], Some(&map), &labels), Some([0, 5, 9]));
+        assert_eq!(follow_corners([1, 2, 3], None, &labels), Some([1, 2, 3]), "not renumbered");
+        let dust = [0, NO_PIECE, 0, 0];
+        assert_eq!(follow_corners([0, 1, 2], None, &dust), None, "a corner on dust");
+    }
 
     /// Invariant: the loads a piece passes to the body beneath are bounded by the support its
     /// momentum shows it had: a piece at rest on the surface (no momentum change) had its
