@@ -2,11 +2,10 @@
 //! table; a tumour ten times stiffer than the tissue around it sits in one end (the dark patch).
 //! A scalpel cuts the end off through the tumour's edge (the firm, pale tumour shows in both cut
 //! faces), forceps grasp the piece by the tumour, lift it away and let it fall onto the table.
-//! Contact between soft bodies is off by default (`--soft-contact` turns it on): with it the
-//! piece touches the organ it was cut from while it lies in its cavity and is lifted out. The
-//! scripted run passes its `--check` with it and without, on the CPU and the GPU backend; driven
-//! by hand in a window (CI's real-input run) it blew up with it on (soft contact up to 3.2 s a
-//! step, the organ cut into 5 pieces), so it stays off until that is understood.
+//! Contact between soft bodies is on (`--no-soft-contact` turns it off): the piece touches the
+//! organ it was cut from while it lies in its cavity and is lifted out. The check passes with
+//! it and without, scripted on the CPU and the GPU backend and driven by hand in a window (CI's
+//! real-input run).
 //!
 //! Window: `1` picks the scalpel, `2` the forceps; the active tool follows the mouse over the
 //! table (where the cursor points at the organ's mid-height), `W`/`S` raise and lower it
@@ -72,7 +71,7 @@ fn main() -> AppExit {
     let mut settings = args.settings();
     settings.sleep.enabled = false;
     // the resected piece touches the organ it was cut from (see the top)
-    settings.soft_contact.enabled = args.soft_contact.unwrap_or(false);
+    settings.soft_contact.enabled = args.soft_contact.unwrap_or(true);
     // the lifted piece turns: corotational elasticity keeps it from ballooning
     settings.solver = settings.solver.elastic_model(ElasticModel::Corotational);
     let cells = args.cells.unwrap_or(6_000);

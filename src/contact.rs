@@ -132,6 +132,12 @@ pub struct Skipped {
     pub non_finite_bodies: Vec<u32>,
     /// Degenerate (zero-area) triangles left out.
     pub degenerate_triangles: usize,
+    /// Triangles whose corners lie in different pieces, left out: where a cut severed the body
+    /// but left its render surface joined, such a triangle stretches across the gap as the
+    /// pieces part and is the surface of neither (it faced the other piece's vertices from up
+    /// to 5 cm away, and their projection flung the pieces apart: `tumor_resection` driven by
+    /// hand with soft contact on).
+    pub straddling_triangles: usize,
 }
 
 /// [`ContactNodes::inverse_masses`] of a model's nodes: `1/m`, or 0 for fixed (held) or massless
@@ -203,6 +209,8 @@ struct BodyCache {
     /// Per vertex: whether it is on a cut face (within a piece without self contact only these
     /// touch, and only cut faces).
     caps: Vec<bool>,
+    /// Per triangle: its corners lie in different pieces (see [`Skipped::straddling_triangles`]).
+    straddling: Vec<bool>,
     used: bool,
 }
 
@@ -280,6 +288,7 @@ impl SoftContact {
             let cache = self.caches.entry(s.key).or_default();
             cache.used = true;
             self.skipped.degenerate_triangles += refresh(cache, s, &mut self.workspace);
+            self.skipped.straddling_triangles += cache.straddling.iter().filter(|&&x| x).count();
         }
         self.caches.retain(|_, c| c.used);
 
@@ -530,12 +539,17 @@ fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspa
             }
         }
         let mut by_piece: HashMap<u32, Vec<u32>> = HashMap::new();
+        cache.straddling = vec![false; s.triangles.len()];
         for (ti, t) in s.triangles.iter().enumerate() {
             if t.iter().any(|&v| v as usize >= s.positions.len()) {
                 degenerate += 1;
                 continue;
             }
             let p = piece_of(s, t[0]);
+            if t[1..].iter().any(|&v| piece_of(s, v) != p) {
+                cache.straddling[ti] = true;
+                continue;
+            }
             if p != NO_PIECE {
                 by_piece.entry(p).or_default().push(ti as u32);
             }
@@ -563,8 +577,10 @@ fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspa
     }
     cache.normals.clear();
     cache.normals.resize(s.positions.len(), Vec3::ZERO);
-    for t in s.triangles {
-        if t.iter().any(|&v| v as usize >= s.positions.len()) {
+    for (ti, t) in s.triangles.iter().enumerate() {
+        // a straddling triangle's area grows as the pieces part: it would turn its corners'
+        // normals toward the gap
+        if t.iter().any(|&v| v as usize >= s.positions.len()) || cache.straddling.get(ti) == Some(&true) {
             continue;
         }
         let p = t.map(|v| Vec3::from(s.positions[v as usize]));
@@ -722,6 +738,15 @@ fn collide(
                 if nearest(closer, false, 1e-3 * sa.band).is_some_and(|(_, (d, _))| d < closer) {
                     continue;
                 }
+            }
+            // A probe inside the piece lies over the triangle it is nearest to: with a capture
+            // radius grown by the step's motion, a probe under a far triangle's plane, tens of
+            // mm to its side, is not inside it (after a lift in `tumor_resection` driven by
+            // hand, the organ's bottom found a triangle of the lifted piece 16 cm away, 7 cm
+            // "deep").
+            let lateral = ((d_facing as f64).powi(2) - signed * signed).max(0.0).sqrt();
+            if signed < 0.0 && lateral > -signed + half {
+                continue;
             }
             if signed < 0.0 {
                 out.push(Contact {

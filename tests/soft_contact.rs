@@ -313,3 +313,111 @@ fn a_deep_contact_at_the_edge_of_the_body_beneath_is_kept() {
     assert!(missing.is_empty(), "bottom vertices not found in contact: {missing:?}");
     assert!(deepest < sink + 1e-4, "a contact {deepest} m deep where the blocks overlap {sink} m");
 }
+
+/// Rows for a bare triangle soup (detection between two bodies never asks for them).
+struct NoRows;
+
+impl ContactRows for NoRows {
+    fn vertex_row(&self, _v: usize, nodes: &mut Vec<u32>, weights: &mut Vec<f64>) {
+        nodes.clear();
+        weights.clear();
+    }
+}
+
+/// A downward-facing triangle at height `y` over the square `[x0, x0 + 0.1]` in x and z (its
+/// corners at `x0`, `x0 + 0.1` and `z0 + 0.1`).
+fn flat_triangle(x0: f32, y: f32) -> [[f32; 3]; 3] {
+    [[x0, y, -0.01], [x0 + 0.1, y, -0.01], [x0, y, 0.09]]
+}
+
+/// Invariant: a triangle whose corners lie in different pieces is the surface of neither and
+/// is left out (counted in `Skipped::straddling_triangles`). Where a cut severs a body but its
+/// render surface stays joined, such a triangle stretches across the gap as the pieces part: in
+/// `tumor_resection` driven by hand (CI's windowed run) with soft contact on, the organ's
+/// vertices found them up to 5 cm "deep" the frame the piece came off, and their projection
+/// flung both pieces (soft contact then took 2-3 s a step). Here one body has two pieces: a 4 cm
+/// block (piece 0) and a triangle 5 mm under its top face, facing down (piece 1): the block's
+/// top vertices are 5 mm behind it. Labelled all piece 1, the triangle is found (the control: it
+/// would be a contact); with one corner labelled piece 0 it is left out and nothing is found.
+#[test]
+fn a_triangle_across_two_pieces_is_no_contact_surface() {
+    let h = 0.01;
+    let block = block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, Material::new(5.0e4, 0.3, 1000.0));
+    let n = block.positions.len() as u32;
+    let mut positions = block.positions.clone();
+    positions.extend(flat_triangle(-0.01, 0.035));
+    let mut triangles = block.surface.mesh().triangles.clone();
+    triangles.push([n, n + 1, n + 2]);
+    for (corner_piece, expect) in [(1u32, true), (0, false)] {
+        let mut vertex_piece = vec![0u32; n as usize];
+        vertex_piece.extend([1, 1, corner_piece]);
+        let surface = ContactSurface {
+            key: 0,
+            topology: 0,
+            positions: &positions,
+            rest_positions: &[],
+            cap_triangles: (0, 0),
+            triangles: &triangles,
+            vertex_piece: &vertex_piece,
+            band: h,
+            motion: 0.0,
+            friction: 0.5,
+            self_contact: false,
+        };
+        let mut contact = SoftContact::new();
+        let found =
+            contact.detect(&[surface], &[&block.surface as &dyn ContactRows], &[], &SoftContactSettings::default());
+        let across = found.iter().filter(|c| c.probe_piece != c.triangle_piece).count();
+        let skipped = contact.skipped().clone();
+        println!("third corner in piece {corner_piece}: {across} contacts across the pieces; skipped {skipped:?}");
+        if expect {
+            assert!(across > 0, "the control found no contact: the test would not see the triangle");
+            assert_eq!(skipped.straddling_triangles, 0);
+        } else {
+            assert_eq!(across, 0, "a triangle across two pieces was taken as a surface");
+            assert_eq!(skipped.straddling_triangles, 1);
+        }
+    }
+}
+
+/// Invariant: a vertex is inside a body only over the triangle it is nearest to, not under the
+/// plane of a far one. A 4 cm block and a separate body, one triangle facing down 1 cm under the
+/// block's top: over the block (the control) its top vertices are 1 cm deep; moved 6 cm to the
+/// side, with the other body's motion of 10 cm a step widening the capture radius to 11 cm, the
+/// top vertices are still under its plane but 6-14 cm beside it, and no contact may be found
+/// (before, each was a contact 1 cm deep: in the hand-driven `tumor_resection` the organ's bottom
+/// found a triangle of the lifted piece 16 cm away, 7 cm "deep").
+#[test]
+fn a_vertex_under_a_far_triangles_plane_is_not_inside_it() {
+    let h = 0.01;
+    let block = block([0.0, 0.0, 0.0], [0.04, 0.04, 0.04], h, Material::new(5.0e4, 0.3, 1000.0));
+    for (x0, expect) in [(-0.01f32, true), (0.10, false)] {
+        let positions = flat_triangle(x0, 0.03).to_vec();
+        let triangles = [[0u32, 1, 2]];
+        let other = ContactSurface {
+            key: 1,
+            topology: 0,
+            positions: &positions,
+            rest_positions: &[],
+            cap_triangles: (0, 0),
+            triangles: &triangles,
+            vertex_piece: &[],
+            band: h,
+            motion: 0.1,
+            friction: 0.5,
+            self_contact: false,
+        };
+        let surfaces = [block.contact_surface(0, h, 0.0, 0.5), other];
+        let rows: [&dyn ContactRows; 2] = [&block.surface, &NoRows];
+        let mut contact = SoftContact::new();
+        let found = contact.detect(&surfaces, &rows, &[], &SoftContactSettings::default());
+        let deepest = found.iter().map(|c| c.depth).fold(0.0, f64::max);
+        println!("triangle from x = {x0}: {} contacts, deepest {deepest:.4} m", found.len());
+        if expect {
+            assert!(!found.is_empty(), "the control found no contact");
+            assert!(deepest < 0.01 + 1e-4, "a contact {deepest} m deep where the overlap is 1 cm");
+        } else {
+            assert!(found.is_empty(), "{} contacts under a triangle 6 cm to the side", found.len());
+        }
+    }
+}

@@ -457,21 +457,27 @@ pub(crate) fn soft_contact(
     // carried nothing, in each cutting frame of a stroke elsewhere on the block.
     let renumbered: Vec<Option<Vec<u32>>> =
         list.iter_mut().map(|(_, b)| b.sim.get().take_vertex_renumbering()).collect();
-    let carried: Vec<Vec<Carried>> = list
-        .iter()
-        .map(|(_, b)| {
-            let carry = |h: &SoftHold| {
-                let &j = index.get(&h.on)?;
-                let s = &list[j].1;
-                if s.topology_generation == h.topology {
-                    return None;
-                }
-                let corners = follow_corners(h.corners, renumbered[j].as_deref(), &s.vertex_piece.1)?;
-                Some((s.topology_generation, corners))
-            };
-            b.soft_holds.iter().map(carry).collect()
-        })
-        .collect();
+    // (only where a hold rests on a surface whose topology changed: most frames change none)
+    let stale = |h: &SoftHold| index.get(&h.on).is_some_and(|&j| list[j].1.topology_generation != h.topology);
+    let changed = list.iter().any(|(_, b)| b.soft_holds.iter().any(stale));
+    let carried: Vec<Vec<Carried>> = if !changed {
+        Vec::new()
+    } else {
+        list.iter()
+            .map(|(_, b)| {
+                let carry = |h: &SoftHold| {
+                    let &j = index.get(&h.on)?;
+                    let s = &list[j].1;
+                    if s.topology_generation == h.topology {
+                        return None;
+                    }
+                    let corners = follow_corners(h.corners, renumbered[j].as_deref(), &s.vertex_piece.1)?;
+                    Some((s.topology_generation, corners))
+                };
+                b.soft_holds.iter().map(carry).collect()
+            })
+            .collect()
+    };
     for ((_, b), carried) in list.iter_mut().zip(carried) {
         for (h, c) in b.soft_holds.iter_mut().zip(carried) {
             if let Some((topology, corners)) = c {
@@ -684,6 +690,9 @@ pub(crate) fn soft_contact(
         }
         if skipped.degenerate_triangles > 0 {
             debug!("soft contact: {} degenerate triangles left out", skipped.degenerate_triangles);
+        }
+        if skipped.straddling_triangles > 0 {
+            debug!("soft contact: {} triangles across two pieces left out", skipped.straddling_triangles);
         }
         involved
     };
