@@ -433,6 +433,67 @@ fn a_curved_cut_leaves_no_vertex_between_two_pieces() {
     assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
 }
 
+/// Invariant: an edge the cut crosses twice is split too, so no triangle joins two pieces. A
+/// stroke driven by hand leaves the sheet folded over itself in the rest frame (the body deforms
+/// between its steps, and each step's strip is mapped back from where the body was then): in
+/// `tumor_resection` driven in a window, 27 render edges were crossed twice and 4 three times.
+/// Those with an even count used to stay whole, though no node at either end sees across either
+/// layer: the organ and the piece it lost stayed joined by their triangles, which stretched
+/// across the gap as the pieces parted (pale strands in the window; soft contact found them from
+/// centimetres away and flung the pieces apart). Here two strokes 2.5 mm apart, each right
+/// through a 10 x 2 x 10 cm slab between two columns of its render vertices (5 mm apart), cross
+/// those edges twice: the slab comes apart in two, no vertex is mapped to nodes of both, no
+/// triangle has corners in both, and pulling one piece 5 cm away no edge grows by more than 5 mm.
+#[test]
+fn an_edge_crossed_twice_is_split() {
+    let shape = Shape::Cuboid { min: [0.0; 3], max: [0.1, 0.02, 0.1] };
+    let mut m = EfgModel::<f64>::build(&shape, Material::soft_tissue(), &BuildSettings::new(0.005)).unwrap();
+    let mut s = SurfaceMapping::new(&m, TriMesh::cuboid_subdivided([0.0; 3], [0.1, 0.02, 0.1], 20)).unwrap();
+    let blade = Blade::straight(DVec3::new(0.0, -0.01, 0.0), DVec3::new(0.0, 0.03, 0.0)).unwrap();
+    let mut pieces = 0;
+    for x in [0.0512, 0.0537] {
+        let pose = |k: usize| Pose::from_translation(DVec3::new(x, 0.0, -0.01 + 0.01 * k as f64));
+        for k in 0..12 {
+            let rep = m.cut(&blade, &pose(k), &pose(k + 1), &CutSettings::default()).unwrap();
+            s.update_after_cut(&m, &rep).unwrap();
+            pieces = rep.fragments.len();
+        }
+    }
+    assert_eq!(pieces, 2, "the slab came apart in two");
+    assert_eq!(s.splits_skipped(), 0);
+    let label = |v: usize| -> std::collections::BTreeSet<u32> {
+        s.vertex_nodes().row(v).iter().filter_map(|&n| m.fragment_label(n as usize)).collect()
+    };
+    let mixed = (0..s.mesh().positions.len()).filter(|&v| label(v).len() > 1).count();
+    let across = s
+        .mesh()
+        .triangles
+        .iter()
+        .filter(|t| t.iter().flat_map(|&v| label(v as usize)).collect::<std::collections::BTreeSet<u32>>().len() > 1)
+        .count();
+    println!("{} vertices, {mixed} mapped to two pieces, {across} triangles across them", s.mesh().positions.len());
+    assert_eq!(mixed, 0);
+    assert_eq!(across, 0, "triangles join the two pieces");
+    // pull the right piece 5 cm away along +x
+    let right = m.node_positions().iter().position(|p| p[0] > 0.09).and_then(|n| m.fragment_label(n)).unwrap();
+    let u: Vec<[f64; 3]> = (0..m.node_count())
+        .map(|n| if m.fragment_label(n) == Some(right) { [0.05, 0.0, 0.0] } else { [0.0; 3] })
+        .collect();
+    let mut x = Vec::new();
+    s.positions_into(&u, &mut x).unwrap();
+    let longest = |pos: &[[f64; 3]]| {
+        s.mesh()
+            .triangles
+            .iter()
+            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
+            .map(|(a, b)| DVec3::from(pos[a as usize]).distance(DVec3::from(pos[b as usize])))
+            .fold(0.0, f64::max)
+    };
+    let (rest, pulled) = (longest(&s.mesh().positions), longest(&x));
+    println!("longest edge at rest {rest:.4} m, pulled apart {pulled:.4} m");
+    assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
+}
+
 /// Invariant: a long cutting session never runs the render surface out of room. Forty strokes
 /// through the sphere in random planes (a fixed-seed generator), each followed by
 /// `update_after_cut`: no split is ever skipped, the vertex rows grow past the reserve (so the

@@ -3,8 +3,8 @@
 //! `x_v = X_v + sum_i w_vi u_i`. After a cut, the vertices near the new cut triangles are
 //! re-mapped to the nodes visible from them, so each side of a cut follows its own side.
 //!
-//! A cut splits the surface: every mesh edge the cut surface crosses (an odd number of times)
-//! gets a vertex on each side at the crossing, the triangles it crosses are split along the cut,
+//! A cut splits the surface: every mesh edge the cut surface crosses gets a vertex on each side
+//! at the crossing nearest that side, the triangles it crosses are split along the cut,
 //! and each loop of new boundary edges is closed by a cap: a constrained Delaunay triangulation
 //! of the loop and of points on the cut sheet inside it (see `cap`), so that the face follows
 //! the sheet in well-shaped triangles whose vertices know what is inside the body there.
@@ -81,10 +81,9 @@ pub struct SurfaceMapping<T: Real> {
     /// cut, but a vertex whose edge, crossing and neighbourhood the new cut did not change keeps
     /// its row, so a cut's surface work follows what it touched, not the cut so far.
     row_cache: HashMap<RowKey, CachedRow<T>>,
-    /// The base edges the cut crosses an odd number of times, and where (the middle crossing's
-    /// parameter along the edge, from its lower vertex). Kept from split to split: a cut changes
-    /// the crossings of the edges its own triangles come near only.
-    crossings: HashMap<(u32, u32), f64>,
+    /// The base edges the cut crosses, and where (see [`Crossing`]). Kept from split to split: a
+    /// cut changes the crossings of the edges its own triangles come near only.
+    crossings: HashMap<(u32, u32), Crossing>,
     /// How many of the cut's triangles `crossings` accounts for.
     crossings_upto: usize,
     /// The longest base edge: an edge a triangle crosses has both ends within it of the triangle.
@@ -516,6 +515,7 @@ impl<T: Real> SurfaceMapping<T> {
                 new_sheet,
             );
         }
+        self.drop_even_crossings_where_strokes_cross(&mut crossed);
         self.drop_fully_crossed(&mut crossed);
         let (mut verts, subs) = self.split_triangles(&crossed);
         let loops = boundary_loops(&subs, n0);
@@ -535,7 +535,7 @@ impl<T: Real> SurfaceMapping<T> {
         Ok(self.mesh.positions.len() - n0)
     }
 
-    /// The base edges the cut crosses (odd crossings only), and where: kept from the last split,
+    /// The base edges the cut crosses, and where: kept from the last split,
     /// the edges near the triangles cut since then looked at again (against the whole cut
     /// surface, so each answer is what a fresh look gives).
     fn update_crossings(&mut self, model: &EfgModel<T>) {
@@ -560,11 +560,22 @@ impl<T: Real> SurfaceMapping<T> {
         }
         edges.sort_unstable();
         edges.dedup();
-        let hits: Vec<Option<f64>> = edges
+        let hits: Vec<Option<Crossing>> = edges
             .par_iter()
             .map(|&(a, b)| {
                 let ts = cut.sided_crossings(pos(a), pos(b), g);
-                (ts.len() % 2 == 1).then(|| ts[ts.len() / 2])
+                if ts.len() % 2 == 1 {
+                    let t = ts[ts.len() / 2];
+                    return Some(Crossing { first: t, last: t, even: false });
+                }
+                // crossed an even number of times: both ends lie on one side of the sheet, and
+                // the edge stays whole unless the cut severed them (see `Crossing`)
+                let piece = |v: u32| {
+                    let (n, _) = nearest_visible(model, self.base.positions[v as usize], &mut HashMap::new());
+                    n.first().and_then(|&n| model.fragment_label(n as usize))
+                };
+                let severed = !ts.is_empty() && matches!((piece(a), piece(b)), (Some(p), Some(q)) if p != q);
+                severed.then(|| Crossing { first: ts[0], last: ts[ts.len() - 1], even: true })
             })
             .collect();
         for (e, t) in edges.iter().zip(hits) {
@@ -576,9 +587,32 @@ impl<T: Real> SurfaceMapping<T> {
         self.crossings_upto = cut.triangles().len();
     }
 
+    /// An edge crossed an even number of times stays whole where a triangle of it has its other
+    /// two edges crossed as well (see [`Crossing`]).
+    fn drop_even_crossings_where_strokes_cross(&self, crossed: &mut HashMap<(u32, u32), Crossing>) {
+        let key = |a: u32, b: u32| (a.min(b), a.max(b));
+        let even: Vec<(u32, u32)> = crossed.iter().filter(|(_, c)| c.even).map(|(e, _)| *e).collect();
+        let full = |crossed: &HashMap<(u32, u32), Crossing>, t: u32| {
+            let tri = self.base.triangles[t as usize];
+            (0..3).all(|k| crossed.contains_key(&key(tri[k], tri[(k + 1) % 3])))
+        };
+        let drop: Vec<(u32, u32)> = even
+            .into_iter()
+            .filter(|e| {
+                self.base_vertex_tris[e.0 as usize]
+                    .iter()
+                    .filter(|&&t| self.base.triangles[t as usize].contains(&e.1))
+                    .any(|&t| full(crossed, t))
+            })
+            .collect();
+        for e in drop {
+            crossed.remove(&e);
+        }
+    }
+
     /// A triangle with all three edges crossed has no consistent sides: its edges stay whole
     /// (and their other triangles see them uncrossed), until none is left.
-    fn drop_fully_crossed(&self, crossed: &mut HashMap<(u32, u32), f64>) {
+    fn drop_fully_crossed(&self, crossed: &mut HashMap<(u32, u32), Crossing>) {
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
         let mut tris: Vec<u32> = Vec::new();
         for e in crossed.keys() {
@@ -606,7 +640,7 @@ impl<T: Real> SurfaceMapping<T> {
     /// The split: a vertex per crossed edge and side, shared by the edge's two triangles. Returns
     /// the new vertices with the mesh's triangles (the untouched ones and the split ones) and,
     /// of those, the triangles the split made.
-    fn split_triangles(&self, crossed: &HashMap<(u32, u32), f64>) -> (Split, Vec<[u32; 3]>) {
+    fn split_triangles(&self, crossed: &HashMap<(u32, u32), Crossing>) -> (Split, Vec<[u32; 3]>) {
         let n0 = self.base.positions.len();
         let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
@@ -614,7 +648,7 @@ impl<T: Real> SurfaceMapping<T> {
         let mut copies: HashMap<SplitKey, u32> = HashMap::new();
         let mut copy = |e: (u32, u32), side: u32, verts: &mut Split| -> u32 {
             *copies.entry((e, side)).or_insert_with(|| {
-                let t = crossed[&e];
+                let t = crossed[&e].toward(e, side);
                 let p = pos(e.0).lerp(pos(e.1), t);
                 verts.extra.push(p.to_array());
                 verts.at.push(p.lerp(pos(side), 1e-3).to_array());
@@ -693,7 +727,7 @@ impl<T: Real> SurfaceMapping<T> {
         &self,
         model: &EfgModel<T>,
         new_sheet: &CutSurface,
-        crossed: &HashMap<(u32, u32), f64>,
+        crossed: &HashMap<(u32, u32), Crossing>,
         loops: Vec<Vec<(u32, u32)>>,
         mut old_caps: CapCache,
         verts: &mut Split,
@@ -735,7 +769,9 @@ impl<T: Real> SurfaceMapping<T> {
                 return (v, NO_INDEX, v, 0);
             }
             match edge_keys.get(v as usize - n0).copied().flatten() {
-                Some(RowKey::Edge((e, side))) => (e.0, e.1, side, crossed.get(&e).map_or(0, |t| t.to_bits())),
+                Some(RowKey::Edge((e, side))) => {
+                    (e.0, e.1, side, crossed.get(&e).map_or(0, |c| c.toward(e, side).to_bits()))
+                }
                 _ => (v, NO_INDEX, NO_INDEX, 0),
             }
         };
@@ -1001,6 +1037,35 @@ impl<T: Real> SurfaceMapping<T> {
 /// The nearest node visible from `x` within 3 supports, with weight 1; none if there is none.
 /// Nodes are asked nearest first, so only those nearer than the answer are asked at all, and
 /// `seen` answers before the cut surface is asked (the answers asked are added to it).
+/// Where the cut crosses a base edge `(a, b)` (`a < b`), as parameters along the edge from `a`:
+/// side `a` ends at `first`, side `b` starts at `last`. An edge crossed an odd number of times
+/// opens at its middle crossing (both the same). One crossed an even number of times has both
+/// ends on one side of the sheet and stays whole, unless the cut severed them (their nearest
+/// visible nodes lie in different pieces): then it opens at the crossing nearest each end. Such
+/// edges come from a sheet folded over itself, as a stroke driven by hand leaves it in the rest
+/// frame (the body deforms between its steps): `tumor_resection` in a window crossed 27 render
+/// edges twice. Left whole, they joined the organ to the piece it lost, and their triangles
+/// stretched across the gap as the pieces parted (pale strands in the window; soft contact found
+/// them from centimetres away). An even edge of a triangle whose other two edges are crossed too
+/// stays whole: there two strokes cross each other, and opening it left the triangle with all
+/// three edges crossed, so whole, and the loops around it ran through whole vertices (after 12
+/// random strokes through a sphere, 420 of 424 caps fell back to ear clipping, against 44 of
+/// 324).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Crossing {
+    first: f64,
+    last: f64,
+    /// Crossed an even number of times (and severed).
+    even: bool,
+}
+
+impl Crossing {
+    /// The parameter of the crossing nearest `side` (an end of `e`).
+    fn toward(&self, e: (u32, u32), side: u32) -> f64 {
+        if side == e.0 { self.first } else { self.last }
+    }
+}
+
 fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3], seen: &mut HashMap<u32, bool>) -> (Vec<u32>, Vec<T>) {
     let xv = DVec3::from(x);
     let mut near: Vec<(f64, u32, DVec3)> = model
