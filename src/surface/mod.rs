@@ -3,8 +3,9 @@
 //! `x_v = X_v + sum_i w_vi u_i`. After a cut, the vertices near the new cut triangles are
 //! re-mapped to the nodes visible from them, so each side of a cut follows its own side.
 //!
-//! A cut splits the surface: every mesh edge the cut surface crosses gets a vertex on each side
-//! at the crossing nearest that side, the triangles it crosses are split along the cut,
+//! A cut splits the surface: every mesh edge the cut surface crosses an odd number of times (or
+//! an even number where it severed the edge's ends, see `Crossing`) gets a vertex on each side
+//! at the crossing, the triangles it crosses are split along the cut,
 //! and each loop of new boundary edges is closed by a cap: a constrained Delaunay triangulation
 //! of the loop and of points on the cut sheet inside it (see `cap`), so that the face follows
 //! the sheet in well-shaped triangles whose vertices know what is inside the body there.
@@ -84,6 +85,9 @@ pub struct SurfaceMapping<T: Real> {
     /// The base edges the cut crosses, and where (see [`Crossing`]). Kept from split to split: a
     /// cut changes the crossings of the edges its own triangles come near only.
     crossings: HashMap<(u32, u32), Crossing>,
+    /// The base edges the cut crosses an even number of times (severed or not): asked again at
+    /// every split (see [`Crossing`]).
+    even_edges: HashSet<(u32, u32)>,
     /// How many of the cut's triangles `crossings` accounts for.
     crossings_upto: usize,
     /// The longest base edge: an edge a triangle crosses has both ends within it of the triangle.
@@ -212,6 +216,7 @@ impl<T: Real> SurfaceMapping<T> {
             storage_grows: 0,
             row_cache: HashMap::new(),
             crossings: HashMap::new(),
+            even_edges: HashSet::new(),
             crossings_upto: 0,
             edge_reach,
             cap_cache: HashMap::new(),
@@ -544,6 +549,7 @@ impl<T: Real> SurfaceMapping<T> {
         let pos = |v: u32| DVec3::from(self.base.positions[v as usize]);
         if cut.triangles().len() < self.crossings_upto {
             self.crossings.clear();
+            self.even_edges.clear();
             self.crossings_upto = 0;
         }
         let fresh = &cut.triangles()[self.crossings_upto..];
@@ -560,13 +566,21 @@ impl<T: Real> SurfaceMapping<T> {
         }
         edges.sort_unstable();
         edges.dedup();
-        let hits: Vec<Option<Crossing>> = edges
+        // the even edges the new triangles do not come near are asked again too (see `Crossing`)
+        let mut again: Vec<(u32, u32)> =
+            self.even_edges.iter().copied().filter(|e| edges.binary_search(e).is_err()).collect();
+        again.sort_unstable();
+        edges.extend(again);
+        let hits: Vec<(Option<Crossing>, bool)> = edges
             .par_iter()
             .map(|&(a, b)| {
                 let ts = cut.sided_crossings(pos(a), pos(b), g);
                 if ts.len() % 2 == 1 {
                     let t = ts[ts.len() / 2];
-                    return Some(Crossing { first: t, last: t, even: false });
+                    return (Some(Crossing { first: t, last: t, even: false }), false);
+                }
+                if ts.is_empty() {
+                    return (None, false);
                 }
                 // crossed an even number of times: both ends lie on one side of the sheet, and
                 // the edge stays whole unless the cut severed them (see `Crossing`)
@@ -574,15 +588,20 @@ impl<T: Real> SurfaceMapping<T> {
                     let (n, _) = nearest_visible(model, self.base.positions[v as usize], &mut HashMap::new());
                     n.first().and_then(|&n| model.fragment_label(n as usize))
                 };
-                let severed = !ts.is_empty() && matches!((piece(a), piece(b)), (Some(p), Some(q)) if p != q);
-                severed.then(|| Crossing { first: ts[0], last: ts[ts.len() - 1], even: true })
+                let severed = matches!((piece(a), piece(b)), (Some(p), Some(q)) if p != q);
+                (severed.then(|| Crossing { first: ts[0], last: ts[ts.len() - 1], even: true }), true)
             })
             .collect();
-        for (e, t) in edges.iter().zip(hits) {
+        for (e, (t, even)) in edges.iter().zip(hits) {
             match t {
                 Some(t) => self.crossings.insert(*e, t),
                 None => self.crossings.remove(e),
             };
+            if even {
+                self.even_edges.insert(*e);
+            } else {
+                self.even_edges.remove(e);
+            }
         }
         self.crossings_upto = cut.triangles().len();
     }
@@ -1034,9 +1053,6 @@ impl<T: Real> SurfaceMapping<T> {
     }
 }
 
-/// The nearest node visible from `x` within 3 supports, with weight 1; none if there is none.
-/// Nodes are asked nearest first, so only those nearer than the answer are asked at all, and
-/// `seen` answers before the cut surface is asked (the answers asked are added to it).
 /// Where the cut crosses a base edge `(a, b)` (`a < b`), as parameters along the edge from `a`:
 /// side `a` ends at `first`, side `b` starts at `last`. An edge crossed an odd number of times
 /// opens at its middle crossing (both the same). One crossed an even number of times has both
@@ -1049,8 +1065,9 @@ impl<T: Real> SurfaceMapping<T> {
 /// them from centimetres away). An even edge of a triangle whose other two edges are crossed too
 /// stays whole: there two strokes cross each other, and opening it left the triangle with all
 /// three edges crossed, so whole, and the loops around it ran through whole vertices (after 12
-/// random strokes through a sphere, 420 of 424 caps fell back to ear clipping, against 44 of
-/// 324).
+/// random strokes through a sphere only 4 of 424 caps were refined on the sheet, against 280 of
+/// 356). Whether an even edge is severed can change with a cut elsewhere (the pieces are the
+/// whole body's), so every split asks each even edge again.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Crossing {
     first: f64,
@@ -1066,6 +1083,9 @@ impl Crossing {
     }
 }
 
+/// The nearest node visible from `x` within 3 supports, with weight 1; none if there is none.
+/// Nodes are asked nearest first, so only those nearer than the answer are asked at all, and
+/// `seen` answers before the cut surface is asked (the answers asked are added to it).
 fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3], seen: &mut HashMap<u32, bool>) -> (Vec<u32>, Vec<T>) {
     let xv = DVec3::from(x);
     let mut near: Vec<(f64, u32, DVec3)> = model
@@ -1286,6 +1306,7 @@ mod tests {
             let mut fresh = s.clone();
             fresh.row_cache.clear();
             fresh.crossings.clear();
+            fresh.even_edges.clear();
             fresh.crossings_upto = 0;
             fresh.cap_cache.clear();
             fresh.split(m, &CutSurface::default()).unwrap();
