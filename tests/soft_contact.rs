@@ -384,7 +384,7 @@ fn a_triangle_across_two_pieces_is_no_contact_surface() {
 /// plane of a far one. A 4 cm block and a separate body, one triangle facing down 1 cm under the
 /// block's top: over the block (the control) its top vertices are 1 cm deep; moved 6 cm to the
 /// side, with the other body's motion of 10 cm a step widening the capture radius to 11 cm, the
-/// top vertices are still under its plane but 6-14 cm beside it, and no contact may be found
+/// top vertices are still under its plane but 6-10 cm beside it, and no contact may be found
 /// (before, each was a contact 1 cm deep: in the hand-driven `tumor_resection` the organ's bottom
 /// found a triangle of the lifted piece 16 cm away, 7 cm "deep").
 #[test]

@@ -14,11 +14,13 @@
 //! inside a triangle opens it as far as its far vertex (the crack tip). The split is rebuilt from
 //! the uncut mesh after every cut (its first `base` vertices never change numbering), but what
 //! costs is kept from the split before and redone only where the frame's new triangles reach:
-//! the base edges' crossings (looked at again only near the new triangles), the caps' ear
-//! clipping (a loop that is the same, with the same answers to its diagonal questions, takes its
-//! triangulation again) and the split vertices' rows (kept while the new triangles hide none of
-//! the nodes they see). So a cut's surface work follows what its blade touched, not the cuts
-//! before it; a unit test checks that the result is the from-scratch split's, bit for bit. The
+//! the base edges' crossings (looked at again only near the new triangles, and the edges
+//! crossed an even number of times at every split), the caps' ear clipping (a loop that is the
+//! same, with the same answers to its diagonal questions, takes its triangulation again) and the
+//! split vertices' rows (kept while the new triangles hide none of the nodes they see). So a
+//! cut's surface work follows what its blade touched, not the cuts before it (but for the edges
+//! crossed an even number of times so far, asked again at each split: 27 in a hand-driven
+//! resection); a unit test checks that the result is the from-scratch split's, bit for bit. The
 //! new vertices live in rows reserved at creation (half the mesh plus 1,024). When a long
 //! session's cuts need more, the rows grow by half at once ([`SurfaceMapping::storage_grows`]
 //! counts it; the next upload is a full one): a split is never skipped for lack of room.
@@ -83,7 +85,8 @@ pub struct SurfaceMapping<T: Real> {
     /// its row, so a cut's surface work follows what it touched, not the cut so far.
     row_cache: HashMap<RowKey, CachedRow<T>>,
     /// The base edges the cut crosses, and where (see [`Crossing`]). Kept from split to split: a
-    /// cut changes the crossings of the edges its own triangles come near only.
+    /// cut changes the crossings of the edges its own triangles come near only (and whether an
+    /// edge crossed an even number of times is severed, asked again at every split).
     crossings: HashMap<(u32, u32), Crossing>,
     /// The base edges the cut crosses an even number of times (severed or not): asked again at
     /// every split (see [`Crossing`]).
@@ -496,7 +499,8 @@ impl<T: Real> SurfaceMapping<T> {
     /// Rebuilds the split of the base mesh along the cut surface; returns the vertices it
     /// (re)mapped. `new_sheet` holds the triangles cut since the last split (the rows near them
     /// are mapped afresh). The phases: the crossed edges ([`SurfaceMapping::update_crossings`]),
-    /// the consistent ones ([`SurfaceMapping::drop_fully_crossed`]), the split triangles
+    /// the consistent ones ([`SurfaceMapping::drop_even_crossings_where_strokes_cross`],
+    /// [`SurfaceMapping::drop_fully_crossed`]), the split triangles
     /// ([`SurfaceMapping::split_triangles`]), their boundary loops ([`boundary_loops`]) and the
     /// caps closing them ([`SurfaceMapping::cap_loops`]).
     fn split(&mut self, model: &EfgModel<T>, new_sheet: &CutSurface) -> Result<usize> {
@@ -1281,7 +1285,8 @@ mod tests {
     use crate::model::{BuildSettings, Material, Shape};
 
     /// Invariant: a split kept up incrementally is the split made from scratch. The crossings
-    /// kept from split to split (only edges near a frame's new triangles looked at again), the
+    /// kept from split to split (only edges near a frame's new triangles looked at again, and
+    /// the edges crossed an even number of times), the
     /// cap triangulations taken again for unchanged loops, and the rows kept for vertices whose
     /// edge, side and position are unchanged and whose visible nodes the new triangles do not
     /// hide, give exactly (bit for bit) the mesh and the rows that re-splitting with every cache
