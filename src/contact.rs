@@ -125,8 +125,10 @@ pub struct Contact {
     pub depth: f64,
 }
 
-/// What detection skipped, and why (nothing is skipped silently).
+/// What detection skipped, and why (nothing is skipped silently). Fields may be added: build one
+/// with `Skipped::default()`.
 #[derive(Debug, Clone, Default, PartialEq)]
+#[non_exhaustive]
 pub struct Skipped {
     /// Bodies with a non-finite vertex position (left out entirely).
     pub non_finite_bodies: Vec<u32>,
@@ -211,6 +213,8 @@ struct BodyCache {
     caps: Vec<bool>,
     /// Per triangle: its corners lie in different pieces (see [`Skipped::straddling_triangles`]).
     straddling: Vec<bool>,
+    /// How many of `straddling` are set (counted when the topology changes, not every frame).
+    straddling_count: usize,
     used: bool,
 }
 
@@ -288,7 +292,7 @@ impl SoftContact {
             let cache = self.caches.entry(s.key).or_default();
             cache.used = true;
             self.skipped.degenerate_triangles += refresh(cache, s, &mut self.workspace);
-            self.skipped.straddling_triangles += cache.straddling.iter().filter(|&&x| x).count();
+            self.skipped.straddling_triangles += cache.straddling_count;
         }
         self.caches.retain(|_, c| c.used);
 
@@ -554,6 +558,7 @@ fn refresh(cache: &mut BodyCache, s: &ContactSurface, workspace: &mut BvhWorkspa
                 by_piece.entry(p).or_default().push(ti as u32);
             }
         }
+        cache.straddling_count = cache.straddling.iter().filter(|&&x| x).count();
         let mut pieces: Vec<_> = by_piece.into_iter().collect();
         pieces.sort_by_key(|(p, _)| *p);
         cache.pieces = pieces
@@ -721,6 +726,17 @@ fn collide(
             let Some((_, (d_facing, (ti, bary, nrm, signed)))) = nearest(radius as f32, true, f64::NEG_INFINITY) else {
                 continue;
             };
+            let half = 0.5 * sa.band;
+            // A probe inside the piece lies over the triangle it is nearest to: with a capture
+            // radius grown by the step's motion, a probe under a far triangle's plane, tens of
+            // mm to its side, is not inside it (after a lift in `tumor_resection` driven by
+            // hand, the organ's bottom found a triangle of the lifted piece 16 cm away, 7 cm
+            // "deep").
+            // (Asked first: it is one square root, the thin-piece query below a BVH walk.)
+            let lateral = ((d_facing as f64).powi(2) - signed * signed).max(0.0).sqrt();
+            if signed < 0.0 && lateral > -signed + half {
+                continue;
+            }
             // The nearest facing triangle can be the far side of a thin piece: a probe outside
             // it whose near side faces away, or a probe at its edge inside it by a little through
             // a side that does not face the probe, came out "inside" by the piece's thickness.
@@ -732,21 +748,11 @@ fn collide(
             // overlapped 3.2 mm. A probe on the plane of a nearer side, such as the rim of a
             // block deep in the block below, stays a contact: "off" means by a thousandth of a
             // band.)
-            let half = 0.5 * sa.band;
             if signed < 0.0 && d_facing as f64 > half {
                 let closer = d_facing - half as f32;
                 if nearest(closer, false, 1e-3 * sa.band).is_some_and(|(_, (d, _))| d < closer) {
                     continue;
                 }
-            }
-            // A probe inside the piece lies over the triangle it is nearest to: with a capture
-            // radius grown by the step's motion, a probe under a far triangle's plane, tens of
-            // mm to its side, is not inside it (after a lift in `tumor_resection` driven by
-            // hand, the organ's bottom found a triangle of the lifted piece 16 cm away, 7 cm
-            // "deep").
-            let lateral = ((d_facing as f64).powi(2) - signed * signed).max(0.0).sqrt();
-            if signed < 0.0 && lateral > -signed + half {
-                continue;
             }
             if signed < 0.0 {
                 out.push(Contact {

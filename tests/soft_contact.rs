@@ -21,6 +21,31 @@ fn block(min: [f64; 3], max: [f64; 3], h: f64, material: Material) -> Piece {
     p
 }
 
+/// A surface of one piece (or of the pieces `vertex_piece` gives) with no rest positions and no
+/// cut faces, as the tests that build their own triangles hand it to detection.
+fn bare_surface<'a>(
+    key: u64,
+    positions: &'a [[f32; 3]],
+    triangles: &'a [[u32; 3]],
+    vertex_piece: &'a [u32],
+    band: f64,
+    motion: f64,
+) -> ContactSurface<'a> {
+    ContactSurface {
+        key,
+        topology: 0,
+        positions,
+        rest_positions: &[],
+        cap_triangles: (0, 0),
+        triangles,
+        vertex_piece,
+        band,
+        motion,
+        friction: 0.5,
+        self_contact: false,
+    }
+}
+
 impl Piece {
     /// The block's surface as contact sees it (body `i`, one piece, capture band `h`).
     fn contact_surface(&self, i: usize, h: f64, motion: f64, friction: f64) -> ContactSurface<'_> {
@@ -214,18 +239,8 @@ fn a_non_finite_body_and_a_degenerate_triangle_are_skipped_not_fatal() {
     bad[3][1] = f32::NAN;
     let mut tris = world[1].surface.mesh().triangles.clone();
     tris.push([0, 0, 1]); // zero area
-    let surface = |i: usize, positions: &'static [[f32; 3]], triangles: &'static [[u32; 3]]| ContactSurface {
-        key: i as u64,
-        topology: 0,
-        positions,
-        rest_positions: &[],
-        cap_triangles: (0, 0),
-        triangles,
-        vertex_piece: &[],
-        band: h,
-        motion: 0.0,
-        friction: 0.5,
-        self_contact: false,
+    let surface = |i: usize, positions: &'static [[f32; 3]], triangles: &'static [[u32; 3]]| {
+        bare_surface(i as u64, positions, triangles, &[], h, 0.0)
     };
     let leak = |v: Vec<[f32; 3]>| -> &'static [[f32; 3]] { Box::leak(v.into_boxed_slice()) };
     let leak_t = |v: Vec<[u32; 3]>| -> &'static [[u32; 3]] { Box::leak(v.into_boxed_slice()) };
@@ -351,19 +366,7 @@ fn a_triangle_across_two_pieces_is_no_contact_surface() {
     for (corner_piece, expect) in [(1u32, true), (0, false)] {
         let mut vertex_piece = vec![0u32; n as usize];
         vertex_piece.extend([1, 1, corner_piece]);
-        let surface = ContactSurface {
-            key: 0,
-            topology: 0,
-            positions: &positions,
-            rest_positions: &[],
-            cap_triangles: (0, 0),
-            triangles: &triangles,
-            vertex_piece: &vertex_piece,
-            band: h,
-            motion: 0.0,
-            friction: 0.5,
-            self_contact: false,
-        };
+        let surface = bare_surface(0, &positions, &triangles, &vertex_piece, h, 0.0);
         let mut contact = SoftContact::new();
         let found =
             contact.detect(&[surface], &[&block.surface as &dyn ContactRows], &[], &SoftContactSettings::default());
@@ -394,19 +397,7 @@ fn a_vertex_under_a_far_triangles_plane_is_not_inside_it() {
     for (x0, expect) in [(-0.01f32, true), (0.10, false)] {
         let positions = flat_triangle(x0, 0.03).to_vec();
         let triangles = [[0u32, 1, 2]];
-        let other = ContactSurface {
-            key: 1,
-            topology: 0,
-            positions: &positions,
-            rest_positions: &[],
-            cap_triangles: (0, 0),
-            triangles: &triangles,
-            vertex_piece: &[],
-            band: h,
-            motion: 0.1,
-            friction: 0.5,
-            self_contact: false,
-        };
+        let other = bare_surface(1, &positions, &triangles, &[], h, 0.1);
         let surfaces = [block.contact_surface(0, h, 0.0, 0.5), other];
         let rows: [&dyn ContactRows; 2] = [&block.surface, &NoRows];
         let mut contact = SoftContact::new();

@@ -420,15 +420,7 @@ fn a_curved_cut_leaves_no_vertex_between_two_pieces() {
         .collect();
     let mut x = Vec::new();
     s.positions_into(&u, &mut x).unwrap();
-    let longest = |pos: &[[f64; 3]]| {
-        s.mesh()
-            .triangles
-            .iter()
-            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
-            .map(|(a, b)| DVec3::from(pos[a as usize]).distance(DVec3::from(pos[b as usize])))
-            .fold(0.0, f64::max)
-    };
-    let (rest, pulled) = (longest(&s.mesh().positions), longest(&x));
+    let (rest, pulled) = (longest_edge(s.mesh(), &s.mesh().positions), longest_edge(s.mesh(), &x));
     println!("longest edge at rest {rest:.4} m, pulled apart {pulled:.4} m");
     assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
 }
@@ -481,15 +473,7 @@ fn an_edge_crossed_twice_is_split() {
         .collect();
     let mut x = Vec::new();
     s.positions_into(&u, &mut x).unwrap();
-    let longest = |pos: &[[f64; 3]]| {
-        s.mesh()
-            .triangles
-            .iter()
-            .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
-            .map(|(a, b)| DVec3::from(pos[a as usize]).distance(DVec3::from(pos[b as usize])))
-            .fold(0.0, f64::max)
-    };
-    let (rest, pulled) = (longest(&s.mesh().positions), longest(&x));
+    let (rest, pulled) = (longest_edge(s.mesh(), &s.mesh().positions), longest_edge(s.mesh(), &x));
     println!("longest edge at rest {rest:.4} m, pulled apart {pulled:.4} m");
     assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
 }
@@ -636,4 +620,13 @@ fn a_c_shaped_cross_section_caps_without_folding() {
     );
     assert!((area_lo - 0.0072).abs() < 1e-9 && (area_hi - 0.0072).abs() < 1e-9, "{area_lo} {area_hi}");
     assert!(min_angle.to_degrees() > 2.0, "smallest cap angle {} degrees", min_angle.to_degrees());
+}
+
+/// The longest edge of `mesh`'s triangles with its vertices at `positions`.
+fn longest_edge(mesh: &TriMesh, positions: &[[f64; 3]]) -> f64 {
+    mesh.triangles
+        .iter()
+        .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
+        .map(|(a, b)| DVec3::from(positions[a as usize]).distance(DVec3::from(positions[b as usize])))
+        .fold(0.0, f64::max)
 }

@@ -88,9 +88,10 @@ pub struct SurfaceMapping<T: Real> {
     /// cut changes the crossings of the edges its own triangles come near only (and whether an
     /// edge crossed an even number of times is severed, asked again at every split).
     crossings: HashMap<(u32, u32), Crossing>,
-    /// The base edges the cut crosses an even number of times (severed or not): asked again at
-    /// every split (see [`Crossing`]).
-    even_edges: HashSet<(u32, u32)>,
+    /// The base edges the cut crosses an even number of times (severed or not), with where and
+    /// their ends' nearest visible nodes: whether one is severed is asked again at every split
+    /// (see [`Crossing`]), from these nodes' pieces.
+    even_edges: HashMap<(u32, u32), EvenEdge>,
     /// How many of the cut's triangles `crossings` accounts for.
     crossings_upto: usize,
     /// The longest base edge: an edge a triangle crosses has both ends within it of the triangle.
@@ -219,7 +220,7 @@ impl<T: Real> SurfaceMapping<T> {
             storage_grows: 0,
             row_cache: HashMap::new(),
             crossings: HashMap::new(),
-            even_edges: HashSet::new(),
+            even_edges: HashMap::new(),
             crossings_upto: 0,
             edge_reach,
             cap_cache: HashMap::new(),
@@ -570,30 +571,23 @@ impl<T: Real> SurfaceMapping<T> {
         }
         edges.sort_unstable();
         edges.dedup();
-        // the even edges the new triangles do not come near are asked again too (see `Crossing`)
-        let mut again: Vec<(u32, u32)> =
-            self.even_edges.iter().copied().filter(|e| edges.binary_search(e).is_err()).collect();
-        again.sort_unstable();
-        edges.extend(again);
-        let hits: Vec<(Option<Crossing>, bool)> = edges
+        let margin = self.edge_reach.max(g.cell_size);
+        let hits: Vec<(Option<Crossing>, Option<EvenEdge>)> = edges
             .par_iter()
             .map(|&(a, b)| {
                 let ts = cut.sided_crossings(pos(a), pos(b), g);
                 if ts.len() % 2 == 1 {
                     let t = ts[ts.len() / 2];
-                    return (Some(Crossing { first: t, last: t, even: false }), false);
+                    return (Some(Crossing { first: t, last: t, even: false }), None);
                 }
                 if ts.is_empty() {
-                    return (None, false);
+                    return (None, None);
                 }
                 // crossed an even number of times: both ends lie on one side of the sheet, and
                 // the edge stays whole unless the cut severed them (see `Crossing`)
-                let piece = |v: u32| {
-                    let (n, _) = nearest_visible(model, self.base.positions[v as usize], &mut HashMap::new());
-                    n.first().and_then(|&n| model.fragment_label(n as usize))
-                };
-                let severed = matches!((piece(a), piece(b)), (Some(p), Some(q)) if p != q);
-                (severed.then(|| Crossing { first: ts[0], last: ts[ts.len() - 1], even: true }), true)
+                let end = |v: u32| nearest_visible_node(model, self.base.positions[v as usize], &mut HashMap::new());
+                let even = EvenEdge { first: ts[0], last: ts[ts.len() - 1], ends: [end(a), end(b)] };
+                (even.severed(model).then_some(even.crossing()), Some(even))
             })
             .collect();
         for (e, (t, even)) in edges.iter().zip(hits) {
@@ -601,11 +595,52 @@ impl<T: Real> SurfaceMapping<T> {
                 Some(t) => self.crossings.insert(*e, t),
                 None => self.crossings.remove(e),
             };
-            if even {
-                self.even_edges.insert(*e);
-            } else {
-                self.even_edges.remove(e);
+            match even {
+                Some(even) => self.even_edges.insert(*e, even),
+                None => self.even_edges.remove(e),
+            };
+        }
+        // The even edges the new triangles do not come near: their crossings are what they were,
+        // and so is each end's nearest visible node while it is undropped and no new triangle
+        // hides it (none can within `margin` of the end); nodes nearer were hidden or dropped
+        // already and stay so, and an end that saw none sees none. Whether the nodes' pieces
+        // differ is asked again (see `Crossing`).
+        let mut new_sheet = CutSurface::default();
+        if !self.even_edges.is_empty() {
+            new_sheet.extend(fresh, g);
+        }
+        let hidden = |v: u32, n: u32, d: f64| {
+            d > margin && {
+                let x = DVec3::from(self.base.positions[v as usize]);
+                new_sheet.blocks(x, DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])), g)
             }
+        };
+        let again: Vec<((u32, u32), EvenEdge)> = self
+            .even_edges
+            .par_iter()
+            .filter(|(e, _)| edges.binary_search(e).is_err())
+            .map(|(&e, even)| {
+                let mut even = *even;
+                for (k, v) in [e.0, e.1].into_iter().enumerate() {
+                    let stands = match even.ends[k] {
+                        Some((n, d)) => !model.is_dropped(n as usize) && !hidden(v, n, d),
+                        None => true,
+                    };
+                    if !stands {
+                        even.ends[k] =
+                            nearest_visible_node(model, self.base.positions[v as usize], &mut HashMap::new());
+                    }
+                }
+                (e, even)
+            })
+            .collect();
+        for (e, even) in again {
+            if even.severed(model) {
+                self.crossings.insert(e, even.crossing());
+            } else {
+                self.crossings.remove(&e);
+            }
+            self.even_edges.insert(e, even);
         }
         self.crossings_upto = cut.triangles().len();
     }
@@ -1071,13 +1106,35 @@ impl<T: Real> SurfaceMapping<T> {
 /// three edges crossed, so whole, and the loops around it ran through whole vertices (after 12
 /// random strokes through a sphere only 4 of 424 caps were refined on the sheet, against 280 of
 /// 356). Whether an even edge is severed can change with a cut elsewhere (the pieces are the
-/// whole body's), so every split asks each even edge again.
+/// whole body's), so every split asks each even edge again: its ends' nearest visible nodes are
+/// kept ([`EvenEdge`]), and only their pieces are asked.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Crossing {
     first: f64,
     last: f64,
     /// Crossed an even number of times (and severed).
     even: bool,
+}
+
+/// A base edge the cut crosses an even number of times: its first and last crossing and each
+/// end's nearest visible node with its distance (`None`: the end sees none).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct EvenEdge {
+    first: f64,
+    last: f64,
+    ends: [Option<(u32, f64)>; 2],
+}
+
+impl EvenEdge {
+    /// The cut severed the ends: their nearest visible nodes lie in different pieces.
+    fn severed<T: Real>(&self, model: &EfgModel<T>) -> bool {
+        let piece = |end: Option<(u32, f64)>| end.and_then(|(n, _)| model.fragment_label(n as usize));
+        matches!((piece(self.ends[0]), piece(self.ends[1])), (Some(p), Some(q)) if p != q)
+    }
+
+    fn crossing(&self) -> Crossing {
+        Crossing { first: self.first, last: self.last, even: true }
+    }
 }
 
 impl Crossing {
@@ -1091,20 +1148,43 @@ impl Crossing {
 /// Nodes are asked nearest first, so only those nearer than the answer are asked at all, and
 /// `seen` answers before the cut surface is asked (the answers asked are added to it).
 fn nearest_visible<T: Real>(model: &EfgModel<T>, x: [f64; 3], seen: &mut HashMap<u32, bool>) -> (Vec<u32>, Vec<T>) {
+    nearest_visible_node(model, x, seen).map_or((Vec::new(), Vec::new()), |(n, _)| (vec![n], vec![T::ONE]))
+}
+
+/// [`nearest_visible`]'s node and its distance from `x`. The nodes within a cell and a half are
+/// asked first and, only where none of them is visible, those within 3 supports (answering from
+/// `seen` the ones asked already): the same answer, without sorting the hundreds of nodes of 3
+/// supports where a near one is visible.
+fn nearest_visible_node<T: Real>(
+    model: &EfgModel<T>,
+    x: [f64; 3],
+    seen: &mut HashMap<u32, bool>,
+) -> Option<(u32, f64)> {
     let xv = DVec3::from(x);
-    let mut near: Vec<(f64, u32, DVec3)> = model
-        .nodes_within(x, 3.0 * model.support_radius())
-        .into_iter()
-        .filter(|&n| !model.is_dropped(n as usize))
-        .map(|n| {
-            let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
-            (xn.distance(xv), n, xn)
-        })
-        .collect();
-    near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    near.into_iter()
-        .find(|&(_, n, xn)| *seen.entry(n).or_insert_with(|| !model.cut_surface().blocks(xv, xn, model.grid())))
-        .map_or((Vec::new(), Vec::new()), |(_, n, _)| (vec![n], vec![T::ONE]))
+    let reach = 3.0 * model.support_radius();
+    let first = (1.5 * model.grid().cell_size).min(reach);
+    for r in [first, reach] {
+        let mut near: Vec<(f64, u32, DVec3)> = model
+            .nodes_within(x, r)
+            .into_iter()
+            .filter(|&n| !model.is_dropped(n as usize))
+            .map(|n| {
+                let xn = DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize]));
+                (xn.distance(xv), n, xn)
+            })
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let found = near
+            .into_iter()
+            .find(|&(_, n, xn)| *seen.entry(n).or_insert_with(|| !model.cut_surface().blocks(xv, xn, model.grid())));
+        match found {
+            // every node nearer than it is in the ball (a margin for the ball's own rounding)
+            Some((d, n, _)) if r == reach || d < 0.99 * r => return Some((n, d)),
+            _ if r == reach => return None,
+            _ => {}
+        }
+    }
+    None
 }
 
 /// Interleaves the low 21 bits of three cell coordinates.
@@ -1286,7 +1366,7 @@ mod tests {
 
     /// Invariant: a split kept up incrementally is the split made from scratch. The crossings
     /// kept from split to split (only edges near a frame's new triangles looked at again, and
-    /// the edges crossed an even number of times), the
+    /// for the edges crossed an even number of times, their ends' nearest visible nodes), the
     /// cap triangulations taken again for unchanged loops, and the rows kept for vertices whose
     /// edge, side and position are unchanged and whose visible nodes the new triangles do not
     /// hide, give exactly (bit for bit) the mesh and the rows that re-splitting with every cache
@@ -1318,6 +1398,7 @@ mod tests {
             assert_eq!(fresh.split_rows_mapped().1, 0, "nothing kept with the caches emptied");
             assert_eq!(fresh.mesh.positions, s.mesh.positions, "{when}: the vertices differ from a fresh split's");
             assert_eq!(fresh.mesh.triangles, s.mesh.triangles, "{when}: the triangles differ from a fresh split's");
+            assert!(fresh.even_edges == s.even_edges, "{when}: the even crossings (or their ends' nodes) differ");
             let (a, b) = (rows(s), rows(&fresh));
             assert_eq!(a.len(), b.len());
             for (v, (a, b)) in a.iter().zip(&b).enumerate() {
@@ -1349,7 +1430,12 @@ mod tests {
             }
         }
         assert!(kept > 0, "the cache kept no row");
-        // the caps have interior points (on the sheet), so their rows and lifts were checked too
+        // strokes in random planes cross each other: edges crossed twice, their ends' nodes kept
+        assert!(!s.even_edges.is_empty(), "no edge is crossed an even number of times");
+        // the caps have interior points (on the sheet), so their rows and lifts were checked too;
+        // and the even crossings where two strokes cross stayed whole: opening them too left no
+        // cap with any (4 of 66 caps have them; none with `drop_even_crossings_where_strokes_cross`
+        // switched off, checked by hand)
         let inside = s.row_cache.keys().filter(|k| matches!(k, RowKey::Inside(_))).count();
         assert!(inside > 0, "no cap has interior points");
         check(&s, &m, "after 12 strokes");
