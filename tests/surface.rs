@@ -478,11 +478,14 @@ fn an_edge_crossed_twice_is_split() {
     assert!(pulled < rest + 0.005, "a triangle stretches across the gap: {pulled} m");
 }
 
-/// Invariant: a long cutting session never runs the render surface out of room. Forty strokes
-/// through the sphere in random planes (a fixed-seed generator), each followed by
-/// `update_after_cut`: no split is ever skipped, the vertex rows grow past the reserve (so the
-/// growth is exercised: half the mesh plus 1,024 rows are used up after a few strokes), and
-/// after every stroke the split surface is closed and consistently oriented.
+/// Invariant: a long cutting session never runs the render surface out of room, and its work
+/// does not grow with it. Forty strokes through the sphere in random planes (a fixed-seed
+/// generator), each over six frames followed by `update_after_cut`: no split is ever skipped,
+/// the vertex rows grow past the reserve (so the growth is exercised: half the mesh plus 1,024
+/// rows are used up after a few strokes), after every stroke the split surface is closed and
+/// consistently oriented, and the split's questions to the cut
+/// (`SurfaceMapping::split_edges_asked`, a count, not a timing) over the last ten strokes are
+/// within 1.35x of the first ten's.
 #[test]
 fn a_long_session_never_runs_out_of_vertex_rows() {
     let (mut m, mesh) = sphere_body();
@@ -496,7 +499,7 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
         (seed >> 11) as f64 / (1u64 << 53) as f64
     };
     let mut added = 0;
-    let mut ms = Vec::new();
+    let (mut ms, mut asked) = (Vec::new(), Vec::new());
     let (mut fresh_total, mut kept_total) = (0, 0);
     for k in 0..40 {
         // a random plane through the sphere: normal n, offset d; the blade spans it along t1
@@ -506,17 +509,19 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
         let t2 = n.cross(t1);
         let c = n * (rnd() - 0.5) * 0.04;
         let blade = Blade::straight(c - 0.1 * t1, c + 0.1 * t1).unwrap();
-        let r = m
-            .cut(
-                &blade,
-                &Pose::from_translation(0.08 * t2),
-                &Pose::from_translation(-0.08 * t2),
-                &CutSettings::default(),
-            )
-            .unwrap();
-        let t = std::time::Instant::now();
-        added = s.update_after_cut(&m, &r).unwrap().max(added);
-        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        // over six frames, as a hand sweeps it
+        let at = |f: usize| (0.08 - 0.16 * f as f64 / 6.0) * t2;
+        let (mut stroke_asked, mut stroke_ms) = (0, 0.0);
+        for f in 0..6 {
+            let (a, b) = (Pose::from_translation(at(f)), Pose::from_translation(at(f + 1)));
+            let r = m.cut(&blade, &a, &b, &CutSettings::default()).unwrap();
+            let t = std::time::Instant::now();
+            added = s.update_after_cut(&m, &r).unwrap().max(added);
+            stroke_ms += t.elapsed().as_secs_f64() * 1e3;
+            stroke_asked += s.split_edges_asked();
+        }
+        ms.push(stroke_ms);
+        asked.push(stroke_asked as f64);
         let (fresh, kept) = s.split_rows_mapped();
         fresh_total += fresh;
         kept_total += kept;
@@ -529,6 +534,12 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
         mean(&ms[..10]),
         mean(&ms[30..])
     );
+    // the split's questions to the cut follow what each frame's blade touched, not the strokes
+    // before (measured: 1.07x; asking every edge crossed twice again at each split, as one
+    // version did, made it 1.71x and the session's cutting frames 2-4x slower by stroke 25)
+    let (first, last) = (mean(&asked[..10]), mean(&asked[30..]));
+    println!("questions to the cut per stroke: first 10 {first:.0}, last 10 {last:.0} ({:.2}x)", last / first);
+    assert!(last < 1.35 * first, "the split's work grows with the session: {first:.0} -> {last:.0} questions a stroke");
     println!(
         "40 strokes: {} vertices ({} base, reserve {reserve}), rows grew {} times to {}",
         s.mesh().positions.len(),

@@ -100,6 +100,8 @@ pub struct SurfaceMapping<T: Real> {
     cap_cache: CapCache,
     /// Split vertices the last update mapped afresh, and reused from the cache.
     mapped_last: (usize, usize),
+    /// What the last split asked the cut (see [`SurfaceMapping::split_edges_asked`]).
+    asked_last: usize,
     /// The cap triangles of the split (the last ones of the mesh's triangles).
     caps: std::ops::Range<usize>,
     /// Per triangle before the caps, its stable slot (empty: each its own number).
@@ -225,6 +227,7 @@ impl<T: Real> SurfaceMapping<T> {
             edge_reach,
             cap_cache: HashMap::new(),
             mapped_last: (0, 0),
+            asked_last: 0,
             caps: 0..0,
             triangle_slots: Vec::new(),
             origin: Vec::new(),
@@ -337,6 +340,14 @@ impl<T: Real> SurfaceMapping<T> {
     /// crossing or neighbourhood changed), and how many kept their row from the split before.
     pub fn split_rows_mapped(&self) -> (usize, usize) {
         self.mapped_last
+    }
+
+    /// The last split's questions to the cut surface: the base edges whose crossings it
+    /// computed (those near the frame's new triangles) and the ends of edges crossed an even
+    /// number of times whose nearest visible node it had to ask (new, or hidden since). They follow what the frame's
+    /// blade touched, not the cuts before it (a session's regression test counts them).
+    pub fn split_edges_asked(&self) -> usize {
+        self.asked_last
     }
 
     /// Vertex -> nodes rows.
@@ -506,6 +517,7 @@ impl<T: Real> SurfaceMapping<T> {
     /// caps closing them ([`SurfaceMapping::cap_loops`]).
     fn split(&mut self, model: &EfgModel<T>, new_sheet: &CutSurface) -> Result<usize> {
         if model.cut_surface().is_empty() {
+            self.asked_last = 0;
             return Ok(0);
         }
         let n0 = self.base.positions.len();
@@ -572,25 +584,74 @@ impl<T: Real> SurfaceMapping<T> {
         edges.sort_unstable();
         edges.dedup();
         let margin = self.edge_reach.max(g.cell_size);
-        let hits: Vec<(Option<Crossing>, Option<EvenEdge>)> = edges
+        // An end's nearest visible node stands while it is undropped and no new triangle hides
+        // it (a cut only ever hides: nodes nearer were hidden or dropped already and stay so,
+        // and an end that saw none sees none); where no new triangle comes within `margin` of
+        // the end (`far`), none can hide a node within it.
+        let mut new_sheet = CutSurface::default();
+        if !self.even_edges.is_empty() {
+            new_sheet.extend(fresh, g);
+        }
+        let stands = |v: u32, end: Option<(u32, f64)>, far: bool| match end {
+            None => true,
+            Some((n, d)) => {
+                !model.is_dropped(n as usize)
+                    && ((far && d <= margin)
+                        || !new_sheet.blocks(
+                            pos(v),
+                            DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])),
+                            g,
+                        ))
+            }
+        };
+        // each end's nearest visible node, kept from `old` where it stands; and how many were asked
+        let ends = |e: (u32, u32), old: Option<&EvenEdge>, far: bool| -> ([Option<(u32, f64)>; 2], usize) {
+            let mut asked = 0;
+            let ends = [e.0, e.1].map(|v| {
+                let k = usize::from(v == e.1);
+                match old {
+                    Some(old) if stands(v, old.ends[k], far) => old.ends[k],
+                    _ => {
+                        asked += 1;
+                        nearest_visible_node(model, self.base.positions[v as usize], &mut HashMap::new())
+                    }
+                }
+            });
+            (ends, asked)
+        };
+        let hits: Vec<(Option<Crossing>, Option<EvenEdge>, usize)> = edges
             .par_iter()
             .map(|&(a, b)| {
                 let ts = cut.sided_crossings(pos(a), pos(b), g);
                 if ts.len() % 2 == 1 {
                     let t = ts[ts.len() / 2];
-                    return (Some(Crossing { first: t, last: t, even: false }), None);
+                    return (Some(Crossing { first: t, last: t, even: false }), None, 0);
                 }
                 if ts.is_empty() {
-                    return (None, None);
+                    return (None, None, 0);
                 }
                 // crossed an even number of times: both ends lie on one side of the sheet, and
                 // the edge stays whole unless the cut severed them (see `Crossing`)
-                let end = |v: u32| nearest_visible_node(model, self.base.positions[v as usize], &mut HashMap::new());
-                let even = EvenEdge { first: ts[0], last: ts[ts.len() - 1], ends: [end(a), end(b)] };
-                (even.severed(model).then_some(even.crossing()), Some(even))
+                let (ends, asked) = ends((a, b), self.even_edges.get(&(a, b)), false);
+                let even = EvenEdge { first: ts[0], last: ts[ts.len() - 1], ends };
+                (even.severed(model).then_some(even.crossing()), Some(even), asked)
             })
             .collect();
-        for (e, (t, even)) in edges.iter().zip(hits) {
+        // The even edges the new triangles do not come near: their crossings are what they were
+        // and their ends' nodes stand as above. Whether the nodes' pieces differ is asked again
+        // (see `Crossing`).
+        let again: Vec<((u32, u32), EvenEdge, usize)> = self
+            .even_edges
+            .par_iter()
+            .filter(|(e, _)| edges.binary_search(e).is_err())
+            .map(|(&e, even)| {
+                let (ends, asked) = ends(e, Some(even), true);
+                (e, EvenEdge { ends, ..*even }, asked)
+            })
+            .collect();
+        self.asked_last =
+            edges.len() + hits.iter().map(|h| h.2).sum::<usize>() + again.iter().map(|a| a.2).sum::<usize>();
+        for (e, (t, even, _)) in edges.iter().zip(hits) {
             match t {
                 Some(t) => self.crossings.insert(*e, t),
                 None => self.crossings.remove(e),
@@ -600,41 +661,7 @@ impl<T: Real> SurfaceMapping<T> {
                 None => self.even_edges.remove(e),
             };
         }
-        // The even edges the new triangles do not come near: their crossings are what they were,
-        // and so is each end's nearest visible node while it is undropped and no new triangle
-        // hides it (none can within `margin` of the end); nodes nearer were hidden or dropped
-        // already and stay so, and an end that saw none sees none. Whether the nodes' pieces
-        // differ is asked again (see `Crossing`).
-        let mut new_sheet = CutSurface::default();
-        if !self.even_edges.is_empty() {
-            new_sheet.extend(fresh, g);
-        }
-        let hidden = |v: u32, n: u32, d: f64| {
-            d > margin && {
-                let x = DVec3::from(self.base.positions[v as usize]);
-                new_sheet.blocks(x, DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])), g)
-            }
-        };
-        let again: Vec<((u32, u32), EvenEdge)> = self
-            .even_edges
-            .par_iter()
-            .filter(|(e, _)| edges.binary_search(e).is_err())
-            .map(|(&e, even)| {
-                let mut even = *even;
-                for (k, v) in [e.0, e.1].into_iter().enumerate() {
-                    let stands = match even.ends[k] {
-                        Some((n, d)) => !model.is_dropped(n as usize) && !hidden(v, n, d),
-                        None => true,
-                    };
-                    if !stands {
-                        even.ends[k] =
-                            nearest_visible_node(model, self.base.positions[v as usize], &mut HashMap::new());
-                    }
-                }
-                (e, even)
-            })
-            .collect();
-        for (e, even) in again {
+        for (e, even, _) in again {
             if even.severed(model) {
                 self.crossings.insert(e, even.crossing());
             } else {
