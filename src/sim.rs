@@ -203,10 +203,11 @@ pub fn vertex_labels(sim: &dyn Simulation, label: impl Fn(u32) -> Option<u32>) -
 /// [`NO_LABEL`] for none): a whole connected component of the triangles goes to one piece, the
 /// one most of its labelled vertices name (ties to the lower label), so that each piece's
 /// triangles are closed where the surface is. [`NO_LABEL`] for a component with no labelled
-/// vertex, and for a triangle naming a vertex past `vertex_piece` (it joins nothing).
+/// vertex, for a triangle naming a vertex past `vertex_piece`, and for a triangle whose corners
+/// name two pieces ([`straddles`]); neither joins anything.
 pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32> {
     let n = vertex_piece.len();
-    let valid = |t: &[u32; 3]| t.iter().all(|&v| (v as usize) < n);
+    let valid = |t: &[u32; 3]| t.iter().all(|&v| (v as usize) < n) && !straddles(t, vertex_piece);
     let mut sets = crate::math::UnionFind::new(n);
     for t in triangles.iter().filter(|t| valid(t)) {
         sets.union(t[0], t[1]);
@@ -234,6 +235,24 @@ pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32>
             component_piece.get(&sets.find(t[0])).map_or(NO_LABEL, |&(_, p)| p)
         })
         .collect()
+}
+
+/// Whether triangle `t`'s corners name two different pieces (`vertex_piece`, corners with
+/// [`NO_LABEL`] or past it not counted). Such a triangle is the surface of neither piece: where a
+/// cut severed the body but left its render surface joined there, it stretches across the gap
+/// as the pieces part (a pale strand in `tumor_resection` driven by hand). The plugin leaves it
+/// out of the pieces' meshes, and contact between soft bodies leaves it out too.
+pub fn straddles(t: &[u32; 3], vertex_piece: &[u32]) -> bool {
+    let mut first = NO_LABEL;
+    for &v in t {
+        match vertex_piece.get(v as usize).copied() {
+            None | Some(NO_LABEL) => {}
+            Some(p) if first == NO_LABEL => first = p,
+            Some(p) if p != first => return true,
+            Some(_) => {}
+        }
+    }
+    false
 }
 
 /// A nodal force field for [`Simulation::set_external_forces`]: one finite value per node.
@@ -870,23 +889,34 @@ mod tests {
 
     /// Invariant: every triangle of a connected component goes to the piece most of the
     /// component's labelled vertices name (ties to the lower label), unlabelled vertices do not
-    /// vote, and a component with no labelled vertex goes to none. Exact (labels, no tolerance).
+    /// vote, a component with no labelled vertex goes to none, and a triangle whose corners
+    /// name two pieces goes to none and joins nothing. Exact (labels, no tolerance).
     #[test]
     fn a_connected_component_goes_whole_to_its_majority_piece() {
-        // three tetrahedra's surfaces: vertices 0-3, 4-7, 8-11
+        // two tetrahedra's surfaces (vertices 0-3, 8-11) and a strip of four triangles (4-7, 12, 13)
         let tet = |o: u32| [[o, o + 1, o + 2], [o, o + 3, o + 1], [o + 1, o + 3, o + 2], [o, o + 2, o + 3]];
-        let tris: Vec<[u32; 3]> = [0, 4, 8].into_iter().flat_map(tet).collect();
+        let mut tris: Vec<[u32; 3]> = [0, 8].into_iter().flat_map(tet).collect();
+        tris.extend([[4, 5, 6], [5, 7, 6], [6, 7, 12], [7, 13, 12]]);
         let labels = [
-            1, 1, 0, NO_LABEL, // majority 1
-            2, 0, 2, 0, // a tie: the lower label, 0
+            1, 1, 1, NO_LABEL, // majority 1
+            2, NO_LABEL, NO_LABEL, NO_LABEL, // the strip: one vote for 2 ...
             NO_LABEL, NO_LABEL, NO_LABEL, NO_LABEL, // dust
+            NO_LABEL, 0, // ... one for 0 at its other end, in no triangle with the 2: the lower, 0
         ];
-        let mut tris = tris;
-        tris.push([0, 1, 12]); // names a vertex past the labels: no piece, and joins nothing
+        tris.push([0, 1, 14]); // names a vertex past the labels: no piece, and joins nothing
         let got = triangle_pieces(&tris, &labels);
-        assert_eq!(got[12], NO_LABEL);
         assert_eq!(got[..4], [1; 4]);
-        assert_eq!(got[4..8], [0; 4]);
-        assert_eq!(got[8..12], [NO_LABEL; 4]);
+        assert_eq!(got[4..8], [NO_LABEL; 4]);
+        assert_eq!(got[8..12], [0; 4]);
+        assert_eq!(got[12], NO_LABEL);
+
+        // the first tetrahedron's vertex 2 in piece 0: its three triangles straddle (no piece),
+        // and without them the 0 is alone, so the remaining triangle goes to 1
+        let mut labels = labels;
+        labels[2] = 0;
+        let got = triangle_pieces(&tris, &labels);
+        assert_eq!(got[..4], [NO_LABEL, 1, NO_LABEL, NO_LABEL]);
+        assert!(straddles(&[0, 1, 2], &labels) && !straddles(&[0, 3, 1], &labels));
+        assert!(!straddles(&[0, 1, 14], &labels), "a vertex past the labels names no piece");
     }
 }

@@ -455,12 +455,13 @@ fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
     for b in bodies {
         let st = b.stats();
         println!(
-            "body: {:?}, {} cells, {} nodes, {} vertices, {} piece(s) (GPU: {})",
+            "body: {:?}, {} cells, {} nodes, {} vertices, {} piece(s), {} render triangles across two pieces not drawn (GPU: {})",
             b.backend(),
             st.cells,
             st.nodes,
             st.vertices,
             st.pieces,
+            st.straddling_triangles,
             gpu.note
         );
     }

@@ -308,6 +308,10 @@ pub struct BodyStats {
     /// Surface vertices inside another soft body or piece (or, with self contact, a distant
     /// part of their own) in the last step.
     pub soft_contacts: usize,
+    /// Render triangles left out of the pieces' meshes after the last cut because their corners
+    /// follow two different pieces ([`crate::sim::straddles`]): where a cut severed the body but
+    /// left its render surface joined, drawn, they would stretch across the gap.
+    pub straddling_triangles: usize,
     /// Vertex and index bytes the last writeback handed Bevy to upload for the body's meshes
     /// (a mesh asset written is uploaded whole): every frame the body moved on the CPU path,
     /// only after a cut where the device writes the vertex buffers

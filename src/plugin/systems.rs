@@ -363,6 +363,12 @@ fn repartition(
     let sv = |i: u32| b.vertex_map[i as usize];
     let tris: Vec<[u32; 3]> = all.chunks_exact(3).map(|t| [sv(t[0]), sv(t[1]), sv(t[2])]).collect();
     let tri_piece = crate::sim::triangle_pieces(&tris, &vertex_piece);
+    // a triangle across two pieces is drawn by neither (it would stretch across the gap)
+    let straddling = tris.iter().filter(|t| crate::sim::straddles(t, &vertex_piece)).count();
+    if straddling > 0 && straddling != b.stats.straddling_triangles {
+        debug!("EFG body {body}: {straddling} render triangles across two pieces left out of the pieces' meshes");
+    }
+    b.stats.straddling_triangles = straddling;
     let mut per_piece: Vec<Vec<u32>> = vec![Vec::new(); fragments.len().max(1)];
     for (t, &piece) in all.chunks_exact(3).zip(&tri_piece) {
         if piece != NONE {

@@ -168,6 +168,12 @@ fn panel(
                         100.0 * (1.0 - st.upload_batched as f64 / st.upload_full as f64)
                     ));
                 }
+                if st.straddling_triangles > 0 {
+                    ui.label(format!(
+                        "{} render triangles across two pieces not drawn (the cut left the surface joined there)",
+                        st.straddling_triangles
+                    ));
+                }
                 ui.separator();
             }
         });
