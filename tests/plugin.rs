@@ -961,6 +961,43 @@ fn a_sagging_body_is_cut_where_it_is_now() {
     assert_eq!(s.stats().pieces, 2, "the end should come off");
 }
 
+/// Invariant: a slow frame that runs several fixed steps after one move of the tool spreads the
+/// blade's motion over those steps, so the body is cut a step at a time while it deforms (a
+/// blade driven by hand at ~1 frame a second had swept 3.75 cm in the first step of each frame:
+/// cuts made all at once left triangles across the pieces and strips stretched across the slit).
+/// Here one frame of 5 fixed steps moves the blade 30 cm down through a 10 cm block: the steps
+/// that sweep through the block (3 of 5, 6 cm each) each cut it, and the block comes apart
+/// (the last step's share is the rest of the way). Jumped in one step, the frame made one cut
+/// (checked by hand).
+#[test]
+fn a_slow_frame_spreads_the_blade_over_its_steps() {
+    let mut app = app(Backend::Cpu);
+    let body = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, -0.05, -0.05], max: [0.05, 0.05, 0.05] })
+                .with_cell_size(0.01)
+                .fixed_below(-0.045),
+        )
+        .id();
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.2, 0.0))).id();
+    app.update();
+    app.update();
+    let mut cuts = Inbox::<BodyCut>::new();
+    cuts.poll(&app);
+    cuts.got.clear();
+    // one frame of five fixed steps, the tool moved once before it
+    app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 5));
+    app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = -0.1;
+    app.update();
+    cuts.poll(&app);
+    let pieces = state(&mut app, body).stats().pieces;
+    println!("one frame of 5 steps: {} cut messages, {pieces} pieces", cuts.got.len());
+    assert_eq!(cuts.got.len(), 3, "the steps through the block should each cut it");
+    assert_eq!(pieces, 2, "the block should come apart");
+}
+
 /// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size
 /// `h` (the functional `Resolution::AccuracyTarget` measures).
 fn beam_compliance(h: f64) -> f64 {

@@ -69,7 +69,8 @@ impl Pose {
     /// quaternion built from angles is unit to round-off).
     pub const UNIT_TOLERANCE: f64 = 1e-3;
 
-    fn lerp(&self, other: &Pose, s: f64) -> Pose {
+    /// The pose a share `s` of the way to `other` (translation linear, rotation slerped).
+    pub(crate) fn lerp(&self, other: &Pose, s: f64) -> Pose {
         Pose {
             translation: self.translation.lerp(other.translation, s),
             rotation: self.rotation.slerp(other.rotation, s),

@@ -14,7 +14,10 @@ impl Plugin for EfgCutPlugin {
 }
 
 /// A blade: its segments (in the entity's frame) cut every body they sweep through between two
-/// steps. Put it on any entity with a transform (a rapier kinematic body, typically).
+/// steps. Put it on any entity with a transform (a rapier kinematic body, typically). Where a
+/// slow frame runs several fixed steps after the transform moved, the blade moves over them a
+/// share a step (the frame's motion spread over its steps), so the body is cut as it deforms
+/// rather than all at once in the first.
 #[derive(Component, Debug, Clone, Reflect)]
 #[reflect(Component)]
 #[require(Transform)]

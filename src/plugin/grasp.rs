@@ -3,7 +3,8 @@
 use super::*;
 
 /// Forceps: while `closed`, the body nodes that were within `radius` of the entity when it
-/// closed follow it rigidly; opening releases them.
+/// closed follow it rigidly; opening releases them. Like a [`crate::plugin::CuttingTool`], they
+/// follow their transform a share a step where a slow frame runs several fixed steps.
 #[derive(Component, Debug, Clone, Default, Reflect)]
 #[reflect(Component)]
 #[require(Transform)]
@@ -18,12 +19,16 @@ pub struct Grasper {
     pub force: Option<Vec3>,
     #[reflect(ignore)]
     pub(super) held: Vec<(Entity, Vec<(u32, Vec3)>)>,
+    /// Where the forceps were at the last step (they move there from it: see
+    /// `systems::step_share`).
+    #[reflect(ignore)]
+    pub(super) at: Option<crate::cut::Pose>,
 }
 
 impl Grasper {
     /// Open forceps grasping within `radius`.
     pub fn new(radius: f32) -> Self {
-        Self { radius, closed: false, force: Some(Vec3::ZERO), held: Vec::new() }
+        Self { radius, closed: false, force: Some(Vec3::ZERO), held: Vec::new(), at: None }
     }
 
     /// How many nodes it holds.

@@ -24,6 +24,37 @@ fn pose_of(t: &GlobalTransform) -> Pose {
     Pose::new(tr.as_dvec3(), r.as_dquat())
 }
 
+/// The share of the way from where a tool was at the last step to where its transform puts it
+/// that this step moves it. In [`FixedUpdate`] (the default schedule) a slow frame runs several
+/// fixed steps after one transform update: each moves the tool by the step over the fixed time
+/// the frame has still to run, so the motion is spread over the frame's steps (the last leaves
+/// what is under a step's worth for the next frame); one step a frame moves it the whole way, as
+/// does any other schedule. Jumped in the first of a frame's steps instead, a blade driven by
+/// hand at ~1 frame a second swept 3.75 cm while the body stood still and the rest of the frame's
+/// steps deformed it around a cut made all at once: `tumor_resection` with its scripted blade
+/// moved only every 5th step left 10 render triangles across the two pieces and surface edges
+/// stretched 112x across the slit, against none and 2.6x with the blade moving every step.
+pub(crate) fn step_share(schedule: Option<&EfgSchedule>, fixed: &Time<Fixed>, virt: &Time<Virtual>) -> f64 {
+    if schedule.is_some_and(|s| s.0 != FixedUpdate.intern()) {
+        return 1.0;
+    }
+    let step = fixed.timestep().as_secs_f64();
+    // the fixed clock has already advanced over this step
+    let left = virt.elapsed().as_secs_f64() - fixed.elapsed().as_secs_f64();
+    if !(step > 0.0 && left > 0.0) {
+        return 1.0;
+    }
+    step / (step + left)
+}
+
+/// A tool's pose this step: a share ([`step_share`]) of the way from `last` to `target`.
+fn toward(last: Option<Pose>, target: Pose, share: f64) -> Pose {
+    match last {
+        Some(l) if l.is_valid() && share < 1.0 => l.lerp(&target, share),
+        _ => target,
+    }
+}
+
 /// Pushes live settings changes (solver) into the bodies.
 pub(crate) fn apply_settings(settings: Res<EfgSettings>, mut bodies: Query<(Entity, &mut EfgBodyState)>) {
     if !settings.is_changed() || settings.is_added() {
@@ -40,10 +71,13 @@ pub(crate) fn apply_settings(settings: Res<EfgSettings>, mut bodies: Query<(Enti
 /// Closes and opens graspers; held nodes follow their grasper; the force on each grasper.
 pub(crate) fn grasp(
     settings: Res<EfgSettings>,
+    schedule: Option<Res<EfgSchedule>>,
+    (fixed, virt): (Res<Time<Fixed>>, Res<Time<Virtual>>),
     mut graspers: Query<(&mut Grasper, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
 ) {
     let gravity = settings.gravity.as_dvec3().to_array();
+    let share = step_share(schedule.as_deref(), &fixed, &virt);
     for (mut g, l, t, child) in &mut graspers {
         // the force from the state the last step left (before the nodes move again)
         let mut force = Some(DVec3::ZERO);
@@ -56,10 +90,13 @@ pub(crate) fn grasp(
             };
         }
         g.force = force.map(|f| f.as_vec3());
-        let pose = pose_of(&world_transform(l, t, child));
-        if !pose.is_valid() {
+        let target = pose_of(&world_transform(l, t, child));
+        if !target.is_valid() {
+            g.at = None;
             continue;
         }
+        let pose = toward(g.at, target, share);
+        g.at = Some(pose);
         if g.closed && g.held.is_empty() {
             let r = g.radius.max(0.0) as f64;
             for (e, mut b) in &mut bodies {
@@ -120,12 +157,17 @@ pub(crate) fn grasp(
 
 /// Cuts every body a tool's blade swept through since the last step.
 pub(crate) fn cut_bodies(
+    schedule: Option<Res<EfgSchedule>>,
+    (fixed, virt): (Res<Time<Fixed>>, Res<Time<Virtual>>),
     mut tools: Query<(Entity, &mut CuttingTool, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
     mut cuts: MessageWriter<BodyCut>,
 ) {
+    let share = step_share(schedule.as_deref(), &fixed, &virt);
     for (tool, mut ct, l, t, child) in &mut tools {
-        let pose = pose_of(&world_transform(l, t, child));
+        let target = pose_of(&world_transform(l, t, child));
+        // a disabled tool is where its transform is: a stroke starts there
+        let pose = if ct.enabled { toward(ct.last, target, share) } else { target };
         let last = ct.last.replace(pose);
         if !ct.enabled {
             ct.edges.clear(); // a new stroke when it is enabled again
