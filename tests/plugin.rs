@@ -961,17 +961,18 @@ fn a_sagging_body_is_cut_where_it_is_now() {
     assert_eq!(s.stats().pieces, 2, "the end should come off");
 }
 
-/// Invariant: a slow frame that runs several fixed steps after one move of the tool spreads the
-/// blade's motion over those steps, so the body is cut a step at a time while it deforms (a
+/// Invariant: with `EfgSettings::spread_tool_motion`, a slow frame that runs several fixed steps
+/// after one move of the tool spreads the blade's motion over those steps, so the body is cut a step at a time while it deforms (a
 /// blade driven by hand at ~1 frame a second had swept 3.75 cm in the first step of each frame:
 /// cuts made all at once left triangles across the pieces and strips stretched across the slit).
 /// Here one frame of 5 fixed steps moves the blade 30 cm down through a 10 cm block: the steps
 /// that sweep through the block (3 of 5, 6 cm each) each cut it, and the block comes apart
-/// (the last step's share is the rest of the way). Jumped in one step, the frame made one cut
-/// (checked by hand).
+/// (the last step's share is the rest of the way). Jumped in one step (the default), the frame
+/// makes one cut (checked by hand).
 #[test]
 fn a_slow_frame_spreads_the_blade_over_its_steps() {
-    let mut app = app(Backend::Cpu);
+    let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: true, ..default() };
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
     let body = app
         .world_mut()
         .spawn(

@@ -15,9 +15,8 @@ impl Plugin for EfgCutPlugin {
 
 /// A blade: its segments (in the entity's frame) cut every body they sweep through between two
 /// steps. Put it on any entity with a transform (a rapier kinematic body, typically). Where a
-/// slow frame runs several fixed steps after the transform moved, the blade moves over them a
-/// share a step (the frame's motion spread over its steps), so the body is cut as it deforms
-/// rather than all at once in the first.
+/// slow frame runs several fixed steps after the transform moved, the blade sweeps the whole
+/// motion in the first, or a share a step with [`EfgSettings::spread_tool_motion`].
 #[derive(Component, Debug, Clone, Reflect)]
 #[reflect(Component)]
 #[require(Transform)]

@@ -25,17 +25,22 @@ fn pose_of(t: &GlobalTransform) -> Pose {
 }
 
 /// The share of the way from where a tool was at the last step to where its transform puts it
-/// that this step moves it. In [`FixedUpdate`] (the default schedule) a slow frame runs several
-/// fixed steps after one transform update: each moves the tool by the step over the fixed time
-/// the frame has still to run, so the motion is spread over the frame's steps (the last leaves
-/// what is under a step's worth for the next frame); one step a frame moves it the whole way, as
-/// does any other schedule. Jumped in the first of a frame's steps instead, a blade driven by
-/// hand at ~1 frame a second swept 3.75 cm while the body stood still and the rest of the frame's
-/// steps deformed it around a cut made all at once: `tumor_resection` with its scripted blade
-/// moved only every 5th step left 10 render triangles across the two pieces and surface edges
-/// stretched 112x across the slit, against none and 2.6x with the blade moving every step.
-pub(crate) fn step_share(schedule: Option<&EfgSchedule>, fixed: &Time<Fixed>, virt: &Time<Virtual>) -> f64 {
-    if schedule.is_some_and(|s| s.0 != FixedUpdate.intern()) {
+/// that this step moves it ([`EfgSettings::spread_tool_motion`]; off: the whole way). In
+/// [`FixedUpdate`] (the default schedule) a slow frame runs several fixed steps after one
+/// transform update: each then moves the tool by the step over the fixed time the frame has
+/// still to run, so the motion is spread over the frame's steps (the last leaves what is under a
+/// step's worth for the next frame); one step a frame moves it the whole way, as does any other
+/// schedule. `tumor_resection` with its scripted blade moved only every 5th step (the motion of
+/// a slow frame jumped in its first step) left 10 render triangles across the two pieces and
+/// surface edges stretched 112x across the slit, against none and 2.6x with the blade moving
+/// every step.
+pub(crate) fn step_share(
+    settings: &EfgSettings,
+    schedule: Option<&EfgSchedule>,
+    fixed: &Time<Fixed>,
+    virt: &Time<Virtual>,
+) -> f64 {
+    if !settings.spread_tool_motion || schedule.is_some_and(|s| s.0 != FixedUpdate.intern()) {
         return 1.0;
     }
     let step = fixed.timestep().as_secs_f64();
@@ -77,7 +82,7 @@ pub(crate) fn grasp(
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
 ) {
     let gravity = settings.gravity.as_dvec3().to_array();
-    let share = step_share(schedule.as_deref(), &fixed, &virt);
+    let share = step_share(&settings, schedule.as_deref(), &fixed, &virt);
     for (mut g, l, t, child) in &mut graspers {
         // the force from the state the last step left (before the nodes move again)
         let mut force = Some(DVec3::ZERO);
@@ -157,13 +162,14 @@ pub(crate) fn grasp(
 
 /// Cuts every body a tool's blade swept through since the last step.
 pub(crate) fn cut_bodies(
+    settings: Res<EfgSettings>,
     schedule: Option<Res<EfgSchedule>>,
     (fixed, virt): (Res<Time<Fixed>>, Res<Time<Virtual>>),
     mut tools: Query<(Entity, &mut CuttingTool, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
     mut cuts: MessageWriter<BodyCut>,
 ) {
-    let share = step_share(schedule.as_deref(), &fixed, &virt);
+    let share = step_share(&settings, schedule.as_deref(), &fixed, &virt);
     for (tool, mut ct, l, t, child) in &mut tools {
         let target = pose_of(&world_transform(l, t, child));
         // a disabled tool is where its transform is: a stroke starts there
