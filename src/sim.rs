@@ -202,7 +202,8 @@ pub fn vertex_labels(sim: &dyn Simulation, label: impl Fn(u32) -> Option<u32>) -
 /// The piece each triangle of a surface goes to, given each vertex's piece (`vertex_piece`,
 /// [`NO_LABEL`] for none): a whole connected component of the triangles goes to one piece, the
 /// one most of its labelled vertices name (ties to the lower label), so that each piece's
-/// triangles are closed where the surface is. [`NO_LABEL`] for a component with no labelled
+/// triangles are closed where the surface is, but for the triangles across two pieces it
+/// leaves out (holes where the cut left the surface joined). [`NO_LABEL`] for a component with no labelled
 /// vertex, for a triangle naming a vertex past `vertex_piece`, and for a triangle whose corners
 /// name two pieces ([`straddles`]); neither joins anything.
 pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32> {
@@ -241,7 +242,9 @@ pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32>
 /// [`NO_LABEL`] or past it not counted). Such a triangle is the surface of neither piece: where a
 /// cut severed the body but left its render surface joined there, it stretches across the gap
 /// as the pieces part (a pale strand in `tumor_resection` driven by hand). The plugin leaves it
-/// out of the pieces' meshes, and contact between soft bodies leaves it out too.
+/// out of the pieces' meshes. Contact between soft bodies leaves out these and also a triangle
+/// with a corner in no piece (dust), so its count (`contact::Skipped::straddling_triangles`)
+/// can be the larger.
 pub fn straddles(t: &[u32; 3], vertex_piece: &[u32]) -> bool {
     let mut first = NO_LABEL;
     for &v in t {
@@ -917,6 +920,12 @@ mod tests {
         let got = triangle_pieces(&tris, &labels);
         assert_eq!(got[..4], [NO_LABEL, 1, NO_LABEL, NO_LABEL]);
         assert!(straddles(&[0, 1, 2], &labels) && !straddles(&[0, 3, 1], &labels));
-        assert!(!straddles(&[0, 1, 14], &labels), "a vertex past the labels names no piece");
+        assert!(!straddles(&[0, 3, 14], &labels), "unlabelled and missing corners name no piece");
+
+        // two patches, two votes for 1 and one for 0, joined only by a straddling triangle:
+        // each keeps its own piece (joined, both would go to 1)
+        let labels = [1, 1, NO_LABEL, 0, NO_LABEL, NO_LABEL];
+        let got = triangle_pieces(&[[0, 1, 2], [3, 4, 5], [2, 1, 3]], &labels);
+        assert_eq!(got, [1, 0, NO_LABEL]);
     }
 }

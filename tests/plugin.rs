@@ -741,20 +741,24 @@ fn a_body_at_rest_sleeps_until_a_tool_touches_it() {
     assert!(!state(&mut app, body).stats().sleeping, "the cut woke the body");
 }
 
+/// A 10 cm block of 1 cm cells centred at the origin, fixed at its base.
+fn spawn_fixed_block(app: &mut App) -> Entity {
+    app.world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, -0.05, -0.05], max: [0.05, 0.05, 0.05] })
+                .with_cell_size(0.01)
+                .fixed_below(-0.045),
+        )
+        .id()
+}
+
 /// Invariant: forceps closed on the top of a body fixed at its base and lifted by 2 cm pull the
 /// surface under them up by more than 1 cm (the grasped nodes follow exactly; the surface around
 /// them interpolates); opening releases the nodes.
 #[test]
 fn forceps_pinch_and_pull() {
     let mut app = app(Backend::Cpu);
-    let body = app
-        .world_mut()
-        .spawn(
-            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, -0.05, -0.05], max: [0.05, 0.05, 0.05] })
-                .with_cell_size(0.01)
-                .fixed_below(-0.045),
-        )
-        .id();
+    let body = spawn_fixed_block(&mut app);
     let forceps = app.world_mut().spawn((Grasper::new(0.015), Transform::from_xyz(0.0, 0.05, 0.0))).id();
     app.update();
     let top0 = top_centre(&mut app, body);
@@ -968,35 +972,30 @@ fn a_sagging_body_is_cut_where_it_is_now() {
 /// Here one frame of 5 fixed steps moves the blade 30 cm down through a 10 cm block: the steps
 /// that sweep through the block (3 of 5, 6 cm each) each cut it, and the block comes apart
 /// (the last step's share is the rest of the way). Jumped in one step (the default), the frame
-/// makes one cut (checked by hand).
+/// makes one cut.
 #[test]
 fn a_slow_frame_spreads_the_blade_over_its_steps() {
-    let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: true, ..default() };
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    let body = app
-        .world_mut()
-        .spawn(
-            SoftBody::from_shape(Shape::Cuboid { min: [-0.05, -0.05, -0.05], max: [0.05, 0.05, 0.05] })
-                .with_cell_size(0.01)
-                .fixed_below(-0.045),
-        )
-        .id();
-    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.2, 0.0))).id();
-    app.update();
-    app.update();
-    let mut cuts = Inbox::<BodyCut>::new();
-    cuts.poll(&app);
-    cuts.got.clear();
-    // one frame of five fixed steps, the tool moved once before it
-    app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 5));
-    app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = -0.1;
-    app.update();
-    cuts.poll(&app);
-    let pieces = state(&mut app, body).stats().pieces;
-    println!("one frame of 5 steps: {} cut messages, {pieces} pieces", cuts.got.len());
-    assert_eq!(cuts.got.len(), 3, "the steps through the block should each cut it");
-    assert_eq!(pieces, 2, "the block should come apart");
+    for (spread, expected) in [(false, 1), (true, 3)] {
+        let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: spread, ..default() };
+        let mut app = app_with(EfgPlugins::default().with_settings(settings));
+        let body = spawn_fixed_block(&mut app);
+        let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+        let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.2, 0.0))).id();
+        app.update();
+        app.update();
+        let mut cuts = Inbox::<BodyCut>::new();
+        cuts.poll(&app);
+        cuts.got.clear();
+        // one frame of five fixed steps, the tool moved once before it
+        app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 5));
+        app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = -0.1;
+        app.update();
+        cuts.poll(&app);
+        let pieces = state(&mut app, body).stats().pieces;
+        println!("spread {spread}: one frame of 5 steps: {} cut messages, {pieces} pieces", cuts.got.len());
+        assert_eq!(cuts.got.len(), expected, "spread {spread}: cuts in the frame's steps");
+        assert_eq!(pieces, 2, "the block should come apart");
+    }
 }
 
 /// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size

@@ -535,7 +535,7 @@ fn a_long_session_never_runs_out_of_vertex_rows() {
         mean(&ms[30..])
     );
     // the split's questions to the cut follow what each frame's blade touched, not the strokes
-    // before (measured: 1.07x; asking every edge crossed twice again at each split, as one
+    // before (measured: 1.08x; asking every edge crossed twice again at each split, as one
     // version did, made it 1.71x and the session's cutting frames 2-4x slower by stroke 25)
     let (first, last) = (mean(&asked[..10]), mean(&asked[30..]));
     println!("questions to the cut per stroke: first 10 {first:.0}, last 10 {last:.0} ({:.2}x)", last / first);

@@ -342,10 +342,13 @@ impl<T: Real> SurfaceMapping<T> {
         self.mapped_last
     }
 
-    /// The last split's questions to the cut surface: the base edges whose crossings it
-    /// computed (those near the frame's new triangles) and the ends of edges crossed an even
-    /// number of times whose nearest visible node it had to ask (new, or hidden since). They follow what the frame's
-    /// blade touched, not the cuts before it (a session's regression test counts them).
+    /// The last update's questions to the cut surface (0 where the cut added no triangle): the
+    /// base edges whose crossings its split computed (those near the frame's new triangles)
+    /// and the ends of edges crossed an even number of times whose nearest visible node it had
+    /// to ask (new, or hidden since). They follow what the frame's blade touched, not the cuts
+    /// before it (a session's regression test counts them). Not counted: the pass over the
+    /// kept even edges that asks their ends' pieces, and whether the new triangles hide a
+    /// kept end farther than the reach (one segment test each).
     pub fn split_edges_asked(&self) -> usize {
         self.asked_last
     }
@@ -430,6 +433,7 @@ impl<T: Real> SurfaceMapping<T> {
     pub fn update_after_cut(&mut self, model: &EfgModel<T>, report: &CutReport) -> Result<usize> {
         let tris = &model.cut_surface().triangles()[report.triangle_range.clone()];
         if tris.is_empty() {
+            self.asked_last = 0;
             return Ok(0);
         }
         let affected = self.vertices_near(model, tris, 3.0 * model.support_radius());
@@ -570,7 +574,9 @@ impl<T: Real> SurfaceMapping<T> {
             self.crossings_upto = 0;
         }
         let fresh = &cut.triangles()[self.crossings_upto..];
-        let near = self.vertices_near(model, fresh, self.edge_reach.max(g.cell_size));
+        // no new triangle comes within `margin` of a vertex left out of `near`
+        let margin = self.edge_reach.max(g.cell_size);
+        let near = self.vertices_near(model, fresh, margin);
         let mut edges: Vec<(u32, u32)> = Vec::new();
         for &v in &near {
             for &t in &self.base_vertex_tris[v as usize] {
@@ -583,7 +589,6 @@ impl<T: Real> SurfaceMapping<T> {
         }
         edges.sort_unstable();
         edges.dedup();
-        let margin = self.edge_reach.max(g.cell_size);
         // An end's nearest visible node stands while it is undropped and no new triangle hides
         // it (a cut only ever hides: nodes nearer were hidden or dropped already and stay so,
         // and an end that saw none sees none); where no new triangle comes within `margin` of
@@ -596,7 +601,7 @@ impl<T: Real> SurfaceMapping<T> {
             None => true,
             Some((n, d)) => {
                 !model.is_dropped(n as usize)
-                    && ((far && d <= margin)
+                    && ((far && d < margin * (1.0 - 1e-6))
                         || !new_sheet.blocks(
                             pos(v),
                             DVec3::from(cast3::<T, f64>(model.node_positions()[n as usize])),
