@@ -37,7 +37,7 @@ for ex in ${EFG_WINDOWED_EXAMPLES-torus_cut beam_accuracy}; do
 done
 
 echo "-- tumor_resection, windowed, driven by xdotool"
-timeout 300 "$bin/tumor_resection" --screenshot --check --out "$out" --cells 3000 &
+timeout 300 "$bin/tumor_resection" --screenshot --check --out "$out" --cells 3000 ${EFG_RESECTION_ARGS:-} &
 app=$!
 w=$(window_of $app "tumour resection") || { wait $app; exit 1; }
 sleep 8 # the organ is built and settles

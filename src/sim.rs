@@ -208,9 +208,10 @@ pub fn vertex_labels(sim: &dyn Simulation, label: impl Fn(u32) -> Option<u32>) -
 /// name two pieces ([`straddles`]); neither joins anything.
 pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32> {
     let n = vertex_piece.len();
-    let valid = |t: &[u32; 3]| t.iter().all(|&v| (v as usize) < n) && !straddles(t, vertex_piece);
+    let valid: Vec<bool> =
+        triangles.iter().map(|t| t.iter().all(|&v| (v as usize) < n) && !straddles(t, vertex_piece)).collect();
     let mut sets = crate::math::UnionFind::new(n);
-    for t in triangles.iter().filter(|t| valid(t)) {
+    for (t, _) in triangles.iter().zip(&valid).filter(|&(_, &ok)| ok) {
         sets.union(t[0], t[1]);
         sets.union(t[0], t[2]);
     }
@@ -229,8 +230,9 @@ pub fn triangle_pieces(triangles: &[[u32; 3]], vertex_piece: &[u32]) -> Vec<u32>
     }
     triangles
         .iter()
-        .map(|t| {
-            if !valid(t) {
+        .zip(&valid)
+        .map(|(t, &ok)| {
+            if !ok {
                 return NO_LABEL;
             }
             component_piece.get(&sets.find(t[0])).map_or(NO_LABEL, |&(_, p)| p)

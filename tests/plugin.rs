@@ -971,7 +971,7 @@ fn a_sagging_body_is_cut_where_it_is_now() {
 /// cuts made all at once left triangles across the pieces and strips stretched across the slit).
 /// Here one frame of 5 fixed steps moves the blade 30 cm down through a 10 cm block: the steps
 /// that sweep through the block (3 of 5, 6 cm each) each cut it, and the block comes apart
-/// (the last step's share is the rest of the way). Jumped in one step (the default), the frame
+/// (the last step's share is the rest of the way). Jumped in one step (spreading off), the frame
 /// makes one cut.
 #[test]
 fn a_slow_frame_spreads_the_blade_over_its_steps() {
@@ -996,6 +996,31 @@ fn a_slow_frame_spreads_the_blade_over_its_steps() {
         assert_eq!(cuts.got.len(), expected, "spread {spread}: cuts in the frame's steps");
         assert_eq!(pieces, 2, "the block should come apart");
     }
+}
+
+/// Invariant: a spread blade cuts once it has travelled half a cell since its last cut, or at
+/// the frame's last step, not at every step (spread shares of 2.5 mm against 12.6 mm cells
+/// had cut the stroke into 5:1 strips). One frame of 10 fixed steps moves the blade 3 cm down
+/// inside a block of 1 cm cells (3 mm a step): it cuts at steps 2, 4, 6, 8 (6 mm each) and 10
+/// (the frame's last), 5 cuts; cutting at every step would make 10.
+#[test]
+fn a_spread_blade_cuts_every_half_cell() {
+    let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: true, ..default() };
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    spawn_fixed_block(&mut app);
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.035, 0.0))).id();
+    app.update();
+    app.update();
+    let mut cuts = Inbox::<BodyCut>::new();
+    cuts.poll(&app);
+    cuts.got.clear();
+    app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 10));
+    app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.005;
+    app.update();
+    cuts.poll(&app);
+    println!("one frame of 10 steps of 3 mm: {} cut messages", cuts.got.len());
+    assert_eq!(cuts.got.len(), 5, "cuts in the frame's steps");
 }
 
 /// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size

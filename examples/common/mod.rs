@@ -62,6 +62,9 @@ pub struct ExampleArgs {
     /// `--soft-contact` / `--no-soft-contact`: contact between soft bodies (pieces of one body
     /// against each other included) on or off; `None`: the example's own default.
     pub soft_contact: Option<bool>,
+    /// `--spread-tool-motion` / `--no-spread-tool-motion`: a slow frame's tool motion spread
+    /// over its fixed steps ([`EfgSettings::spread_tool_motion`]); `None`: the plugin's default.
+    pub spread_tool_motion: Option<bool>,
 }
 
 fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
@@ -70,7 +73,7 @@ fn arg<T: std::str::FromStr>(a: &[String], name: &str) -> Option<T> {
 
 impl ExampleArgs {
     /// Parses `--headless --frames N --out DIR --cpu --gpu --cells N --size WxH --cpu-surface
-    /// --[no-]soft-contact`.
+    /// --[no-]soft-contact --[no-]spread-tool-motion`.
     pub fn parse(default_frames: u32) -> Self {
         let a: Vec<String> = std::env::args().collect();
         let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
@@ -97,6 +100,11 @@ impl ExampleArgs {
             } else {
                 a.iter().any(|x| x == "--soft-contact").then_some(true)
             },
+            spread_tool_motion: if a.iter().any(|x| x == "--no-spread-tool-motion") {
+                Some(false)
+            } else {
+                a.iter().any(|x| x == "--spread-tool-motion").then_some(true)
+            },
         }
     }
 
@@ -116,6 +124,9 @@ impl ExampleArgs {
         };
         if let Some(on) = self.soft_contact {
             settings.soft_contact.enabled = on;
+        }
+        if let Some(on) = self.spread_tool_motion {
+            settings.spread_tool_motion = on;
         }
         settings
     }
@@ -455,13 +466,14 @@ fn print_summary(s: &Summary, bodies: &Query<&EfgBodyState>, gpu: &EfgGpu) {
     for b in bodies {
         let st = b.stats();
         println!(
-            "body: {:?}, {} cells, {} nodes, {} vertices, {} piece(s), {} render triangles across two pieces not drawn (GPU: {})",
+            "body: {:?}, {} cells, {} nodes, {} vertices, {} piece(s), {} render triangles across two pieces not drawn, a surface vertex moved at most {:.1} mm in a step (GPU: {})",
             b.backend(),
             st.cells,
             st.nodes,
             st.vertices,
             st.pieces,
             st.straddling_triangles,
+            st.largest_vertex_step * 1e3,
             gpu.note
         );
     }

@@ -312,6 +312,10 @@ pub struct BodyStats {
     /// follow two different pieces ([`crate::sim::straddles`]): where a cut severed the body but
     /// left its render surface joined, drawn, they would stretch across the gap.
     pub straddling_triangles: usize,
+    /// The farthest any surface vertex moved in one step, over every step since the body was
+    /// spawned (m; steps in a frame whose cut renumbered the surface are left out): a body that
+    /// is stable under its scene moves a few millimetres a step, one that blows up decimetres.
+    pub largest_vertex_step: f32,
     /// Vertex and index bytes the last writeback handed Bevy to upload for the body's meshes
     /// (a mesh asset written is uploaded whole): every frame the body moved on the CPU path,
     /// only after a cut where the device writes the vertex buffers

@@ -15,8 +15,9 @@ impl Plugin for EfgCutPlugin {
 
 /// A blade: its segments (in the entity's frame) cut every body they sweep through between two
 /// steps. Put it on any entity with a transform (a rapier kinematic body, typically). Where a
-/// slow frame runs several fixed steps after the transform moved, the blade sweeps the whole
-/// motion in the first, or a share a step with [`EfgSettings::spread_tool_motion`].
+/// slow frame runs several fixed steps after the transform moved, the blade moves a share a step
+/// and cuts every half cell ([`EfgSettings::spread_tool_motion`], the default), or sweeps the
+/// whole motion in the first step with it off.
 #[derive(Component, Debug, Clone, Reflect)]
 #[reflect(Component)]
 #[require(Transform)]
@@ -27,8 +28,13 @@ pub struct CuttingTool {
     pub enabled: bool,
     /// Sweep limits and fragment size.
     pub settings: CutSettings,
+    /// Where the blade was at its last cut: the next cut sweeps from there.
     #[reflect(ignore)]
     pub(super) last: Option<Pose>,
+    /// Where the blade was at the last step (ahead of `last` while a spread motion waits to
+    /// cut, see [`EfgSettings::spread_tool_motion`]).
+    #[reflect(ignore)]
+    pub(super) at: Option<Pose>,
     /// Per body: the blade's trailing edge in its rest shape, so that the frames of one stroke
     /// join (cleared when the tool is disabled or jumps).
     #[reflect(ignore)]
@@ -38,6 +44,6 @@ pub struct CuttingTool {
 impl CuttingTool {
     /// An enabled tool with the default cut settings.
     pub fn new(blade: Blade) -> Self {
-        Self { blade, enabled: true, settings: CutSettings::default(), last: None, edges: Default::default() }
+        Self { blade, enabled: true, settings: CutSettings::default(), last: None, at: None, edges: Default::default() }
     }
 }

@@ -4,7 +4,8 @@ use super::*;
 
 /// Forceps: while `closed`, the body nodes that were within `radius` of the entity when it
 /// closed follow it rigidly; opening releases them. With [`EfgSettings::spread_tool_motion`]
-/// they follow their transform a share a step where a slow frame runs several fixed steps.
+/// (the default) they follow their transform a share a step where a slow frame runs several
+/// fixed steps.
 #[derive(Component, Debug, Clone, Default, Reflect)]
 #[reflect(Component)]
 #[require(Transform)]

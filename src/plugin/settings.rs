@@ -77,16 +77,15 @@ pub struct EfgSettings {
     /// current). On by default. Read when the app starts (the render world's writer is set up
     /// then, see [`EfgGpu::device_meshes`]) and at each body's spawn.
     pub surface_on_device: bool,
-    /// **Experimental, off by default.** Where a slow frame runs several fixed steps after a
-    /// tool ([`crate::plugin::CuttingTool`], [`crate::plugin::Grasper`]) moved, move it a share
-    /// a step (the step over the fixed time the frame still runs) instead of the whole way in
-    /// the first: the body is then cut as it deforms rather than all at once. A blade driven by
-    /// hand at ~1 frame a second otherwise sweeps a frame's motion (3.75 cm) in one step, and
-    /// the cut leaves render triangles across the pieces (32-35 in `tumor_resection` driven in
-    /// CI's window; none with this on, and the render draws such triangles in neither piece
-    /// either way). Off because, with soft contact on, the lift that follows was unstable in
-    /// 4 of 4 such runs with it on (surface vertices moving 10-35 cm a step, soft contact up to
-    /// 1.4 s a step; 6 of 6 stable with it off): not traced yet (#15, #16).
+    /// Where a slow frame runs several fixed steps after a tool ([`crate::plugin::CuttingTool`],
+    /// [`crate::plugin::Grasper`]) moved, move it a share a step (the step over the fixed time
+    /// the frame still runs) instead of the whole way in the first (on by default; off: the
+    /// jump). The body is then cut as it deforms rather than all at once; the blade cuts once it
+    /// has travelled half a cell since its last cut, or at the frame's last step. A blade driven
+    /// by hand at ~1 frame a second otherwise sweeps a frame's motion (3.75 cm) in one step, and
+    /// the cut leaves render triangles across the pieces (32-39 in `tumor_resection` driven in
+    /// CI's window, not drawn; none with this on: 11 of 11 runs). At one step a frame it changes
+    /// nothing but a lag of under a step's motion.
     pub spread_tool_motion: bool,
 }
 
@@ -104,7 +103,7 @@ impl Default for EfgSettings {
             // experimental and off: a fold onto its own piece does not hold yet (#15)
             soft_contact: SoftContactSettings { enabled: false, ..SoftContactSettings::default() },
             surface_on_device: true,
-            spread_tool_motion: false,
+            spread_tool_motion: true,
         }
     }
 }

@@ -447,7 +447,13 @@ pub(crate) fn soft_contact(
         } else {
             b.cell_size
         };
-        motion.push(if m.is_finite() { m } else { 0.0 });
+        // At most a band: the capture radius grows with the motion, and the motion with what
+        // the contact pushes, so uncapped the two fed each other. In `tumor_resection` driven by
+        // hand with the tools' motion spread over a slow frame's steps, the lift's contact then
+        // found ever more and deeper contacts: vertices moved 62-82 mm a step (a cap vertex
+        // pushed 4 cm up, pulled 6 cm down, every step) and soft contact took up to 0.7 s a
+        // step; capped, at most 31 mm (the forceps' jump when unspread: 35 mm) and 54 ms.
+        motion.push(if m.is_finite() { m.min(b.cell_size) } else { 0.0 });
         asleep.push(b.stats.sleeping && !b.wake);
     }
     let friction: Vec<f64> = list.iter().map(|(_, b)| b.friction as f64).collect();

@@ -25,31 +25,37 @@ fn pose_of(t: &GlobalTransform) -> Pose {
 }
 
 /// The share of the way from where a tool was at the last step to where its transform puts it
-/// that this step moves it ([`EfgSettings::spread_tool_motion`]; off: the whole way). In
-/// [`FixedUpdate`] (the default schedule) a slow frame runs several fixed steps after one
-/// transform update: each then moves the tool by the step over the fixed time the frame has
-/// still to run, so the motion is spread over the frame's steps (the last leaves what is under a
-/// step's worth for the next frame); one step a frame moves it the whole way, as does any other
-/// schedule. `tumor_resection` with its scripted blade moved only every 5th step (the motion of
-/// a slow frame jumped in its first step) left 10 render triangles across the two pieces and
-/// surface edges stretched 112x across the slit, against none and 2.6x with the blade moving
-/// every step.
-pub(crate) fn step_share(
-    settings: &EfgSettings,
-    schedule: Option<&EfgSchedule>,
-    fixed: &Time<Fixed>,
-    virt: &Time<Virtual>,
-) -> f64 {
+/// that this step moves it ([`EfgSettings::spread_tool_motion`]; off: the whole way), and
+/// whether this is the last fixed step the frame runs. In [`FixedUpdate`] (the default
+/// schedule) a slow frame runs several fixed steps after one transform update: each then moves
+/// the tool by the step over the fixed time the frame has still to run, so the motion is spread
+/// over the frame's steps (the last leaves what is under a step's worth for the next frame); one
+/// step a frame moves it the whole way, as does any other schedule. `tumor_resection` with its
+/// scripted blade moved only every 5th step (the motion of a slow frame jumped in its first
+/// step) left 10 render triangles across the two pieces and surface edges stretched 112x across
+/// the slit, against none and 2.6x with the blade moving every step.
+pub(crate) fn step_share(settings: &EfgSettings, schedule: Option<&EfgSchedule>, fixed: &Time<Fixed>) -> StepShare {
+    let whole = StepShare { share: 1.0, last_of_frame: true };
     if !settings.spread_tool_motion || schedule.is_some_and(|s| s.0 != FixedUpdate.intern()) {
-        return 1.0;
+        return whole;
     }
-    let step = fixed.timestep().as_secs_f64();
-    // the fixed clock has already advanced over this step
-    let left = virt.elapsed().as_secs_f64() - fixed.elapsed().as_secs_f64();
-    if !(step > 0.0 && left > 0.0) {
-        return 1.0;
+    // the fixed clock has already advanced over this step: what it has still to run is its
+    // overstep, and it runs another step while that holds a whole one (`Duration`s, exact)
+    let (step, left) = (fixed.timestep(), fixed.overstep());
+    if step.is_zero() || left.is_zero() {
+        return whole;
     }
-    step / (step + left)
+    let (s, l) = (step.as_secs_f64(), left.as_secs_f64());
+    StepShare { share: s / (s + l), last_of_frame: left < step }
+}
+
+/// What [`step_share`] says of a fixed step.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct StepShare {
+    /// The share of the way to the tool's transform this step moves it (1: the whole way).
+    pub share: f64,
+    /// No further fixed step runs before the next transform update.
+    pub last_of_frame: bool,
 }
 
 /// A tool's pose this step: a share ([`step_share`]) of the way from `last` to `target`.
@@ -77,12 +83,12 @@ pub(crate) fn apply_settings(settings: Res<EfgSettings>, mut bodies: Query<(Enti
 pub(crate) fn grasp(
     settings: Res<EfgSettings>,
     schedule: Option<Res<EfgSchedule>>,
-    (fixed, virt): (Res<Time<Fixed>>, Res<Time<Virtual>>),
+    fixed: Res<Time<Fixed>>,
     mut graspers: Query<(&mut Grasper, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
 ) {
     let gravity = settings.gravity.as_dvec3().to_array();
-    let share = step_share(&settings, schedule.as_deref(), &fixed, &virt);
+    let share = step_share(&settings, schedule.as_deref(), &fixed).share;
     for (mut g, l, t, child) in &mut graspers {
         // the force from the state the last step left (before the nodes move again)
         let mut force = Some(DVec3::ZERO);
@@ -164,30 +170,35 @@ pub(crate) fn grasp(
 pub(crate) fn cut_bodies(
     settings: Res<EfgSettings>,
     schedule: Option<Res<EfgSchedule>>,
-    (fixed, virt): (Res<Time<Fixed>>, Res<Time<Virtual>>),
+    fixed: Res<Time<Fixed>>,
     mut tools: Query<(Entity, &mut CuttingTool, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
     mut cuts: MessageWriter<BodyCut>,
 ) {
-    let share = step_share(&settings, schedule.as_deref(), &fixed, &virt);
+    let StepShare { share, last_of_frame } = step_share(&settings, schedule.as_deref(), &fixed);
     for (tool, mut ct, l, t, child) in &mut tools {
         let target = pose_of(&world_transform(l, t, child));
         // a disabled tool is where its transform is: a stroke starts there
-        let pose = if ct.enabled { toward(ct.last, target, share) } else { target };
-        let last = ct.last.replace(pose);
+        let pose = if ct.enabled { toward(ct.at, target, share) } else { target };
+        ct.at = Some(pose);
         if !ct.enabled {
+            ct.last = Some(pose);
             ct.edges.clear(); // a new stroke when it is enabled again
             continue;
         }
-        let Some(from) = last else {
+        let Some(from) = ct.last else {
+            ct.last = Some(pose);
             ct.edges.clear();
             continue;
         };
         // the sweep's bounds
         let mut lo = DVec3::splat(f64::INFINITY);
         let mut hi = DVec3::splat(f64::NEG_INFINITY);
+        let mut travel = 0.0f64;
         for p in ct.blade.points() {
-            for q in [from.apply(*p), pose.apply(*p)] {
+            let (a, b) = (from.apply(*p), pose.apply(*p));
+            travel = travel.max(a.distance(b));
+            for q in [a, b] {
                 lo = lo.min(q);
                 hi = hi.max(q);
             }
@@ -195,13 +206,28 @@ pub(crate) fn cut_bodies(
         if !lo.is_finite() || !hi.is_finite() {
             warn!("EFG tool {tool}: non-finite pose; not cutting");
             ct.last = None;
+            ct.at = None;
             ct.edges.clear();
             continue;
         }
-        for (body, mut b) in &mut bodies {
+        let near = |b: &EfgBodyState| {
             let (blo, bhi) = b.bounds();
             let m = b.cell_size;
-            if (0..3).any(|k| lo[k] > bhi[k] as f64 + m || hi[k] < blo[k] as f64 - m) {
+            !(0..3).any(|k| lo[k] > bhi[k] as f64 + m || hi[k] < blo[k] as f64 - m)
+        };
+        // Spread over a slow frame's steps, the blade cuts once it has travelled half a cell of
+        // the finest body it nears since its last cut, or at the frame's last step: a share a
+        // step of 2.5 mm against 12.6 mm cells had cut strips of 5:1 (`cut::sweep::refine` cuts
+        // at least one row of quads a call), each mapped at its own step's deformation.
+        if share < 1.0 && !last_of_frame {
+            let finest = bodies.iter().filter(|(_, b)| near(b)).map(|(_, b)| b.cell_size).fold(f64::INFINITY, f64::min);
+            if finest.is_finite() && travel < 0.5 * finest {
+                continue; // the sweep goes on from `ct.last` next step
+            }
+        }
+        ct.last = Some(pose);
+        for (body, mut b) in &mut bodies {
+            if !near(&b) {
                 ct.edges.remove(&body);
                 continue;
             }
@@ -290,11 +316,16 @@ pub(crate) fn step_bodies(
         b.moved = true;
         // sleep: the surface moved less than `speed * dt` everywhere for `steps` steps
         let limit = settings.sleep.speed as f64 * dt;
-        let still = b
+        let farthest = b
             .positions
             .iter()
             .zip(&b.previous)
-            .all(|(a, p)| Vec3::from(*a).distance_squared(Vec3::from(*p)) as f64 <= limit * limit);
+            .map(|(a, p)| Vec3::from(*a).distance_squared(Vec3::from(*p)))
+            .fold(0.0f32, f32::max);
+        let still = farthest as f64 <= limit * limit;
+        if !b.topology_changed && b.positions.len() == b.previous.len() && farthest.is_finite() {
+            b.stats.largest_vertex_step = b.stats.largest_vertex_step.max(farthest.sqrt());
+        }
         b.still_steps = if still { b.still_steps + 1 } else { 0 };
         if settings.sleep.enabled && b.still_steps >= settings.sleep.steps {
             b.stats.sleeping = true;
