@@ -37,6 +37,8 @@ for ex in ${EFG_WINDOWED_EXAMPLES-torus_cut beam_accuracy}; do
 done
 
 echo "-- tumor_resection, windowed, driven by xdotool"
+# EFG_RESECTION_ARGS: more of the example's options (split into words on purpose)
+# shellcheck disable=SC2086
 timeout 300 "$bin/tumor_resection" --screenshot --check --out "$out" --cells 3000 ${EFG_RESECTION_ARGS:-} &
 app=$!
 w=$(window_of $app "tumour resection") || { wait $app; exit 1; }

@@ -1023,6 +1023,45 @@ fn a_spread_blade_cuts_every_half_cell() {
     assert_eq!(cuts.got.len(), 5, "cuts in the frame's steps");
 }
 
+/// A marker for a blade the test moves in `FixedUpdate` itself, 3 mm down each step.
+#[derive(Component)]
+struct MovedEachStep;
+
+fn lower_each_step(mut q: Query<&mut Transform, With<MovedEachStep>>) {
+    for mut t in &mut q {
+        t.translation.y -= 0.003;
+    }
+}
+
+/// Invariant: a blade whose transform moves between the fixed steps of one frame (driven in
+/// `FixedUpdate`, as the examples' scripts and a rapier body stepped there are) is followed the
+/// whole way every step once that is seen, so it cuts at every step where it moves through the
+/// block; spread over the frame as if its transform had moved once, it would chase its target
+/// (and make fewer cuts, the deferred ones then a jump at the frame's last step). One frame of
+/// 10 steps, 3 mm a step inside a block of 1 cm cells: at least 9 cuts (the first step, before
+/// the motion is seen, is spread).
+#[test]
+fn a_blade_moved_in_the_fixed_loop_is_followed_every_step() {
+    let settings = EfgSettings { backend: Backend::Cpu, ..default() };
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    spawn_fixed_block(&mut app);
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.035, 0.0))).id();
+    app.update();
+    app.update();
+    let mut cuts = Inbox::<BodyCut>::new();
+    cuts.poll(&app);
+    cuts.got.clear();
+    app.world_mut().entity_mut(tool).insert(MovedEachStep);
+    app.add_systems(FixedUpdate, lower_each_step.before(EfgSystems::Cut));
+    app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 10));
+    app.update();
+    cuts.poll(&app);
+    let y = app.world().get::<Transform>(tool).unwrap().translation.y;
+    println!("one frame of 10 steps, the blade moved 3 mm in each: {} cut messages, at y = {y:.4}", cuts.got.len());
+    assert!(cuts.got.len() >= 9, "cuts in the frame's steps: {}", cuts.got.len());
+}
+
 /// The work of gravity on the static sag, `sum m g . u`, of rapier's clamped beam at cell size
 /// `h` (the functional `Resolution::AccuracyTarget` measures).
 fn beam_compliance(h: f64) -> f64 {
@@ -1407,6 +1446,63 @@ fn stack_two_blocks(backend: Backend) {
     assert!((on_table - (m_low + m_up) * G).abs() < 0.1 * (m_low + m_up) * G, "table {on_table} N");
     assert!((on_lower - m_up * G).abs() < 0.1 * m_up * G, "lower block {on_lower} N");
     assert!(worst < 0.0027 + 0.001, "the upper block sank {worst} m into the lower");
+}
+
+/// A 6 x 3 x 6 cm soft block dropped from `height` above a 4 cm soft block on a table (1 cm
+/// cells, soft contact on), 60 steps: the deepest overlap of the two surfaces and the blocks'
+/// mean heights at the end.
+fn drop_block(height: f64) -> (f32, f32, f32) {
+    let mut settings = EfgSettings { backend: Backend::Cpu, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
+    settings.soft_contact.enabled = true;
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    let (_, lower, material) = soft_block_on_table(&mut app);
+    let upper = app
+        .world_mut()
+        .spawn(
+            SoftBody::from_shape(Shape::Cuboid {
+                min: [-0.03, 0.041 + height, -0.03],
+                max: [0.03, 0.071 + height, 0.03],
+            })
+            .with_material(material)
+            .with_cell_size(0.01),
+        )
+        .id();
+    app.update();
+    let mut worst = f32::NEG_INFINITY;
+    for _ in 0..60 {
+        app.update();
+        let top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+        let bottom = state(&mut app, upper).surface_positions().iter().map(|p| p[1]).fold(f32::MAX, f32::min);
+        worst = worst.max(top - bottom);
+    }
+    let mean = |app: &mut App, e| {
+        let p = state(app, e).surface_positions();
+        p.iter().map(|p| p[1]).sum::<f32>() / p.len() as f32
+    };
+    let (y_up, y_low) = (mean(&mut app, upper), mean(&mut app, lower));
+    println!("dropped {height} m: deepest overlap {:.2} mm; mean heights {y_up:.4} over {y_low:.4} m", worst * 1e3);
+    (worst, y_up, y_low)
+}
+
+/// Invariant: a soft block dropped 5 cm onto another stops on it: it meets it at ~1 m/s, 16.5 mm
+/// a 60 Hz step against 1 cm cells (more than the band a vertex may sink and be caught). Bound:
+/// the deepest overlap stays under 5 mm (measured 1.6 mm; passing through is 4 cm and more),
+/// and the dropped block ends on top.
+#[test]
+fn a_soft_block_dropped_onto_another_stops_on_it() {
+    let (worst, y_up, y_low) = drop_block(0.05);
+    assert!(worst < 0.005, "the dropped block sank {worst} m into the lower one");
+    assert!(y_up > y_low + 0.02, "the dropped block should end on top: {y_up} against {y_low}");
+}
+
+/// The same from 7 cm (1.2 m/s, 19.5 mm a step) passes through (overlap ~40 mm, the dropped
+/// block ends below), with the capture radius's motion term or without it: not fixed (#15).
+#[test]
+#[ignore = "a soft block meeting another at 19.5 mm a step (1 cm cells) passes through it (#15)"]
+fn a_soft_block_dropped_faster_onto_another_stops_on_it() {
+    let (worst, y_up, y_low) = drop_block(0.07);
+    assert!(worst < 0.005, "the dropped block sank {worst} m into the lower one");
+    assert!(y_up > y_low + 0.02, "the dropped block should end on top: {y_up} against {y_low}");
 }
 
 /// A strip clamped at its left end, its right end taken by forceps and carried up, back over

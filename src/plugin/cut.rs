@@ -35,6 +35,9 @@ pub struct CuttingTool {
     /// cut, see [`EfgSettings::spread_tool_motion`]).
     #[reflect(ignore)]
     pub(super) at: Option<Pose>,
+    /// How it follows its transform over a frame's steps.
+    #[reflect(ignore)]
+    pub(super) follow: super::systems::ToolFollow,
     /// Per body: the blade's trailing edge in its rest shape, so that the frames of one stroke
     /// join (cleared when the tool is disabled or jumps).
     #[reflect(ignore)]
@@ -44,6 +47,14 @@ pub struct CuttingTool {
 impl CuttingTool {
     /// An enabled tool with the default cut settings.
     pub fn new(blade: Blade) -> Self {
-        Self { blade, enabled: true, settings: CutSettings::default(), last: None, at: None, edges: Default::default() }
+        Self {
+            blade,
+            enabled: true,
+            settings: CutSettings::default(),
+            last: None,
+            at: None,
+            follow: Default::default(),
+            edges: Default::default(),
+        }
     }
 }

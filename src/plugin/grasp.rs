@@ -24,12 +24,15 @@ pub struct Grasper {
     /// `systems::step_share`).
     #[reflect(ignore)]
     pub(super) at: Option<crate::cut::Pose>,
+    /// How they follow their transform over a frame's steps.
+    #[reflect(ignore)]
+    pub(super) follow: super::systems::ToolFollow,
 }
 
 impl Grasper {
     /// Open forceps grasping within `radius`.
     pub fn new(radius: f32) -> Self {
-        Self { radius, closed: false, force: Some(Vec3::ZERO), held: Vec::new(), at: None }
+        Self { radius, closed: false, force: Some(Vec3::ZERO), held: Vec::new(), at: None, follow: Default::default() }
     }
 
     /// How many nodes it holds.

@@ -84,8 +84,9 @@ pub struct EfgSettings {
     /// has travelled half a cell since its last cut, or at the frame's last step. A blade driven
     /// by hand at ~1 frame a second otherwise sweeps a frame's motion (3.75 cm) in one step, and
     /// the cut leaves render triangles across the pieces (32-39 in `tumor_resection` driven in
-    /// CI's window, not drawn; none with this on: 11 of 11 runs). At one step a frame it changes
-    /// nothing but a lag of under a step's motion.
+    /// CI's window, not drawn; none with this on: 13 of 13 runs). At one step a frame it changes
+    /// nothing but a lag of under a step's motion; a tool whose transform moves between the
+    /// fixed steps of one frame (driven in `FixedUpdate`) is followed the whole way each step.
     pub spread_tool_motion: bool,
 }
 

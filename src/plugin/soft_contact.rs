@@ -439,21 +439,37 @@ pub(crate) fn soft_contact(
                 }
             }
         } else if b.positions.len() == b.previous.len() {
-            b.positions
-                .iter()
-                .zip(&b.previous)
-                .map(|(a, p)| Vec3::from(*a).distance(Vec3::from(*p)) as f64)
-                .fold(0.0, f64::max)
+            // The farthest vertex, but beyond a band only as far as a piece moved as a whole
+            // (its vertices' mean step): the capture radius grows with the motion, and a
+            // vertex's own motion with what the contact pushed it, so the two fed each other.
+            // In `tumor_resection` driven by hand with the tools' motion spread over a slow
+            // frame's steps, the lift's contact then found ever more and deeper contacts:
+            // vertices moved 62-82 mm a step (a cut face's vertex pushed 4 cm up and pulled
+            // 6 cm down, every step) and soft contact took up to 0.7 s a step; capped, at most
+            // 39 mm (the forceps' own jump when unspread: 35 mm) and 56 ms. A falling piece's
+            // whole motion still counts, so that it cannot pass through in one step.
+            let labels = &b.vertex_piece.1;
+            let mut farthest = 0.0f64;
+            let mut pieces: Vec<(DVec3, usize)> = Vec::new();
+            for (k, (a, p)) in b.positions.iter().zip(&b.previous).enumerate() {
+                let d = (Vec3::from(*a) - Vec3::from(*p)).as_dvec3();
+                farthest = farthest.max(d.length());
+                let piece = labels.get(k).copied().unwrap_or(0);
+                if piece == NO_PIECE || piece as usize >= b.positions.len() || !d.is_finite() {
+                    continue;
+                }
+                if pieces.len() <= piece as usize {
+                    pieces.resize(piece as usize + 1, (DVec3::ZERO, 0));
+                }
+                pieces[piece as usize].0 += d;
+                pieces[piece as usize].1 += 1;
+            }
+            let whole = pieces.iter().filter(|p| p.1 > 0).map(|p| p.0.length() / p.1 as f64).fold(0.0, f64::max);
+            farthest.min(b.cell_size.max(whole))
         } else {
             b.cell_size
         };
-        // At most a band: the capture radius grows with the motion, and the motion with what
-        // the contact pushes, so uncapped the two fed each other. In `tumor_resection` driven by
-        // hand with the tools' motion spread over a slow frame's steps, the lift's contact then
-        // found ever more and deeper contacts: vertices moved 62-82 mm a step (a cap vertex
-        // pushed 4 cm up, pulled 6 cm down, every step) and soft contact took up to 0.7 s a
-        // step; capped, at most 31 mm (the forceps' jump when unspread: 35 mm) and 54 ms.
-        motion.push(if m.is_finite() { m.min(b.cell_size) } else { 0.0 });
+        motion.push(if m.is_finite() { m } else { 0.0 });
         asleep.push(b.stats.sleeping && !b.wake);
     }
     let friction: Vec<f64> = list.iter().map(|(_, b)| b.friction as f64).collect();

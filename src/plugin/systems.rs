@@ -49,6 +49,31 @@ pub(crate) fn step_share(settings: &EfgSettings, schedule: Option<&EfgSchedule>,
     StepShare { share: s / (s + l), last_of_frame: left < step }
 }
 
+/// How a tool follows its transform over a frame's fixed steps: [`step_share`] assumes the
+/// transform moves once a frame (in `Update`, by hand or by a rapier body); a tool whose
+/// transform moves between two fixed steps of one frame is driven in the fixed loop itself, and
+/// from then on follows it the whole way every step (spread, it would chase a moving target and
+/// jump at the frame's last step: 2.28 steps' motion there in a frame of five).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct ToolFollow {
+    /// The tool's transform at the last step.
+    seen: Option<Pose>,
+    /// Its transform has moved between two steps of one frame.
+    in_fixed_loop: bool,
+}
+
+impl ToolFollow {
+    /// This step's share for a tool whose transform puts it at `target`; `mid_frame`: the last
+    /// step was not its frame's last.
+    pub(crate) fn share(&mut self, target: Pose, frame: StepShare, mid_frame: bool) -> StepShare {
+        if mid_frame && self.seen.is_some_and(|s| s != target) {
+            self.in_fixed_loop = true;
+        }
+        self.seen = Some(target);
+        if self.in_fixed_loop { StepShare { share: 1.0, last_of_frame: true } } else { frame }
+    }
+}
+
 /// What [`step_share`] says of a fixed step.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct StepShare {
@@ -58,9 +83,10 @@ pub(crate) struct StepShare {
     pub last_of_frame: bool,
 }
 
-/// A tool's pose this step: a share ([`step_share`]) of the way from `last` to `target`.
-fn toward(last: Option<Pose>, target: Pose, share: f64) -> Pose {
-    match last {
+/// A tool's pose this step: a share ([`step_share`]) of the way from where it was at the last
+/// step (`at`) to `target`.
+fn toward(at: Option<Pose>, target: Pose, share: f64) -> Pose {
+    match at {
         Some(l) if l.is_valid() && share < 1.0 => l.lerp(&target, share),
         _ => target,
     }
@@ -86,9 +112,11 @@ pub(crate) fn grasp(
     fixed: Res<Time<Fixed>>,
     mut graspers: Query<(&mut Grasper, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
+    mut mid_frame: Local<bool>,
 ) {
     let gravity = settings.gravity.as_dvec3().to_array();
-    let share = step_share(&settings, schedule.as_deref(), &fixed).share;
+    let frame = step_share(&settings, schedule.as_deref(), &fixed);
+    let was_mid_frame = std::mem::replace(&mut *mid_frame, !frame.last_of_frame);
     for (mut g, l, t, child) in &mut graspers {
         // the force from the state the last step left (before the nodes move again)
         let mut force = Some(DVec3::ZERO);
@@ -106,6 +134,7 @@ pub(crate) fn grasp(
             g.at = None;
             continue;
         }
+        let share = g.follow.share(target, frame, was_mid_frame).share;
         let pose = toward(g.at, target, share);
         g.at = Some(pose);
         if g.closed && g.held.is_empty() {
@@ -166,7 +195,7 @@ pub(crate) fn grasp(
     }
 }
 
-/// Cuts every body a tool's blade swept through since the last step.
+/// Cuts every body a tool's blade swept through since its last cut.
 pub(crate) fn cut_bodies(
     settings: Res<EfgSettings>,
     schedule: Option<Res<EfgSchedule>>,
@@ -174,22 +203,35 @@ pub(crate) fn cut_bodies(
     mut tools: Query<(Entity, &mut CuttingTool, &Transform, &GlobalTransform, Has<ChildOf>)>,
     mut bodies: Query<(Entity, &mut EfgBodyState)>,
     mut cuts: MessageWriter<BodyCut>,
+    mut mid_frame: Local<bool>,
 ) {
-    let StepShare { share, last_of_frame } = step_share(&settings, schedule.as_deref(), &fixed);
+    let frame = step_share(&settings, schedule.as_deref(), &fixed);
+    let was_mid_frame = std::mem::replace(&mut *mid_frame, !frame.last_of_frame);
     for (tool, mut ct, l, t, child) in &mut tools {
         let target = pose_of(&world_transform(l, t, child));
+        let StepShare { share, last_of_frame } = ct.follow.share(target, frame, was_mid_frame);
         // a disabled tool is where its transform is: a stroke starts there
+        let before = ct.at;
         let pose = if ct.enabled { toward(ct.at, target, share) } else { target };
         ct.at = Some(pose);
-        if !ct.enabled {
-            ct.last = Some(pose);
-            ct.edges.clear(); // a new stroke when it is enabled again
-            continue;
-        }
-        let Some(from) = ct.last else {
-            ct.last = Some(pose);
-            ct.edges.clear();
-            continue;
+        // the sweep this step: from the last cut to here; once disabled, the sweep a spread
+        // blade had deferred (up to half a cell) is cut first, then the stroke ends
+        let (from, pose, ending) = if ct.enabled {
+            let Some(from) = ct.last else {
+                ct.last = Some(pose);
+                ct.edges.clear();
+                continue;
+            };
+            (from, pose, false)
+        } else {
+            match (ct.last, before) {
+                (Some(l), Some(b)) if l != b && l.is_valid() && b.is_valid() => (l, b, true),
+                _ => {
+                    ct.last = Some(pose);
+                    ct.edges.clear(); // a new stroke when it is enabled again
+                    continue;
+                }
+            }
         };
         // the sweep's bounds
         let mut lo = DVec3::splat(f64::INFINITY);
@@ -219,13 +261,13 @@ pub(crate) fn cut_bodies(
         // the finest body it nears since its last cut, or at the frame's last step: a share a
         // step of 2.5 mm against 12.6 mm cells had cut strips of 5:1 (`cut::sweep::refine` cuts
         // at least one row of quads a call), each mapped at its own step's deformation.
-        if share < 1.0 && !last_of_frame {
+        if !ending && share < 1.0 && !last_of_frame {
             let finest = bodies.iter().filter(|(_, b)| near(b)).map(|(_, b)| b.cell_size).fold(f64::INFINITY, f64::min);
             if finest.is_finite() && travel < 0.5 * finest {
                 continue; // the sweep goes on from `ct.last` next step
             }
         }
-        ct.last = Some(pose);
+        ct.last = Some(if ending { target } else { pose });
         for (body, mut b) in &mut bodies {
             if !near(&b) {
                 ct.edges.remove(&body);
@@ -265,6 +307,9 @@ pub(crate) fn cut_bodies(
                     // start afresh from the current pose next step
                 }
             }
+        }
+        if ending {
+            ct.edges.clear(); // a new stroke when it is enabled again
         }
     }
 }
@@ -316,15 +361,16 @@ pub(crate) fn step_bodies(
         b.moved = true;
         // sleep: the surface moved less than `speed * dt` everywhere for `steps` steps
         let limit = settings.sleep.speed as f64 * dt;
-        let farthest = b
+        // (a NaN is the farthest of all: such a body is not still)
+        let farthest_sq = b
             .positions
             .iter()
             .zip(&b.previous)
             .map(|(a, p)| Vec3::from(*a).distance_squared(Vec3::from(*p)))
-            .fold(0.0f32, f32::max);
-        let still = farthest as f64 <= limit * limit;
-        if !b.topology_changed && b.positions.len() == b.previous.len() && farthest.is_finite() {
-            b.stats.largest_vertex_step = b.stats.largest_vertex_step.max(farthest.sqrt());
+            .fold(0.0f32, |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) });
+        let still = farthest_sq as f64 <= limit * limit;
+        if !b.topology_changed && b.positions.len() == b.previous.len() {
+            b.stats.largest_vertex_step = b.stats.largest_vertex_step.max(farthest_sq.sqrt());
         }
         b.still_steps = if still { b.still_steps + 1 } else { 0 };
         if settings.sleep.enabled && b.still_steps >= settings.sleep.steps {
