@@ -965,6 +965,22 @@ fn a_sagging_body_is_cut_where_it_is_now() {
     assert_eq!(s.stats().pieces, 2, "the end should come off");
 }
 
+/// An app with `settings`, the fixed block ([`spawn_fixed_block`]) and a straight blade across
+/// it at height `y`, after two frames: the app, the block, the tool, and an inbox of cut
+/// messages read up to now.
+fn block_with_blade(settings: EfgSettings, y: f32) -> (App, Entity, Entity, Inbox<BodyCut>) {
+    let mut app = app_with(EfgPlugins::default().with_settings(settings));
+    let body = spawn_fixed_block(&mut app);
+    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
+    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, y, 0.0))).id();
+    app.update();
+    app.update();
+    let mut cuts = Inbox::<BodyCut>::new();
+    cuts.poll(&app);
+    cuts.got.clear();
+    (app, body, tool, cuts)
+}
+
 /// Invariant: with `EfgSettings::spread_tool_motion`, a slow frame that runs several fixed steps
 /// after one move of the tool spreads the blade's motion over those steps, so the body is cut a step at a time while it deforms (a
 /// blade driven by hand at ~1 frame a second had swept 3.75 cm in the first step of each frame:
@@ -977,15 +993,7 @@ fn a_sagging_body_is_cut_where_it_is_now() {
 fn a_slow_frame_spreads_the_blade_over_its_steps() {
     for (spread, expected) in [(false, 1), (true, 3)] {
         let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: spread, ..default() };
-        let mut app = app_with(EfgPlugins::default().with_settings(settings));
-        let body = spawn_fixed_block(&mut app);
-        let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-        let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.2, 0.0))).id();
-        app.update();
-        app.update();
-        let mut cuts = Inbox::<BodyCut>::new();
-        cuts.poll(&app);
-        cuts.got.clear();
+        let (mut app, body, tool, mut cuts) = block_with_blade(settings, 0.2);
         // one frame of five fixed steps, the tool moved once before it
         app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 5));
         app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = -0.1;
@@ -1006,15 +1014,7 @@ fn a_slow_frame_spreads_the_blade_over_its_steps() {
 #[test]
 fn a_spread_blade_cuts_every_half_cell() {
     let settings = EfgSettings { backend: Backend::Cpu, spread_tool_motion: true, ..default() };
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    spawn_fixed_block(&mut app);
-    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.035, 0.0))).id();
-    app.update();
-    app.update();
-    let mut cuts = Inbox::<BodyCut>::new();
-    cuts.poll(&app);
-    cuts.got.clear();
+    let (mut app, _, tool, mut cuts) = block_with_blade(settings, 0.035);
     app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 10));
     app.world_mut().get_mut::<Transform>(tool).unwrap().translation.y = 0.005;
     app.update();
@@ -1043,15 +1043,7 @@ fn lower_each_step(mut q: Query<&mut Transform, With<MovedEachStep>>) {
 #[test]
 fn a_blade_moved_in_the_fixed_loop_is_followed_every_step() {
     let settings = EfgSettings { backend: Backend::Cpu, ..default() };
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    spawn_fixed_block(&mut app);
-    let blade = Blade::straight([0.0, 0.0, -0.1].into(), [0.0, 0.0, 0.1].into()).unwrap();
-    let tool = app.world_mut().spawn((CuttingTool::new(blade), Transform::from_xyz(0.003, 0.035, 0.0))).id();
-    app.update();
-    app.update();
-    let mut cuts = Inbox::<BodyCut>::new();
-    cuts.poll(&app);
-    cuts.got.clear();
+    let (mut app, _, tool, mut cuts) = block_with_blade(settings, 0.035);
     app.world_mut().entity_mut(tool).insert(MovedEachStep);
     app.add_systems(FixedUpdate, lower_each_step.before(EfgSystems::Cut));
     app.insert_resource(TimeUpdateStrategy::ManualDuration(STEP * 10));
