@@ -1391,7 +1391,10 @@ fn soft_block_on_table(app: &mut App) -> (Entity, Entity, Material) {
     (table, block, material)
 }
 
-fn stack_two_blocks(backend: Backend) {
+/// Soft contact on, the block on the table ([`soft_block_on_table`]) and above it a 6 x 3 x 6
+/// cm block of the same material whose bottom is at `bottom` (the lower block's top is at
+/// 0.041 m): the app, the table, the lower and the upper block.
+fn two_blocks(backend: Backend, bottom: f64) -> (App, Entity, Entity, Entity) {
     let mut settings = EfgSettings { backend, allow_software_gpu: true, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
     settings.soft_contact.enabled = true;
     let mut app = app_with(EfgPlugins::default().with_settings(settings));
@@ -1399,20 +1402,31 @@ fn stack_two_blocks(backend: Backend) {
     let upper = app
         .world_mut()
         .spawn(
-            SoftBody::from_shape(Shape::Cuboid { min: [-0.03, 0.046, -0.03], max: [0.03, 0.076, 0.03] })
+            SoftBody::from_shape(Shape::Cuboid { min: [-0.03, bottom, -0.03], max: [0.03, bottom + 0.03, 0.03] })
                 .with_material(material)
                 .with_cell_size(0.01),
         )
         .id();
-    app.update();
-    let (m_low, m_up) = (state(&mut app, lower).total_mass() as f32, state(&mut app, upper).total_mass() as f32);
+    (app, table, lower, upper)
+}
+
+/// Runs `frames` frames; the most the lower block's top rose above the upper block's bottom (m).
+fn deepest_overlap(app: &mut App, lower: Entity, upper: Entity, frames: usize) -> f32 {
     let mut worst = f32::NEG_INFINITY;
-    for _ in 0..150 {
+    for _ in 0..frames {
         app.update();
-        let top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
-        let bottom = state(&mut app, upper).surface_positions().iter().map(|p| p[1]).fold(f32::MAX, f32::min);
+        let top = state(app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
+        let bottom = state(app, upper).surface_positions().iter().map(|p| p[1]).fold(f32::MAX, f32::min);
         worst = worst.max(top - bottom);
     }
+    worst
+}
+
+fn stack_two_blocks(backend: Backend) {
+    let (mut app, table, lower, upper) = two_blocks(backend, 0.046);
+    app.update();
+    let (m_low, m_up) = (state(&mut app, lower).total_mass() as f32, state(&mut app, upper).total_mass() as f32);
+    let worst = deepest_overlap(&mut app, lower, upper, 150);
     let (mut on_table, mut on_lower) = (0.0, 0.0);
     let mut ms: Vec<(f64, f64)> = Vec::new();
     for _ in 0..30 {
@@ -1444,29 +1458,9 @@ fn stack_two_blocks(backend: Backend) {
 /// cells, soft contact on), 60 steps: the deepest overlap of the two surfaces and the blocks'
 /// mean heights at the end.
 fn drop_block(height: f64) -> (f32, f32, f32) {
-    let mut settings = EfgSettings { backend: Backend::Cpu, gravity: Vec3::new(0.0, -G, 0.0), ..default() };
-    settings.soft_contact.enabled = true;
-    let mut app = app_with(EfgPlugins::default().with_settings(settings));
-    let (_, lower, material) = soft_block_on_table(&mut app);
-    let upper = app
-        .world_mut()
-        .spawn(
-            SoftBody::from_shape(Shape::Cuboid {
-                min: [-0.03, 0.041 + height, -0.03],
-                max: [0.03, 0.071 + height, 0.03],
-            })
-            .with_material(material)
-            .with_cell_size(0.01),
-        )
-        .id();
+    let (mut app, _, lower, upper) = two_blocks(Backend::Cpu, 0.041 + height);
     app.update();
-    let mut worst = f32::NEG_INFINITY;
-    for _ in 0..60 {
-        app.update();
-        let top = state(&mut app, lower).surface_positions().iter().map(|p| p[1]).fold(f32::MIN, f32::max);
-        let bottom = state(&mut app, upper).surface_positions().iter().map(|p| p[1]).fold(f32::MAX, f32::min);
-        worst = worst.max(top - bottom);
-    }
+    let worst = deepest_overlap(&mut app, lower, upper, 60);
     let mean = |app: &mut App, e| {
         let p = state(app, e).surface_positions();
         p.iter().map(|p| p[1]).sum::<f32>() / p.len() as f32
